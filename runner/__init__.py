@@ -1,0 +1,1 @@
+"""A generic, content-addressed, resumable dataflow runner (knows nothing about bodies)."""
