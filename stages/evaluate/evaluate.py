@@ -1,0 +1,202 @@
+"""The ``evaluate`` stage: metrics.json as ``specs/outputs.md`` lays it out.
+
+With ground truth (``gt``): drift and 50/75/95 percentile Hausdorff distance of the
+tracked body, and of the posed consensus mesh when there is one, per frame and per
+sequence, plus ``reduction_pct`` (the paper's Table 1). Without ground truth, the
+fit residuals instead (layout in docs/outputs.md): the tracker's own ``residual_m`` per
+frame, and percentiles of the distance from every input point to the tracked surface.
+
+Per-frame lists: ``hausdorff_m`` and residual lists have one entry per frame;
+``drift_m`` has one entry per transition (T - 1 entries; entry t is frame t -> t+1).
+A figure that cannot be computed is ``null``: drift when the ground truth's vertex
+count changes between frames (no fixed correspondences, sequence-format.md), a
+reduction whose body figure is 0.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from runner.types import Mesh, NoParams, Output, StageDef
+from stages.evaluate.metrics import PERCENTILES, hausdorff_from_distances, mean_abs_drift, sequence_hausdorff
+from stages.o3d import o3d
+
+KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _stack_fixed(frames: Sequence[np.ndarray]) -> np.ndarray | None:
+    """(T, N, 3) float64 when every frame has the same vertex count, else None."""
+    if len({len(f) for f in frames}) != 1:
+        return None
+    return np.stack([np.asarray(f, np.float64) for f in frames])
+
+
+def mesh_figures(tracked: Sequence[np.ndarray], reference: Sequence[np.ndarray], hausdorff: np.ndarray) -> dict:
+    """Sequence and per-frame figures of one tracked sequence against the ground truth.
+
+    Parameters
+    ----------
+    tracked : T arrays (N, 3) float, metres, camera frame, fixed topology
+    reference : T arrays (M, 3) float, metres, camera frame
+    hausdorff : (T, 3) float64, metres, per-frame 50/75/95 percentile Hausdorff distance
+
+    Returns
+    -------
+    {"summary": {"drift_mean_abs_m", "hausdorff_m"}, "per_frame": {"drift_m", "hausdorff_m"}},
+    JSON-able, metres
+    """
+    a = _stack_fixed(tracked)
+    b = _stack_fixed(reference)
+    if a is None or b is None:
+        drift, per_transition = None, []
+    else:
+        mean, per = mean_abs_drift(a, b)
+        drift, per_transition = float(mean), per.tolist()
+    return {
+        "summary": {"drift_mean_abs_m": drift,
+                    "hausdorff_m": {k: float(hausdorff[:, i].mean()) for i, k in enumerate(KEYS)}},
+        "per_frame": {"drift_m": per_transition,
+                      "hausdorff_m": {k: hausdorff[:, i].tolist() for i, k in enumerate(KEYS)}},
+    }
+
+
+def reduction_pct(body: dict, cmesh: dict) -> dict:
+    """``100 (body - cmesh) / body`` per figure (Table 1); None where the body figure is 0 or missing.
+
+    Parameters
+    ----------
+    body, cmesh : {"drift_mean_abs_m": float | None, "hausdorff_m": {"50", "75", "95": float}}
+
+    Returns
+    -------
+    {"drift", "50", "75", "95": float | None}, percent
+    """
+    def pct(b: float | None, c: float | None) -> float | None:
+        if b is None or c is None or b == 0.0:
+            return None
+        return 100.0 * (b - c) / b
+
+    out = {"drift": pct(body["drift_mean_abs_m"], cmesh["drift_mean_abs_m"])}
+    out.update({k: pct(body["hausdorff_m"][k], cmesh["hausdorff_m"][k]) for k in KEYS})
+    return out
+
+
+def evaluate_gt(body: Sequence[np.ndarray], cmesh: Sequence[np.ndarray] | None,
+                gt: Sequence[np.ndarray]) -> dict:
+    """metrics.json against ground truth (outputs.md layout, exactly).
+
+    Parameters
+    ----------
+    body : T arrays (N, 3) float, metres, camera frame: tracked body vertices
+    cmesh : T arrays (K, 3) float, metres, camera frame: posed consensus mesh, or None
+    gt : T arrays (M_t, 3) float, metres, camera frame: ground-truth vertices
+
+    Returns
+    -------
+    JSON-able dict: frames, body, [cmesh, reduction_pct], per_frame
+    """
+    tracked: dict[str, Sequence[np.ndarray]] = {"body": body}
+    if cmesh is not None:
+        tracked["cmesh"] = cmesh
+    hd = sequence_hausdorff(tracked, gt, PERCENTILES)
+    figs = {name: mesh_figures(frames, gt, hd[name]) for name, frames in tracked.items()}
+    out: dict = {"frames": len(gt)}
+    for name in tracked:
+        out[name] = figs[name]["summary"]
+    if cmesh is not None:
+        out["reduction_pct"] = reduction_pct(out["body"], out["cmesh"])
+    out["per_frame"] = {name: figs[name]["per_frame"] for name in tracked}
+    return out
+
+
+def cloud_to_surface(cloud: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """Distance from every input point to the nearest point of a triangle surface.
+
+    Parameters
+    ----------
+    cloud : (P, 3) float, metres, camera frame
+    mesh : Mesh with faces, metres, camera frame
+
+    Returns
+    -------
+    (P,) float64, metres (point-to-triangle, open3d RaycastingScene.compute_distance)
+    """
+    if len(mesh.faces) == 0:
+        raise ValueError(f"cloud_to_surface needs a triangle mesh, got {len(mesh.vertices)} vertices and no faces")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    q = o3d.core.Tensor(np.ascontiguousarray(cloud, np.float32))
+    return scene.compute_distance(q).numpy().astype(np.float64)
+
+
+def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud: Sequence[Mesh],
+                       state: Sequence[Mapping[str, np.ndarray]]) -> dict:
+    """metrics.json without ground truth: fit residuals (docs/outputs.md).
+
+    Parameters
+    ----------
+    body : T Mesh, tracked body, camera frame, metres
+    cmesh : T Mesh or None, posed consensus mesh
+    cloud : T Mesh, input point clouds (vertices used), camera frame, metres
+    state : T dicts with ``residual_m`` 0-d float, metres (the tracker's own figure)
+
+    Returns
+    -------
+    JSON-able dict: frames, body/cmesh {"fit_residual_m"?, "cloud_distance_m": {50, 75, 95}},
+    per_frame likewise (lists of T; ``null`` for a frame whose cloud is empty)
+    """
+    out: dict = {"frames": len(body)}
+    per_frame: dict = {}
+    tracked = {"body": body} if cmesh is None else {"body": body, "cmesh": cmesh}
+    for name, meshes in tracked.items():
+        pct = np.full((len(meshes), len(PERCENTILES)), np.nan)
+        for t, (m, c) in enumerate(zip(meshes, cloud)):
+            if len(c.vertices):
+                pct[t] = np.percentile(cloud_to_surface(c.vertices, m), PERCENTILES)
+        summary = {"cloud_distance_m": {k: _finite_or_none(np.nanmean(pct[:, i])) if np.isfinite(pct[:, i]).any()
+                                        else None for i, k in enumerate(KEYS)}}
+        frames = {"cloud_distance_m": {k: [_finite_or_none(x) for x in pct[:, i]] for i, k in enumerate(KEYS)}}
+        if name == "body":
+            res = np.array([float(s["residual_m"]) for s in state], np.float64)
+            summary = {"fit_residual_m": _finite_or_none(res.mean()), **summary}
+            frames = {"fit_residual_m": [_finite_or_none(x) for x in res], **frames}
+        out[name] = summary
+        per_frame[name] = frames
+    out["per_frame"] = per_frame
+    return out
+
+
+def _check_lengths(n: int, **lists: Sequence | None) -> None:
+    for name, value in lists.items():
+        if value is not None and len(value) != n:
+            raise ValueError(f"evaluate: {name} has {len(value)} frames, body has {n}")
+
+
+def run(params: NoParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
+        state: list[dict], cloud: list[Mesh]) -> dict:
+    """Runner entry point (sequence scope): ``{"metrics": metrics.json dict}``."""
+    n = len(body)
+    if n == 0:
+        raise ValueError("evaluate: body has 0 frames")
+    _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud)
+    if gt is not None:
+        metrics = evaluate_gt([m.vertices for m in body],
+                              None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
+                              [m.vertices for m in gt])
+    else:
+        metrics = evaluate_residuals(body, cmesh_posed, cloud, state)
+    return {"metrics": metrics}
+
+
+STAGE = StageDef(name="evaluate", fn=run, scope="sequence",
+                 inputs=("body", "cmesh_posed", "gt", "state", "cloud"),
+                 outputs={"metrics": Output("json")}, params=NoParams,
+                 libraries=("numpy", "pykdtree", "open3d"),
+                 doc="drift and percentile Hausdorff vs gt (or fit residuals), outputs.md metrics.json")

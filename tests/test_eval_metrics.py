@@ -1,0 +1,161 @@
+"""Metrics (issue 7): brute-force references, known cases, the evaluate stage's layout."""
+
+import json
+
+import numpy as np
+import pytest
+
+from runner.types import Mesh, NoParams
+from stages.evaluate import evaluate, metrics
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def brute_nearest(P, Q):
+    """(M,) min over q of |p - q|, by the full distance matrix."""
+    return np.sqrt(((P[:, None, :] - Q[None, :, :]) ** 2).sum(-1)).min(axis=1)
+
+
+def brute_hausdorff(P, Q, pct):
+    return np.maximum(np.percentile(brute_nearest(P, Q), pct), np.percentile(brute_nearest(Q, P), pct))
+
+
+def brute_drift(A, B):
+    """Mean |drift| by explicit loops over transitions and pairs (paper section 6)."""
+    corr = [int(np.argmin(np.linalg.norm(B[0] - a, axis=1))) for a in A[0]]
+    per = []
+    for t in range(len(A) - 1):
+        vals = [abs(np.linalg.norm(A[t + 1, i] - B[t + 1, j]) - np.linalg.norm(A[t, i] - B[t, j]))
+                for i, j in enumerate(corr)]
+        per.append(np.mean(vals))
+    return float(np.mean(per)), np.array(per)
+
+
+def test_nearest_distance_matches_brute_force_exactly(rng):
+    for _ in range(5):
+        P = rng.normal(size=(int(rng.integers(1, 60)), 3))
+        Q = rng.normal(size=(int(rng.integers(1, 60)), 3))
+        np.testing.assert_array_equal(metrics.nearest_distance(P, Q), brute_nearest(P, Q))
+
+
+def test_percentile_hausdorff_matches_brute_force_exactly(rng):
+    pct = (0, 10, 50, 75, 95, 100)
+    for _ in range(5):
+        P = rng.normal(size=(int(rng.integers(2, 80)), 3))
+        Q = rng.normal(size=(int(rng.integers(2, 80)), 3)) + 0.3
+        np.testing.assert_array_equal(metrics.percentile_hausdorff(P, Q, pct), brute_hausdorff(P, Q, pct))
+
+
+def test_sequence_hausdorff_shares_tree_and_matches(rng):
+    T = 4
+    ref = [rng.normal(size=(30 + t, 3)) for t in range(T)]
+    a = [rng.normal(size=(20, 3)) for _ in range(T)]
+    b = [rng.normal(size=(25, 3)) for _ in range(T)]
+    out = metrics.sequence_hausdorff({"a": a, "b": b}, ref)
+    for t in range(T):
+        np.testing.assert_array_equal(out["a"][t], brute_hausdorff(a[t], ref[t], metrics.PERCENTILES))
+        np.testing.assert_array_equal(out["b"][t], brute_hausdorff(b[t], ref[t], metrics.PERCENTILES))
+
+
+def test_drift_matches_brute_force(rng):
+    A = rng.normal(size=(5, 15, 3))
+    B = rng.normal(size=(5, 22, 3))
+    mean, per = metrics.mean_abs_drift(A, B)
+    ref_mean, ref_per = brute_drift(A, B)
+    np.testing.assert_allclose(per, ref_per, rtol=1e-12, atol=0)
+    assert mean == pytest.approx(ref_mean, rel=1e-12)
+
+
+def test_identical_meshes_give_zero(rng):
+    A = rng.normal(size=(6, 40, 3))
+    mean, per = metrics.mean_abs_drift(A, A)
+    assert mean == 0.0 and np.all(per == 0.0)
+    assert np.all(metrics.percentile_hausdorff(A[0], A[0], (50, 75, 95, 100)) == 0.0)
+
+
+def test_shift_by_one_cm_gives_one_cm_hausdorff_and_zero_drift(rng):
+    # A point set with spacing much larger than 1 cm: its nearest neighbour after the shift
+    # is its own shifted copy, so every directed distance is exactly the shift.
+    grid = np.stack(np.meshgrid(*[np.arange(4) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    motion = np.cumsum(rng.normal(scale=0.02, size=(8, 1, 3)), axis=0)
+    gt = grid[None] + motion
+    tracked = gt + np.array([0.01, 0.0, 0.0])
+    hd = metrics.sequence_hausdorff({"body": list(tracked)}, list(gt))["body"]
+    np.testing.assert_allclose(hd, 0.01, rtol=0, atol=1e-12)
+    mean, per = metrics.mean_abs_drift(tracked, gt)
+    assert mean == pytest.approx(0.0, abs=1e-12) and len(per) == 7
+
+
+def test_inputs_not_mutated_and_errors_name_value(rng):
+    P = rng.normal(size=(10, 3))
+    Q = rng.normal(size=(12, 3))
+    P0, Q0 = P.copy(), Q.copy()
+    metrics.percentile_hausdorff(P, Q)
+    np.testing.assert_array_equal(P, P0)
+    np.testing.assert_array_equal(Q, Q0)
+    with pytest.raises(ValueError, match=r"\(0, 3\)"):
+        metrics.percentile_hausdorff(np.zeros((0, 3)), Q)
+    with pytest.raises(ValueError, match=r"\(10, 2\)"):
+        metrics.nearest_distance(P[:, :2], Q)
+    with pytest.raises(ValueError, match="101"):
+        metrics.hausdorff_from_distances(np.ones(3), np.ones(3), (50, 101))
+
+
+def _box_mesh(offset, n=3):
+    v = np.stack(np.meshgrid(*[np.linspace(0, 0.3, n)] * 3, indexing="ij"), -1).reshape(-1, 3) + offset
+    return v
+
+
+def test_evaluate_stage_layout_with_gt(rng):
+    T = 5
+    motion = np.cumsum(rng.normal(scale=0.01, size=(T, 1, 3)), axis=0)
+    gt_v = _box_mesh(np.array([0, 0, 2.0]))[None] + motion
+    body = [Mesh(v + [0.02, 0, 0], np.zeros((0, 3))) for v in gt_v]
+    cmesh = [Mesh(v + [0.01, 0, 0], np.zeros((0, 3))) for v in gt_v]
+    gt = [Mesh(v, np.zeros((0, 3))) for v in gt_v]
+    state = [{"residual_m": np.array(0.01), "flagged": np.array(False)} for _ in range(T)]
+    m = evaluate.run(NoParams(), body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)["metrics"]
+    json.dumps(m, allow_nan=False)
+    assert list(m) == ["frames", "body", "cmesh", "reduction_pct", "per_frame"]
+    assert m["frames"] == T
+    assert set(m["body"]) == {"drift_mean_abs_m", "hausdorff_m"}
+    assert m["body"]["hausdorff_m"]["95"] == pytest.approx(0.02, abs=1e-12)
+    assert m["cmesh"]["hausdorff_m"]["50"] == pytest.approx(0.01, abs=1e-12)
+    assert m["reduction_pct"]["50"] == pytest.approx(50.0, abs=1e-6)
+    b, c = m["body"]["drift_mean_abs_m"], m["cmesh"]["drift_mean_abs_m"]
+    assert b < 1e-12 and c < 1e-12  # rigid offsets do not drift
+    zero = evaluate.reduction_pct({"drift_mean_abs_m": 0.0, "hausdorff_m": m["body"]["hausdorff_m"]}, m["cmesh"])
+    assert zero["drift"] is None and zero["95"] == pytest.approx(50.0)
+    assert len(m["per_frame"]["body"]["drift_m"]) == T - 1
+    assert len(m["per_frame"]["cmesh"]["hausdorff_m"]["75"]) == T
+    m2 = evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
+    assert list(m2) == ["frames", "body", "per_frame"] and list(m2["per_frame"]) == ["body"]
+
+
+def test_evaluate_stage_varying_gt_topology_gives_null_drift(rng):
+    gt = [Mesh(rng.normal(size=(20 + t, 3)), np.zeros((0, 3))) for t in range(3)]
+    body = [Mesh(rng.normal(size=(15, 3)), np.zeros((0, 3))) for _ in range(3)]
+    state = [{"residual_m": np.array(0.0)}] * 3
+    m = evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
+    assert m["body"]["drift_mean_abs_m"] is None and m["per_frame"]["body"]["drift_m"] == []
+    with pytest.raises(ValueError, match="gt has 2 frames"):
+        evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt[:2], state=state, cloud=body)
+
+
+def test_evaluate_stage_without_gt_reports_residuals():
+    # A unit square in the plane z = 2, two triangles; cloud points 1 cm in front of it.
+    v = np.array([[0, 0, 2.0], [1, 0, 2.0], [1, 1, 2.0], [0, 1, 2.0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    sq = Mesh(v, f)
+    pts = np.array([[0.2, 0.3, 1.99], [0.5, 0.5, 1.99], [0.7, 0.1, 1.99]])
+    cloud = [Mesh(pts, np.zeros((0, 3))), Mesh(np.zeros((0, 3)), np.zeros((0, 3)))]
+    state = [{"residual_m": np.array(0.004)}, {"residual_m": np.array(0.006)}]
+    m = evaluate.run(NoParams(), body=[sq, sq], cmesh_posed=[sq, sq], gt=None, state=state, cloud=cloud)["metrics"]
+    json.dumps(m, allow_nan=False)
+    assert m["body"]["fit_residual_m"] == pytest.approx(0.005)
+    assert m["body"]["cloud_distance_m"]["95"] == pytest.approx(0.01, abs=1e-6)
+    assert m["per_frame"]["cmesh"]["cloud_distance_m"]["50"][1] is None
+    assert "hausdorff_m" not in m["body"]
