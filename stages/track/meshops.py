@@ -1,0 +1,213 @@
+"""Mesh helpers shared by the tracking primitives (triangulate, sihks, nricp).
+
+All functions are pure: they take arrays and return new arrays. Vertices are (N, 3)
+float arrays in metres, in the camera frame (OpenCV axes: x right, y down, z forward)
+unless a function says otherwise; faces are (F, 3) integer vertex indices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from stages.o3d import o3d
+
+
+def check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cast and check a vertex/face pair.
+
+    Returns
+    -------
+    vertices : (N, 3) float64
+    faces : (F, 3) int64, every index in [0, N)
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (N, 3), got {v.shape}")
+    if f.size == 0:
+        f = np.zeros((0, 3), np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    f = f.astype(np.int64, copy=False)
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"face indices must be in [0, {len(v)}), got min {f.min()}, max {f.max()}")
+    return v, f
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals (right-hand rule over the face's vertex order) and face areas.
+
+    Returns
+    -------
+    normals : (F, 3) float64, unit; zero rows for degenerate (zero-area) faces
+    areas : (F,) float64, square metres
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    norm = np.linalg.norm(cross, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normals = np.where(norm[:, None] > 0, cross / norm[:, None], 0.0)
+    return normals, 0.5 * norm
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bool = False) -> np.ndarray:
+    """Area-weighted vertex normals.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame
+    faces : (F, 3) int
+    toward_camera : bool
+        Flip each normal to face the camera centre (the origin): n . (0 - p) >= 0. Used
+        for depth meshes, whose every point was seen from the camera.
+
+    Returns
+    -------
+    (N, 3) float64, unit. A vertex in no face (or only in degenerate faces) gets the unit
+    vector toward the camera, -p / |p| (or +z... -z when p is the origin: (0, 0, -1)).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    fn, area = face_normals(v, f)
+    weighted = fn * area[:, None]
+    idx = f.ravel()
+    acc = np.stack(
+        [np.bincount(idx, np.repeat(weighted[:, k], 3), minlength=len(v)) for k in range(3)], axis=1
+    )
+    norm = np.linalg.norm(acc, axis=1)
+    dist = np.linalg.norm(v, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        to_cam = np.where(dist[:, None] > 0, -v / dist[:, None], np.array([0.0, 0.0, -1.0]))
+        n = np.where(norm[:, None] > 0, acc / norm[:, None], to_cam)
+    if toward_camera:
+        flip = np.einsum("ij,ij->i", n, v) > 0
+        n = np.where(flip[:, None], -n, n)
+    return n
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """Undirected edges of a triangle mesh.
+
+    Returns
+    -------
+    (E, 2) int64, each row (i, j) with i < j, rows sorted, no duplicates.
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Vertices on an edge that belongs to exactly one face (holes and outer borders).
+
+    Returns
+    -------
+    (N,) bool
+    """
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    mask = np.zeros(n_vertices, bool)
+    mask[uniq[counts == 1].ravel()] = True
+    return mask
+
+
+def component_labels(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Connected-component label of each vertex (a vertex in no face is its own component).
+
+    Returns
+    -------
+    (N,) int32 labels in [0, n_components)
+    """
+    e = unique_edges(faces)
+    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    _, labels = connected_components(adj, directed=False)
+    return labels.astype(np.int32)
+
+
+def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Cotangent Laplacian (positive semi-definite) and lumped (barycentric) mass.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres
+    faces : (F, 3) int; degenerate faces (zero area) contribute nothing
+
+    Returns
+    -------
+    L : (N, N) float64 csr, symmetric, L = sum over edges (ij) of w_ij (e_i - e_j)(e_i - e_j)^T
+        with w_ij = (cot a_ij + cot b_ij) / 2 (dimensionless)
+    mass : (N,) float64, square metres: a third of the area of the faces around each vertex
+        (0 for a vertex in no non-degenerate face)
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = len(v)
+    _, area = face_normals(v, f)
+    f = f[area > 0]
+    area = area[area > 0]
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, o = f[:, (k + 1) % 3], f[:, (k + 2) % 3], f[:, k]
+        a, b = v[i] - v[o], v[j] - v[o]
+        cot = np.einsum("ij,ij->i", a, b) / (2.0 * area)
+        rows.append(i)
+        cols.append(j)
+        vals.append(0.5 * cot)
+    i = np.concatenate(rows)
+    j = np.concatenate(cols)
+    w = np.concatenate(vals)
+    off = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+    diag = np.bincount(i, w, minlength=n) + np.bincount(j, w, minlength=n)
+    L = (off + sp.diags(diag)).tocsr()
+    mass = np.bincount(f.ravel(), np.repeat(area / 3.0, 3), minlength=n)
+    return L, mass
+
+
+def visible_vertex_mask(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    *,
+    occlusion_tol_m: float = 0.01,
+) -> np.ndarray:
+    """Which vertices the camera (at the origin) sees.
+
+    A vertex p with normal n is visible when it faces the camera, n . (0 - p) > 0, and
+    the ray from the camera centre toward p hits no face of the mesh more than
+    ``occlusion_tol_m`` before reaching p (open3d ``RaycastingScene``).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame
+    faces : (F, 3) int (no faces: only the facing test applies)
+    normals : (N, 3) float, unit vertex normals
+    occlusion_tol_m : float, metres
+
+    Returns
+    -------
+    (N,) bool
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    facing = np.einsum("ij,ij->i", np.asarray(normals, dtype=np.float64), -v) > 0
+    if len(f) == 0 or not facing.any():
+        return facing
+    dist = np.linalg.norm(v, axis=1)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32))
+    )
+    idx = np.flatnonzero(facing & (dist > 0))
+    rays = np.empty((len(idx), 6), np.float32)
+    rays[:, :3] = 0.0
+    rays[:, 3:] = v[idx] / dist[idx, None]
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    visible = np.zeros(len(v), bool)
+    visible[idx] = t_hit >= dist[idx] - occlusion_tol_m
+    return visible
