@@ -1,0 +1,357 @@
+"""SMPL-layout body model: shape blend, forward kinematics, linear blend skinning, exact Jacobians.
+
+Frames and units
+----------------
+The model lives in its own canonical frame: metres, right-handed, Y up, X towards the
+subject's left, Z towards the subject's front (SMPL's convention). Pose is axis-angle in
+radians, 24 joints in SMPL order (root first), each rotation relative to its parent and
+expressed in axes parallel to the canonical frame at rest (SMPL's convention). ``trans``
+is added after skinning. The root rotation and ``trans`` together are
+``T_world_from_model``: pipeline stages use them to place the body in the camera frame.
+
+Parameters of one frame, ``Theta`` (85,): pose (72,), betas (10,), trans (3,); Jacobian
+columns follow this order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from stages.body.names import N_BETAS, N_JOINTS, N_PARAMS, N_POSE, SMPL_JOINTS
+from stages.rotation import axis_angle_to_matrix, axis_angle_to_matrix_with_jacobian, skew
+
+
+@dataclass(frozen=True)
+class BodyOutput:
+    """A batch of posed bodies.
+
+    vertices : (B, N, 3) float64, metres, world frame (model frame moved by pose and trans)
+    joints : (B, 24, 3) float64, posed joint positions, same frame
+    T_world_from_rest : (B, 24, 4, 4) float64, per-joint skinning transforms taking a
+        rest-pose point (after the shape and pose blend shapes) to the world frame
+    """
+
+    vertices: np.ndarray
+    joints: np.ndarray
+    T_world_from_rest: np.ndarray
+
+
+@dataclass(frozen=True)
+class BodyJacobian:
+    """Exact derivatives of one posed body, columns 72 pose, 10 shape, 3 translation.
+
+    vertices : (M, 3, 85) float64, d vertex / d Theta for the chosen vertices, metres per unit
+    joints : (24, 3, 85) float64, d joint / d Theta
+    vertex_positions : (M, 3) float64, the chosen posed vertices (world frame)
+    joint_positions : (24, 3) float64, posed joints
+    """
+
+    vertices: np.ndarray
+    joints: np.ndarray
+    vertex_positions: np.ndarray
+    joint_positions: np.ndarray
+
+
+def _as_batch(a, width: int, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != width:
+        raise ValueError(f"{name} must be ({width},) or (B, {width}), got shape {a.shape}")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class BodyModel:
+    """SMPL-layout body model (arrays fixed at construction; every call depends only on its arguments).
+
+    Attributes
+    ----------
+    v_template : (N, 3) float64, metres, model frame, rest pose
+    shapedirs : (N, 3, 10) float64, metres per unit beta
+    posedirs : (N, 3, 207) float64, metres per unit of (R_j - I) for joints 1..23
+    J_regressor : (24, N) float64, rows sum to 1
+    weights : (N, 24) float64, skinning weights, rows sum to 1
+    parents : (24,) int64, -1 for the root
+    faces : (F, 3) int32
+    joint_names : tuple of 24 str
+    """
+
+    v_template: np.ndarray
+    shapedirs: np.ndarray
+    posedirs: np.ndarray
+    J_regressor: np.ndarray
+    weights: np.ndarray
+    parents: np.ndarray
+    faces: np.ndarray
+    joint_names: tuple[str, ...] = SMPL_JOINTS
+    # Derived at construction (read-only):
+    _J_template: np.ndarray = field(init=False, repr=False)
+    _J_shapedirs: np.ndarray = field(init=False, repr=False)
+    _subtree: np.ndarray = field(init=False, repr=False)
+    _has_posedirs: bool = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        n = self.v_template.shape[0]
+        checks = {
+            "v_template": (self.v_template, (n, 3)),
+            "shapedirs": (self.shapedirs, (n, 3, N_BETAS)),
+            "posedirs": (self.posedirs, (n, 3, 9 * (N_JOINTS - 1))),
+            "J_regressor": (self.J_regressor, (N_JOINTS, n)),
+            "weights": (self.weights, (n, N_JOINTS)),
+            "parents": (self.parents, (N_JOINTS,)),
+        }
+        for name, (a, shape) in checks.items():
+            if a.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"faces must be (F, 3), got {self.faces.shape}")
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= n):
+            raise ValueError(f"faces index out of range [0, {n}): {self.faces.min()}..{self.faces.max()}")
+        p = self.parents
+        if p[0] != -1 or np.any(p[1:] < 0) or np.any(p[1:] >= np.arange(1, N_JOINTS)):
+            raise ValueError(f"parents must have the root first and each parent before its child, got {p.tolist()}")
+        if len(self.joint_names) != N_JOINTS:
+            raise ValueError(f"joint_names must name 24 joints, got {len(self.joint_names)}")
+        subtree = np.eye(N_JOINTS, dtype=bool)  # subtree[j, k]: j is k or a descendant of k
+        for j in range(1, N_JOINTS):
+            subtree[j] |= subtree[p[j]]
+        derived = {
+            "_J_template": self.J_regressor @ self.v_template,
+            "_J_shapedirs": np.einsum("jn,nck->jck", self.J_regressor, self.shapedirs),
+            "_subtree": subtree,
+        }
+        for name, a in derived.items():
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "_has_posedirs", bool(np.any(self.posedirs)))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> "BodyModel":
+        """Build from SMPL-layout arrays (an ``.npz`` dict or an unpickled SMPL file).
+
+        Parameters
+        ----------
+        arrays : mapping with v_template (N,3), shapedirs (N,3,B), posedirs (N,3,207),
+            J_regressor (24,N) (dense or scipy sparse), weights (N,24), kintree_table (2,24)
+            (or ``parents`` (24,)), f (F,3). ``shapedirs`` with B > 10 keeps the first 10
+            directions; B < 10 is padded with zero directions. ``posedirs`` may be absent (zeros).
+            Optional ``joint_names`` (24,) str.
+        """
+        missing = [k for k in ("v_template", "shapedirs", "J_regressor", "weights", "f") if k not in arrays]
+        if "kintree_table" not in arrays and "parents" not in arrays:
+            missing.append("kintree_table")
+        if missing:
+            raise ValueError(f"SMPL-layout arrays lack {missing}; got keys {sorted(arrays)}")
+        v = np.array(arrays["v_template"], dtype=np.float64)
+        n = v.shape[0]
+        sd = np.asarray(arrays["shapedirs"], dtype=np.float64)
+        if sd.ndim != 3 or sd.shape[:2] != (n, 3):
+            raise ValueError(f"shapedirs must be ({n}, 3, B), got {sd.shape}")
+        if sd.shape[2] >= N_BETAS:
+            sd = sd[:, :, :N_BETAS].copy()
+        else:
+            sd = np.concatenate([sd, np.zeros((n, 3, N_BETAS - sd.shape[2]))], axis=2)
+        pd = arrays.get("posedirs")
+        pd = np.zeros((n, 3, 207)) if pd is None else np.array(pd, dtype=np.float64)
+        jr = arrays["J_regressor"]
+        jr = np.array(jr.toarray() if hasattr(jr, "toarray") else jr, dtype=np.float64)
+        if "kintree_table" in arrays:
+            kt = np.asarray(arrays["kintree_table"]).astype(np.int64)
+            if kt.shape != (2, N_JOINTS):
+                raise ValueError(f"kintree_table must be (2, 24), got {kt.shape}")
+            parents = kt[0].copy()
+            parents[0] = -1  # SMPL stores 2**32 - 1 for the root
+        else:
+            parents = np.asarray(arrays["parents"]).astype(np.int64)
+        names = SMPL_JOINTS
+        if "joint_names" in arrays:
+            names = tuple(str(s) for s in np.asarray(arrays["joint_names"]).tolist())
+        model = cls(
+            v_template=v,
+            shapedirs=sd,
+            posedirs=pd,
+            J_regressor=jr,
+            weights=np.array(arrays["weights"], dtype=np.float64),
+            parents=parents,
+            faces=np.asarray(arrays["f"]).astype(np.int32),
+            joint_names=names,
+        )
+        for a in (model.v_template, model.shapedirs, model.posedirs, model.J_regressor, model.weights,
+                  model.parents, model.faces):
+            a.setflags(write=False)
+        return model
+
+    @classmethod
+    def load(cls, path: str | Path) -> "BodyModel":
+        """Load an SMPL-layout ``.npz`` or an official chumpy ``.pkl`` (restricted unpickler)."""
+        from stages.body.smpl_io import load_smpl_arrays
+
+        return cls.from_arrays(load_smpl_arrays(path))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The SMPL-layout dict (``kintree_table`` row 0 root = -1), as ``from_arrays`` reads it."""
+        kt = np.stack([self.parents, np.arange(N_JOINTS)]).astype(np.int64)
+        return {
+            "v_template": np.array(self.v_template), "shapedirs": np.array(self.shapedirs),
+            "posedirs": np.array(self.posedirs), "J_regressor": np.array(self.J_regressor),
+            "weights": np.array(self.weights), "kintree_table": kt, "f": np.array(self.faces),
+            "joint_names": np.array(self.joint_names),
+        }
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_verts(self) -> int:
+        return int(self.v_template.shape[0])
+
+    @property
+    def n_joints(self) -> int:
+        return N_JOINTS
+
+    def rest_joints(self, betas) -> np.ndarray:
+        """(B, 24, 3) float64 rest-pose joints (model frame) for betas (10,) | (B, 10)."""
+        b = _as_batch(betas, N_BETAS, "betas")
+        return self._J_template + np.einsum("jck,bk->bjc", self._J_shapedirs, b)
+
+    # ------------------------------------------------------------------ forward pass
+    def _chain(self, R: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Global joint rotations (B,24,3,3) and positions (B,24,3) from local R and rest joints J."""
+        p = self.parents
+        rel = J.copy()
+        rel[:, 1:] -= J[:, p[1:]]
+        GR = np.empty_like(R)
+        Gt = np.empty_like(J)
+        GR[:, 0] = R[:, 0]
+        Gt[:, 0] = J[:, 0]
+        for j in range(1, N_JOINTS):
+            GR[:, j] = GR[:, p[j]] @ R[:, j]
+            Gt[:, j] = np.einsum("bij,bj->bi", GR[:, p[j]], rel[:, j]) + Gt[:, p[j]]
+        return GR, Gt
+
+    def _shaped(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """v_shaped (B,N,3) and rest joints (B,24,3) for betas (B,10)."""
+        n = self.n_verts
+        v = self.v_template + (self.shapedirs.reshape(n * 3, N_BETAS) @ betas.T).T.reshape(-1, n, 3)
+        J = self._J_template + np.einsum("jck,bk->bjc", self._J_shapedirs, betas)
+        return v, J
+
+    def forward(self, pose, betas=None, trans=None) -> BodyOutput:
+        """Posed vertices, joints and skinning transforms for a batch of frames.
+
+        Parameters
+        ----------
+        pose : (72,) | (B, 72) | (B, 24, 3) float, axis-angle, radians, SMPL order
+        betas : (10,) | (B, 10) float, shape coefficients (None: zeros)
+        trans : (3,) | (B, 3) float, metres (None: zeros)
+
+        Returns
+        -------
+        BodyOutput with vertices (B, N, 3), joints (B, 24, 3), T_world_from_rest (B, 24, 4, 4)
+        """
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.ndim == 3:
+            pose = pose.reshape(pose.shape[0], -1)
+        pose = _as_batch(pose, N_POSE, "pose")
+        betas = _as_batch(np.zeros(N_BETAS) if betas is None else betas, N_BETAS, "betas")
+        trans = _as_batch(np.zeros(3) if trans is None else trans, 3, "trans")
+        B = max(len(pose), len(betas), len(trans))
+        for name, a in (("pose", pose), ("betas", betas), ("trans", trans)):
+            if len(a) not in (1, B):
+                raise ValueError(f"{name} batch {len(a)} does not match batch {B}")
+        pose, betas, trans = (np.broadcast_to(a, (B, a.shape[1])) for a in (pose, betas, trans))
+        n = self.n_verts
+        v_shaped, J = self._shaped(betas)
+        R = axis_angle_to_matrix(pose.reshape(B, N_JOINTS, 3))
+        if self._has_posedirs:
+            feat = (R[:, 1:] - np.eye(3)).reshape(B, 207)
+            v_shaped = v_shaped + (self.posedirs.reshape(n * 3, 207) @ feat.T).T.reshape(B, n, 3)
+        GR, Gt = self._chain(R, J)
+        T = np.zeros((B, N_JOINTS, 4, 4))
+        T[:, :, :3, :3] = GR
+        T[:, :, :3, 3] = Gt - np.einsum("bjik,bjk->bji", GR, J) + trans[:, None]
+        T[:, :, 3, 3] = 1.0
+        # legend: b batch, n vertex, j joint; M = per-vertex blended [R | t] (3 x 4)
+        M = (self.weights @ T[:, :, :3, :].reshape(B, N_JOINTS, 12)).reshape(B, n, 3, 4)
+        verts = np.einsum("bnik,bnk->bni", M[..., :3], v_shaped) + M[..., 3]
+        return BodyOutput(vertices=verts, joints=Gt + trans[:, None], T_world_from_rest=T)
+
+    # ------------------------------------------------------------------ derivatives
+    def jacobian(self, pose, betas=None, trans=None, vertex_ids=None) -> BodyJacobian:
+        """Exact Jacobian of posed vertices and joints for one frame.
+
+        Parameters
+        ----------
+        pose : (72,) float, axis-angle radians; betas : (10,) float; trans : (3,) float, metres
+        vertex_ids : (M,) int, optional; default all vertices
+
+        Returns
+        -------
+        BodyJacobian: vertices (M, 3, 85), joints (24, 3, 85), plus the posed positions.
+        Columns: 72 pose (joint-major, x y z), 10 betas, 3 trans.
+        """
+        pose = _as_batch(pose, N_POSE, "pose")
+        betas = _as_batch(np.zeros(N_BETAS) if betas is None else betas, N_BETAS, "betas")
+        trans = _as_batch(np.zeros(3) if trans is None else trans, 3, "trans")
+        if len(pose) != 1 or len(betas) != 1 or len(trans) != 1:
+            raise ValueError(f"jacobian takes one frame, got batches {len(pose)}, {len(betas)}, {len(trans)}")
+        ids = np.arange(self.n_verts) if vertex_ids is None else np.asarray(vertex_ids, dtype=np.int64)
+        if ids.ndim != 1 or (ids.size and (ids.min() < 0 or ids.max() >= self.n_verts)):
+            raise ValueError(f"vertex_ids must be 1-D in [0, {self.n_verts}), got shape {ids.shape}")
+        r = pose[0].reshape(N_JOINTS, 3)
+        b = betas[0]
+        R, dR = axis_angle_to_matrix_with_jacobian(r)  # (24,3,3), (24,3,3,3)
+        J = self._J_template + self._J_shapedirs @ b  # (24,3)
+        v = self.v_template[ids] + self.shapedirs[ids] @ b  # (M,3)
+        if self._has_posedirs:
+            pdir = self.posedirs[ids].reshape(len(ids), 3, N_JOINTS - 1, 9)
+            v = v + np.einsum("mcjk,jk->mc", pdir, (R[1:] - np.eye(3)).reshape(N_JOINTS - 1, 9))
+        GR, Gt = (a[0] for a in self._chain(R[None], J[None]))
+        At = Gt - np.einsum("jik,jk->ji", GR, J)
+        w = self.weights[ids]  # (M,24)
+        m = len(ids)
+
+        # Pose: a change of joint k's rotation rotates its subtree about the posed joint k with
+        # world angular velocity omega[k, c] = GR[parent k] vee(dR[k, c] R[k]^T).
+        GRp = np.concatenate([np.eye(3)[None], GR[self.parents[1:]]])  # (24,3,3) parent rotations
+        Wloc = dR @ np.swapaxes(R, -1, -2)[:, None]  # (24,3,3,3) skew matrices
+        omega_local = np.stack([Wloc[..., 2, 1], Wloc[..., 0, 2], Wloc[..., 1, 0]], -1)  # (24,3c,3)
+        omega = np.einsum("kab,kcb->kca", GRp, omega_local)
+        S = skew(omega)  # (24, 3c, 3, 3)
+        D = self._subtree.astype(np.float64)  # D[j, k]
+        u = np.einsum("jab,mb->mja", GR, v) + At  # (M,24,3): each joint's transform applied
+        Q = np.einsum("mja,jk->mka", w[..., None] * u, D)  # subtree-weighted sums
+        Wsub = w @ D  # (M,24)
+        rel = Q - Wsub[..., None] * Gt[None]
+        Jv = np.zeros((m, 3, N_PARAMS))
+        Jv[:, :, :N_POSE] = np.einsum("kcab,mkb->makc", S, rel).reshape(m, 3, N_POSE)
+        Rb = np.einsum("mj,jab->mab", w, GR)  # blended rotations (M,3,3)
+        if self._has_posedirs:
+            dfeat = dR[1:].reshape(N_JOINTS - 1, 3, 9)  # d feature of joint k / d r_kc
+            dvp = np.einsum("mcjk,jdk->mcjd", pdir, dfeat)  # (M,3,23,3)
+            Jv[:, :, 3:N_POSE] += np.einsum("mab,mbjd->majd", Rb, dvp).reshape(m, 3, N_POSE - 3)
+
+        # Shape: rest joints and vertices move; posed joints follow the chain.
+        JS = self._J_shapedirs  # (24,3,10)
+        dJp = np.empty((N_JOINTS, 3, N_BETAS))
+        dJp[0] = JS[0]
+        p = self.parents
+        for j in range(1, N_JOINTS):
+            dJp[j] = GR[p[j]] @ (JS[j] - JS[p[j]]) + dJp[p[j]]
+        C = dJp - GR @ JS  # (24,3,10)
+        Jv[:, :, N_POSE:N_POSE + N_BETAS] = Rb @ self.shapedirs[ids] + np.einsum("mj,jak->mak", w, C)
+        Jv[:, :, N_POSE + N_BETAS:] = np.eye(3)
+
+        Jj = np.zeros((N_JOINTS, 3, N_PARAMS))
+        relj = (Gt[:, None] - Gt[None]) * D[..., None]  # (j, k, 3)
+        Jj[:, :, :N_POSE] = np.einsum("kcab,jkb->jakc", S, relj).reshape(N_JOINTS, 3, N_POSE)
+        Jj[:, :, N_POSE:N_POSE + N_BETAS] = dJp
+        Jj[:, :, N_POSE + N_BETAS:] = np.eye(3)
+
+        t = trans[0]
+        vpos = np.einsum("mab,mb->ma", Rb, v) + w @ At + t
+        return BodyJacobian(vertices=Jv, joints=Jj, vertex_positions=vpos, joint_positions=Gt + t)

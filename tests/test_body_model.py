@@ -1,0 +1,146 @@
+"""Body model on the toy SMPL-layout model: skinning, batching, exact Jacobians (issue 3)."""
+
+import numpy as np
+import pytest
+
+from stages.body.model import BodyModel
+from stages.body.names import JOINT_INDEX, SMPL_JOINTS, SMPL_PARENTS
+from stages.body.smpl_io import save_smpl_npz
+from stages.body.toy import TOY_JOINTS, make_toy_model
+from stages.rotation import axis_angle_to_matrix
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["no_posedirs", "posedirs"])
+def toy(request):
+    return BodyModel.from_arrays(make_toy_model(with_posedirs=request.param))
+
+
+def _random_theta(rng, scale=0.5):
+    return rng.normal(size=72) * scale, rng.normal(size=10), rng.normal(size=3)
+
+
+def _central_differences(bm, pose, betas, trans, h=1e-6):
+    theta = np.concatenate([pose, betas, trans])
+    steps = np.eye(85) * h
+    plus, minus = theta + steps, theta - steps
+    o1 = bm.forward(plus[:, :72], plus[:, 72:82], plus[:, 82:])
+    o0 = bm.forward(minus[:, :72], minus[:, 72:82], minus[:, 82:])
+    fdv = np.moveaxis((o1.vertices - o0.vertices) / (2 * h), 0, -1)
+    fdj = np.moveaxis((o1.joints - o0.joints) / (2 * h), 0, -1)
+    return fdv, fdj
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_jacobian_matches_central_differences(toy, seed):
+    rng = np.random.default_rng(seed)
+    pose, betas, trans = _random_theta(rng)
+    jac = toy.jacobian(pose, betas, trans)
+    fdv, fdj = _central_differences(toy, pose, betas, trans)
+    assert np.abs(jac.vertices - fdv).max() / np.abs(fdv).max() < 1e-5
+    assert np.abs(jac.joints - fdj).max() / np.abs(fdj).max() < 1e-5
+    out = toy.forward(pose, betas, trans)
+    np.testing.assert_allclose(jac.vertex_positions, out.vertices[0], atol=1e-12)
+    np.testing.assert_allclose(jac.joint_positions, out.joints[0], atol=1e-12)
+
+
+def test_jacobian_subset_of_vertices(toy, rng):
+    pose, betas, trans = _random_theta(rng)
+    ids = rng.choice(toy.n_verts, 40, replace=False)
+    full = toy.jacobian(pose, betas, trans)
+    sub = toy.jacobian(pose, betas, trans, vertex_ids=ids)
+    np.testing.assert_allclose(sub.vertices, full.vertices[ids], atol=1e-13)
+    np.testing.assert_allclose(sub.joints, full.joints, atol=1e-13)
+
+
+def test_zero_pose_and_shape_give_the_template(toy):
+    out = toy.forward(np.zeros(72), np.zeros(10), np.zeros(3))
+    np.testing.assert_allclose(out.vertices[0], toy.v_template, atol=1e-14)
+    np.testing.assert_allclose(out.joints[0], TOY_JOINTS, atol=1e-14)
+    np.testing.assert_allclose(out.T_world_from_rest[0], np.broadcast_to(np.eye(4), (24, 4, 4)), atol=1e-14)
+
+
+def test_batch_equals_single_frames_and_inputs_untouched(toy, rng):
+    pose = rng.normal(size=(4, 72)) * 0.5
+    betas = rng.normal(size=(4, 10))
+    trans = rng.normal(size=(4, 3))
+    copies = [a.copy() for a in (pose, betas, trans)]
+    out = toy.forward(pose, betas, trans)
+    assert out.vertices.shape == (4, toy.n_verts, 3)
+    assert out.joints.shape == (4, 24, 3) and out.T_world_from_rest.shape == (4, 24, 4, 4)
+    for b in range(4):
+        one = toy.forward(pose[b], betas[b], trans[b])
+        np.testing.assert_allclose(one.vertices[0], out.vertices[b], atol=1e-13)
+    for a, c in zip((pose, betas, trans), copies):
+        assert np.array_equal(a, c)
+    # shared betas broadcast against a batch of poses; (B, 24, 3) pose is accepted
+    bc = toy.forward(pose.reshape(4, 24, 3), betas[0], trans[0])
+    np.testing.assert_allclose(bc.vertices[1], toy.forward(pose[1], betas[0], trans[0]).vertices[0], atol=1e-13)
+
+
+def test_root_rotation_and_trans_move_the_body_rigidly(toy, rng):
+    pose = np.zeros(72)
+    pose[:3] = rng.normal(size=3)
+    t = rng.normal(size=3)
+    out = toy.forward(pose, None, t)
+    R = axis_angle_to_matrix(pose[:3])
+    root = TOY_JOINTS[0]
+    np.testing.assert_allclose(out.vertices[0], (toy.v_template - root) @ R.T + root + t, atol=1e-13)
+
+
+def test_skinning_transforms_reproduce_vertices(rng):
+    toy = BodyModel.from_arrays(make_toy_model())  # without pose correctives: v_posed = v_shaped
+    pose, betas, trans = _random_theta(rng)
+    out = toy.forward(pose, betas, trans)
+    v_shaped = toy.v_template + toy.shapedirs @ betas
+    T = np.einsum("nj,jab->nab", toy.weights, out.T_world_from_rest[0])
+    v = np.einsum("nab,nb->na", T[:, :3, :3], v_shaped) + T[:, :3, 3]
+    np.testing.assert_allclose(v, out.vertices[0], atol=1e-13)
+
+
+def test_names_and_parents():
+    bm = BodyModel.from_arrays(make_toy_model())
+    assert bm.joint_names == SMPL_JOINTS and tuple(bm.parents) == SMPL_PARENTS
+    assert bm.faces.dtype == np.int32 and JOINT_INDEX["left_elbow"] == 18
+
+
+def test_npz_round_trip_reproduces_forward_exactly(tmp_path, rng):
+    arrays = make_toy_model(with_posedirs=True)
+    arrays["kintree_table"] = arrays["kintree_table"].astype(np.uint32)
+    arrays["kintree_table"][0, 0] = 2**32 - 1  # as the official files store the root
+    save_smpl_npz(tmp_path / "m.npz", arrays)
+    a = BodyModel.from_arrays(make_toy_model(with_posedirs=True))
+    b = BodyModel.load(tmp_path / "m.npz")
+    pose, betas, trans = _random_theta(rng)
+    assert np.array_equal(a.forward(pose, betas, trans).vertices, b.forward(pose, betas, trans).vertices)
+    c = BodyModel.from_arrays(b.to_arrays())
+    assert np.array_equal(c.forward(pose, betas, trans).vertices, b.forward(pose, betas, trans).vertices)
+
+
+def test_more_or_fewer_shape_directions(rng):
+    arrays = make_toy_model()
+    sd = arrays["shapedirs"]
+    more = dict(arrays, shapedirs=np.concatenate([sd, rng.normal(size=sd.shape)], axis=2))
+    fewer = dict(arrays, shapedirs=sd[:, :, :4])
+    betas = np.r_[rng.normal(size=4), np.zeros(6)]
+    ref = BodyModel.from_arrays(arrays).forward(np.zeros(72), betas).vertices
+    np.testing.assert_allclose(BodyModel.from_arrays(fewer).forward(np.zeros(72), betas).vertices, ref)
+    assert BodyModel.from_arrays(more).shapedirs.shape[2] == 10
+
+
+def test_bad_inputs_raise():
+    arrays = make_toy_model()
+    bm = BodyModel.from_arrays(arrays)
+    with pytest.raises(ValueError, match="got shape"):
+        bm.forward(np.zeros(71))
+    with pytest.raises(ValueError, match="one frame"):
+        bm.jacobian(np.zeros((2, 72)))
+    with pytest.raises(ValueError, match="lack"):
+        BodyModel.from_arrays({k: v for k, v in arrays.items() if k != "weights"})
+    bad = dict(arrays, kintree_table=np.stack([np.r_[-1, np.arange(23) + 1], np.arange(24)]))
+    with pytest.raises(ValueError, match="parent before"):
+        BodyModel.from_arrays(bad)
