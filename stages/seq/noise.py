@@ -1,0 +1,136 @@
+"""Kinect v2 depth noise: axial, lateral, flying pixels, grazing-angle dropout.
+
+The axial model is Fankhauser et al. 2015 (DESIGN.md, "Other facts measured here"):
+sigma_z [mm] = 1.5 - 0.5 z + 0.3 z^2 + 0.1 z^1.5 theta^2 / (pi/2 - theta)^2, with z in
+metres and theta the angle between the ray and the surface normal. The angle term
+diverges at 90 degrees, so theta is capped at ``theta_cap_deg``. Lateral noise (about
+1.6 px) shifts where each pixel's ray crosses the image, which roughens silhouettes and
+leaves smooth interiors alone, as on the sensor. Flying pixels mix foreground and
+background depth at silhouettes; grazing surfaces lose their data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.seq.camera import Camera
+from stages.seq.render import Render, render_depth
+
+
+@dataclass(frozen=True)
+class KinectNoise:
+    """Kinect v2 noise parameters (metres, degrees, pixels, probabilities)."""
+
+    lateral_px: float = 1.6
+    theta_cap_deg: float = 80.0
+    dropout_start_deg: float = 72.0
+    dropout_full_deg: float = 86.0
+    flying_prob: float = 0.35
+    flying_jump_m: float = 0.05
+    flying_tail_m: float = 0.4
+    min_range_m: float = 0.5
+    max_range_m: float = 4.5
+
+    def __post_init__(self) -> None:
+        if self.lateral_px < 0:
+            raise ValueError(f"lateral_px must be >= 0, got {self.lateral_px}")
+        if not 0.0 < self.theta_cap_deg < 90.0:
+            raise ValueError(f"theta_cap_deg must be in (0, 90), got {self.theta_cap_deg}")
+        if not self.dropout_start_deg < self.dropout_full_deg:
+            raise ValueError(
+                f"dropout_start_deg ({self.dropout_start_deg}) must be below dropout_full_deg ({self.dropout_full_deg})"
+            )
+        if not 0.0 <= self.flying_prob <= 1.0:
+            raise ValueError(f"flying_prob must be in [0, 1], got {self.flying_prob}")
+
+
+def axial_sigma_m(depth_m: np.ndarray, theta_rad: np.ndarray, theta_cap_deg: float = 80.0) -> np.ndarray:
+    """Axial standard deviation of Kinect v2 depth, metres, same shape as ``depth_m``.
+
+    Parameters
+    ----------
+    depth_m : (...) float, metres
+    theta_rad : (...) float, angle between ray and surface normal, radians
+    theta_cap_deg : the angle term is evaluated at min(theta, cap)
+    """
+    z = np.asarray(depth_m, np.float64)
+    th = np.minimum(np.asarray(theta_rad, np.float64), np.deg2rad(theta_cap_deg))
+    mm = 1.5 - 0.5 * z + 0.3 * z**2 + 0.1 * z**1.5 * th**2 / (np.pi / 2 - th) ** 2
+    return mm * 1e-3
+
+
+def _neighbour_far_depth(depth: np.ndarray, tail_m: float) -> np.ndarray:
+    """(H, W): the largest depth among the 4-neighbours; empty neighbours count as depth + tail."""
+    valid = depth > 0
+    far = np.where(valid, depth, 0.0)
+    pad = np.pad(depth, 1, mode="constant")
+    out = np.zeros_like(depth)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        n = pad[dy : dy + depth.shape[0], dx : dx + depth.shape[1]]
+        n = np.where(n > 0, n, depth + tail_m)
+        out = np.maximum(out, n)
+    return np.where(valid, out, far)
+
+
+def add_kinect_noise(render: Render, rng: np.random.Generator, params: KinectNoise = KinectNoise()) -> np.ndarray:
+    """Axial noise, flying pixels, grazing-angle dropout and range limits on a render.
+
+    Parameters
+    ----------
+    render : a clean render (see ``render.render_depth``)
+    rng : seeded generator; all randomness comes from it
+    params : noise parameters
+
+    Returns
+    -------
+    (H, W) float32 noisy depth in metres, 0 = no measurement.
+    """
+    z = render.depth_m.astype(np.float64)
+    valid = z > 0
+    theta = np.arccos(np.clip(render.cos_incidence.astype(np.float64), 0.0, 1.0))
+    noisy = z + rng.standard_normal(z.shape) * axial_sigma_m(z, theta, params.theta_cap_deg)
+
+    far = _neighbour_far_depth(z, params.flying_tail_m)
+    edge = valid & (far - z > params.flying_jump_m)
+    fly = edge & (rng.random(z.shape) < params.flying_prob)
+    noisy = np.where(fly, z + rng.random(z.shape) * (far - z), noisy)
+
+    t0, t1 = np.deg2rad(params.dropout_start_deg), np.deg2rad(params.dropout_full_deg)
+    p_drop = np.clip((theta - t0) / (t1 - t0), 0.0, 1.0)
+    drop = rng.random(z.shape) < p_drop
+    keep = valid & ~drop & (noisy >= params.min_range_m) & (noisy <= params.max_range_m)
+    return np.where(keep, noisy, 0.0).astype(np.float32)
+
+
+def lateral_offsets(camera: Camera, rng: np.random.Generator, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel ray shifts (du, dv), each (H, W) float32 pixels, N(0, sigma_px) independent."""
+    shape = (camera.height, camera.width)
+    if sigma_px == 0:
+        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    d = rng.standard_normal((2,) + shape).astype(np.float32) * np.float32(sigma_px)
+    return d[0], d[1]
+
+
+def kinect_depth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    camera: Camera,
+    rng: np.random.Generator,
+    params: KinectNoise = KinectNoise(),
+) -> np.ndarray:
+    """Render a mesh as a Kinect v2 would see it.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame
+    faces : (F, 3) int
+    camera, rng, params : intrinsics, seeded generator, noise parameters
+
+    Returns
+    -------
+    (H, W) float32 noisy depth in metres, 0 = no measurement.
+    """
+    du, dv = lateral_offsets(camera, rng, params.lateral_px)
+    return add_kinect_noise(render_depth(vertices, faces, camera, du, dv), rng, params)

@@ -1,0 +1,89 @@
+"""Pinhole depth rendering of a triangle mesh with open3d's ``RaycastingScene``.
+
+One ray per pixel, through (u - cx) / fx, (v - cy) / fy (the unprojection the sequence
+format defines, so that unprojecting a rendered depth lands on the surface). Measured
+here: about 8 ms for a 512x424 frame of a 7k-13k-vertex body (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.o3d import o3d
+from stages.seq.camera import Camera
+
+
+@dataclass(frozen=True)
+class Render:
+    """What a depth render returns.
+
+    Attributes
+    ----------
+    depth_m : (H, W) float32, metres along the optical axis (z), 0 where no surface
+    cos_incidence : (H, W) float32, |cos| of the angle between the ray and the surface
+        normal, 0 where no surface
+    triangle : (H, W) int64, index of the triangle hit, -1 where no surface
+    """
+
+    depth_m: np.ndarray
+    cos_incidence: np.ndarray
+    triangle: np.ndarray
+
+
+def render_depth(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    camera: Camera,
+    du: np.ndarray | None = None,
+    dv: np.ndarray | None = None,
+) -> Render:
+    """Render the depth of a mesh seen by a pinhole camera at the origin.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame (OpenCV axes: x right, y down, z forward)
+    faces : (F, 3) int, 0-based
+    camera : intrinsics of the image to render
+    du, dv : (H, W) float, optional per-pixel shifts (pixels) of where each ray crosses
+        the image; lateral noise uses them
+
+    Returns
+    -------
+    Render with depth z (not ray length), incidence and hit triangle per pixel.
+    """
+    v = np.ascontiguousarray(vertices, np.float32)
+    f = np.ascontiguousarray(faces, np.uint32)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (N, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    h, w = camera.height, camera.width
+    if len(f) == 0:
+        return Render(np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.full((h, w), -1, np.int64))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+    dirs = camera.rays(du, dv)
+    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).reshape(-1, 6)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy().reshape(h, w)
+    ok = np.isfinite(t)
+    depth = np.where(ok, t, 0.0).astype(np.float32)  # ray direction has z = 1: t is depth
+    normals = hit["primitive_normals"].numpy().reshape(h, w, 3)
+    d = dirs.reshape(h, w, 3)
+    cos = np.abs(np.einsum("hwk,hwk->hw", normals, d)) / np.linalg.norm(d, axis=-1)
+    cos = np.where(ok, cos, 0.0).astype(np.float32)
+    tri = np.where(ok, hit["primitive_ids"].numpy().reshape(h, w).astype(np.int64), -1)
+    return Render(depth_m=depth, cos_incidence=cos, triangle=tri)
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) float metres (0 = none) -> (H, W) uint16 millimetres, rounded, 0 = none.
+
+    Depths beyond 65.535 m or non-finite become 0 (no measurement).
+    """
+    d = np.asarray(depth_m, np.float64)
+    mm = np.rint(np.where(np.isfinite(d), d, 0.0) * 1000.0)
+    mm = np.where((mm > 0) & (mm <= 65535), mm, 0)
+    return mm.astype(np.uint16)
