@@ -1,0 +1,215 @@
+"""The ``render`` stage: a key-frame contact sheet (PNG) of input, body and posed consensus mesh.
+
+Offscreen, no display: open3d's ``RaycastingScene`` casts one ray per pixel of the input
+camera (pixel (u, v) looks along ((u - cx) / fx, (v - cy) / fy, 1), the back-projection
+of sequence-format.md, so ``t_hit`` is the depth z in metres). Meshes are shaded with a
+headlight (Lambert on the hit triangle's normal); the input is colour coded by depth
+(blue = near, red = far, as the paper's Figure 5). An input without faces (a bare point
+set) is splatted with a z-buffer instead. Rows are key frames, columns input / body /
+consensus mesh; every tile is cropped to the union of what any tile shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from runner.types import Mesh, Output, StageDef
+from stages.o3d import o3d
+
+BACKGROUND = 245  # grey level of empty pixels
+# Tile colours, BGR in [0, 1] (OpenCV's channel order).
+BODY_BGR = np.array([0.95, 0.72, 0.55])
+CMESH_BGR = np.array([0.45, 0.70, 0.95])
+
+
+@dataclass(frozen=True)
+class RenderParams:
+    """n_key_frames: rows of the sheet (evenly spaced, first and last included); margin_px: crop margin."""
+
+    n_key_frames: int = 4
+    margin_px: int = 12
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics of the input depth image, pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_meta(cls, camera: Mapping[str, float]) -> "Camera":
+        missing = sorted({"width", "height", "fx", "fy", "cx", "cy"} - set(camera))
+        if missing:
+            raise ValueError(f"render: meta camera lacks {missing}; has {sorted(camera)}")
+        return cls(int(camera["width"]), int(camera["height"]), float(camera["fx"]), float(camera["fy"]),
+                   float(camera["cx"]), float(camera["cy"]))
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 6) float32: origin 0 and direction ((u - cx) / fx, (v - cy) / fy, 1), camera frame."""
+        u, v = np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32))
+        d = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
+        return np.concatenate([np.zeros_like(d), d], axis=-1).astype(np.float32)
+
+
+def key_frames(n_frames: int, n_key: int) -> np.ndarray:
+    """(K,) int64, K <= n_key distinct frame indices evenly spaced over [0, n_frames - 1]."""
+    if n_frames <= 0 or n_key <= 0:
+        raise ValueError(f"key_frames needs positive counts, got n_frames={n_frames}, n_key={n_key}")
+    return np.unique(np.round(np.linspace(0, n_frames - 1, n_key)).astype(np.int64))
+
+
+def raycast(mesh: Mesh, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and normals of a triangle mesh seen from the input camera.
+
+    Parameters
+    ----------
+    mesh : Mesh with (F, 3) faces, vertices in metres, camera frame
+    cam : the input camera
+
+    Returns
+    -------
+    depth : (H, W) float32, metres, inf where no surface
+    normals : (H, W, 3) float32, unit, camera frame (hit triangle's normal)
+    """
+    scene = o3d.t.geometry.RaycastingScene()
+    if len(mesh.faces):
+        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    hit = scene.cast_rays(o3d.core.Tensor(cam.rays()))
+    return hit["t_hit"].numpy(), hit["primitive_normals"].numpy()
+
+
+def shade(depth: np.ndarray, normals: np.ndarray, cam: Camera, bgr: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: headlight Lambert shading, 0.25 ambient + 0.75 |n . view|."""
+    d = cam.rays()[..., 3:]
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    lam = np.abs((normals * d).sum(-1))
+    img = np.full((*depth.shape, 3), BACKGROUND, np.float64)
+    hit = np.isfinite(depth)
+    img[hit] = 255.0 * (0.25 + 0.75 * lam[hit])[:, None] * bgr[None, :]
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def splat_depth(points: np.ndarray, cam: Camera) -> np.ndarray:
+    """(H, W) float32 z-buffer of points (metres, camera frame): nearest z per pixel, inf elsewhere."""
+    p = np.asarray(points, np.float64)
+    p = p[p[:, 2] > 0]
+    u = np.round(p[:, 0] / p[:, 2] * cam.fx + cam.cx).astype(np.int64)
+    v = np.round(p[:, 1] / p[:, 2] * cam.fy + cam.cy).astype(np.int64)
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    depth = np.full(cam.height * cam.width, np.inf, np.float32)
+    np.minimum.at(depth, v[ok] * cam.width + u[ok], p[ok, 2].astype(np.float32))
+    return depth.reshape(cam.height, cam.width)
+
+
+def depth_colour(depth: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: jet colour map over the 2-98th depth percentile (blue near, red far)."""
+    img = np.full((*depth.shape, 3), BACKGROUND, np.uint8)
+    hit = np.isfinite(depth)
+    if not hit.any():
+        return img
+    lo, hi = np.percentile(depth[hit], (2, 98))
+    scaled = np.clip((depth[hit] - lo) / max(hi - lo, 1e-6), 0, 1)
+    img[hit] = cv2.applyColorMap((255 * scaled).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+    return img
+
+
+def render_input(cloud: Mesh, cam: Camera) -> np.ndarray:
+    """(H, W, 3) uint8 BGR of the input: depth-coloured raycast, or z-buffer splat when it has no faces."""
+    if len(cloud.faces):
+        depth, _ = raycast(cloud, cam)
+    else:
+        depth = splat_depth(cloud.vertices, cam)
+        grown = cv2.erode(np.where(np.isfinite(depth), depth, 1e9).astype(np.float32), np.ones((3, 3), np.uint8))
+        depth = np.where(grown < 1e9, grown, np.inf).astype(np.float32)
+    return depth_colour(depth)
+
+
+def render_mesh(mesh: Mesh, cam: Camera, bgr: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR of a shaded mesh (background where it has no faces)."""
+    depth, normals = raycast(mesh, cam)
+    return shade(depth, normals, cam, bgr)
+
+
+def _label(img: np.ndarray, text: str, height: int = 26) -> np.ndarray:
+    bar = np.full((height, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, text, (6, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 40), 1, cv2.LINE_AA)
+    return np.concatenate([bar, img], axis=0)
+
+
+def contact_sheet(tiles: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str],
+                  col_labels: Sequence[str], margin_px: int) -> np.ndarray:
+    """(H', W', 3) uint8 BGR grid of equally sized tiles, cropped to the union of non-background pixels.
+
+    Parameters
+    ----------
+    tiles : rows of (H, W, 3) uint8 BGR images, all the same size
+    row_labels, col_labels : text over each tile is "<row label>  <column label>"
+    """
+    stack = np.stack([t for row in tiles for t in row])
+    content = (stack != BACKGROUND).any(axis=(0, 3))
+    ys, xs = np.nonzero(content)
+    h, w = content.shape
+    if len(ys):
+        y0, y1 = max(ys.min() - margin_px, 0), min(ys.max() + 1 + margin_px, h)
+        x0, x1 = max(xs.min() - margin_px, 0), min(xs.max() + 1 + margin_px, w)
+    else:
+        y0, y1, x0, x1 = 0, h, 0, w
+    gap = np.full((y1 - y0 + 26, 4, 3), 255, np.uint8)
+    rows = []
+    for r, row in enumerate(tiles):
+        cells = []
+        for c, t in enumerate(row):
+            cells += [_label(t[y0:y1, x0:x1], f"{row_labels[r]}  {col_labels[c]}"), gap]
+        rows.append(np.concatenate(cells[:-1], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mesh] | None,
+                 cam: Camera, params: RenderParams = RenderParams()) -> np.ndarray:
+    """(H', W', 3) uint8 BGR contact sheet: key-frame rows of input / body / [consensus mesh]."""
+    n = len(body)
+    for name, seq in (("cloud", cloud), ("cmesh_posed", cmesh)):
+        if seq is not None and len(seq) != n:
+            raise ValueError(f"render: {name} has {len(seq)} frames, body has {n}")
+    keys = key_frames(n, params.n_key_frames)
+    cols = ["input", "body"] + ([] if cmesh is None else ["CMesh"])
+    tiles = []
+    for k in keys:
+        row = [render_input(cloud[k], cam), render_mesh(body[k], cam, BODY_BGR)]
+        if cmesh is not None:
+            row.append(render_mesh(cmesh[k], cam, CMESH_BGR))
+        tiles.append(row)
+    return contact_sheet(tiles, [f"frame {k}" for k in keys], cols, params.margin_px)
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    """PNG bytes of an (H, W, 3) uint8 BGR image."""
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"cv2.imencode failed for an image of shape {img.shape}")
+    return buf.tobytes()
+
+
+def run(params: RenderParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_posed: list[Mesh] | None,
+        meta: dict) -> dict:
+    """Runner entry point (sequence scope): ``{"sheet": PNG bytes}``."""
+    if "camera" not in meta:
+        raise ValueError(f"render: meta has no 'camera'; keys are {sorted(meta)}")
+    cam = Camera.from_meta(meta["camera"])
+    return {"sheet": encode_png(render_sheet(cloud, body, cmesh_posed, cam, params))}
+
+
+STAGE = StageDef(name="render", fn=run, scope="sequence", inputs=("cloud", "body", "cmesh_posed", "meta"),
+                 outputs={"sheet": Output("file", ext=".png")}, params=RenderParams,
+                 libraries=("numpy", "open3d", "opencv-python-headless"),
+                 doc="key-frame contact sheet: input / body / posed consensus mesh (offscreen raycasting)")

@@ -1,0 +1,87 @@
+"""Offscreen renders (issue 7): known depths, shading, splats, the contact sheet."""
+
+import cv2
+import numpy as np
+import pytest
+
+from runner.types import Mesh
+from stages.evaluate import render
+from stages.o3d import o3d
+
+CAM = render.Camera(width=128, height=106, fx=91.0, fy=91.0, cx=64.0, cy=53.0)
+META = {"camera": {"width": 128, "height": 106, "fx": 91.0, "fy": 91.0, "cx": 64.0, "cy": 53.0}}
+
+
+def _sphere(centre, radius=0.3):
+    s = o3d.geometry.TriangleMesh.create_sphere(radius=radius, resolution=30)
+    return Mesh(np.asarray(s.vertices) + centre, np.asarray(s.triangles))
+
+
+def _plane(z):
+    v = np.array([[-5, -5, z], [5, -5, z], [5, 5, z], [-5, 5, z]], np.float64)
+    return Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def test_raycast_depth_is_z_of_a_fronto_parallel_plane():
+    depth, normals = render.raycast(_plane(2.0), CAM)
+    np.testing.assert_allclose(depth, 2.0, rtol=1e-6)
+    np.testing.assert_allclose(np.abs(normals[..., 2]), 1.0, atol=1e-6)
+
+
+def test_shaded_sphere_is_brightest_at_its_centre_and_background_outside():
+    img = render.render_mesh(_sphere([0, 0, 2.0]), CAM, render.BODY_BGR)
+    depth, _ = render.raycast(_sphere([0, 0, 2.0]), CAM)
+    assert depth[53, 64] == pytest.approx(1.7, abs=2e-3)  # 2 m minus the radius, along the optical axis
+    assert (img[0, 0] == render.BACKGROUND).all()
+    grey = img.astype(float).sum(-1)
+    hit = np.isfinite(depth)
+    assert grey[53, 64] >= grey[hit].max() - 3
+    rim = hit & ~cv2.erode(hit.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert grey[rim].mean() < grey[53, 64] - 100
+
+
+def test_splat_depth_keeps_the_nearest_point_per_pixel():
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 1.5], [0.5, 0.0, 2.0], [0.0, 0.0, -1.0]])
+    d = render.splat_depth(pts, CAM)
+    assert d[53, 64] == pytest.approx(1.5)
+    assert d[53, round(0.5 / 2.0 * 91 + 64)] == pytest.approx(2.0)
+    assert np.isfinite(d).sum() == 2
+
+
+def test_depth_colour_near_is_blue_far_is_red():
+    depth = np.full((10, 10), np.inf, np.float32)
+    depth[5, :] = np.linspace(1.0, 3.0, 10)
+    img = render.depth_colour(depth)
+    b, g, r = img[5, 0].astype(int)
+    assert b > r
+    b, g, r = img[5, 9].astype(int)
+    assert r > b
+
+
+def test_render_stage_contact_sheet_rows_columns_and_png():
+    T = 6
+    body = [_sphere([0.05 * t, 0, 2.0]) for t in range(T)]
+    cmesh = [_sphere([0.05 * t, 0, 2.0], 0.32) for t in range(T)]
+    cloud = [Mesh(np.asarray(b.vertices)[np.asarray(b.vertices)[:, 2] < 2.0], np.zeros((0, 3))) for b in body]
+    png = render.run(render.RenderParams(), cloud=cloud, body=body, cmesh_posed=cmesh, meta=META)["sheet"]
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] > 4 * 26 and img.shape[1] > 3 * 4
+    np.testing.assert_array_equal(render.key_frames(T, 4), [0, 2, 3, 5])
+    tile_h = img.shape[0] // 4
+    assert img.shape[0] == 4 * tile_h
+    # three columns of equal width plus two 4-px gaps
+    tile_w = (img.shape[1] - 8) // 3
+    assert img.shape[1] == 3 * tile_w + 8
+    for c in range(3):
+        cell = img[26:tile_h, c * (tile_w + 4):c * (tile_w + 4) + tile_w]
+        assert (cell != render.BACKGROUND).any(axis=-1).mean() > 0.05, f"column {c} is empty"
+    again = render.run(render.RenderParams(), cloud=cloud, body=body, cmesh_posed=cmesh, meta=META)["sheet"]
+    assert again == png
+    two = render.run(render.RenderParams(n_key_frames=2), cloud=cloud, body=body, cmesh_posed=None, meta=META)
+    img2 = cv2.imdecode(np.frombuffer(two["sheet"], np.uint8), cv2.IMREAD_COLOR)
+    assert img2.shape[1] == 2 * ((img2.shape[1] - 4) // 2) + 4
+
+
+def test_render_rejects_missing_camera_keys():
+    with pytest.raises(ValueError, match=r"\['fx'\]"):
+        render.Camera.from_meta({"width": 1, "height": 1, "fy": 1, "cx": 0, "cy": 0})
