@@ -164,6 +164,11 @@ def contact_sheet(tiles: Sequence[Sequence[np.ndarray]], row_labels: Sequence[st
         x0, x1 = max(xs.min() - margin_px, 0), min(xs.max() + 1 + margin_px, w)
     else:
         y0, y1, x0, x1 = 0, h, 0, w
+    labels = [f"{r}  {c}" for r in row_labels for c in col_labels]
+    need = min(w, max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)[0][0] for t in labels) + 12)
+    if x1 - x0 < need:  # widen the crop about its centre so that every label fits
+        x0 = int(np.clip((x0 + x1 - need) // 2, 0, w - need))
+        x1 = x0 + need
     gap = np.full((y1 - y0 + 26, 4, 3), 255, np.uint8)
     rows = []
     for r, row in enumerate(tiles):

@@ -1,0 +1,280 @@
+"""The report finalizer: ``<out>/report.html``, one self-contained page over a run.
+
+``write_report(summary, out_dir)`` reads what the run exported (docs/outputs.md, "What
+the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/params.npz`` and
+``<out>/<seq>/render.png``, each optional, plus the runner's summary dict. Per sequence
+it shows the key-frame renders, the paper's Figure 6 (drift and 50/75/95 percentile
+Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground truth, the fit
+residuals, a Table-1 style table, flagged frames, and time per stage with cache hits;
+failed sequences with their errors. Images are inlined as data: URIs and plots as SVG;
+a Content-Security-Policy forbids every network fetch, so the page renders offline.
+A small inline script sets ``#report-status[data-ready="1"]`` once every plot has drawn
+its lines and every image has decoded (what the browser test waits for), and reports
+any failure with ``console.error``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from runner.codec import atomic_write_bytes
+from stages.evaluate.svgplot import Series, line_plot
+from stages.evaluate.style import PAGE_CSS, PAGE_SCRIPT
+
+KEYS = ("95", "75", "50")
+COLORS = {"95": "#d62728", "75": "#1f4fd6", "50": "#c000c0", "drift": "#222222"}
+STATUSES = ("done", "cached", "failed", "skipped")
+
+
+def _mm(v: float | None) -> str:
+    return "–" if v is None else f"{1000.0 * v:.2f}"
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{v:.2f}%"
+
+
+def _ranges(idx: Sequence[int]) -> str:
+    """"0-3, 7, 9-10" from sorted frame indices."""
+    out, idx = [], list(idx)
+    i = 0
+    while i < len(idx):
+        j = i
+        while j + 1 < len(idx) and idx[j + 1] == idx[j] + 1:
+            j += 1
+        out.append(str(idx[i]) if i == j else f"{idx[i]}-{idx[j]}")
+        i = j + 1
+    return ", ".join(out)
+
+
+def load_export(seq_dir: Path) -> dict[str, Any]:
+    """What the run exported for one sequence: {"metrics": dict|None, "params": dict|None, "render": bytes|None}."""
+    out: dict[str, Any] = {"metrics": None, "params": None, "render": None}
+    if (seq_dir / "metrics.json").is_file():
+        out["metrics"] = json.loads((seq_dir / "metrics.json").read_text(encoding="utf-8"))
+    if (seq_dir / "params.npz").is_file():
+        with np.load(seq_dir / "params.npz", allow_pickle=False) as z:
+            out["params"] = {k: z[k] for k in z.files}
+    if (seq_dir / "render.png").is_file():
+        out["render"] = (seq_dir / "render.png").read_bytes()
+    return out
+
+
+def stage_rows(steps: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Per stage (in order of first appearance): step counts by status and total seconds."""
+    rows: dict[str, dict[str, Any]] = {}
+    for s in steps:
+        r = rows.setdefault(s["stage"], {"stage": s["stage"], "steps": 0, "seconds": 0.0, **{k: 0 for k in STATUSES}})
+        r["steps"] += 1
+        r["seconds"] += float(s.get("seconds") or 0.0)
+        if s.get("status") in STATUSES:
+            r[s["status"]] += 1
+    return list(rows.values())
+
+
+def timing_table(steps: Sequence[Mapping[str, Any]]) -> str:
+    """HTML table of time per stage and cache hits (cached / (done + cached))."""
+    rows = stage_rows(steps)
+    if not rows:
+        return "<p class='muted'>no steps recorded</p>"
+    body = []
+    for r in rows:
+        ran = r["done"] + r["cached"]
+        hits = f"{r['cached']}/{ran}" if ran else "–"
+        body.append(f"<tr><td>{html.escape(r['stage'])}</td><td>{r['steps']}</td><td>{r['done']}</td>"
+                    f"<td>{r['cached']}</td><td>{r['failed']}</td><td>{r['skipped']}</td><td>{hits}</td>"
+                    f"<td>{r['seconds']:.2f}</td></tr>")
+    tot = {k: sum(r[k] for r in rows) for k in ("steps", "seconds", *STATUSES)}
+    ran = tot["done"] + tot["cached"]
+    body.append(f"<tr class='total'><td>all</td><td>{tot['steps']}</td><td>{tot['done']}</td><td>{tot['cached']}</td>"
+                f"<td>{tot['failed']}</td><td>{tot['skipped']}</td><td>{tot['cached']}/{ran}</td>"
+                f"<td>{tot['seconds']:.2f}</td></tr>")
+    return ("<table class='timing'><thead><tr><th>stage</th><th>steps</th><th>done</th><th>cached</th>"
+            "<th>failed</th><th>skipped</th><th>cache hits</th><th>seconds</th></tr></thead><tbody>"
+            + "".join(body) + "</tbody></table>")
+
+
+def error_list(steps: Sequence[Mapping[str, Any]]) -> str:
+    """HTML list of failed steps with their errors."""
+    failed = [s for s in steps if s.get("status") == "failed"]
+    if not failed:
+        return ""
+    items = []
+    for s in failed:
+        where = html.escape(s["stage"]) + ("" if s.get("frame") is None else f" frame {int(s['frame'])}")
+        items.append(f"<li><b>{where}</b><pre>{html.escape(str(s.get('error') or 'no error message'))}</pre></li>")
+    return "<ul class='errors'>" + "".join(items) + "</ul>"
+
+
+def figure6(metrics: Mapping[str, Any]) -> list[str]:
+    """The paper's Figure 6 as two SVG plots (mm): drift per transition, percentile Hausdorff per frame."""
+    pf = metrics["per_frame"]
+    names = [n for n in ("body", "cmesh") if n in pf]
+    label = {"body": "S", "cmesh": "C"}
+    drift = []
+    for n in names:
+        d = pf[n]["drift_m"]
+        drift.append(Series(f"{label[n]} drift", range(1, len(d) + 1),
+                            [None if v is None else 1000.0 * v for v in d],
+                            COLORS["drift"] if n == "cmesh" else "#777777", dashed=n == "body"))
+    hd = []
+    for n in names:
+        for k in KEYS:
+            v = pf[n]["hausdorff_m"][k]
+            hd.append(Series(f"{label[n]} d{k}", range(len(v)), [None if x is None else 1000.0 * x for x in v],
+                             COLORS[k], dashed=n == "body"))
+    return [line_plot(drift, "Mean absolute drift per frame (S = SMPL body, dotted; C = CMesh, solid)",
+                      "frame (transition into it)", "drift [mm]"),
+            line_plot(hd, "Percentile Hausdorff distance per frame (95 red, 75 blue, 50 magenta)",
+                      "frame", "distance [mm]")]
+
+
+def residual_plots(metrics: Mapping[str, Any]) -> list[str]:
+    """Without ground truth: fit residual and cloud-to-surface percentiles per frame (mm)."""
+    pf = metrics["per_frame"]
+    series = []
+    if "fit_residual_m" in pf.get("body", {}):
+        r = pf["body"]["fit_residual_m"]
+        series.append(Series("fit residual", range(len(r)), [None if v is None else 1000.0 * v for v in r],
+                             COLORS["drift"]))
+    for n, lab in (("body", "S"), ("cmesh", "C")):
+        for k in KEYS:
+            if n in pf and k in pf[n].get("cloud_distance_m", {}):
+                v = pf[n]["cloud_distance_m"][k]
+                series.append(Series(f"{lab} p{k}", range(len(v)), [None if x is None else 1000.0 * x for x in v],
+                                     COLORS[k], dashed=n == "body"))
+    return [line_plot(series, "Fit residuals per frame: input points to surface (S dotted, C solid)",
+                      "frame", "distance [mm]")]
+
+
+def table1_row(metrics: Mapping[str, Any]) -> list[str]:
+    """Table-1 cells (reduction %, drift then d95, d75, d50) of one sequence; '–' without CMesh or gt."""
+    red = metrics.get("reduction_pct") or {}
+    return [_pct(red.get("drift"))] + [_pct(red.get(k)) for k in KEYS]
+
+
+def figures_table(metrics: Mapping[str, Any]) -> str:
+    """Per-sequence table of absolute figures (mm) and reduction (%)."""
+    has_c = "cmesh" in metrics
+    rows = []
+    if "hausdorff_m" in metrics.get("body", {}):
+        figs = [("mean |drift| ε̄", "drift_mean_abs_m", None, "drift")] + \
+               [(f"d̄{k} Hausdorff", "hausdorff_m", k, k) for k in KEYS]
+        for label, key, sub, rk in figs:
+            def get(n: str) -> float | None:
+                v = metrics[n][key]
+                return v if sub is None else v[sub]
+            cells = [_mm(get("body"))] + ([_mm(get("cmesh")), _pct(metrics["reduction_pct"][rk])] if has_c else [])
+            rows.append(f"<tr><td>{label}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    else:
+        if metrics["body"].get("fit_residual_m") is not None or "fit_residual_m" in metrics["body"]:
+            rows.append(f"<tr><td>tracker fit residual</td><td>{_mm(metrics['body'].get('fit_residual_m'))}</td>"
+                        + ("<td>–</td><td>–</td>" if has_c else "") + "</tr>")
+        for k in KEYS:
+            b = metrics["body"]["cloud_distance_m"][k]
+            cells = [_mm(b)] + ([_mm(metrics["cmesh"]["cloud_distance_m"][k]), "–"] if has_c else [])
+            rows.append(f"<tr><td>input to surface p{k}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    head = "<th>figure</th><th>SMPL body [mm]</th>" + ("<th>CMesh [mm]</th><th>reduction</th>" if has_c else "")
+    return f"<table class='figures'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
+
+
+def flagged_html(export: Mapping[str, Any]) -> str:
+    """Flagged frames from params.npz's ``flagged`` (T,) bool."""
+    p = export.get("params")
+    if p is None or "flagged" not in p:
+        return "<p class='muted'>no params.npz exported: flagged frames unknown</p>"
+    idx = np.flatnonzero(np.asarray(p["flagged"], bool)).tolist()
+    n = len(p["flagged"])
+    if not idx:
+        return f"<p>flagged frames: none of {n}</p>"
+    return f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}</p>"
+
+
+def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],
+                     failed: bool) -> str:
+    """One sequence's part of the page."""
+    anchor = "seq-" + "".join(c if c.isalnum() else "-" for c in name)
+    parts = [f"<section class='sequence' id='{html.escape(anchor)}'><h2>{html.escape(name)}"
+             + (" <span class='badge failed'>failed</span>" if failed else "") + "</h2>"]
+    if failed:
+        parts.append(error_list(steps) or "<p class='warn'>the sequence failed; no step recorded an error</p>")
+    if export.get("render") is not None:
+        b64 = base64.b64encode(export["render"]).decode("ascii")
+        parts.append(f"<h3>Key frames: input / body / CMesh</h3><img class='render' alt='key frames of "
+                     f"{html.escape(name)}' src='data:image/png;base64,{b64}'>")
+    m = export.get("metrics")
+    if m is not None:
+        gt = "hausdorff_m" in m.get("body", {})
+        parts.append(f"<h3>{'Against ground truth' if gt else 'Fit residuals (no ground truth)'} "
+                     f"({int(m['frames'])} frames)</h3>")
+        parts.append(figures_table(m))
+        parts.append("<div class='plots'>" + "".join(figure6(m) if gt else residual_plots(m)) + "</div>")
+    elif not failed:
+        parts.append("<p class='muted'>no metrics.json exported</p>")
+    parts.append(flagged_html(export))
+    parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
+    parts.append("</section>")
+    return "".join(parts)
+
+
+def _duration(summary: Mapping[str, Any]) -> str:
+    try:
+        dt = datetime.fromisoformat(summary["finished"]) - datetime.fromisoformat(summary["started"])
+        return f"{dt.total_seconds():.1f} s"
+    except (KeyError, TypeError, ValueError):
+        return "–"
+
+
+def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, Any]]) -> str:
+    """The page's HTML from the summary and each sequence's exports ({name: load_export(...)})."""
+    failed = list(summary.get("failed_sequences") or [])
+    names = list(dict.fromkeys(list(summary.get("sequences") or []) + failed))
+    steps = list(summary.get("steps") or [])
+    rows = []
+    for n in names:
+        m = exports.get(n, {}).get("metrics")
+        cells = table1_row(m) if m is not None else ["–"] * 4
+        rows.append(f"<tr><td>{html.escape(n)}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    table1 = ("<table class='table1'><thead><tr><th>Sequence</th><th>ε̄t</th><th>d̄95</th><th>d̄75</th><th>d̄50</th>"
+              "</tr></thead><tbody>" + "".join(rows) + "</tbody></table><p class='muted'>Percentage error "
+              "reduction of the reposed CMesh with respect to SMPL tracking (the paper's Table 1).</p>")
+    run_steps = [s for s in steps if s.get("sequence") not in names]
+    head = (f"<h1>Run report: {html.escape(str(summary.get('pipeline', '')))}</h1><p>started "
+            f"{html.escape(str(summary.get('started', '–')))}, finished {html.escape(str(summary.get('finished', '–')))}"
+            f" ({_duration(summary)}); {len(names)} sequence(s), {len(failed)} failed"
+            + (": " + html.escape(", ".join(failed)) if failed else "") + "</p>")
+    secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed)
+            for n in names]
+    run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps) + "</section>"
+                if run_steps else "")
+    csp = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
+    return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+            f"<meta http-equiv='Content-Security-Policy' content=\"{csp}\">"
+            f"<title>Run report</title><style>{PAGE_CSS}</style></head><body>{head}"
+            f"<section><h2>Table 1</h2>{table1}</section>{''.join(secs)}{run_part}"
+            f"<div id='report-status' data-ready='0'></div><script>{PAGE_SCRIPT}</script></body></html>")
+
+
+def write_report(summary: dict, out_dir: Path) -> Path:
+    """Write ``<out_dir>/report.html`` (atomically) and return its path.
+
+    Parameters
+    ----------
+    summary : the runner's run summary: {"pipeline", "started", "finished", "sequences",
+        "failed_sequences", "steps": [{"stage", "sequence", "frame", "status", "seconds", "error", "key"}]}
+    out_dir : the export folder; ``<out_dir>/<seq>/{metrics.json, params.npz, render.png}`` are read when present
+    """
+    out_dir = Path(out_dir)
+    names = list(dict.fromkeys(list(summary.get("sequences") or []) + list(summary.get("failed_sequences") or [])))
+    exports = {n: load_export(out_dir / n) for n in names}
+    path = out_dir / "report.html"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, render_html(summary, exports).encode("utf-8"))
+    return path

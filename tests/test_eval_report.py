@@ -1,0 +1,154 @@
+"""report.html (issue 7): content from exports and summary; headless Chromium, offline, no console errors."""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from runner.types import Mesh
+from stages.evaluate import evaluate, params, render, report
+from stages.o3d import o3d
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+WINDOW = (1400, 4000)
+META = {"camera": {"width": 256, "height": 212, "fx": 182.0, "fy": 182.0, "cx": 128.0, "cy": 102.0}}
+
+
+def _need_chromium():
+    if CHROMIUM is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("chromium is not installed, and CI must not skip the report browser test")
+        pytest.skip("chromium is not installed (Debian package 'chromium'; .ci/run installs it)")
+
+
+def _chromium(url, tmp_path, *mode):
+    """Run headless Chromium with networking off; returns (stdout, stderr)."""
+    profile = tmp_path / f"profile-{len(list(tmp_path.glob('profile-*')))}"
+    profile.mkdir()
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
+           "--host-resolver-rules=MAP * ~NOTFOUND", "--proxy-server=127.0.0.1:9", "--proxy-bypass-list=<-loopback>",
+           f"--window-size={WINDOW[0]},{WINDOW[1]}", "--force-device-scale-factor=1", "--hide-scrollbars",
+           "--virtual-time-budget=5000", *mode, url]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    return res.stdout, res.stderr
+
+
+def _console_lines(stderr):
+    return [ln for ln in stderr.splitlines() if ":CONSOLE" in ln]
+
+
+def _status(dom):
+    m = re.search(r'<div id="report-status"([^>]*)>', dom)
+    return dict(re.findall(r'data-([\w-]+)="([^"]*)"', m.group(1))) if m else {}
+
+
+def _sphere(c, r=0.3):
+    s = o3d.geometry.TriangleMesh.create_sphere(radius=r, resolution=16)
+    return Mesh(np.asarray(s.vertices) + c, np.asarray(s.triangles))
+
+
+def _export_run(out, rng, T=40):
+    """A run's exports: seqA with gt and CMesh, seqB without gt, seqC failed; and the summary."""
+    base = rng.normal(scale=0.2, size=(400, 3)) + [0, 0, 2.5]
+    gt = [base + [0.002 * t, 0, 0] for t in range(T)]
+    body = [g + rng.normal(scale=0.01, size=g.shape) for g in gt]
+    cmesh = [g + rng.normal(scale=0.004, size=g.shape) for g in gt]
+    state = [{"pose": np.zeros(72), "betas": np.zeros(10), "trans": np.zeros(3), "joints": np.zeros((24, 3)),
+              "flagged": np.array(t in (5, 6, 7, 20)), "residual_m": np.array(0.003 + 0.0001 * t)} for t in range(T)]
+    spheres = [_sphere([0.01 * t, 0, 2.5]) for t in range(T)]
+    for name in ("seqA", "seqB"):
+        d = out / name
+        d.mkdir(parents=True)
+        p = params.params_arrays(state, 30.0, "toy:0123")
+        np.savez(d / "params.npz", **p)
+        png = render.run(render.RenderParams(), cloud=spheres, body=spheres, cmesh_posed=spheres, meta=META)["sheet"]
+        (d / "render.png").write_bytes(png)
+    m = evaluate.evaluate_gt(body, cmesh, gt)
+    (out / "seqA" / "metrics.json").write_text(json.dumps(m))
+    m_b = evaluate.evaluate_residuals(spheres, None, spheres, state)
+    (out / "seqB" / "metrics.json").write_text(json.dumps(m_b))
+    steps = [{"stage": "triangulate", "sequence": "seqA", "frame": t, "status": "cached" if t < 30 else "done",
+              "seconds": 0.02, "error": None, "key": f"k{t}"} for t in range(T)]
+    steps += [{"stage": "evaluate", "sequence": "seqA", "frame": None, "status": "done", "seconds": 1.5,
+               "error": None, "key": "e"},
+              {"stage": "track", "sequence": "seqC", "frame": 3, "status": "failed", "seconds": 0.4,
+               "error": "ValueError: bad <frame> & worse", "key": "t"},
+              {"stage": "body_model", "sequence": None, "frame": None, "status": "cached", "seconds": 0.0,
+               "error": None, "key": "b"}]
+    summary = {"pipeline": "pipeline.yaml", "started": "2026-12-13T04:00:00+00:00",
+               "finished": "2026-12-13T04:02:00+00:00", "sequences": ["seqA", "seqB", "seqC"],
+               "failed_sequences": ["seqC"], "steps": steps}
+    return summary, m
+
+
+def test_report_content_from_exports_and_summary(tmp_path):
+    summary, m = _export_run(tmp_path, np.random.default_rng(0))
+    path = report.write_report(summary, tmp_path)
+    assert path == tmp_path / "report.html"
+    page = path.read_text(encoding="utf-8")
+    # Table 1: seqA's reductions, formatted from metrics.json
+    assert f"{m['reduction_pct']['95']:.2f}%" in page and f"{m['reduction_pct']['drift']:.2f}%" in page
+    assert page.count("data:image/png;base64,") == 2
+    assert page.count('<svg class="plot"') == 3  # Figure 6 (2) for seqA, residuals (1) for seqB
+    assert "flagged frames (4 of 40): 5-7, 20" in page
+    assert "30/40" in page  # seqA triangulate cache hits
+    assert "bad &lt;frame&gt; &amp; worse" in page and "<frame>" not in page
+    assert "Run-wide steps" in page and "body_model" in page
+    # nothing the page could fetch: no external src/href, a CSP that forbids it
+    assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', page)
+    assert "default-src 'none'" in page
+
+
+def test_report_survives_missing_exports(tmp_path):
+    summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
+               "steps": []}
+    page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
+    assert "no metrics.json exported" in page and "flagged frames unknown" in page
+
+
+def test_chromium_harness_detects_console_errors_and_missing_marker(tmp_path):
+    _need_chromium()
+    bad = tmp_path / "bad.html"
+    bad.write_text("<html><body><script>console.error('boom'); notAFunction();</script></body></html>")
+    dom, err = _chromium(bad.as_uri(), tmp_path, "--dump-dom")
+    assert len(_console_lines(err)) == 2
+    assert _status(dom) == {}
+
+
+def test_report_renders_in_headless_chromium_offline(tmp_path):
+    _need_chromium()
+    summary, _ = _export_run(tmp_path / "out", np.random.default_rng(1))
+    path = report.write_report(summary, tmp_path / "out")
+    dom, err = _chromium(path.as_uri(), tmp_path, "--dump-dom")
+    assert _console_lines(err) == [], err
+    status = _status(dom)
+    assert status.get("ready") == "1", status
+    assert int(status["plots"]) == 3 and int(status["lines"]) >= 8 + 4
+    shot = tmp_path / "shot.png"
+    _, err2 = _chromium(path.as_uri(), tmp_path, f"--screenshot={shot}")
+    assert _console_lines(err2) == [], err2
+    img = cv2.imread(str(shot), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[:2] == (WINDOW[1], WINDOW[0])
+    assert img.std() > 10, "blank screenshot"
+    rects = [[int(v) for v in r.split(",")] for r in status["plot-rects"].split(";")]
+    assert len(rects) == 3 and all(y + h <= WINDOW[1] for x, y, w, h in rects), rects
+    def inside(rect):  # the axes area only: svgplot's margins (left 62, right 150 legend, top 28, bottom 42)
+        x, y, w, h = rect
+        return img[y + 28:y + h - 42, x + 62:x + w - 150].astype(int)
+
+    drift = inside(rects[0])  # Figure 6, top: drift, dark grey (S) and black (C) lines
+    assert (drift.sum(-1) < 200).sum() > 150, "the drift plot shows almost no dark line pixels"
+    plot = inside(rects[1])  # Figure 6, bottom: percentile Hausdorff, red / blue / magenta
+    for hex_colour in (report.COLORS["95"], report.COLORS["75"], report.COLORS["50"]):
+        r, g, b = (int(hex_colour[i:i + 2], 16) for i in (1, 3, 5))
+        near = (np.abs(plot - [b, g, r]).sum(-1) < 40).sum()
+        assert near > 150, f"the Hausdorff plot shows almost no {hex_colour} line pixels ({near})"
+    # outside the plots (page margin left of them) the page is background white
+    assert (img[rects[0][1]:rects[0][1] + rects[0][3], :max(rects[0][0] - 4, 1)] > 240).all()
