@@ -1,0 +1,269 @@
+"""``python -m runner run|status|dag|show|gc`` (see docs/runner.md).
+
+Exit codes: 0 every sequence succeeded, 1 a step, export or finalizer failed (the rest
+still finished and was exported), 2 a usage or pipeline.yaml error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import tomllib
+from datetime import datetime, timezone
+from pathlib import Path
+
+from runner.codec import file_digest
+from runner.plan import FrameSlice, Plan
+from runner.spec import SpecError, load_pipeline
+from runner.store import Store
+from runner.types import Registry
+
+log = logging.getLogger("runner")
+
+
+class UsageError(Exception):
+    """A command-line problem (exit code 2)."""
+
+
+def project_root(pipeline: Path) -> Path:
+    """The folder holding pipeline.yaml if it has a pyproject.toml, else the cwd."""
+    here = pipeline.resolve().parent
+    return here if (here / "pyproject.toml").exists() else Path.cwd().resolve()
+
+
+def registry_spec(root: Path, option: str | None) -> str:
+    if option:
+        return option
+    py = root / "pyproject.toml"
+    try:
+        spec = tomllib.loads(py.read_text())["tool"]["runner"]["registry"]
+    except (OSError, KeyError, tomllib.TOMLDecodeError):
+        raise UsageError(f"no registry: give --registry module:attr or set [tool.runner] registry in {py}") from None
+    if not isinstance(spec, str) or ":" not in spec:
+        raise UsageError(f"{py}: [tool.runner] registry must be 'module:attr', got {spec!r}")
+    return spec
+
+
+def load_registry(spec: str, root: Path) -> Registry:
+    from runner.worker import load_registry as _load
+
+    try:
+        return _load(spec, [str(root)])
+    except Exception as exc:  # an import error in the project's registry is a usage error here
+        raise UsageError(f"cannot load registry {spec!r}: {type(exc).__name__}: {exc}") from None
+
+
+def parse_frames(text: str | None) -> FrameSlice:
+    if not text:
+        return FrameSlice()
+    a, sep, b = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        fs = FrameSlice(int(a) if a.strip() else None, int(b) if b.strip() else None)
+    except ValueError:
+        raise UsageError(f"--frames must be START:STOP (either may be empty), got {text!r}") from None
+    if (fs.start is not None and fs.start < 0) or (fs.stop is not None and fs.stop < 0):
+        raise UsageError(f"--frames must not be negative, got {text!r}")
+    return fs
+
+
+def _context(args: argparse.Namespace):
+    pipeline_path = Path(args.pipeline)
+    root = project_root(pipeline_path)
+    spec = registry_spec(root, args.registry)
+    registry = load_registry(spec, root)
+    pipeline = load_pipeline(pipeline_path, registry, [Path(p) for p in (getattr(args, "input", None) or [])])
+    return root, spec, registry, pipeline
+
+
+def _run_config(args, root, spec, dry):
+    from runner.schedule import RunConfig
+
+    jobs = args.jobs or os.cpu_count() or 1
+    if jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    cache = Path(args.cache).resolve()
+    return RunConfig(cache=cache, registry_spec=spec, sys_path=(str(root),), project_root=root,
+                     jobs=jobs, dry_run=dry)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from runner.executors import DaskExecutor, LocalExecutor
+    from runner.export import export_all
+    from runner.progress import Progress
+    from runner.report import failed_sequences, summary_text
+    from runner.schedule import Scheduler, counts, reset_for_recompute, summary_steps
+
+    root, spec, registry, pipeline = _context(args)
+    frames = parse_frames(args.frames)
+    if args.scheduler and args.executor != "dask":
+        raise UsageError("--scheduler needs --executor dask")
+    cfg = _run_config(args, root, spec, args.dry_run)
+    if args.dry_run:
+        return _status(args, root, spec, registry, pipeline, frames)
+    store = Store(cfg.cache)
+    store.root.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)
+    plan = Plan(pipeline, registry, pipeline.sequences, frames)
+    started = datetime.now(timezone.utc)
+    executor = (DaskExecutor(cfg.jobs, args.scheduler) if args.executor == "dask"
+                else LocalExecutor(cfg.jobs, spec, list(cfg.sys_path)))
+    extra: list[str] = []
+    try:
+        with Progress() as progress:
+            sched = Scheduler(plan, store, cfg, executor, on_change=progress.change, on_new=progress.new)
+            try:
+                sched.run()
+                for _ in range(3):  # an artifact that fails its check at export is recomputed
+                    res = export_all(plan, store, out)
+                    if not res.corrupt:
+                        break
+                    reset_for_recompute(sched, res.corrupt)
+                    sched.run_more()
+            except KeyboardInterrupt:
+                print("interrupted: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
+                return 130
+        extra.extend(res.errors)
+        extra.extend(f"export: {s.label()} failed its digest check again" for s in res.corrupt)
+        extra.extend(sched.group_errors)
+    finally:
+        executor.close()
+    summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
+               "finished": datetime.now(timezone.utc).isoformat(),
+               "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
+               "steps": summary_steps(plan)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps(summary, indent=1))
+    for fin in registry.finalizers:
+        try:
+            fin(summary, out)
+        except Exception as exc:  # a finalizer's failure is reported, the run exits 1
+            extra.append(f"finalizer {getattr(fin, '__qualname__', fin)}: {type(exc).__name__}: {exc}")
+    c = counts(plan)
+    print(summary_text(c, plan, extra), file=sys.stderr)
+    bad = c.get("failed", 0) or c.get("skipped", 0) or summary["failed_sequences"] or extra
+    return 1 if bad else 0
+
+
+def _status(args, root, spec, registry, pipeline, frames) -> int:
+    from runner.report import explain, status_lines
+    from runner.schedule import Scheduler
+
+    cfg = _run_config(args, root, spec, True)
+    store = Store(cfg.cache)
+    plan = Plan(pipeline, registry, pipeline.sequences, frames)
+    sched = Scheduler(plan, store, cfg, None, explainer=lambda step, p: explain(store, step, p))
+    sched.run()
+    unexpanded = [s.name for s in plan.sequences if s.name not in plan.frames]
+    for line in status_lines(plan, unexpanded):
+        print(line)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    root, spec, registry, pipeline = _context(args)
+    return _status(args, root, spec, registry, pipeline, parse_frames(args.frames))
+
+
+def cmd_dag(args: argparse.Namespace) -> int:
+    from runner.report import dag_text
+
+    _, _, _, pipeline = _context(args)
+    sys.stdout.write(dag_text(pipeline, args.format))
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from runner.export import INDEX, read_index
+
+    path = Path(args.path).resolve()
+    for out in path.parents:
+        if (out / INDEX).exists():
+            break
+    else:
+        raise UsageError(f"{args.path}: not inside a run's output folder (no {INDEX} above it)")
+    index = read_index(out)
+    rel = path.relative_to(out).as_posix()
+    entry = index["files"].get(rel)
+    if entry is None:
+        raise UsageError(f"{args.path}: not an exported file of {out}")
+    store = Store(Path(index["cache"]))
+    rec = store.read_record(entry["key"]) if entry.get("key") else None
+    current = file_digest(path) if path.exists() else None
+    info = {"file": rel, "artifact": entry["digest"] + entry.get("ext", ""), "step": entry.get("key"),
+            "node": entry["node"], "port": entry["port"], "sequence": entry.get("sequence"),
+            "frame": entry.get("frame"), "group": entry.get("group"),
+            "file_matches_artifact": current == entry["digest"] if path.suffix != ".json" else None,
+            "record": rec}
+    print(json.dumps(info, indent=1, sort_keys=False))
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    from runner.gc import collect
+
+    store = Store(Path(args.cache).resolve())
+    if not store.root.exists():
+        raise UsageError(f"--cache {args.cache}: no such folder")
+    r = collect(store, grace_s=args.grace, dry_run=args.dry_run)
+    verb = "would remove" if args.dry_run else "removed"
+    print(f"gc: {verb} {r.objects_removed} objects ({r.bytes_removed} bytes), {r.temps_removed} temp files, "
+          f"{r.locks_removed} lock files; kept {r.objects_kept} objects")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m runner", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp, inputs=True):
+        sp.add_argument("pipeline", help="pipeline.yaml")
+        sp.add_argument("--registry", help="module:attr of the stage registry (default: pyproject [tool.runner])")
+        if inputs:
+            sp.add_argument("--input", action="append", default=[], metavar="SEQ_DIR", help="a sequence (repeatable)")
+            sp.add_argument("--frames", metavar="START:STOP", help="a slice of every sequence's frames")
+            sp.add_argument("--cache", default=".cache", help="cache folder (default .cache)")
+            sp.add_argument("--jobs", type=int, default=None, help="workers (default: the number of cores)")
+
+    r = sub.add_parser("run", help="run the pipeline and export its results")
+    common(r)
+    r.add_argument("--out", default="out", help="output folder (default out)")
+    r.add_argument("--executor", choices=("local", "dask"), default="local")
+    r.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (default: a LocalCluster)")
+    r.add_argument("--dry-run", action="store_true", help="show what would run, run nothing")
+    r.set_defaults(func=cmd_run)
+    s = sub.add_parser("status", help="what is cached, what would run and why")
+    common(s)
+    s.set_defaults(func=cmd_status)
+    d = sub.add_parser("dag", help="the stage graph")
+    common(d, inputs=False)
+    d.add_argument("--format", choices=("dot", "mermaid"), default="dot")
+    d.set_defaults(func=cmd_dag)
+    sh = sub.add_parser("show", help="provenance of an exported file")
+    sh.add_argument("path")
+    sh.set_defaults(func=cmd_show)
+    g = sub.add_parser("gc", help="remove cache objects nothing refers to")
+    g.add_argument("--cache", default=".cache")
+    g.add_argument("--grace", type=float, default=3600.0, help="keep files younger than this (seconds)")
+    g.add_argument("--dry-run", action="store_true")
+    g.set_defaults(func=cmd_gc)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    args = _parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except SpecError as exc:
+        print(f"pipeline.yaml: {len(exc.problems)} problem(s):", file=sys.stderr)
+        for prob in exc.problems:
+            print(f"  - {prob}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,132 @@
+"""Executors: a local process pool and Dask distributed, behind one small interface.
+
+``submit(batch) -> future``, ``wait_any(futures, timeout) -> done futures``,
+``result(future) -> list of result dicts`` (raises :class:`PoolBroken` when the worker
+process died), ``cancel(futures)`` and ``close()``. A batch is a list of picklable
+payloads (runner.worker); workers run ``runner.worker.run_batch`` and keep their
+imported registry between batches.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Protocol
+
+from runner.worker import init_worker, run_batch
+
+
+class PoolBroken(Exception):
+    """The worker process running a batch died (killed, crashed, out of memory)."""
+
+
+class Executor(Protocol):
+    def submit(self, batch: list[dict]) -> Any: ...
+    def wait_any(self, futures: list[Any], timeout: float) -> list[Any]: ...
+    def result(self, future: Any) -> list[dict]: ...
+    def cancel(self, futures: list[Any]) -> None: ...
+    def close(self) -> None: ...
+
+
+class LocalExecutor:
+    """``concurrent.futures.ProcessPoolExecutor`` with ``jobs`` workers (forkserver start).
+
+    forkserver: workers never inherit the main process's threads (the live display)
+    or its open files; a broken pool (a worker died) is replaced on the next submit.
+    """
+
+    def __init__(self, jobs: int, registry_spec: str, sys_path: list[str]):
+        self.jobs, self.registry_spec, self.sys_path = jobs, registry_spec, list(sys_path)
+        self._pool: cf.ProcessPoolExecutor | None = None
+
+    def _ensure(self) -> cf.ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = cf.ProcessPoolExecutor(
+                max_workers=self.jobs, mp_context=multiprocessing.get_context("forkserver"),
+                initializer=init_worker, initargs=(self.registry_spec, self.sys_path))
+        return self._pool
+
+    def submit(self, batch: list[dict]) -> cf.Future:
+        try:
+            return self._ensure().submit(run_batch, batch)
+        except BrokenProcessPool:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+            return self._ensure().submit(run_batch, batch)
+
+    def wait_any(self, futures: list[cf.Future], timeout: float) -> list[cf.Future]:
+        done, _ = cf.wait(futures, timeout=timeout, return_when=cf.FIRST_COMPLETED)
+        return list(done)
+
+    def result(self, future: cf.Future) -> list[dict]:
+        try:
+            return future.result()
+        except BrokenProcessPool as exc:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+            raise PoolBroken(str(exc) or "a worker process terminated abruptly") from None
+
+    def cancel(self, futures: list[cf.Future]) -> None:
+        for f in futures:
+            f.cancel()
+        if self._pool is not None:
+            procs = list(getattr(self._pool, "_processes", {}).values())
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:  # running steps leave no record: stopping them is safe
+                p.terminate()
+            self._pool = None
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+class DaskExecutor:
+    """Dask distributed: ``address`` of a running scheduler, or a LocalCluster on loopback.
+
+    The cache folder must be a path every worker sees (a shared filesystem), and the
+    workers must be able to import the project (the payload's ``sys_path`` is added).
+    """
+
+    def __init__(self, jobs: int, address: str | None):
+        from distributed import Client, LocalCluster
+
+        self._cluster = None
+        if address:
+            self._client = Client(address)
+        else:
+            self._cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                                         host="127.0.0.1", dashboard_address=None)
+            self._client = Client(self._cluster)
+
+    def submit(self, batch: list[dict]) -> Any:
+        return self._client.submit(run_batch, batch, pure=False)
+
+    def wait_any(self, futures: list[Any], timeout: float) -> list[Any]:
+        from distributed import wait
+        from distributed.client import TimeoutError as DaskTimeout
+
+        try:
+            done, _ = wait(futures, timeout=timeout, return_when="FIRST_COMPLETED")
+        except (DaskTimeout, TimeoutError):
+            return []
+        return list(done)
+
+    def result(self, future: Any) -> list[dict]:
+        from distributed import KilledWorker
+
+        try:
+            return future.result()
+        except KilledWorker as exc:
+            raise PoolBroken(f"dask worker died running this batch ({exc})") from None
+
+    def cancel(self, futures: list[Any]) -> None:
+        self._client.cancel(futures)
+
+    def close(self) -> None:
+        self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()

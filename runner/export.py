@@ -1,0 +1,129 @@
+"""pipeline.yaml ``exports:`` -> files under --out, plus the provenance index.
+
+A json-kind artifact exported to a ``.json`` path is written as plain, indented JSON;
+every other artifact is exported as the artifact file itself (a hard link when the
+cache and --out share a filesystem, else a copy), atomically. Each source artifact's
+digest is verified before it is exported. ``<out>/.runner/exports.json`` maps every
+exported path to its artifact digest and step key (``python -m runner show PATH``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from runner.codec import ArtifactError, atomic_write_bytes, canonical_json_bytes, decode, file_digest
+from runner.plan import RESOLVED_OK, Plan, Step
+from runner.spec import ExportSpec
+from runner.store import Store
+from runner.types import Output
+
+INDEX = Path(".runner") / "exports.json"
+
+
+@dataclass
+class ExportResult:
+    written: int = 0
+    unchanged: int = 0
+    corrupt: list[Step] | None = None
+    errors: list[str] | None = None
+
+
+def _place(src: Path, dest: Path) -> None:
+    """Hard-link (else copy) ``src`` to ``dest`` atomically."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.parent / f".tmp-{os.getpid()}-{secrets.token_hex(4)}-{dest.name}"
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:
+            with open(src, "rb") as fi, open(tmp, "wb") as fo:
+                shutil.copyfileobj(fi, fo)
+                fo.flush()
+                os.fsync(fo.fileno())
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_index(out_dir: Path) -> dict:
+    try:
+        data = json.loads((out_dir / INDEX).read_text())
+    except (OSError, ValueError):
+        return {"cache": None, "files": {}}
+    return data if isinstance(data, dict) and isinstance(data.get("files"), dict) else {"cache": None, "files": {}}
+
+
+def _targets(plan: Plan, spec: ExportSpec):
+    """(relative path, step, artifact entry) for every resolved artifact of an export."""
+    for step in plan.steps:
+        if step.node != spec.node or step.status not in RESOLVED_OK or not step.outputs:
+            continue
+        value = step.outputs.get(spec.port)
+        if value is None:
+            continue
+        if isinstance(value, list):  # a fanout: one file per frame of the slice
+            r = plan.frames.get(step.seq, range(len(value)))
+            for f in r:
+                if f < len(value) and value[f] is not None:
+                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f]
+        else:
+            yield spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value
+
+
+def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
+    """Export every resolved artifact named in ``exports:``; returns what happened.
+
+    An artifact whose digest fails is deleted from the cache and its step returned in
+    ``corrupt`` (the caller recomputes it and exports again).
+    """
+    out_dir = Path(out_dir)
+    old = read_index(out_dir)["files"]
+    files: dict[str, dict] = {}
+    res = ExportResult(corrupt=[], errors=[])
+    for spec in plan.pipeline.exports:
+        for rel, step, art in _targets(plan, spec):
+            dest = out_dir / rel
+            kind = plan.stage_of(step.node, step.seq).outputs[spec.port].kind
+            entry = {"digest": art["d"], "ext": art["x"], "key": step.key, "node": step.node, "port": spec.port,
+                     "sequence": step.seq, "frame": step.frame, "group": step.group}
+            prev = old.get(rel)
+            if prev and prev.get("digest") == art["d"] and dest.exists():
+                st = dest.stat()
+                if [st.st_size, st.st_mtime_ns] == prev.get("stat"):
+                    entry["stat"] = prev["stat"]
+                    files[rel] = entry
+                    res.unchanged += 1
+                    continue
+            src = store.object_path(art["d"], art["x"])
+            try:
+                if file_digest(src) != art["d"]:
+                    raise ArtifactError(f"{src}: digest mismatch")
+                if kind == "json" and dest.suffix == ".json":
+                    value = decode(Output("json"), src, art["d"])
+                    atomic_write_bytes(dest, canonical_json_bytes(value, indent=2) + b"\n")
+                else:
+                    _place(src, dest)
+            except ArtifactError:
+                with contextlib.suppress(OSError):
+                    src.unlink()
+                res.corrupt.append(step)
+                continue
+            except OSError as exc:
+                res.errors.append(f"export {rel}: {exc}")
+                continue
+            st = dest.stat()
+            entry["stat"] = [st.st_size, st.st_mtime_ns]
+            files[rel] = entry
+            res.written += 1
+    merged = {k: v for k, v in old.items() if k not in files and (out_dir / k).exists()}
+    merged.update(files)
+    index = {"cache": str(store.root.resolve()), "files": dict(sorted(merged.items()))}
+    atomic_write_bytes(out_dir / INDEX, json.dumps(index, indent=1, sort_keys=True).encode())
+    return res

@@ -1,0 +1,88 @@
+"""Garbage collection of a cache folder: unreferenced objects, stale temp and lock files.
+
+An object is kept when any step record lists it. Files younger than ``grace_s`` are
+never removed, so a step that a concurrent run is writing (its outputs exist, its
+record not yet) keeps its objects.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from runner.store import Store
+
+
+@dataclass
+class GcResult:
+    objects_removed: int = 0
+    bytes_removed: int = 0
+    temps_removed: int = 0
+    locks_removed: int = 0
+    objects_kept: int = 0
+
+
+def referenced(store: Store) -> set[str]:
+    """Object file names (``<digest><ext>``) that some step record lists."""
+    names: set[str] = set()
+    steps = store.root / "steps"
+    if not steps.exists():
+        return names
+    for path in steps.rglob("*.json"):
+        try:
+            rec = json.loads(path.read_bytes())
+        except (OSError, ValueError):
+            continue
+        for value in (rec.get("outputs") or {}).values():
+            for art in value if isinstance(value, list) else [value]:
+                if isinstance(art, dict):
+                    names.add(f"{art['d']}{art['x']}")
+    return names
+
+
+def collect(store: Store, grace_s: float = 3600.0, dry_run: bool = False) -> GcResult:
+    """Remove what no record refers to (older than ``grace_s``); returns counts."""
+    res = GcResult()
+    now = time.time()
+    keep = referenced(store)
+
+    def old(p: Path) -> tuple[bool, int]:
+        try:
+            st = p.stat()
+        except OSError:
+            return False, 0
+        return now - st.st_mtime > grace_s, st.st_size
+
+    if store.objects.exists():
+        for entry in os.scandir(store.objects):
+            p = Path(entry.path)
+            is_old, size = old(p)
+            if entry.name.startswith(".tmp-"):
+                if is_old:
+                    res.temps_removed += 1
+                    if not dry_run:
+                        p.unlink(missing_ok=True)
+            elif entry.name in keep or not is_old:
+                res.objects_kept += 1
+            else:
+                res.objects_removed += 1
+                res.bytes_removed += size
+                if not dry_run:
+                    p.unlink(missing_ok=True)
+    for sub in ("steps", "last"):
+        base = store.root / sub
+        if base.exists():
+            for p in base.rglob(".tmp-*"):
+                if old(p)[0]:
+                    res.temps_removed += 1
+                    if not dry_run:
+                        p.unlink(missing_ok=True)
+    locks = store.root / "locks"
+    if locks.exists():
+        for p in locks.rglob("*.lock"):
+            if old(p)[0] and (dry_run or store.try_remove_lock(p)):
+                res.locks_removed += 1
+    return res

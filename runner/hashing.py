@@ -1,0 +1,232 @@
+"""Canonical parameters, file-tree and code digests, and the step key.
+
+Everything that decides whether a cached result may be reused goes through here, and
+the golden-hash tests (tests/test_runner_hashing.py) pin it: a change to any function
+in this module that changes a key must be deliberate.
+
+Canonical values are type-tagged (STYLE.md B2): ``1``, ``1.0``, ``"1"`` and ``True``
+all differ; arrays are tagged by dtype, shape and bytes; a ``Path`` is tagged by the
+digest of its content (a file or a folder tree), not by its name.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.metadata
+import importlib.util
+import json
+import math
+import os
+import sys
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Mapping
+
+import numpy as np
+
+from runner.codec import file_digest
+
+KEY_SCHEME = "runner-key-1"  # bump when the key's layout changes
+
+
+def blake(data: bytes) -> str:
+    """blake2b-128 hex digest of bytes (the digest used for keys)."""
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+def tree_digest(path: Path) -> str:
+    """Digest of a file or of a folder tree: relative names and file contents.
+
+    Parameters
+    ----------
+    path : Path to a file or folder. Hidden entries (names starting with ".") are ignored.
+
+    Returns
+    -------
+    str, 32 hex characters; a file's tree digest differs from its plain file digest.
+    """
+    path = Path(path)
+    if path.is_file():
+        return blake(b"file|" + file_digest(path).encode())
+    if not path.is_dir():
+        raise FileNotFoundError(f"no such file or folder: {path}")
+    lines = []
+    for root, dirs, files in os.walk(path):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for name in sorted(f for f in files if not f.startswith(".")):
+            full = Path(root) / name
+            lines.append(f"{full.relative_to(path).as_posix()}\t{file_digest(full)}")
+    return blake(("tree|" + "\n".join(lines)).encode())
+
+
+def canonical(value: Any) -> Any:
+    """Type-tagged JSON-able form of a parameter value (see the module docstring).
+
+    Raises
+    ------
+    TypeError naming the type when the value has no canonical form.
+    """
+    if value is None:
+        return ["none"]
+    if isinstance(value, bool):
+        return ["bool", value]
+    if isinstance(value, int):
+        return ["int", str(value)]
+    if isinstance(value, float):
+        return ["float", value.hex() if math.isfinite(value) else repr(value)]
+    if isinstance(value, str):
+        return ["str", value]
+    if isinstance(value, Path):
+        return ["path", tree_digest(value)]
+    if isinstance(value, np.ndarray):
+        if value.dtype.hasobject:
+            raise TypeError(f"cannot hash an object-dtype array (shape {value.shape})")
+        return ["array", value.dtype.str, list(value.shape), blake(np.ascontiguousarray(value).tobytes())]
+    if isinstance(value, np.generic):
+        return canonical(np.asarray(value))
+    if isinstance(value, tuple):
+        return ["tuple", [canonical(v) for v in value]]
+    if isinstance(value, list):
+        return ["list", [canonical(v) for v in value]]
+    if isinstance(value, Mapping):
+        if not all(isinstance(k, str) for k in value):
+            raise TypeError(f"mapping keys must be str, got {sorted(type(k).__name__ for k in value)}")
+        return ["dict", [[k, canonical(value[k])] for k in sorted(value)]]
+    if is_dataclass(value) and not isinstance(value, type):
+        return ["dataclass", type(value).__qualname__, [[f.name, canonical(getattr(value, f.name))] for f in fields(value)]]
+    raise TypeError(f"no canonical form for a value of type {type(value).__name__}: {value!r}")
+
+
+def canonical_params(params: Any) -> list:
+    """Canonical form of a params dataclass instance: its fields in declaration order."""
+    return [[f.name, canonical(getattr(params, f.name))] for f in fields(params)]
+
+
+def dumps(obj: Any) -> bytes:
+    """Compact, sorted, ASCII JSON bytes (the form that keys hash)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
+
+
+def step_key(components: Mapping[str, Any]) -> str:
+    """The step key: blake2b-128 of the canonical JSON of a step's key components.
+
+    Parameters
+    ----------
+    components : dict with ``stage``, ``version``, ``code`` (digest), ``params``
+        (canonical), ``inputs`` (port -> digest structure), ``context`` and ``libraries``.
+    """
+    return blake(KEY_SCHEME.encode() + b"|" + dumps(components))
+
+
+# ---------------------------------------------------------------- code digests
+
+
+def _under(path: Path, root: Path) -> bool:
+    try:
+        path.relative_to(root)
+    except ValueError:
+        return False
+    return True
+
+
+def _excluded_roots() -> list[Path]:
+    roots = {Path(p).resolve() for p in (sys.prefix, sys.base_prefix, sys.exec_prefix)}
+    return sorted(roots)
+
+
+def _imported_names(module_name: str, tree: ast.AST, is_package: bool) -> set[str]:
+    """Absolute module names a module's source imports (including submodule candidates)."""
+    names: set[str] = set()
+    package = module_name if is_package else module_name.rpartition(".")[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base_parts = package.split(".") if package else []
+                cut = len(base_parts) - (node.level - 1)
+                if cut < 0:
+                    continue
+                base = ".".join(base_parts[:cut] + ([node.module] if node.module else []))
+            else:
+                base = node.module or ""
+            if base:
+                names.add(base)
+            names.update(f"{base}.{alias.name}" if base else alias.name for alias in node.names if alias.name != "*")
+    return names
+
+
+def _module_file(name: str) -> tuple[Path, bool] | None:
+    mod = sys.modules.get(name)
+    origin = getattr(mod, "__file__", None) if isinstance(mod, ModuleType) else None
+    if origin is None:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError, AttributeError):
+            return None
+        if spec is None or not spec.has_location or spec.origin is None:
+            return None
+        origin = spec.origin
+        is_pkg = spec.submodule_search_locations is not None
+    else:
+        is_pkg = hasattr(mod, "__path__")
+    path = Path(origin).resolve()
+    if path.suffix != ".py":
+        return None
+    return path, is_pkg
+
+
+def code_closure(module_name: str, root: Path) -> dict[str, str]:
+    """Source digests of a module and, transitively, the project modules it imports.
+
+    Parameters
+    ----------
+    module_name : the stage function's ``__module__``.
+    root : the project root; an imported module counts when its file lies under it and
+        not inside the interpreter's prefix (a ``.venv`` under the root is excluded).
+
+    Returns
+    -------
+    dict module name -> blake2b-128 of its source file (the stage's own module always).
+    """
+    root = Path(root).resolve()
+    excluded = _excluded_roots()
+    out: dict[str, str] = {}
+    todo = [module_name]
+    while todo:
+        name = todo.pop()
+        if name in out:
+            continue
+        found = _module_file(name)
+        if found is None:
+            continue
+        path, is_pkg = found
+        own = name == module_name
+        if not own and (not _under(path, root) or any(_under(path, ex) for ex in excluded)):
+            continue
+        source = path.read_bytes()
+        out[name] = blake(source)
+        try:
+            tree = ast.parse(source)
+        except SyntaxError:
+            continue
+        todo.extend(sorted(_imported_names(name, tree, is_pkg) - out.keys()))
+    return dict(sorted(out.items()))
+
+
+def code_digest(closure: Mapping[str, str]) -> str:
+    """One digest over a code closure (module name -> source digest)."""
+    return blake(dumps(dict(closure)))
+
+
+def library_versions(names: tuple[str, ...]) -> dict[str, str]:
+    """Installed distribution versions (``"absent"`` when not installed)."""
+    out = {}
+    for name in names:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out

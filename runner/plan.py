@@ -1,0 +1,322 @@
+"""Pipeline + sequences -> steps, expanded as facts become known.
+
+Steps are created in three waves:
+
+1. at start: global stages that depend on no sequence, and each sequence's source step;
+2. when a sequence's source step is resolved (its frame count is then known): that
+   sequence's sequence/frame/chain steps ("per-sequence" nodes);
+3. when every source and every ``group_by`` producer is resolved: group stages, global
+   stages that gather over sequences, and everything downstream of those ("late" nodes).
+
+A step's inputs are *selectors* over other steps' outputs (plain tuples of ints and
+strings, so the main process stays small): ``("one", sid, port)``,
+``("elem", sid, port, frame)`` (a fanout element), ``("slice", sid, port, lo, hi)``,
+``("list", [sel])``, ``("dict", {name: sel})``, ``("none",)``, ``("path", str)``.
+A step whose selector needs a step that cannot exist (its sequence failed) is created
+already skipped.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from runner.spec import CONTEXT_KEYWORDS, SOURCE, NodeSpec, Pipeline, SequenceSpec
+from runner.types import Registry, StageDef
+
+PENDING, WAITING, READY, RUNNING, DONE, CACHED, FAILED, SKIPPED, WOULD_RUN = (
+    "pending", "waiting", "ready", "running", "done", "cached", "failed", "skipped", "would-run")
+RESOLVED_OK = (DONE, CACHED)
+RESOLVED_BAD = (FAILED, SKIPPED, WOULD_RUN)
+
+
+class Missing(Exception):
+    """A selector needs a step that does not exist (its sequence or group failed)."""
+
+
+class Step:
+    """One unit of work as the scheduler holds it (no artifacts, only references)."""
+
+    __slots__ = ("id", "node", "seq", "frame", "group", "inputs", "deps", "dependents", "waiting",
+                 "status", "key", "outputs", "error", "seconds", "reason", "attempts")
+
+    def __init__(self, sid: int, node: str, seq: str | None, frame: int | None, group: str | None):
+        self.id, self.node, self.seq, self.frame, self.group = sid, node, seq, frame, group
+        self.inputs: dict[str, tuple] = {}
+        self.deps: set[int] = set()
+        self.dependents: list[int] = []
+        self.waiting = 0
+        self.status = PENDING
+        self.key: str | None = None
+        self.outputs: dict | None = None
+        self.error: str | None = None
+        self.seconds = 0.0
+        self.reason: str | None = None
+        self.attempts = 0
+
+    def partition_name(self) -> str:
+        """File-safe partition id (for ``last/``)."""
+        if self.frame is not None:
+            return f"{self.seq}@{self.frame:06d}"
+        if self.seq is not None:
+            return self.seq
+        if self.group is not None:
+            from runner.hashing import blake
+            return f"group-{blake(self.group.encode())[:16]}"
+        return "_global"
+
+    def label(self) -> str:
+        part = self.seq or (f"group {self.group}" if self.group is not None else "global")
+        return f"{self.node}[{part}{'' if self.frame is None else f' #{self.frame}'}]"
+
+
+def _deps_of(sel: tuple, acc: set[int]) -> None:
+    tag = sel[0]
+    if tag in ("one", "elem", "slice"):
+        acc.add(sel[1])
+    elif tag == "list":
+        for s in sel[1]:
+            _deps_of(s, acc)
+    elif tag == "dict":
+        for s in sel[1].values():
+            _deps_of(s, acc)
+
+
+@dataclass(frozen=True)
+class FrameSlice:
+    """``--frames START:STOP`` (None = open end)."""
+
+    start: int | None = None
+    stop: int | None = None
+
+    def frames(self, n: int) -> range:
+        lo = 0 if self.start is None else max(0, min(self.start, n))
+        hi = n if self.stop is None else max(lo, min(self.stop, n))
+        return range(lo, hi)
+
+
+class Plan:
+    """The step table of one run, with its expansion waves (see the module docstring)."""
+
+    def __init__(self, pipeline: Pipeline, registry: Registry, sequences: tuple[SequenceSpec, ...],
+                 frame_slice: FrameSlice):
+        self.pipeline, self.registry, self.sequences = pipeline, registry, sequences
+        self.frame_slice = frame_slice
+        self.seq_spec = {s.name: s for s in sequences}
+        self.nodes: dict[str, NodeSpec] = dict(pipeline.nodes)
+        self.steps: list[Step] = []
+        self.index: dict[tuple, int] = {}
+        self.frames: dict[str, range] = {}
+        self.groups: dict[str, dict[str, str]] = {}  # str(group_by) -> {seq: group key}
+        self.late_done = False
+        self.late = {n for n in pipeline.order if self._is_late(n)}
+        self.context = {name: self._context_names(sd) for name, sd in registry.stages.items()}
+
+    # ------------------------------------------------------------ static facts
+
+    def stage_of(self, node: str, seq: str | None = None) -> StageDef:
+        if node == SOURCE and seq is not None:
+            return self.registry.stages[self.seq_spec[seq].stage]
+        return self.registry.stages[self.nodes[node].stage]
+
+    @staticmethod
+    def _context_names(sd: StageDef) -> tuple[str, ...]:
+        try:
+            params = inspect.signature(sd.fn).parameters
+        except (TypeError, ValueError):
+            return ()
+        return tuple(c for c in CONTEXT_KEYWORDS if c in params)
+
+    def _reaches_source(self, name: str) -> bool:
+        node = self.nodes[name]
+        return name == SOURCE or any(self._reaches_source(w.node) for w in node.inputs.values() if w.node != name)
+
+    def _is_late(self, name: str) -> bool:
+        node = self.nodes[name]
+        if node.scope == "group" or (node.scope == "global" and self._reaches_source(name)):
+            return True
+        return any(self._is_late(w.node) for w in node.inputs.values() if w.node != name)
+
+    # ------------------------------------------------------------ step creation
+
+    def _add(self, node: str, seq: str | None = None, frame: int | None = None, group: str | None = None) -> Step:
+        step = Step(len(self.steps), node, seq, frame, group)
+        self.steps.append(step)
+        self.index[(node, seq, frame, group)] = step.id
+        return step
+
+    def _wire(self, steps: list[Step]) -> list[Step]:
+        """Resolve the selectors and dependencies of newly made steps (after all exist,
+        so ``@prev`` wires between chain nodes find each other in any order)."""
+        for step in steps:
+            missing = None
+            try:
+                step.inputs = self._selectors(step.node, step.seq, step.frame, step.group)
+            except Missing as exc:
+                missing = str(exc)
+            for sel in step.inputs.values():
+                _deps_of(sel, step.deps)
+            for d in step.deps:
+                self.steps[d].dependents.append(step.id)
+            bad = [self.steps[d] for d in step.deps if self.steps[d].status in RESOLVED_BAD]
+            if missing is not None or bad:
+                step.status = SKIPPED if missing is not None or any(b.status != WOULD_RUN for b in bad) else WOULD_RUN
+                step.reason = missing or f"needs {bad[0].label()} ({bad[0].status})"
+            else:
+                step.waiting = sum(1 for d in step.deps if self.steps[d].status not in RESOLVED_OK)
+                step.status = WAITING if step.waiting else READY
+        return steps
+
+    def _sid(self, node: str, seq: str | None, frame: int | None, group: str | None) -> int:
+        sid = self.index.get((node, seq, frame, group))
+        if sid is None:
+            what = seq if seq is not None else (f"group {group}" if group is not None else "global")
+            raise Missing(f"{node} has no result for {what}{'' if frame is None else f' frame {frame}'}")
+        return sid
+
+    def _seq_value(self, prod: str, port: str, seq: str, frame: int | None) -> tuple:
+        """Selector of a sequence/frame/chain producer's value as seen from ``seq``."""
+        pn = self.nodes[prod]
+        if seq not in self.frames:
+            raise Missing(f"sequence {seq} has no frames (its source failed)")
+        if pn.scope == "sequence":
+            sid = self._sid(prod, seq, None, None)
+            if self.stage_of(prod, seq).outputs[port].fanout:
+                if frame is not None:
+                    return ("elem", sid, port, frame)
+                r = self.frames[seq]
+                return ("slice", sid, port, r.start, r.stop)
+            return ("one", sid, port)
+        if frame is not None:
+            return ("one", self._sid(prod, seq, frame, None), port)
+        return ("list", [("one", self._sid(prod, seq, f, None), port) for f in self.frames[seq]])
+
+    def _selectors(self, node: str, seq: str | None, frame: int | None, group: str | None) -> dict:
+        spec = self.nodes[node]
+        wires = self.seq_spec[seq].inputs if node == SOURCE else spec.inputs
+        out = {}
+        if node == SOURCE and self.seq_spec[seq].path is not None:
+            out[self.pipeline.source_input] = ("path", str(self.seq_spec[seq].path))
+        for port, w in wires.items():
+            prod = self.nodes[w.node]
+            ps = prod.scope
+            if ps == "global":
+                out[port] = ("one", self._sid(w.node, None, None, None), w.port)
+            elif ps == "group":
+                gmap = self.groups.get(str(prod.group_by), {})
+                if spec.scope == "global":
+                    out[port] = ("dict", {g: ("one", self._sid(w.node, None, None, g), w.port)
+                                          for g in sorted(set(gmap.values()))})
+                elif spec.scope == "group":
+                    out[port] = ("one", self._sid(w.node, None, None, group), w.port)
+                else:
+                    if seq not in gmap:
+                        raise Missing(f"sequence {seq} has no group for {prod.group_by}")
+                    out[port] = ("one", self._sid(w.node, None, None, gmap[seq]), w.port)
+            elif spec.scope in ("group", "global"):
+                members = self._members(spec, group)
+                out[port] = ("dict", {m: self._seq_value(w.node, w.port, m, None) for m in members})
+            elif w.prev:
+                first = self.frames[seq].start
+                out[port] = ("none",) if frame <= first else ("one", self._sid(w.node, seq, frame - 1, None), w.port)
+            else:
+                out[port] = self._seq_value(w.node, w.port, seq, frame)
+        return out
+
+    def _members(self, spec: NodeSpec, group: str | None) -> list[str]:
+        if spec.scope == "global":
+            failed = [s.name for s in self.sequences if s.name not in self.frames]
+            if failed:
+                raise Missing(f"sequence(s) {failed} failed before their frames were known")
+            return [s.name for s in self.sequences]
+        gmap = self.groups.get(str(spec.group_by), {})
+        return sorted(s for s, g in gmap.items() if g == group)
+
+    # ------------------------------------------------------------ waves
+
+    def initial(self) -> list[Step]:
+        """Wave 1: early global steps and every sequence's source step."""
+        made = []
+        for name in self.pipeline.order:
+            if name == SOURCE or name in self.late:
+                continue
+            if self.nodes[name].scope == "global":
+                made.append(self._add(name))
+        for s in self.sequences:
+            made.append(self._add(SOURCE, s.name))
+        return self._wire(made)
+
+    def expand_sequence(self, seq: str, n_frames: int | None) -> list[Step]:
+        """Wave 2 for one sequence (``n_frames`` None: its source failed, nothing is made)."""
+        if n_frames is None:
+            return []
+        self.frames[seq] = self.frame_slice.frames(n_frames)
+        return self._wire(list(self._per_seq(seq, late=False)))
+
+    def _per_seq(self, seq: str, late: bool) -> Iterator[Step]:
+        for name in self.pipeline.order:
+            spec = self.nodes[name]
+            if name == SOURCE or (name in self.late) != late or spec.scope not in ("sequence", "frame", "chain"):
+                continue
+            if spec.scope == "sequence":
+                yield self._add(name, seq)
+            else:
+                for f in self.frames[seq]:
+                    yield self._add(name, seq, f)
+
+    def late_ready(self) -> bool:
+        """True when wave 3 can run: every source and group_by producer is resolved."""
+        if self.late_done or len(self.frames) + self._failed_sources() < len(self.sequences):
+            return False
+        for spec in self.nodes.values():
+            gb = spec.group_by
+            if gb is not None:
+                for s in self.frames:
+                    sid = self.index.get((gb.node, s, None, None))
+                    if sid is not None and self.steps[sid].status not in RESOLVED_OK + RESOLVED_BAD:
+                        return False
+        return True
+
+    def _failed_sources(self) -> int:
+        return sum(1 for s in self.sequences
+                   if s.name not in self.frames and self.steps[self.index[(SOURCE, s.name, None, None)]].status
+                   in RESOLVED_BAD)
+
+    def expand_late(self, group_keys: dict[str, dict[str, str]]) -> list[Step]:
+        """Wave 3, given each group_by's {sequence: group key} (from the resolved artifacts)."""
+        self.late_done = True
+        self.groups = dict(group_keys)
+        made: list[Step] = []
+        for name in self.pipeline.order:
+            if name not in self.late:
+                continue
+            spec = self.nodes[name]
+            if spec.scope == "global":
+                made.append(self._add(name))
+            elif spec.scope == "group":
+                for g in sorted(set(self.groups.get(str(spec.group_by), {}).values())):
+                    made.append(self._add(name, group=g))
+            else:
+                for s in self.sequences:
+                    if s.name not in self.frames:
+                        continue
+                    if spec.scope == "sequence":
+                        made.append(self._add(name, s.name))
+                    else:
+                        made.extend(self._add(name, s.name, f) for f in self.frames[s.name])
+        return self._wire(made)
+
+    def group_by_sources(self) -> dict[str, tuple[str, str, str]]:
+        """str(group_by) -> (node, port, field) for every group_by in the pipeline."""
+        return {str(n.group_by): (n.group_by.node, n.group_by.port, n.group_by.field)
+                for n in self.nodes.values() if n.group_by is not None}
+
+    def source_path(self, seq: str) -> Path | None:
+        return self.seq_spec[seq].path
+
+    def params_of(self, step: Step) -> Any:
+        if step.node == SOURCE:
+            return self.seq_spec[step.seq].params
+        return self.nodes[step.node].params

@@ -1,0 +1,372 @@
+"""Ready-step scheduling in the main process: keys, cache checks, batching, failures.
+
+The main process holds only step descriptions and their records' output digests; it
+never decodes an artifact except a ``group_by`` field. A ready step's key is computed
+from its inputs' digests; a complete cached step is taken as it is; the rest is batched
+into picklable payloads for the executor (cheap steps share a round trip). A failure
+skips only the steps that depend on it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from runner.codec import ArtifactError, decode
+from runner.executors import Executor, PoolBroken
+from runner.hashing import canonical_params, code_closure, code_digest, library_versions, step_key, tree_digest
+from runner.paramtypes import params_to_plain
+from runner.plan import (CACHED, DONE, FAILED, READY, RESOLVED_BAD, RESOLVED_OK, RUNNING, SKIPPED, WAITING,
+                         WOULD_RUN, Plan, Step)
+from runner.spec import SOURCE
+from runner.store import Store
+from runner.types import Output
+
+BATCH_SECONDS = 0.05  # target estimated work per round trip for cheap steps
+MAX_BATCH = 64
+UNKNOWN_SECONDS = 1.0  # a stage not yet timed in this run is sent alone
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What the payloads need besides the step itself (all picklable)."""
+
+    cache: Path
+    registry_spec: str
+    sys_path: tuple[str, ...]
+    project_root: Path
+    jobs: int
+    dry_run: bool = False
+
+
+@dataclass
+class _StageTiming:
+    n: int = 0
+    total: float = 0.0
+
+    def mean(self) -> float:
+        return self.total / self.n if self.n else UNKNOWN_SECONDS
+
+
+class Scheduler:
+    """Runs a :class:`Plan` to completion on an executor (or, dry, only classifies steps)."""
+
+    def __init__(self, plan: Plan, store: Store, cfg: RunConfig, executor: Executor | None,
+                 on_change: Callable[[Step], None] = lambda s: None,
+                 on_new: Callable[[list[Step]], None] = lambda s: None,
+                 explainer: Callable[[Step, dict], str] | None = None):
+        self.explainer = explainer
+        self.plan, self.store, self.cfg, self.executor = plan, store, cfg, executor
+        self.on_change, self.on_new = on_change, on_new
+        self.ready: deque[int] = deque()
+        self.queue: deque[tuple[int, dict]] = deque()
+        self.inflight: dict[Any, list[int]] = {}
+        self.suspects: deque[int] = deque()
+        self.timing: dict[str, _StageTiming] = {}
+        self._code: dict[str, tuple[str, dict]] = {}
+        self._libs: dict[str, dict] = {}
+        self._params: dict[int, tuple[list, dict]] = {}
+        self._trees: dict[str, str] = {}
+        self.group_errors: list[str] = []
+        self.rewait: dict[int, list[int]] = {}
+        self.expanded: set[str] = set()
+        self.group_nodes = {v[0] for v in plan.group_by_sources().values()}
+
+    # ------------------------------------------------------------ key of a ready step
+
+    def _code_of(self, stage: str) -> tuple[str, dict]:
+        if stage not in self._code:
+            sd = self.plan.registry.stages[stage]
+            closure = code_closure(sd.fn.__module__, self.cfg.project_root)
+            self._code[stage] = (code_digest(closure), closure)
+        return self._code[stage]
+
+    def _params_of(self, step: Step) -> tuple[list, dict]:
+        params = self.plan.params_of(step)
+        if id(params) not in self._params:
+            self._params[id(params)] = (canonical_params(params), params_to_plain(params))
+        return self._params[id(params)]
+
+    def _sel(self, sel: tuple) -> tuple[Any, Any]:
+        """A selector -> (digest structure for the key, ref for the payload)."""
+        tag = sel[0]
+        if tag == "none":
+            return None, None
+        if tag == "path":
+            if sel[1] not in self._trees:
+                self._trees[sel[1]] = tree_digest(Path(sel[1]))
+            return ["path", self._trees[sel[1]]], ["path", sel[1]]
+        if tag == "list":
+            pairs = [self._sel(s) for s in sel[1]]
+            return [p[0] for p in pairs], ["list", [p[1] for p in pairs]]
+        if tag == "dict":
+            pairs = {k: self._sel(s) for k, s in sel[1].items()}
+            return {k: p[0] for k, p in pairs.items()}, ["dict", {k: p[1] for k, p in pairs.items()}]
+        prod = self.plan.steps[sel[1]]
+        port = sel[2]
+        kind = self.plan.stage_of(prod.node, prod.seq).outputs[port].kind
+        value = prod.outputs[port]
+        if tag == "elem":
+            if value is None or sel[3] >= len(value):
+                raise ValueError(f"{prod.label()}.{port} has {0 if value is None else len(value)} frames, "
+                                 f"frame {sel[3]} was asked for")
+            value = value[sel[3]]
+        elif tag == "slice":
+            arts = [] if value is None else value[sel[3]:sel[4]]
+            return [None if a is None else a["d"] for a in arts], \
+                ["list", [None if a is None else ["a", kind, a["x"], a["d"]] for a in arts]]
+        if value is None:
+            return None, None
+        return value["d"], ["a", kind, value["x"], value["d"]]
+
+    def payload(self, step: Step) -> dict:
+        """The step's key components and its picklable payload (sets ``step.key``)."""
+        sd = self.plan.stage_of(step.node, step.seq)
+        digest, closure = self._code_of(sd.name)
+        if sd.name not in self._libs:
+            self._libs[sd.name] = library_versions(tuple(sd.libraries))
+        canon, plain = self._params_of(step)
+        digests, refs = {}, {}
+        for port, sel in step.inputs.items():
+            digests[port], refs[port] = self._sel(sel)
+        ctx_all = {"sequence": step.seq, "frame": step.frame, "group": step.group}
+        context = {c: ctx_all[c] for c in self.plan.context[sd.name]}
+        components = {"stage": sd.name, "version": sd.version, "code": digest, "params": canon,
+                      "inputs": digests, "context": context, "libraries": self._libs[sd.name]}
+        step.key = step_key(components)
+        partition = {"sequence": step.seq, "frame": step.frame, "group": step.group}
+        return {"key": step.key, "node": step.node, "stage": sd.name, "registry": self.cfg.registry_spec,
+                "sys_path": list(self.cfg.sys_path), "cache": str(self.cfg.cache), "params": plain,
+                "inputs": refs, "context": context, "components": components,
+                "extra": {"modules": closure}, "partition": partition, "last": step.partition_name(),
+                "pipeline_root": str(self.plan.pipeline.root)}
+
+    # ------------------------------------------------------------ state changes
+
+    def _finish(self, step: Step, status: str, outputs: dict | None = None, error: str | None = None,
+                seconds: float = 0.0) -> None:
+        step.status, step.outputs, step.error, step.seconds = status, outputs, error, seconds
+        self.on_change(step)
+        if status in RESOLVED_OK:
+            targets = self.rewait.pop(step.id) if step.id in self.rewait else step.dependents
+            for d in targets:
+                ds = self.plan.steps[d]
+                if ds.status == WAITING:
+                    ds.waiting -= 1
+                    if ds.waiting == 0:
+                        ds.status = READY
+                        self.ready.append(d)
+        else:
+            self._propagate_bad(step)
+        if step.node == SOURCE and step.seq not in self.expanded:
+            self.expanded.add(step.seq)
+            n = len(outputs.get(self.plan.pipeline.frames_port) or []) if status in RESOLVED_OK else None
+            self._add_steps(self.plan.expand_sequence(step.seq, n))
+        if step.node == SOURCE or step.node in self.group_nodes:
+            self._maybe_late()
+
+    def _propagate_bad(self, step: Step) -> None:
+        stack = list(step.dependents)
+        mark = WOULD_RUN if step.status == WOULD_RUN else SKIPPED
+        sources = []
+        while stack:
+            ds = self.plan.steps[stack.pop()]
+            if ds.status in (WAITING, READY):
+                ds.status, ds.reason = mark, f"needs {step.label()} ({step.status})"
+                self.on_change(ds)
+                stack.extend(ds.dependents)
+                if ds.node == SOURCE:
+                    sources.append(ds.seq)
+        for seq in sources:
+            if seq not in self.expanded:
+                self.expanded.add(seq)
+                self._add_steps(self.plan.expand_sequence(seq, None))
+
+    def _add_steps(self, steps: list[Step]) -> None:
+        self.on_new(steps)
+        for s in steps:
+            if s.status == READY:
+                self.ready.append(s.id)
+            elif s.status in RESOLVED_BAD:
+                self.on_change(s)
+                self._propagate_bad(s)
+                if s.node == SOURCE and s.seq not in self.expanded:
+                    self.expanded.add(s.seq)
+                    self._add_steps(self.plan.expand_sequence(s.seq, None))
+                    self._maybe_late()
+
+    def _maybe_late(self) -> None:
+        if self.plan.late_done or not self.plan.late_ready():
+            return
+        keys: dict[str, dict[str, str]] = {}
+        for gb, (node, port, fieldname) in self.plan.group_by_sources().items():
+            keys[gb] = {}
+            for seq in self.plan.frames:
+                sid = self.plan.index.get((node, seq, None, None))
+                step = self.plan.steps[sid] if sid is not None else None
+                if step is None or step.status not in RESOLVED_OK or step.outputs.get(port) is None:
+                    continue
+                art = step.outputs[port]
+                try:
+                    value = decode(Output("json"), self.store.object_path(art["d"], art["x"]), art["d"])
+                except ArtifactError as exc:
+                    self.group_errors.append(f"group_by {gb} of {seq}: {exc}")
+                    continue
+                keys[gb][seq] = str(value.get(fieldname)) if isinstance(value, dict) else "None"
+        self._add_steps(self.plan.expand_late(keys))
+
+    def _drain_ready(self) -> None:
+        while self.ready:
+            step = self.plan.steps[self.ready.popleft()]
+            if step.status != READY:
+                continue
+            try:
+                payload = self.payload(step)
+            except (ValueError, TypeError, OSError) as exc:
+                self._finish(step, FAILED, error=f"cannot prepare step: {exc}")
+                continue
+            rec = self.store.complete(step.key)
+            if rec is not None:
+                self._finish(step, CACHED, rec["outputs"])
+            elif self.cfg.dry_run:
+                step.reason = self.explainer(step, payload) if self.explainer else "not cached"
+                self._finish(step, WOULD_RUN)
+            else:
+                step.status = RUNNING
+                self.on_change(step)
+                self.queue.append((step.id, payload))
+
+    # ------------------------------------------------------------ executor
+
+    def _estimate(self, payload: dict) -> float:
+        t = self.timing.get(payload["stage"])
+        return t.mean() if t else UNKNOWN_SECONDS
+
+    def _submit(self) -> None:
+        limit = 2 * max(1, self.cfg.jobs)
+        if self.suspects:  # after a worker crash: run suspects alone, one at a time
+            if not self.inflight:
+                sid = self.suspects.popleft()
+                step = self.plan.steps[sid]
+                self.inflight[self.executor.submit([self.payload(step)])] = [sid]
+            return
+        while self.queue and len(self.inflight) < limit:
+            per_worker = max(1, math.ceil(len(self.queue) / max(1, self.cfg.jobs)))
+            batch, ids, est = [], [], 0.0
+            while self.queue and len(batch) < min(MAX_BATCH, per_worker):
+                e = self._estimate(self.queue[0][1])
+                if batch and est + e > BATCH_SECONDS:
+                    break
+                sid, p = self.queue.popleft()
+                batch.append(p)
+                ids.append(sid)
+                est += e
+            self.inflight[self.executor.submit(batch)] = ids
+
+    def _handle(self, fut: Any) -> None:
+        ids = self.inflight.pop(fut)
+        try:
+            results = self.executor.result(fut)
+        except PoolBroken as exc:
+            if len(ids) == 1 and not self.inflight and self.plan.steps[ids[0]].attempts >= 1:
+                self._finish(self.plan.steps[ids[0]], FAILED, error=f"worker process died: {exc}")
+                return
+            for sid in ids:
+                self.plan.steps[sid].attempts += 1
+                self.suspects.append(sid)
+            return
+        except Exception as exc:  # the executor could not run the batch at all
+            for sid in ids:
+                self._finish(self.plan.steps[sid], FAILED, error=f"{type(exc).__name__}: {exc}")
+            return
+        for sid, res in zip(ids, results):
+            step = self.plan.steps[sid]
+            status = res["status"]
+            if status == "done":
+                t = self.timing.setdefault(step_stage(self.plan, step), _StageTiming())
+                t.n, t.total = t.n + 1, t.total + res["seconds"]
+                self._finish(step, DONE, res["outputs"], seconds=res["seconds"])
+            elif status == "cached":
+                self._finish(step, CACHED, res["outputs"])
+            elif status == "corrupt-input":
+                self._recompute_inputs(step, res["error"])
+            else:
+                self._finish(step, FAILED, error=res["error"], seconds=res.get("seconds", 0.0))
+
+    def _recompute_inputs(self, step: Step, error: str) -> None:
+        """An input failed its digest check in a worker: recompute its producers, then the step."""
+        step.attempts += 1
+        if step.attempts > 2:
+            self._finish(step, FAILED, error=error)
+            return
+        bad = [self.plan.steps[d] for d in sorted(step.deps)
+               if self.plan.steps[d].status in RESOLVED_OK
+               and not self.store.verify_outputs(self.plan.steps[d].outputs or {}, full=True)]
+        bad += [self.plan.steps[d] for d in step.deps if self.plan.steps[d].status in (READY, RUNNING)]
+        if not bad:
+            self._finish(step, FAILED, error=error)
+            return
+        step.status, step.waiting = WAITING, len(bad)
+        for prod in bad:
+            self.rewait.setdefault(prod.id, []).append(step.id)
+            if prod.status in RESOLVED_OK:
+                prod.status = READY
+                self.ready.append(prod.id)
+
+    def run(self) -> None:
+        """Run until every step is resolved; on KeyboardInterrupt cancel and re-raise."""
+        self._add_steps(self.plan.initial())
+        self._maybe_late()
+        self.run_more()
+
+    def run_more(self) -> None:
+        """Continue until nothing is ready or in flight (after :func:`reset_for_recompute`)."""
+        try:
+            while True:
+                self._drain_ready()
+                if self.executor is not None:
+                    self._submit()
+                if not self.inflight:
+                    self._maybe_late()
+                    if self.ready or self.queue or self.suspects:
+                        continue
+                    break
+                for fut in self.executor.wait_any(list(self.inflight), timeout=1.0):
+                    self._handle(fut)
+        except KeyboardInterrupt:
+            if self.executor is not None:
+                self.executor.cancel(list(self.inflight))
+            raise
+
+
+def step_stage(plan: Plan, step: Step) -> str:
+    return plan.stage_of(step.node, step.seq).name
+
+
+def reset_for_recompute(sched: Scheduler, steps: list[Step]) -> None:
+    """Mark resolved steps whose artifacts failed verification (at export) to run again."""
+    for s in steps:
+        if s.status in RESOLVED_OK:
+            s.status = READY
+            sched.ready.append(s.id)
+
+
+def summary_steps(plan: Plan) -> list[dict]:
+    """Per-step summary entries (JSON-able)."""
+    return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
+             "seconds": round(s.seconds, 6), "error": s.error or (s.reason if s.status == SKIPPED else None),
+             "key": s.key} for s in plan.steps]
+
+
+def counts(plan: Plan) -> dict[str, int]:
+    out = {k: 0 for k in (DONE, CACHED, FAILED, SKIPPED, WOULD_RUN)}
+    for s in plan.steps:
+        out[s.status] = out.get(s.status, 0) + 1
+    return out
+
+
+__all__ = ["RunConfig", "Scheduler", "summary_steps", "counts", "reset_for_recompute", "field"]

@@ -1,0 +1,438 @@
+"""pipeline.yaml -> frozen dataclasses, validated against the project's registry.
+
+Every problem is collected and reported at once (:class:`SpecError`, exit code 2).
+pipeline.yaml names stages only by their registry name: it can never name Python to
+import. The format is documented in docs/runner.md.
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+import string
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from runner.paramtypes import build_params
+from runner.types import Registry, StageDef
+
+SOURCE = "source"
+CONTEXT_KEYWORDS = ("sequence", "frame", "group")
+_TOP_KEYS = {"stages", "source", "sequences", "exports"}
+_STAGE_KEYS = {"stage", "inputs", "params", "group_by"}
+_SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
+_SEQ_KEYS = {"name", "generator", "params", "inputs"}
+_WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(@prev)?$")
+_NAME = re.compile(r"^[A-Za-z_][\w-]*$")
+_SEQ_NAME = re.compile(r"^[\w.-]+$")
+
+
+class SpecError(Exception):
+    """pipeline.yaml or the command line has problems; ``problems`` lists each one."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("\n".join(problems))
+        self.problems = list(problems)
+
+
+@dataclass(frozen=True)
+class Wire:
+    """An input's source: ``node.port`` or ``node.port@prev`` (previous frame)."""
+
+    node: str
+    port: str
+    prev: bool = False
+
+    def __str__(self) -> str:
+        return f"{self.node}.{self.port}" + ("@prev" if self.prev else "")
+
+
+@dataclass(frozen=True)
+class GroupBy:
+    """``node.port.field``: the field of a sequence-scope json output that keys groups."""
+
+    node: str
+    port: str
+    field: str
+
+    def __str__(self) -> str:
+        return f"{self.node}.{self.port}.{self.field}"
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One entry of ``stages:`` (or the source): a registered stage, wired and parametrised."""
+
+    name: str
+    stage: str
+    scope: str
+    inputs: Mapping[str, Wire]
+    params: Any
+    group_by: GroupBy | None = None
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """One sequence: an --input path through the source stage, or a generator stage."""
+
+    name: str
+    stage: str
+    params: Any
+    inputs: Mapping[str, Wire]
+    path: Path | None = None
+
+
+@dataclass(frozen=True)
+class ExportSpec:
+    """``pattern: node.port``; pattern fields among {sequence}, {frame}, {group}."""
+
+    pattern: str
+    node: str
+    port: str
+    fields: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A validated pipeline: nodes in topological order (the source first)."""
+
+    path: Path
+    root: Path
+    nodes: Mapping[str, NodeSpec]
+    order: tuple[str, ...]
+    source_input: str
+    frames_port: str
+    sequences: tuple[SequenceSpec, ...]
+    exports: tuple[ExportSpec, ...]
+
+
+def _mapping(value: Any, where: str, problems: list[str]) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        problems.append(f"{where}: expected a mapping, got {type(value).__name__} {value!r}")
+        return {}
+    return value
+
+
+def _unknown_keys(d: dict, allowed: set[str], where: str, problems: list[str]) -> None:
+    for k in sorted(set(d) - allowed, key=str):
+        problems.append(f"{where}: unknown key {k!r} (allowed: {sorted(allowed)})")
+
+
+def _parse_wire(text: Any, where: str, problems: list[str]) -> Wire | None:
+    m = _WIRE.match(text) if isinstance(text, str) else None
+    if m is None:
+        problems.append(f"{where}: expected 'stage.port' or 'stage.port@prev', got {text!r}")
+        return None
+    return Wire(m.group(1), m.group(2), bool(m.group(3)))
+
+
+def _check_signature(sd: StageDef, where: str, problems: list[str]) -> None:
+    try:
+        sig = inspect.signature(sd.fn)
+    except (TypeError, ValueError) as exc:
+        problems.append(f"{where}: cannot inspect stage function of {sd.name!r} ({exc})")
+        return
+    ps = list(sig.parameters.values())
+    var_kw = any(p.kind is p.VAR_KEYWORD for p in ps)
+    positional = [p for p in ps if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if not positional:
+        problems.append(f"{where}: stage function {sd.fn.__qualname__} must take params as its first argument")
+    names = {p.name for p in ps[1:] if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)}
+    for port in sd.inputs:
+        if port not in names and not var_kw:
+            problems.append(f"{where}: stage function {sd.fn.__qualname__} has no keyword for declared input {port!r}")
+    for p in ps[1:]:
+        if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty \
+                and p.name not in sd.inputs and p.name not in CONTEXT_KEYWORDS:
+            problems.append(f"{where}: stage function {sd.fn.__qualname__} requires keyword {p.name!r}, "
+                            f"which is neither a declared input {list(sd.inputs)} nor a context keyword")
+
+
+def _stage(registry: Registry, name: Any, where: str, problems: list[str]) -> StageDef | None:
+    if not isinstance(name, str) or name not in registry.stages:
+        problems.append(f"{where}: unknown stage {name!r}; the registry has {sorted(registry.stages)}")
+        return None
+    return registry.stages[name]
+
+
+def _params(sd: StageDef, raw: Any, where: str, base: Path, problems: list[str]) -> Any:
+    values = _mapping(raw, where, problems)
+    inst, errs = build_params(sd.params, values, where, base)
+    problems.extend(errs)
+    return inst
+
+
+def _wires(raw: Any, declared: tuple[str, ...], where: str, problems: list[str], skip: str | None = None) -> dict:
+    raw = _mapping(raw, where, problems)
+    out = {}
+    for port in raw:
+        if port not in declared or port == skip:
+            problems.append(f"{where}: unknown input port {port!r}; the stage declares {[p for p in declared if p != skip]}")
+            continue
+        w = _parse_wire(raw[port], f"{where}.{port}", problems)
+        if w is not None:
+            out[port] = w
+    for port in declared:
+        if port != skip and port not in raw:
+            problems.append(f"{where}: input port {port!r} is not wired")
+    return out
+
+
+def _find_cycle(edges: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(edges.get(n, ())):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(edges):
+        if n not in state:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def _check_edge(nodes: dict[str, NodeSpec], registry: Registry, consumer: NodeSpec, port: str, w: Wire,
+                problems: list[str]) -> None:
+    where = f"stages.{consumer.name}.inputs.{port}"
+    if w.node not in nodes:
+        problems.append(f"{where}: no stage produces {w} (no stage named {w.node!r} in pipeline.yaml)")
+        return
+    prod = nodes[w.node]
+    outputs = registry.stages[prod.stage].outputs
+    if w.port not in outputs:
+        problems.append(f"{where}: no stage produces {w} (stage {prod.stage!r} outputs {sorted(outputs)})")
+        return
+    ps, cs = prod.scope, consumer.scope
+    if w.prev and (cs != "chain" or ps not in ("frame", "chain")):
+        problems.append(f"{where}: '@prev' needs a chain-scope consumer and a frame or chain producer, "
+                        f"got {ps} -> {cs}")
+    if ps == "group" and cs == "group" and prod.group_by != consumer.group_by:
+        problems.append(f"{where}: group stages {prod.name!r} and {consumer.name!r} group by different keys "
+                        f"({prod.group_by} vs {consumer.group_by})")
+
+
+def _exports(raw: Any, nodes: dict[str, NodeSpec], registry: Registry, problems: list[str]) -> list[ExportSpec]:
+    out = []
+    for pattern, target in _mapping(raw, "exports", problems).items():
+        where = f"exports[{pattern!r}]"
+        w = _parse_wire(target, where, problems)
+        if w is None:
+            continue
+        if w.prev or w.node not in nodes or w.port not in registry.stages[nodes[w.node].stage].outputs:
+            problems.append(f"{where}: no stage produces {target!r}")
+            continue
+        try:
+            names = tuple(f for _, f, _, _ in string.Formatter().parse(str(pattern)) if f is not None)
+        except ValueError as exc:
+            problems.append(f"{where}: bad pattern ({exc})")
+            continue
+        node = nodes[w.node]
+        fanout = registry.stages[node.stage].outputs[w.port].fanout
+        need = {"global": set(), "sequence": {"sequence"}, "group": {"group"},
+                "frame": {"sequence", "frame"}, "chain": {"sequence", "frame"}}[node.scope]
+        if fanout:
+            need = need | {"frame"}
+        if set(names) != need:
+            problems.append(f"{where}: a {node.scope}{' fanout' if fanout else ''} output needs exactly the "
+                            f"fields {sorted(need)} in its pattern, got {sorted(set(names))}")
+            continue
+        if Path(str(pattern)).is_absolute() or ".." in Path(str(pattern)).parts:
+            problems.append(f"{where}: export paths must be relative and stay inside --out")
+            continue
+        out.append(ExportSpec(str(pattern), w.node, w.port, names))
+    return out
+
+
+def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = None) -> Pipeline:
+    """Read and validate pipeline.yaml (and the --input paths) against ``registry``.
+
+    Raises
+    ------
+    SpecError with one message per problem.
+    """
+    path = Path(path)
+    problems: list[str] = []
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise SpecError([f"{path}: file not found"]) from None
+    except yaml.YAMLError as exc:
+        raise SpecError([f"{path}: not valid YAML ({exc})"]) from None
+    base = path.resolve().parent
+    raw = _mapping(raw, str(path), problems)
+    _unknown_keys(raw, _TOP_KEYS, "pipeline.yaml", problems)
+
+    nodes: dict[str, NodeSpec] = {}
+    src = _mapping(raw.get("source"), "source", problems)
+    _unknown_keys(src, _SOURCE_KEYS, "source", problems)
+    src_sd = _stage(registry, src.get("stage"), "source.stage", problems)
+    source_input, frames_port = src.get("input", "source"), src.get("frames")
+    if src_sd is not None:
+        if src_sd.scope != "sequence":
+            problems.append(f"source.stage: the source stage {src_sd.name!r} must have scope 'sequence', got {src_sd.scope!r}")
+        if source_input not in src_sd.inputs:
+            problems.append(f"source.input: stage {src_sd.name!r} has no input port {source_input!r} "
+                            f"to receive the --input path (inputs: {list(src_sd.inputs)})")
+        if frames_port not in src_sd.outputs or not src_sd.outputs[frames_port].fanout:
+            problems.append(f"source.frames: {frames_port!r} must name a fanout output of {src_sd.name!r} "
+                            f"(fanout outputs: {[p for p, o in src_sd.outputs.items() if o.fanout]})")
+        _check_signature(src_sd, "source", problems)
+        nodes[SOURCE] = NodeSpec(SOURCE, src_sd.name, "sequence",
+                                 _wires(src.get("inputs"), src_sd.inputs, "source.inputs", problems, skip=source_input),
+                                 _params(src_sd, src.get("params"), "source.params", base, problems))
+
+    for name, entry in _mapping(raw.get("stages"), "stages", problems).items():
+        where = f"stages.{name}"
+        if not isinstance(name, str) or not _NAME.match(name) or name == SOURCE:
+            problems.append(f"{where}: bad stage entry name {name!r} ('source' is reserved)")
+            continue
+        entry = _mapping(entry, where, problems)
+        _unknown_keys(entry, _STAGE_KEYS, where, problems)
+        sd = _stage(registry, entry.get("stage", name), where, problems)
+        if sd is None:
+            continue
+        _check_signature(sd, where, problems)
+        for port, out in sd.outputs.items():
+            if out.fanout and sd.scope != "sequence":
+                problems.append(f"{where}: output {port!r} is fanout but stage {sd.name!r} has scope {sd.scope!r}")
+        group_by = None
+        if "group_by" in entry:
+            parts = str(entry["group_by"]).split(".")
+            if len(parts) != 3:
+                problems.append(f"{where}.group_by: expected 'stage.port.field', got {entry['group_by']!r}")
+            else:
+                group_by = GroupBy(*parts)
+        if (sd.scope == "group") != (group_by is not None):
+            problems.append(f"{where}: group_by is required for a group-scope stage and only allowed there "
+                            f"(stage {sd.name!r} has scope {sd.scope!r})")
+        nodes[name] = NodeSpec(name, sd.name, sd.scope, _wires(entry.get("inputs"), sd.inputs, f"{where}.inputs", problems),
+                               _params(sd, entry.get("params"), f"{where}.params", base, problems), group_by)
+
+    for node in nodes.values():
+        for port, w in node.inputs.items():
+            _check_edge(nodes, registry, node, port, w, problems)
+        gb = node.group_by
+        if gb is not None:
+            p = nodes.get(gb.node)
+            out = registry.stages[p.stage].outputs.get(gb.port) if p else None
+            if p is None or out is None or p.scope != "sequence" or out.kind != "json" or out.fanout:
+                problems.append(f"stages.{node.name}.group_by: {gb.node}.{gb.port} must be a sequence-scope, "
+                                f"non-fanout json output of a stage in pipeline.yaml")
+    edges = {n.name: {w.node for w in n.inputs.values() if not w.prev and w.node in nodes} for n in nodes.values()}
+    cycle = _find_cycle(edges)
+    if cycle:
+        problems.append("stages: a cycle: " + " -> ".join(reversed(cycle)))
+    for node in nodes.values():
+        gb = node.group_by
+        if gb is not None and gb.node in nodes and not cycle and _depends_on_group(gb.node, nodes):
+            problems.append(f"stages.{node.name}.group_by: {gb.node} must not itself depend on a group stage")
+
+    sequences = _sequences(raw, inputs, nodes, registry, src_sd, source_input, base, problems)
+    exports = _exports(raw.get("exports"), nodes, registry, problems)
+    if problems:
+        raise SpecError(problems)
+    return Pipeline(path=path.resolve(), root=base, nodes=nodes, order=tuple(_topo(edges)),
+                    source_input=source_input, frames_port=frames_port, sequences=tuple(sequences),
+                    exports=tuple(exports))
+
+
+def _depends_on_group(name: str, nodes: dict[str, NodeSpec], seen: set[str] | None = None) -> bool:
+    seen = set() if seen is None else seen
+    if name in seen or name not in nodes:
+        return False
+    seen.add(name)
+    node = nodes[name]
+    return node.scope == "group" or any(_depends_on_group(w.node, nodes, seen) for w in node.inputs.values() if not w.prev)
+
+
+def _topo(edges: dict[str, set[str]]) -> list[str]:
+    order, done = [], set()
+
+    def visit(n: str) -> None:
+        if n in done:
+            return
+        done.add(n)
+        for m in sorted(edges[n]):
+            visit(m)
+        order.append(n)
+
+    visit(SOURCE) if SOURCE in edges else None
+    for n in edges:
+        visit(n)
+    return order
+
+
+def _sequences(raw: dict, inputs: list[Path] | None, nodes: dict[str, NodeSpec], registry: Registry,
+               src_sd: StageDef | None, source_input: str, base: Path, problems: list[str]) -> list[SequenceSpec]:
+    seqs: list[SequenceSpec] = []
+    src = nodes.get(SOURCE)
+    if inputs:
+        for p in inputs:
+            p = Path(p)
+            if not p.exists():
+                problems.append(f"--input {p}: file not found")
+            elif src is not None:
+                seqs.append(SequenceSpec(p.resolve().name, src.stage, src.params, src.inputs, p.resolve()))
+    else:
+        entries = raw.get("sequences") or []
+        if not isinstance(entries, list):
+            problems.append(f"sequences: expected a list, got {type(entries).__name__}")
+            entries = []
+        for i, entry in enumerate(entries):
+            where = f"sequences[{i}]"
+            entry = _mapping(entry, where, problems)
+            _unknown_keys(entry, _SEQ_KEYS, where, problems)
+            sd = _stage(registry, entry.get("generator"), f"{where}.generator", problems)
+            if sd is None or src_sd is None:
+                continue
+            mine = {p: (o.kind, o.fanout) for p, o in sd.outputs.items()}
+            theirs = {p: (o.kind, o.fanout) for p, o in src_sd.outputs.items()}
+            if mine != theirs or sd.scope != "sequence":
+                problems.append(f"{where}.generator: {sd.name!r} must be a sequence stage offering the source's "
+                                f"outputs {theirs}, got {mine} (scope {sd.scope!r})")
+                continue
+            _check_signature(sd, where, problems)
+            wires = _wires(entry.get("inputs"), sd.inputs, f"{where}.inputs", problems)
+            for port, w in wires.items():
+                if w.node not in nodes or nodes[w.node].scope != "global" or _reaches_source(w.node, nodes):
+                    problems.append(f"{where}.inputs.{port}: a generator can only take global outputs "
+                                    f"that do not depend on sequences, got {w}")
+            seqs.append(SequenceSpec(str(entry.get("name")), sd.name,
+                                     _params(sd, entry.get("params"), f"{where}.params", base, problems), wires))
+        if not entries:
+            problems.append("no sequences: give --input SEQ_DIR or list 'sequences:' in pipeline.yaml")
+    names = [s.name for s in seqs]
+    for n in sorted({n for n in names if names.count(n) > 1}):
+        problems.append(f"sequence name {n!r} appears more than once (names are the folders' base names)")
+    for n in names:
+        if not _SEQ_NAME.match(n):
+            problems.append(f"sequence name {n!r}: use letters, digits, '.', '_' or '-'")
+    return seqs
+
+
+def _reaches_source(name: str, nodes: dict[str, NodeSpec], seen: set[str] | None = None) -> bool:
+    seen = set() if seen is None else seen
+    if name == SOURCE:
+        return True
+    if name in seen or name not in nodes:
+        return False
+    seen.add(name)
+    return any(_reaches_source(w.node, nodes, seen) for w in nodes[name].inputs.values())

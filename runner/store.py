@@ -1,0 +1,180 @@
+"""The cache folder: content-addressed objects, step records, per-step locks.
+
+Layout under the cache root::
+
+    objects/<digest><ext>          artifacts, named by content (written by runner.codec)
+    steps/<kk>/<key>.json          step records, written atomically and LAST
+    locks/<kk>/<key>.lock          fcntl.flock per step (the kernel drops a dead holder's lock)
+    last/<node>/<partition>.json   the key last computed for (node, partition): status explains reruns
+    failures/<key>.log             message and traceback of a failed step (never a result)
+
+A step is complete when its record exists and every output it lists verifies: the
+file's (size, mtime_ns) equal the record's, or else its content digest does. An output
+that fails verification is deleted, so the step is recomputed and rewritten.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from runner.codec import ArtifactError, atomic_write_bytes, file_digest
+
+
+@dataclass(frozen=True)
+class Store:
+    """A cache folder (picklable: only its path)."""
+
+    root: Path
+
+    def object_path(self, digest: str, ext: str) -> Path:
+        """Path of the artifact with content ``digest`` and extension ``ext``."""
+        return self.root / "objects" / f"{digest}{ext}"
+
+    @property
+    def objects(self) -> Path:
+        return self.root / "objects"
+
+    def record_path(self, key: str) -> Path:
+        return self.root / "steps" / key[:2] / f"{key}.json"
+
+    def lock_path(self, key: str) -> Path:
+        return self.root / "locks" / key[:2] / f"{key}.lock"
+
+    def failure_path(self, key: str) -> Path:
+        return self.root / "failures" / f"{key}.log"
+
+    def last_path(self, node: str, partition: str) -> Path:
+        return self.root / "last" / node / f"{partition}.json"
+
+    # ------------------------------------------------------------ records
+
+    def read_record(self, key: str) -> dict | None:
+        """The step record for ``key``, or None when absent or unreadable."""
+        try:
+            with open(self.record_path(key), "rb") as fh:
+                rec = json.loads(fh.read())
+        except (OSError, ValueError):
+            return None
+        return rec if isinstance(rec, dict) and rec.get("key") == key else None
+
+    def write_record(self, record: dict) -> None:
+        """Write a step record atomically (temp, fsync, rename): the step's commit point."""
+        data = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
+        atomic_write_bytes(self.record_path(record["key"]), data)
+
+    def write_last(self, node: str, partition: str, key: str) -> None:
+        """Remember the key last computed for (node, partition); advisory, so no fsync."""
+        path = self.last_path(node, partition)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+        tmp.write_text(json.dumps({"key": key}))
+        os.replace(tmp, path)
+
+    def read_last(self, node: str, partition: str) -> str | None:
+        try:
+            return json.loads(self.last_path(node, partition).read_text())["key"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    # ------------------------------------------------------------ verification
+
+    def verify_artifact(self, art: dict, *, full: bool = False) -> bool:
+        """Check one recorded artifact ``{"d", "x", "s", "m"}``; delete it when corrupt.
+
+        With ``full=False`` a (size, mtime_ns) equal to the record's is trusted (a stat);
+        otherwise, or when they differ, the content digest is recomputed.
+        """
+        path = self.object_path(art["d"], art["x"])
+        try:
+            st = os.stat(path)
+        except OSError:
+            return False
+        if not full and st.st_size == art["s"] and st.st_mtime_ns == art["m"]:
+            return True
+        try:
+            ok = st.st_size == art["s"] and file_digest(path) == art["d"]
+        except ArtifactError:
+            ok = False
+        if not ok:
+            with contextlib.suppress(OSError):
+                path.unlink()
+        return ok
+
+    def verify_outputs(self, outputs: dict, *, full: bool = False) -> bool:
+        """True when every artifact a record lists verifies (see :meth:`verify_artifact`)."""
+        ok = True
+        for value in outputs.values():
+            arts = value if isinstance(value, list) else [value]
+            for art in arts:
+                if art is not None and not self.verify_artifact(art, full=full):
+                    ok = False
+        return ok
+
+    def complete(self, key: str, *, full: bool = False) -> dict | None:
+        """The record of ``key`` when the step is complete (record present, outputs verify)."""
+        rec = self.read_record(key)
+        if rec is None or not self.verify_outputs(rec.get("outputs", {}), full=full):
+            return None
+        return rec
+
+    # ------------------------------------------------------------ locks
+
+    @contextlib.contextmanager
+    def lock(self, key: str) -> Iterator[None]:
+        """Hold the step's exclusive lock (fcntl.flock; released by the kernel if we die).
+
+        After locking, the file is checked to still be the one at the lock path (gc may
+        have removed an unused lock file meanwhile); if not, locking is retried.
+        """
+        path = self.lock_path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                try:
+                    same = os.fstat(fd).st_ino == os.stat(path).st_ino
+                except FileNotFoundError:
+                    same = False
+            except BaseException:
+                os.close(fd)
+                raise
+            if same:
+                break
+            os.close(fd)
+        try:
+            yield
+        finally:
+            os.close(fd)
+
+    def try_remove_lock(self, path: Path) -> bool:
+        """Remove a lock file nobody holds (used by gc); False when it is held."""
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except OSError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                return False
+            raise
+        try:
+            path.unlink()
+        finally:
+            os.close(fd)
+        return True
+
+
+def artifact_entry(path: Path, digest: str, ext: str) -> dict[str, Any]:
+    """The record entry of a written artifact: digest, extension, size, mtime_ns."""
+    st = os.stat(path)
+    return {"d": digest, "x": ext, "s": st.st_size, "m": st.st_mtime_ns}

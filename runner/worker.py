@@ -1,0 +1,151 @@
+"""What runs in a worker process: decode inputs, call the stage, encode outputs, record.
+
+A payload is picklable plain data (no open files, no stage objects)::
+
+    {"key", "node", "stage", "registry": "module:attr", "sys_path": [..], "cache": str,
+     "params": {name: plain value}, "inputs": {port: ref}, "context": {...},
+     "components": {...key components...}, "extra": {...more for the record...},
+     "partition": {...}, "last": str,
+     "pipeline_root": str}
+
+A ref is ``None``, ``["a", kind, ext, digest]`` (an artifact), ``["path", str]``
+(the --input path), ``["list", [ref, ...]]`` or ``["dict", {name: ref}]``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import socket
+import sys
+import time
+import traceback
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from runner.codec import ArtifactError, decode, encode, file_digest
+from runner.paramtypes import build_params
+from runner.store import Store, artifact_entry
+from runner.types import Output, Registry
+
+
+class InputCorrupt(Exception):
+    """An input artifact failed its digest check (the scheduler recomputes its producer)."""
+
+
+def load_registry(spec: str, sys_path: list[str]) -> Registry:
+    """Import ``module:attr`` (the project's registry), after putting ``sys_path`` first."""
+    for entry in reversed(sys_path):
+        if entry not in sys.path:
+            sys.path.insert(0, entry)
+    module, _, attr = spec.partition(":")
+    reg = getattr(importlib.import_module(module), attr or "REGISTRY")
+    if not isinstance(reg, Registry):
+        raise TypeError(f"{spec} is a {type(reg).__name__}, not a runner.types.Registry")
+    return reg
+
+
+def init_worker(spec: str, sys_path: list[str]) -> None:
+    """Process-pool initializer: import the registry once per worker."""
+    load_registry(spec, sys_path)
+
+
+def _resolve(ref: Any, store: Store, memo: dict) -> Any:
+    if ref is None:
+        return None
+    tag = ref[0]
+    if tag == "a":
+        _, kind, ext, digest = ref
+        if digest not in memo:
+            path = store.object_path(digest, ext)
+            try:
+                memo[digest] = decode(Output(kind, ext=ext if kind == "file" else ""), path, digest)
+            except ArtifactError as exc:
+                raise InputCorrupt(str(exc)) from None
+        return memo[digest]
+    if tag == "path":
+        return Path(ref[1])
+    if tag == "list":
+        return [_resolve(r, store, memo) for r in ref[1]]
+    if tag == "dict":
+        return {k: _resolve(r, store, memo) for k, r in ref[1].items()}
+    raise ValueError(f"unknown input ref tag {tag!r}")
+
+
+def _encode_one(out: Output, value: Any, store: Store, t0: float) -> dict:
+    path, digest = encode(out, value, store.objects)
+    entry = artifact_entry(path, digest, path.name[len(digest):])
+    if entry["m"] < int(t0 * 1e9) and file_digest(path) != digest:
+        # the object pre-existed with the right size but wrong bytes: replace it
+        path.unlink()
+        path, digest = encode(out, value, store.objects)
+        entry = artifact_entry(path, digest, path.name[len(digest):])
+    return entry
+
+
+def _encode_outputs(stage_name: str, outputs: dict, result: Any, store: Store, t0: float) -> dict:
+    if not isinstance(result, dict) or set(result) != set(outputs):
+        got = sorted(result) if isinstance(result, dict) else type(result).__name__
+        raise ValueError(f"stage {stage_name!r} must return a dict with keys {sorted(outputs)}, got {got}")
+    entries: dict[str, Any] = {}
+    for port, out in outputs.items():
+        value = result[port]
+        if value is None:
+            if not out.optional:
+                raise ValueError(f"stage {stage_name!r}: output {port!r} is None but not declared optional")
+            entries[port] = None
+        elif out.fanout:
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"stage {stage_name!r}: fanout output {port!r} must be a list, got {type(value).__name__}")
+            entries[port] = [None if v is None else _encode_one(out, v, store, t0) for v in value]
+        else:
+            entries[port] = _encode_one(out, value, store, t0)
+    return entries
+
+
+def run_step(p: dict, memo: dict) -> dict:
+    """Run one payload under its lock; returns a result dict (never raises for stage errors)."""
+    store = Store(Path(p["cache"]))
+    key = p["key"]
+    t_wall, t0 = datetime.now(timezone.utc), time.perf_counter()
+    t_epoch = time.time()
+    with store.lock(key):
+        rec = store.complete(key)
+        if rec is not None:  # another run finished it while we waited for the lock
+            return {"key": key, "status": "cached", "outputs": rec["outputs"], "seconds": 0.0}
+        try:
+            reg = load_registry(p["registry"], p["sys_path"])
+            sd = reg.stages[p["stage"]]
+            params, errs = build_params(sd.params, p["params"], f"{p['node']}.params", Path(p["pipeline_root"]))
+            if errs:
+                raise ValueError("; ".join(errs))
+            kwargs = {port: _resolve(ref, store, memo) for port, ref in p["inputs"].items()}
+            kwargs.update(p["context"])
+            result = sd.fn(params, **kwargs)
+            outputs = _encode_outputs(sd.name, dict(sd.outputs), result, store, t_epoch)
+        except InputCorrupt as exc:
+            return {"key": key, "status": "corrupt-input", "error": str(exc), "seconds": time.perf_counter() - t0}
+        except Exception as exc:
+            tb = traceback.format_exc()
+            path = store.failure_path(key)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(f"{p['node']} {p['partition']}\n{tb}")
+            return {"key": key, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                    "log": str(path), "seconds": time.perf_counter() - t0}
+        seconds = time.perf_counter() - t0
+        record = dict(p["components"])
+        record.update(p.get("extra", {}))
+        record.update({"key": key, "node": p["node"], "partition": p["partition"], "outputs": outputs,
+                       "params_plain": p["params"], "host": socket.gethostname(), "pid": os.getpid(),
+                       "start": t_wall.isoformat(), "duration": seconds})
+        store.write_record(record)
+        store.write_last(p["node"], p["last"], key)
+        store.failure_path(key).unlink(missing_ok=True)
+    return {"key": key, "status": "done", "outputs": outputs, "seconds": seconds}
+
+
+def run_batch(batch: list[dict]) -> list[dict]:
+    """Run payloads in order in this process (one round trip for many cheap steps)."""
+    memo: dict = {}
+    return [run_step(p, memo) for p in batch]
