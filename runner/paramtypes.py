@@ -76,7 +76,7 @@ def convert(value: Any, tp: Any, where: str, base: Path) -> Any:
                 return tuple(convert(v, args[0], f"{where}[{i}]", base) for i, v in enumerate(value))
             if len(args) != len(value):
                 raise ParamError(f"{where}: expected {len(args)} items ({_type_name(tp)}), got {len(value)}: {value!r}")
-            return tuple(convert(v, a, f"{where}[{i}]", base) for i, (v, a) in enumerate(zip(args, value)))
+            return tuple(convert(v, a, f"{where}[{i}]", base) for i, (v, a) in enumerate(zip(value, args)))
     elif origin is list:
         if isinstance(value, list):
             return [convert(v, args[0] if args else Any, f"{where}[{i}]", base) for i, v in enumerate(value)]

@@ -50,7 +50,7 @@ def gen(params: GenParams) -> dict:
 
 @dataclass(frozen=True)
 class IngestParams:
-    pass
+    calibration: Path | None = None  # unused; a Path-typed parameter for the validation tests
 
 
 def ingest(params: IngestParams, *, source: Path) -> dict:

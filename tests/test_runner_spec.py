@@ -1,0 +1,132 @@
+"""pipeline.yaml validation: one clear message per problem, all at once, exit code 2."""
+
+import textwrap
+
+import pytest
+import yaml
+
+from runner.cli import main
+from runner.spec import SpecError, _check_signature, load_pipeline
+from runner.types import Output, StageDef
+from tests.toy_stages import PIPELINE, REGISTRY
+
+REG = ["--registry", "tests.toy_stages:REGISTRY"]
+
+
+def _run_cli(tmp_path, capsys, text, *extra):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(text)
+    code = main(["run", str(path), *REG, "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o"), *extra])
+    return code, capsys.readouterr().err
+
+
+def _edit(fn):
+    doc = yaml.safe_load(PIPELINE)
+    fn(doc)
+    return yaml.safe_dump(doc)
+
+
+CASES = [
+    ("unknown stage", lambda d: d["stages"].update(bogus={}), "stages.bogus: unknown stage 'bogus'"),
+    ("python name", lambda d: d["stages"].update(x={"stage": "os.system"}), "unknown stage 'os.system'"),
+    ("cycle", lambda d: d["stages"]["double"]["inputs"].update(depth="total.summary"),
+     "a cycle: accum -> total -> double -> accum"),
+    ("no producer", lambda d: d["stages"]["total"]["inputs"].update(meta="nothing.meta"),
+     "stages.total.inputs.meta: no stage produces nothing.meta"),
+    ("no such port", lambda d: d["stages"]["total"]["inputs"].update(meta="source.nope"),
+     "no stage produces source.nope"),
+    ("wrong type", lambda d: d["stages"]["double"]["params"].update(scale="2"),
+     "stages.double.params.scale: expected float, got '2' (str)"),
+    ("unknown param", lambda d: d["stages"]["double"]["params"].update(scael=2.0),
+     "stages.double.params: unknown parameter 'scael'"),
+    ("missing file", lambda d: d["source"].update(params={"calibration": "no/such.json"}),
+     "source.params.calibration: file not found"),
+    ("unknown key", lambda d: d["stages"]["double"].update(module="x.y"), "stages.double: unknown key 'module'"),
+    ("unknown top key", lambda d: d.update(python="import os"), "pipeline.yaml: unknown key 'python'"),
+    ("unwired port", lambda d: d["stages"]["accum"]["inputs"].pop("prev"), "input port 'prev' is not wired"),
+    ("prev on frame stage", lambda d: d["stages"]["frame_mesh"]["inputs"].update(x="double.x@prev"),
+     "'@prev' needs a chain-scope consumer"),
+    ("bad export", lambda d: d["exports"].update({"{sequence}/a.mcap": "double.x"}),
+     "needs exactly the fields ['frame', 'sequence']"),
+    ("group_by missing", lambda d: d["stages"]["subject_shape"].pop("group_by"), "group_by is required"),
+]
+
+
+@pytest.mark.parametrize("name,edit,message", CASES, ids=[c[0] for c in CASES])
+def test_bad_pipeline_exits_2_with_message(tmp_path, capsys, name, edit, message):
+    code, err = _run_cli(tmp_path, capsys, _edit(edit))
+    assert code == 2
+    assert message in err
+    assert not (tmp_path / "c").exists()  # nothing ran
+
+
+def test_all_problems_reported_at_once(tmp_path, capsys):
+    def many(d):
+        d["stages"]["double"]["params"].update(scale="x", nope=1)
+        d["stages"]["total"]["inputs"].update(meta="ghost.meta")
+        d["stages"].update(bogus={})
+    code, err = _run_cli(tmp_path, capsys, _edit(many))
+    assert code == 2
+    assert "pipeline.yaml: 4 problem(s):" in err
+    for part in ("expected float", "unknown parameter 'nope'", "no stage produces ghost.meta", "unknown stage 'bogus'"):
+        assert part in err
+
+
+def test_missing_input_folder_and_bad_frames(tmp_path, capsys):
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--input", str(tmp_path / "absent"))
+    assert code == 2 and f"--input {tmp_path / 'absent'}: file not found" in err
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--frames", "3")
+    assert code == 2 and "--frames must be START:STOP" in err
+
+
+def test_not_yaml_and_no_registry(tmp_path, capsys, monkeypatch):
+    code, err = _run_cli(tmp_path, capsys, "stages: [unclosed")
+    assert code == 2 and "not valid YAML" in err
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pipeline.yaml").write_text(PIPELINE)
+    assert main(["run", "pipeline.yaml"]) == 2
+    assert "no registry" in capsys.readouterr().err
+
+
+def test_signature_checked_against_declared_inputs():
+    def fn(params, *, a, c):
+        return {}
+    sd = StageDef(name="s", fn=fn, scope="frame", inputs=("a", "b"), outputs={"o": Output("json")})
+    problems = []
+    _check_signature(sd, "stages.s", problems)
+    assert any("no keyword for declared input 'b'" in p for p in problems)
+    assert any("requires keyword 'c'" in p for p in problems)
+
+
+def test_valid_pipeline_loads_into_frozen_dataclasses(tmp_path):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    p = load_pipeline(path, REGISTRY)
+    assert p.order[0] in ("source", "const") and p.order.index("double") < p.order.index("accum")
+    assert [s.name for s in p.sequences] == ["alpha", "beta", "gamma"]
+    assert p.nodes["double"].params.scale == 2.0
+    with pytest.raises(Exception):
+        p.nodes["double"].params.scale = 3.0
+    with pytest.raises(SpecError) as exc:
+        load_pipeline(path, REGISTRY, [tmp_path / "a" / "x", tmp_path / "b" / "x"])
+    assert len(exc.value.problems) == 2
+
+
+def test_dag_formats(tmp_path, capsys):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    assert main(["dag", str(path), *REG, "--format", "dot"]) == 0
+    dot = capsys.readouterr().out
+    assert dot.startswith("digraph pipeline {") and '"accum" -> "accum" [label="state->prev", style=dashed]' in dot
+    assert main(["dag", str(path), *REG, "--format", "mermaid"]) == 0
+    mer = capsys.readouterr().out
+    assert mer.startswith("flowchart LR") and "double -->|x->x| accum" in mer and "accum -.->|state->prev| accum" in mer
+
+
+def test_duplicate_input_names(tmp_path, capsys):
+    a = tmp_path / "a" / "seq"
+    b = tmp_path / "b" / "seq"
+    a.mkdir(parents=True)
+    b.mkdir(parents=True)
+    code, err = _run_cli(tmp_path, capsys, textwrap.dedent(PIPELINE), "--input", str(a), "--input", str(b))
+    assert code == 2 and "sequence name 'seq' appears more than once" in err
