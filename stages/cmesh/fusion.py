@@ -1,0 +1,201 @@
+"""Pose-align point-cloud meshes and fuse them into one surface (paper section 5,
+"Pose alignment" and "Approximating front and back surfaces").
+
+Each retrieved frame's point-cloud mesh is carried from its tracked pose to the canonical
+pose (``skinning.transfer_points``), rendered as a depth map from the input camera, and
+integrated into a TSDF (open3d's tensor ``VoxelBlockGrid``; DESIGN.md: the legacy
+``ScalableTSDFVolume`` returns empty meshes in open3d 0.20). The back set is in the back
+canonical pose, which faces away from the camera, so the camera sees its back: both sets
+are rendered from the input camera. Camera frame, metres, OpenCV axes throughout; pixel
+(u, v) with depth z is ((u - cx) z / fx, (v - cy) z / fy, z), as the TSDF back-projects it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from runner.types import Mesh, Output, StageDef
+from stages.body.model import BodyModel
+from stages.cmesh.skinning import PosedBody, posed_bodies, transfer_points
+from stages.o3d import o3d
+from stages.seq.camera import Camera
+from stages.seq.render import render_depth
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    voxel_m: float = 0.01          # TSDF voxel edge (DESIGN.md: 1 cm is fast and enough)
+    trunc_voxels: float = 4.0      # truncation distance, in voxels
+    depth_max_m: float = 6.0       # depth beyond this is ignored
+    max_edge_m: float = 0.05       # a reposed triangle with a longer edge is dropped (torn)
+    block_count: int = 4000        # VoxelBlockGrid hash capacity (16^3-voxel blocks)
+    min_weight: float = 1.0        # a voxel must be seen this many times to be on the surface
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_m", "trunc_voxels", "depth_max_m", "max_edge_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FusionParams.{name} must be > 0, got {getattr(self, name)}")
+
+
+def transfer_mesh(vertices: np.ndarray, faces: np.ndarray, src: PosedBody, dst: PosedBody,
+                  max_edge_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Carry a triangle mesh from pose ``src`` to pose ``dst``, dropping torn triangles.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, metres, camera frame, near the body in pose ``src``
+    faces : (F, 3) int
+    max_edge_m : a triangle whose longest edge exceeds this after the transfer (two of
+        its corners followed body vertices that moved apart, e.g. arm and torso) is dropped
+
+    Returns
+    -------
+    vertices_dst : (V, 3) float64, metres, camera frame, pose ``dst``
+    faces_kept : (F', 3) int32
+    """
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    v_dst, _, _ = transfer_points(vertices, src, dst)
+    if len(f) == 0:
+        return v_dst, np.zeros((0, 3), np.int32)
+    tri = v_dst[f]
+    edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)
+    return v_dst, f[edges.max(axis=1) <= max_edge_m].astype(np.int32)
+
+
+def integrate_depths(depths: list[np.ndarray], camera: Camera, params: FusionParams
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TSDF-fuse depth maps taken from one static camera into a triangle mesh.
+
+    Parameters
+    ----------
+    depths : list of (height, width) float32, metres, 0 = none
+    camera : the camera all maps were taken with (at the origin of the camera frame)
+
+    Returns
+    -------
+    vertices : (V, 3) float64, metres, camera frame
+    faces : (F, 3) int32
+    normals : (V, 3) float64, unit, pointing out of the surface (towards the camera side)
+    """
+    if not depths:
+        raise ValueError("no depth map to integrate")
+    core = o3d.core
+    device = core.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"), attr_dtypes=(core.float32, core.float32),
+        attr_channels=((1), (1)), voxel_size=params.voxel_m, block_resolution=16,
+        block_count=params.block_count, device=device)
+    # open3d's integration looks a projected voxel up in pixel floor(u); pixel u's ray is
+    # through u itself, so shift the principal point by half a pixel (measured here: without
+    # it a sphere's fused surface is offset by half a pixel towards -x, -y)
+    K = core.Tensor(np.array([[camera.fx, 0, camera.cx + 0.5], [0, camera.fy, camera.cy + 0.5], [0, 0, 1]]))
+    T_cam_from_world = core.Tensor(np.eye(4))
+    for d in depths:
+        d = np.ascontiguousarray(d, np.float32)
+        if d.shape != (camera.height, camera.width):
+            raise ValueError(f"depth map must be {(camera.height, camera.width)}, got {d.shape}")
+        if not (d > 0).any():
+            continue
+        img = o3d.t.geometry.Image(core.Tensor(d))
+        blocks = vbg.compute_unique_block_coordinates(
+            img, K, T_cam_from_world, 1.0, params.depth_max_m, params.trunc_voxels)
+        vbg.integrate(blocks, img, K, T_cam_from_world, 1.0, params.depth_max_m, params.trunc_voxels)
+    if vbg.hashmap().size() == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3))
+    # weight_threshold: open3d's default (3) drops surfaces seen in fewer than 3 frames
+    mesh = vbg.extract_triangle_mesh(weight_threshold=params.min_weight).to_legacy()
+    v = np.asarray(mesh.vertices, np.float64).copy()
+    f = np.asarray(mesh.triangles, np.int32).copy()
+    if len(f) == 0:
+        return v, f.reshape(0, 3), np.zeros_like(v)
+    mesh.compute_vertex_normals()
+    n = np.asarray(mesh.vertex_normals, np.float64).copy()
+    # orient: the camera sees this surface, so its normals face the camera (-view ray)
+    if np.einsum("ij,ij->", n, v) > 0:
+        n, f = -n, f[:, ::-1].copy()
+    return v, f, n
+
+
+def fuse_clouds(clouds: list[tuple[np.ndarray, np.ndarray]], bodies: list[PosedBody],
+                canonical: PosedBody, camera: Camera, params: FusionParams
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose-align point-cloud meshes to one canonical pose and TSDF-fuse them.
+
+    Parameters
+    ----------
+    clouds : list of (vertices (V, 3) float metres camera frame, faces (F, 3) int):
+        the retrieved frames' point-cloud meshes
+    bodies : list of PosedBody, each cloud's tracked body model (same order)
+    canonical : PosedBody in the pose to fuse in
+
+    Returns
+    -------
+    vertices (V, 3) float64, faces (F, 3) int32, normals (V, 3) float64: the fused
+    surface in the canonical pose, camera frame
+    """
+    if len(clouds) != len(bodies):
+        raise ValueError(f"{len(clouds)} clouds but {len(bodies)} bodies")
+    depths = []
+    for (v, f), body in zip(clouds, bodies):
+        v_c, f_c = transfer_mesh(v, f, body, canonical, params.max_edge_m)
+        depths.append(render_depth(v_c, f_c, camera).depth_m)
+    return integrate_depths(depths, camera, params)
+
+
+# ---------------------------------------------------------------------- runner entry point
+def camera_from_meta(meta: dict) -> Camera:
+    """The depth camera of a sequence's meta json (``camera``: width, height, fx, fy, cx, cy)."""
+    cam = meta.get("camera")
+    keys = ("width", "height", "fx", "fy", "cx", "cy")
+    if not isinstance(cam, dict) or any(k not in cam for k in keys):
+        raise ValueError(f"meta camera must hold {keys}, got {cam!r}")
+    return Camera(**{k: cam[k] for k in keys})
+
+
+def _frame_bodies(model: BodyModel, state: Mapping[str, list[dict]], picks: list) -> list[PosedBody]:
+    rows = [state[seq][int(i)] for seq, i in picks]
+    pose = np.stack([np.asarray(r["pose"], np.float64) for r in rows])
+    betas = np.stack([np.asarray(r["betas"], np.float64) for r in rows])
+    trans = np.stack([np.asarray(r["trans"], np.float64) for r in rows])
+    return posed_bodies(model, pose, betas, trans)
+
+
+def fuse_group(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
+               meta: Mapping[str, dict], model: BodyModel, canon: Mapping[str, np.ndarray],
+               selection: dict) -> tuple[Mesh, Mesh]:
+    """Front and back fused surfaces of one subject.
+
+    Returns
+    -------
+    front : Mesh in the front canonical pose, camera frame, normals out of the body
+    back : Mesh in the back canonical pose (facing away from the camera), camera frame
+    """
+    camera = camera_from_meta(meta[selection["sequences"][0]])
+    canonical = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
+                             canon["betas"], canon["trans"])
+    out = []
+    for side, body in zip(("front", "back"), canonical):
+        picks = selection[side]
+        clouds = [(cloud[seq][int(i)].vertices, cloud[seq][int(i)].faces) for seq, i in picks]
+        v, f, n = fuse_clouds(clouds, _frame_bodies(model, state, picks), body, camera, params)
+        if len(f) == 0:
+            raise ValueError(f"fused {side} surface is empty ({len(picks)} frames {picks})")
+        out.append(Mesh(v, f, vertex_normals=n.astype(np.float32)))
+    return out[0], out[1]
+
+
+def run(params: FusionParams, *, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
+        meta: Mapping[str, dict], model: dict, canon: dict, selection: dict) -> dict:
+    front, back = fuse_group(params, cloud, state, meta, BodyModel.from_arrays(model), canon, selection)
+    return {"front": front, "back": back}
+
+
+STAGE = StageDef(
+    name="fusion", fn=run, scope="group",
+    inputs=("cloud", "state", "meta", "model", "canon", "selection"),
+    outputs={"front": Output("mesh"), "back": Output("mesh")}, params=FusionParams,
+    libraries=("numpy", "open3d", "pykdtree"),
+    doc="pose-aligned TSDF fusion of the retrieved frames, front and back (paper section 5)")

@@ -1,0 +1,330 @@
+"""Stitch the fused front and back surfaces with the body model and Poisson-reconstruct
+one closed surface (paper section 5, "Stitching everything together").
+
+The back surface (already re-posed to the front pose) joins the front surface; the body
+model in the front pose fills what neither covers (the left and right profiles) and
+replaces the hands and feet (which the sensor resolves poorly); screened Poisson
+reconstruction (pymeshlab) closes the surface, which is then cleaned to one closed
+2-manifold component and decimated to a vertex budget (the ARAP repose costs per vertex).
+Camera frame, metres, OpenCV axes throughout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import pymeshlab
+import scipy.sparse
+import scipy.sparse.csgraph
+import trimesh
+from pykdtree.kdtree import KDTree
+
+from runner.types import Mesh, Output, StageDef
+from stages.body.model import BodyModel
+from stages.cmesh.skinning import posed_bodies, transfer_points
+from stages.o3d import o3d
+
+
+@dataclass(frozen=True)
+class PoissonParams:
+    depth: int = 8                  # screened Poisson octree depth
+    cover_radius_m: float = 0.03    # a body vertex with no fused point this near is filled in
+    extremity_weight: float = 0.5   # a body vertex whose weight on hand/foot joints exceeds this is taken from the body
+    target_vertices: int = 8000     # decimate the result to about this many vertices (0: keep)
+    backend: str = "open3d"         # screened Poisson implementation: "open3d" or "pymeshlab"
+
+    def __post_init__(self) -> None:
+        if not 4 <= self.depth <= 12:
+            raise ValueError(f"PoissonParams.depth must be in [4, 12], got {self.depth}")
+        if not self.cover_radius_m > 0:
+            raise ValueError(f"PoissonParams.cover_radius_m must be > 0, got {self.cover_radius_m}")
+        if self.backend not in ("open3d", "pymeshlab"):
+            raise ValueError(f"PoissonParams.backend must be 'open3d' or 'pymeshlab', got {self.backend!r}")
+        if self.target_vertices < 0:
+            raise ValueError(f"PoissonParams.target_vertices must be >= 0, got {self.target_vertices}")
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float64 unit area-weighted vertex normals of a closed mesh, turned outwards.
+
+    The winding is taken as outward when the mesh's signed volume is positive, else the
+    normals are negated (a body model brought into the camera frame keeps its winding under
+    a rotation, but a user's file may be wound either way).
+    """
+    m = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+    n = np.array(m.vertex_normals, np.float64)
+    return -n if m.volume < 0 else n
+
+
+def extremity_mask(weights: np.ndarray, joints: np.ndarray, threshold: float) -> np.ndarray:
+    """(N,) bool: body vertices whose summed skinning weight on ``joints`` exceeds ``threshold``.
+
+    Parameters
+    ----------
+    weights : (N, J) float, skinning weights
+    joints : (K,) int, joint indices (the wrists, hands, ankles and feet)
+    """
+    w = np.asarray(weights, np.float64)
+    return w[:, np.asarray(joints, np.int64)].sum(axis=1) > threshold
+
+
+def assemble_points(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices: np.ndarray,
+                    body_normals: np.ndarray, body_extremity: np.ndarray, cover_radius_m: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Oriented points for Poisson: fused surfaces, body fill-in, body hands and feet.
+
+    Parameters
+    ----------
+    surfaces : list of (points (P, 3) float, normals (P, 3) float): fused surfaces in the
+        front pose, metres, camera frame, normals pointing out of the body
+    body_vertices, body_normals : (N, 3) float, the body model in the front pose, outward normals
+    body_extremity : (N,) bool, body vertices of hands and feet
+    cover_radius_m : a body vertex farther than this from every fused point is filled in
+
+    Returns
+    -------
+    points : (M, 3) float64, metres, camera frame
+    normals : (M, 3) float64, unit
+    """
+    bv = np.asarray(body_vertices, np.float64)
+    bn = np.asarray(body_normals, np.float64)
+    ext = np.asarray(body_extremity, bool)
+    if bn.shape != bv.shape or ext.shape != (len(bv),):
+        raise ValueError(f"body arrays disagree: vertices {bv.shape}, normals {bn.shape}, mask {ext.shape}")
+    pts = [np.asarray(p, np.float64).reshape(-1, 3) for p, _ in surfaces]
+    nrm = [np.asarray(n, np.float64).reshape(-1, 3) for _, n in surfaces]
+    P = np.concatenate(pts) if pts else np.zeros((0, 3))
+    N = np.concatenate(nrm) if nrm else np.zeros((0, 3))
+    if P.shape != N.shape:
+        raise ValueError(f"surface points {P.shape} and normals {N.shape} disagree")
+    if len(P):
+        _, nearest_body = KDTree(bv).query(P, k=1)
+        keep = ~ext[nearest_body]
+        P, N = P[keep], N[keep]
+    covered = np.zeros(len(bv), bool)
+    if len(P):
+        dist, _ = KDTree(P).query(bv, k=1)
+        covered = dist <= cover_radius_m
+    fill = ext | ~covered
+    points = np.concatenate([P, bv[fill]])
+    normals = np.concatenate([N, bn[fill]])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return points, normals
+
+
+def screened_poisson(points: np.ndarray, normals: np.ndarray, depth: int, backend: str = "open3d"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Screened Poisson surface of oriented points (Kazhdan and Hoppe 2013).
+
+    Parameters
+    ----------
+    points, normals : (M, 3) float, metres; normals unit, outward
+    depth : octree depth
+    backend : "open3d" (``create_from_point_cloud_poisson``, one thread) or "pymeshlab"
+        (``generate_surface_reconstruction_screened_poisson``). Measured here on 6k points at
+        depth 7 with the machine shared: open3d 1.4 s, pymeshlab 7-33 s (its two OpenMP threads
+        suffer most from contention), so open3d is the default.
+
+    Returns
+    -------
+    vertices : (V, 3) float64, metres
+    faces : (F, 3) int32
+    """
+    P = np.asarray(points, np.float64)
+    N = np.asarray(normals, np.float64)
+    if len(P) < 4 or P.shape != N.shape:
+        raise ValueError(f"Poisson needs >= 4 oriented points, got points {P.shape}, normals {N.shape}")
+    if backend == "open3d":
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+        pc.normals = o3d.utility.Vector3dVector(N)
+        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=depth, n_threads=1)
+        return np.asarray(mesh.vertices, np.float64).copy(), np.asarray(mesh.triangles, np.int32).copy()
+    if backend == "pymeshlab":
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=P, v_normals_matrix=N))
+        ms.generate_surface_reconstruction_screened_poisson(depth=depth, preclean=False, threads=1)
+        m = ms.current_mesh()
+        # copy out before the MeshSet is collected (DESIGN.md: the arrays read as empty after)
+        return np.array(m.vertex_matrix(), np.float64), np.array(m.face_matrix(), np.int32)
+    raise ValueError(f"unknown Poisson backend {backend!r}; expected 'open3d' or 'pymeshlab'")
+
+
+def largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (vertex-)connected component with the most faces, unreferenced vertices dropped."""
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        raise ValueError("mesh has no faces")
+    n = len(vertices)
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    graph = scipy.sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    face_label = labels[f[:, 0]]
+    keep = face_label == np.bincount(face_label).argmax()
+    return _compact(vertices, f[keep])
+
+
+def is_closed_manifold(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True when the mesh is one connected, closed, consistently wound 2-manifold.
+
+    Closed and edge-manifold: every undirected edge is shared by exactly two faces, used
+    once in each direction. Vertex-manifold: the faces around every vertex form one fan
+    (checked by open3d). One component: face adjacency is connected.
+    """
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return False
+    n = int(f.max()) + 1
+    a = f.ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    directed = a * n + b
+    if len(np.unique(directed)) != len(directed):
+        return False  # an edge used twice in one direction: inconsistent winding or non-manifold
+    _, ucounts = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_counts=True)
+    if not np.all(ucounts == 2):
+        return False
+    graph = scipy.sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    if np.unique(labels[a]).size != 1:
+        return False
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                   o3d.utility.Vector3iVector(f.astype(np.int32)))
+    return bool(om.is_vertex_manifold())
+
+
+def clean_closed(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clean a Poisson surface to one closed 2-manifold component.
+
+    Keeps the largest component; if it is not closed and manifold, repairs non-manifold
+    edges and vertices and closes holes (pymeshlab), then keeps the largest component again.
+
+    Raises
+    ------
+    ValueError
+        when the repaired surface still is not a closed 2-manifold.
+    """
+    v, f = largest_component(vertices, faces)
+    if is_closed_manifold(v, f):
+        return v, f
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_close_holes(maxholesize=1000)
+    m = ms.current_mesh()
+    v = np.array(m.vertex_matrix(), np.float64)
+    f = np.array(m.face_matrix(), np.int32)
+    v, f = largest_component(v, f)
+    if not is_closed_manifold(v, f):
+        raise ValueError(f"Poisson surface ({len(v)} vertices, {len(f)} faces) is not a closed 2-manifold after repair")
+    return v, f
+
+
+def decimate_closed(vertices: np.ndarray, faces: np.ndarray, target_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation to about ``target_vertices`` that keeps a closed 2-manifold closed.
+
+    open3d's quadric decimation first (0.3 s on a 14k-vertex Poisson surface here); when
+    its result is not one closed 2-manifold, pymeshlab's edge collapse with
+    ``preservetopology`` (1-2.5 s); when neither is, the input is returned.
+    (fast-simplification, though faster still, left non-manifold edges on Poisson surfaces.)
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, metres; faces : (F, 3) int, one closed 2-manifold
+    target_vertices : int (<= 0 or >= V: no decimation)
+
+    Returns
+    -------
+    vertices (V', 3) float64, faces (F', 3) int32
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int32)
+    if target_vertices <= 0 or len(v) <= target_vertices:
+        return v, f
+    n_faces = 2 * target_vertices - 4  # a closed genus-0 triangle mesh has F = 2 V - 4
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.copy()))
+    small = mesh.simplify_quadric_decimation(n_faces)
+    v2, f2 = _compact(np.asarray(small.vertices, np.float64), np.asarray(small.triangles, np.int64))
+    if is_closed_manifold(v2, f2):
+        return v2, f2
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=n_faces, preservetopology=True,
+                                                preservenormal=True, qualitythr=0.5)
+    m = ms.current_mesh()
+    v2, f2 = _compact(np.array(m.vertex_matrix(), np.float64), np.array(m.face_matrix(), np.int64))
+    if is_closed_manifold(v2, f2):
+        return v2, f2
+    return v, f
+
+
+def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices: np.ndarray,
+                      body_faces: np.ndarray, body_extremity: np.ndarray, params: PoissonParams
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The consensus mesh from fused surfaces and the body model, all in the front pose.
+
+    Returns
+    -------
+    vertices : (V, 3) float64, metres, camera frame, front canonical pose
+    faces : (F, 3) int32, one closed 2-manifold component, wound outwards
+    """
+    bn = vertex_normals(body_vertices, body_faces)
+    P, N = assemble_points(surfaces, body_vertices, bn, body_extremity, params.cover_radius_m)
+    v, f = screened_poisson(P, N, params.depth, params.backend)
+    v, f = clean_closed(v, f)
+    v, f = decimate_closed(v, f, params.target_vertices)
+    if trimesh.Trimesh(v, f, process=False).volume < 0:
+        f = f[:, ::-1].copy()
+    return v, f.astype(np.int32)
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    used, inv = np.unique(np.asarray(faces, np.int64).ravel(), return_inverse=True)
+    return np.asarray(vertices, np.float64)[used], inv.reshape(-1, 3).astype(np.int32)
+
+
+# ---------------------------------------------------------------------- runner entry point
+EXTREMITY_JOINTS = ("left_wrist", "right_wrist", "left_hand", "right_hand",
+                    "left_ankle", "right_ankle", "left_foot", "right_foot")
+
+
+def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh, model: BodyModel,
+                   canon: Mapping[str, np.ndarray]) -> Mesh:
+    """The subject's consensus mesh from its fused front and back surfaces.
+
+    Parameters
+    ----------
+    front : Mesh in the front canonical pose (vertex normals out of the body)
+    back : Mesh in the back canonical pose
+    canon : retrieve's canonical parameters (front_pose, back_pose, betas, trans)
+
+    Returns
+    -------
+    Mesh in the front canonical pose, camera frame: one closed 2-manifold component
+    """
+    body_front, body_back = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
+                                         canon["betas"], canon["trans"])
+    surfaces = []
+    for mesh, body in ((front, body_front), (back, body_back)):
+        n = mesh.vertex_normals
+        if n is None:
+            n = vertex_normals(mesh.vertices, mesh.faces)
+        p, n, _ = transfer_points(mesh.vertices, body, body_front, normals=n)
+        surfaces.append((p, n))
+    ext = extremity_mask(model.weights, [model.joint_names.index(j) for j in EXTREMITY_JOINTS],
+                         params.extremity_weight)
+    v, f = consensus_surface(surfaces, body_front.vertices, body_front.faces, ext, params)
+    return Mesh(v, f, vertex_normals=vertex_normals(v, f).astype(np.float32))
+
+
+def run(params: PoissonParams, *, front: Mesh, back: Mesh, model: dict, canon: dict) -> dict:
+    return {"cmesh": consensus_mesh(params, front, back, BodyModel.from_arrays(model), canon)}
+
+
+STAGE = StageDef(
+    name="poisson", fn=run, scope="group", inputs=("front", "back", "model", "canon"),
+    outputs={"cmesh": Output("mesh")}, params=PoissonParams,
+    libraries=("numpy", "scipy", "pymeshlab", "trimesh", "open3d", "pykdtree"),
+    doc="stitch front, back and body model; screened Poisson; one closed 2-manifold (paper section 5)")

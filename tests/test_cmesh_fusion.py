@@ -1,0 +1,69 @@
+import numpy as np
+import pytest
+
+from stages.cmesh.fusion import FusionParams, camera_from_meta, fuse_clouds, integrate_depths, transfer_mesh
+from stages.cmesh.skinning import PosedBody
+from stages.o3d import o3d
+from stages.seq.camera import Camera
+from stages.seq.render import render_depth
+
+CAMERA = Camera(width=160, height=128, fx=120.0, fy=120.0, cx=80.0, cy=64.0)
+CENTRE = np.array([0.0, 0.0, 1.5])
+
+
+def sphere(radius=0.3, res=40):
+    s = o3d.geometry.TriangleMesh.create_sphere(radius, res)
+    return np.asarray(s.vertices) + CENTRE, np.asarray(s.triangles)
+
+
+def identity_body(vertices, faces):
+    return PosedBody(vertices, np.tile(np.eye(3), (len(vertices), 1, 1)), faces)
+
+
+def test_integrate_depths_recovers_the_seen_surface():
+    v, f = sphere()
+    depth = render_depth(v, f, CAMERA).depth_m
+    V, F, N = integrate_depths([depth] * 3, CAMERA, FusionParams(voxel_m=0.01))
+    r = np.linalg.norm(V - CENTRE, axis=1)
+    assert len(F) > 100
+    err = np.abs(r - 0.3)
+    assert np.percentile(err, 95) < 0.005 and err.max() < 0.01
+    # no half-pixel shift between the renderer's rays and the TSDF's lookup (issue 6)
+    signed = r - 0.3
+    assert abs(np.median(signed[V[:, 0] < -0.1]) - np.median(signed[V[:, 0] > 0.1])) < 0.0015
+    assert V[:, 2].max() < CENTRE[2] + 0.05  # only the half the camera sees
+    # normals point out of the sphere, towards the camera
+    assert np.mean(np.einsum("ij,ij->i", N, V - CENTRE) / r > 0.5) > 0.95
+    with pytest.raises(ValueError, match="depth map must be"):
+        integrate_depths([depth[:10]], CAMERA, FusionParams())
+    with pytest.raises(ValueError, match="no depth map"):
+        integrate_depths([], CAMERA, FusionParams())
+
+
+def test_transfer_mesh_drops_torn_triangles():
+    # two body vertices far apart; in dst the second one moves 0.3 m along x
+    body_v = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
+    src = identity_body(body_v, np.zeros((0, 3), int))
+    dst = identity_body(body_v + [[0, 0, 0], [0.3, 0, 0]], np.zeros((0, 3), int))
+    verts = np.array([[0.45, 0, 2], [0.55, 0, 2], [0.5, 0.02, 2],     # straddles both: torn
+                      [0.9, 0, 2], [0.92, 0, 2], [0.91, 0.02, 2]])     # follows vertex 1 only
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    v_dst, f_kept = transfer_mesh(verts, faces, src, dst, max_edge_m=0.05)
+    np.testing.assert_array_equal(f_kept, [[3, 4, 5]])
+    np.testing.assert_allclose(v_dst[3:], verts[3:] + [0.3, 0, 0])
+
+
+def test_fuse_clouds_in_a_static_pose_keeps_the_surface():
+    v, f = sphere()
+    depth = render_depth(v, f, CAMERA).depth_m
+    from stages.track.triangulate import triangulate_depth
+    cam_json = CAMERA.to_json()
+    cv, cf, _, _ = triangulate_depth(np.rint(depth * 1000).astype(np.uint16), cam_json)
+    body = identity_body(*sphere(0.28, 20))
+    V, F, _ = fuse_clouds([(cv, cf)] * 2, [body] * 2, body, CAMERA, FusionParams())
+    assert len(F) > 100
+    err = np.abs(np.linalg.norm(V - CENTRE, axis=1) - 0.3)
+    assert np.percentile(err, 95) < 0.005 and err.max() < 0.02
+    assert camera_from_meta({"camera": cam_json}) == CAMERA
+    with pytest.raises(ValueError, match="camera must hold"):
+        camera_from_meta({"camera": {"fx": 1.0}})

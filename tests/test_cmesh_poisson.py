@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+
+from stages.cmesh.poisson import (PoissonParams, assemble_points, consensus_surface, decimate_closed,
+                                  is_closed_manifold, largest_component, vertex_normals)
+from stages.o3d import o3d
+
+CENTRE = np.array([0.0, 0.0, 2.0])
+AXES = np.array([0.25, 0.6, 0.15])  # an upright ellipsoid "body", metres
+
+
+def ellipsoid(scale=1.0, res=40):
+    s = o3d.geometry.TriangleMesh.create_sphere(1.0, res)
+    u = np.asarray(s.vertices)
+    v = u * AXES * scale + CENTRE
+    n = u / (AXES * scale)
+    return v, np.asarray(s.triangles), n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_is_closed_manifold_detects_holes_parts_and_flips():
+    v, f, _ = ellipsoid(res=10)
+    assert is_closed_manifold(v, f)
+    assert not is_closed_manifold(v, f[1:])                         # a hole
+    two_f = np.concatenate([f, f + len(v)])
+    assert not is_closed_manifold(np.concatenate([v, v + 1.0]), two_f)  # two components
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not is_closed_manifold(v, flipped)                       # inconsistent winding
+    lv, lf = largest_component(np.concatenate([v, v[:3] + 5.0]), np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]]))
+    assert len(lv) == len(v) and is_closed_manifold(lv, lf)
+
+
+def test_vertex_normals_point_outwards_for_either_winding():
+    v, f, n = ellipsoid(res=10)
+    for faces in (f, f[:, ::-1]):
+        assert np.mean(np.einsum("ij,ij->i", vertex_normals(v, faces), n) > 0) == 1.0
+
+
+def test_assemble_points_fills_uncovered_body_and_takes_extremities_from_it():
+    body_v, body_f, body_n = ellipsoid(0.9, res=20)
+    cloth_v, _, cloth_n = ellipsoid(1.0, res=40)
+    front = cloth_v[:, 2] < CENTRE[2] - 0.03
+    extremity = body_v[:, 1] > 0.45                  # say the bottom is a "foot"
+    P, N = assemble_points([(cloth_v[front], cloth_n[front])], body_v, body_n, extremity, 0.03)
+    from pykdtree.kdtree import KDTree
+    d, _ = KDTree(P).query(body_v)
+    assert d[extremity].max() == 0.0                 # every foot vertex comes from the body
+    back_body = (body_v[:, 2] > CENTRE[2] + 0.05)
+    assert d[back_body].max() == 0.0                 # what the front does not cover is filled
+    _, nearest_body = KDTree(body_v).query(P)
+    assert not np.any(extremity[nearest_body] & ~np.isin(P, body_v).all(axis=1))  # no cloth point on the foot
+    np.testing.assert_allclose(np.linalg.norm(N, axis=1), 1.0)
+
+
+def test_consensus_surface_is_one_closed_manifold_near_the_clothes():
+    """Issue 6: the consensus mesh is one closed 2-manifold component."""
+    body_v, body_f, _ = ellipsoid(0.92, res=20)
+    cloth_v, _, cloth_n = ellipsoid(1.0, res=60)
+    front = cloth_v[:, 2] < CENTRE[2] - 0.04
+    back = cloth_v[:, 2] > CENTRE[2] + 0.04
+    extremity = np.zeros(len(body_v), bool)
+    params = PoissonParams(depth=6, target_vertices=1500)
+    v, f = consensus_surface([(cloth_v[front], cloth_n[front]), (cloth_v[back], cloth_n[back])],
+                             body_v, body_f, extremity, params)
+    assert is_closed_manifold(v, f)
+    assert 1000 < len(v) <= 1500
+    r = np.linalg.norm((v - CENTRE) / AXES, axis=1)   # 1 on the clothes' ellipsoid
+    front_part = v[:, 2] < CENTRE[2] - 0.06
+    assert np.median(np.abs(r[front_part] - 1.0)) < 0.03
+    from stages.o3d import o3d as _o3d
+    m = _o3d.geometry.TriangleMesh(_o3d.utility.Vector3dVector(v), _o3d.utility.Vector3iVector(f))
+    assert m.get_volume() > 0                        # wound outwards
+
+
+def test_decimate_keeps_closed_and_params_validate():
+    v, f, _ = ellipsoid(res=40)
+    v2, f2 = decimate_closed(v, f, 500)
+    assert len(v2) <= 500 and is_closed_manifold(v2, f2)
+    v3, f3 = decimate_closed(v, f, 0)
+    assert len(v3) == len(v)
+    with pytest.raises(ValueError, match="depth"):
+        PoissonParams(depth=20)
