@@ -42,8 +42,11 @@ class LocalExecutor:
 
     def _ensure(self) -> cf.ProcessPoolExecutor:
         if self._pool is None:
+            ctx = multiprocessing.get_context("forkserver")
+            # the fork server imports these once; every worker forked from it starts warm
+            ctx.set_forkserver_preload(["__main__", "runner.worker", self.registry_spec.partition(":")[0]])
             self._pool = cf.ProcessPoolExecutor(
-                max_workers=self.jobs, mp_context=multiprocessing.get_context("forkserver"),
+                max_workers=self.jobs, mp_context=ctx,
                 initializer=init_worker, initargs=(self.registry_spec, self.sys_path))
         return self._pool
 

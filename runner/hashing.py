@@ -178,7 +178,7 @@ def _module_file(name: str) -> tuple[Path, bool] | None:
     return path, is_pkg
 
 
-def code_closure(module_name: str, root: Path) -> dict[str, str]:
+def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict[str, str]:
     """Source digests of a module and, transitively, the project modules it imports.
 
     Parameters
@@ -186,6 +186,7 @@ def code_closure(module_name: str, root: Path) -> dict[str, str]:
     module_name : the stage function's ``__module__``.
     root : the project root; an imported module counts when its file lies under it and
         not inside the interpreter's prefix (a ``.venv`` under the root is excluded).
+    memo : optional dict reused across calls of one run (module name -> parsed facts).
 
     Returns
     -------
@@ -193,27 +194,37 @@ def code_closure(module_name: str, root: Path) -> dict[str, str]:
     """
     root = Path(root).resolve()
     excluded = _excluded_roots()
+    memo = {} if memo is None else memo
     out: dict[str, str] = {}
     todo = [module_name]
     while todo:
         name = todo.pop()
         if name in out:
             continue
-        found = _module_file(name)
-        if found is None:
+        if name not in memo:
+            found = _module_file(name)
+            inside = found is not None and _under(found[0], root) and not any(_under(found[0], ex) for ex in excluded)
+            memo[name] = (found, inside, None)
+        found, inside, facts = memo[name]
+        if found is None or not (inside or name == module_name):
             continue
-        path, is_pkg = found
-        own = name == module_name
-        if not own and (not _under(path, root) or any(_under(path, ex) for ex in excluded)):
-            continue
-        source = path.read_bytes()
-        out[name] = blake(source)
-        try:
-            tree = ast.parse(source)
-        except SyntaxError:
-            continue
-        todo.extend(sorted(_imported_names(name, tree, is_pkg) - out.keys()))
+        if facts is None:
+            facts = _module_facts(name, *found)
+            memo[name] = (found, inside, facts)
+        digest, imports = facts
+        out[name] = digest
+        todo.extend(sorted(imports - out.keys()))
     return dict(sorted(out.items()))
+
+
+def _module_facts(name: str, path: Path, is_pkg: bool) -> tuple[str, frozenset[str]]:
+    """(source digest, imported names) of a module's .py file."""
+    source = path.read_bytes()
+    try:
+        imports = frozenset(_imported_names(name, ast.parse(source), is_pkg))
+    except SyntaxError:
+        imports = frozenset()
+    return blake(source), imports
 
 
 def code_digest(closure: Mapping[str, str]) -> str:

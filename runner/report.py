@@ -121,10 +121,9 @@ def failed_sequences(plan: Plan) -> list[str]:
     """Sequences with a failed or skipped step, or whose frames never became known."""
     bad = {s.seq for s in plan.steps if s.seq is not None and s.status in (FAILED, SKIPPED)}
     bad |= {s.name for s in plan.sequences if s.name not in plan.frames}
-    for s in plan.steps:  # a failed group or global step fails every sequence it covers
-        if s.seq is None and s.status in (FAILED, SKIPPED):
-            bad |= set(plan.frames) if s.group is None else {
-                q for gmap in plan.groups.values() for q, g in gmap.items() if g == s.group}
+    for s in plan.steps:  # a failed group step fails its member sequences (a global one: see the exit code)
+        if s.group is not None and s.status in (FAILED, SKIPPED):
+            bad |= {q for gmap in plan.groups.values() for q, g in gmap.items() if g == s.group}
     return sorted(bad)
 
 

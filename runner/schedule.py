@@ -28,7 +28,7 @@ from runner.types import Output
 
 BATCH_SECONDS = 0.05  # target estimated work per round trip for cheap steps
 MAX_BATCH = 64
-UNKNOWN_SECONDS = 1.0  # a stage not yet timed in this run is sent alone
+UNKNOWN_SECONDS = 0.02  # a stage not yet timed in this run: at most a couple per round trip
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,7 @@ class Scheduler:
         self._libs: dict[str, dict] = {}
         self._params: dict[int, tuple[list, dict]] = {}
         self._trees: dict[str, str] = {}
+        self._modules: dict = {}
         self.group_errors: list[str] = []
         self.rewait: dict[int, list[int]] = {}
         self.expanded: set[str] = set()
@@ -81,7 +82,7 @@ class Scheduler:
     def _code_of(self, stage: str) -> tuple[str, dict]:
         if stage not in self._code:
             sd = self.plan.registry.stages[stage]
-            closure = code_closure(sd.fn.__module__, self.cfg.project_root)
+            closure = code_closure(sd.fn.__module__, self.cfg.project_root, self._modules)
             self._code[stage] = (code_digest(closure), closure)
         return self._code[stage]
 
@@ -356,10 +357,13 @@ def reset_for_recompute(sched: Scheduler, steps: list[Step]) -> None:
 
 
 def summary_steps(plan: Plan) -> list[dict]:
-    """Per-step summary entries (JSON-able)."""
+    """Per-step summary entries (JSON-able), ordered by sequence, node order, frame, group."""
+    order = {n: i for i, n in enumerate(plan.pipeline.order)}
+    steps = sorted(plan.steps, key=lambda s: (s.seq or "", order.get(s.node, -1), -1 if s.frame is None else s.frame,
+                                              s.group or ""))
     return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
              "seconds": round(s.seconds, 6), "error": s.error or (s.reason if s.status == SKIPPED else None),
-             "key": s.key} for s in plan.steps]
+             "key": s.key} for s in steps]
 
 
 def counts(plan: Plan) -> dict[str, int]:

@@ -75,14 +75,16 @@ class DoubleParams:
     spin_s: float = 0.0
     fail_frame: int = -1
     crash_frame: int = -1
+    only_sequence: str = ""  # fail_frame / crash_frame apply to this sequence only ("" = all)
     log: str = ""
 
 
 def double(params: DoubleParams, *, depth: dict, sequence: str, frame: int) -> dict:
     t0 = time.time()
-    if frame == params.crash_frame:
+    chosen = params.only_sequence in ("", sequence)
+    if chosen and frame == params.crash_frame:
         os._exit(3)
-    if frame == params.fail_frame:
+    if chosen and frame == params.fail_frame:
         raise RuntimeError(f"toy failure at frame {frame}")
     if params.sleep_s:
         time.sleep(params.sleep_s)
@@ -152,6 +154,20 @@ STAGES = (
 )
 
 REGISTRY = Registry.of(*STAGES)
+
+
+def write_counts(summary: dict, out_dir: Path) -> None:
+    """A finalizer: counts of the run's step statuses into ``finalized.json``."""
+    statuses = [s["status"] for s in summary["steps"]]
+    (out_dir / "finalized.json").write_text(json.dumps({k: statuses.count(k) for k in sorted(set(statuses))}))
+
+
+def broken_finalizer(summary: dict, out_dir: Path) -> None:
+    raise OSError("toy finalizer failure")
+
+
+REGISTRY_FIN = Registry.of(*STAGES, finalizers=(write_counts,))
+REGISTRY_BADFIN = Registry.of(*STAGES, finalizers=(broken_finalizer, write_counts))
 
 PIPELINE = """\
 source: {stage: ingest, input: source, frames: depth}

@@ -1,0 +1,197 @@
+"""End-to-end runs of toy pipelines in this process (workers are real processes)."""
+
+import json
+import os
+from pathlib import Path
+
+import yaml
+
+from runner.cli import main
+from tests.toy_stages import PIPELINE, write_toy_sequence
+
+REG = "tests.toy_stages:REGISTRY"
+
+
+def run(tmp_path, text=PIPELINE, *extra, out="o", cache="c", reg=REG, command="run"):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(text)
+    argv = [command, str(path), "--registry", reg, "--cache", str(tmp_path / cache), "--jobs", "2"]
+    if command == "run":
+        argv += ["--out", str(tmp_path / out)]
+    code = main(argv + list(extra))
+    summary = json.loads((tmp_path / out / "run.json").read_text()) if command == "run" and "--dry-run" not in extra else None
+    return code, summary
+
+
+def statuses(summary, stage=None):
+    out = {}
+    for s in summary["steps"]:
+        if stage is None or s["stage"] == stage:
+            out[s["status"]] = out.get(s["status"], 0) + 1
+    return out
+
+
+def edit(**stage_params):
+    doc = yaml.safe_load(PIPELINE)
+    for stage, params in stage_params.items():
+        doc["stages"][stage].setdefault("params", {}).update(params)
+    return yaml.safe_dump(doc)
+
+
+def tree_bytes(root: Path) -> dict:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and ".runner" not in p.parts and p.name != "run.json"}
+
+
+def objects_of(tmp_path, summary, stage, cache="c"):
+    """Object files of a stage's records, one per step (output artifacts)."""
+    paths = []
+    for s in summary["steps"]:
+        if s["stage"] == stage and s["key"]:
+            rec = json.loads((tmp_path / cache / "steps" / s["key"][:2] / f"{s['key']}.json").read_text())
+            for art in rec["outputs"].values():
+                paths.append(tmp_path / cache / "objects" / f"{art['d']}{art['x']}")
+    return paths
+
+
+def test_second_run_executes_nothing_and_exports_are_identical(tmp_path):
+    code, first = run(tmp_path)
+    assert code == 0 and statuses(first) == {"done": 46}
+    files = tree_bytes(tmp_path / "o")
+    assert len([f for f in files if f.startswith("alpha/mesh/")]) == 4 and "ann/shape.ply" in files
+    assert json.loads(files["report.json"]) == {"groups": ["ann", "bob"], "sequences": ["alpha", "beta", "gamma"]}
+    assert json.loads(files["gamma/total.json"])["frames"] == 5
+    code, second = run(tmp_path)
+    assert code == 0 and statuses(second) == {"cached": 46}
+    assert tree_bytes(tmp_path / "o") == files
+    assert [s["key"] for s in second["steps"]] == [s["key"] for s in first["steps"]]
+
+
+def test_param_change_reruns_the_stage_and_its_dependents_only(tmp_path, capsys):
+    run(tmp_path)
+    capsys.readouterr()
+    changed = edit(double={"scale": 3.0})
+    assert run(tmp_path, changed, command="status")[0] == 0
+    status = capsys.readouterr().out
+    assert "params changed (scale: 2.0 -> 3.0)" in status
+    assert any(line.startswith("alpha") and "source" in line and "UP-TO-DATE" in line for line in status.splitlines())
+    code, second = run(tmp_path, changed)
+    assert code == 0
+    for stage in ("source", "const"):
+        assert statuses(second, stage) == {"cached": statuses(second, stage).get("cached", -1)}
+    for stage in ("double", "accum", "total", "subject_shape", "overall", "frame_mesh"):
+        assert set(statuses(second, stage)) == {"done"}, stage
+
+
+def test_corrupted_artifacts_are_detected_and_recomputed(tmp_path):
+    code, first = run(tmp_path)
+    reference = tree_bytes(tmp_path / "o")
+    xs = objects_of(tmp_path, first, "double")
+    truncated, flipped = xs[0], xs[1]
+    truncated.write_bytes(truncated.read_bytes()[:-7])
+    data = bytearray(flipped.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    # a byte flip that keeps size and mtime: the stat shortcut trusts it, the reader does not
+    hidden = objects_of(tmp_path, first, "accum")[0]
+    st = hidden.stat()
+    data = bytearray(hidden.read_bytes())
+    data[-20] ^= 0x01
+    hidden.write_bytes(bytes(data))
+    os.utime(hidden, ns=(st.st_atime_ns, st.st_mtime_ns))
+    code, second = run(tmp_path)
+    assert code == 0
+    assert statuses(second, "double") == {"done": 2, "cached": 10}
+    assert tree_bytes(tmp_path / "o") == reference
+    # the hidden corruption is found when the artifact is read: as an input or for export
+    consumer = [s for s in first["steps"] if s["stage"] == "accum"][1]
+    (tmp_path / "c" / "steps" / consumer["key"][:2] / f"{consumer['key']}.json").unlink()
+    code, third = run(tmp_path)
+    assert code == 0
+    assert statuses(third, "accum") == {"done": 2, "cached": 10}
+    assert tree_bytes(tmp_path / "o") == reference
+
+
+def test_failure_skips_only_dependents_then_rerun_completes(tmp_path):
+    code, summary = run(tmp_path, edit(double={"fail_frame": 1, "only_sequence": "alpha"}))
+    assert code == 1
+    failed = [s for s in summary["steps"] if s["status"] == "failed"]
+    assert [(s["stage"], s["sequence"], s["frame"]) for s in failed] == [("double", "alpha", 1)]
+    assert "RuntimeError: toy failure at frame 1" in failed[0]["error"]
+    assert summary["failed_sequences"] == ["alpha", "beta"]  # beta shares alpha's group
+    assert statuses(summary, "frame_mesh") == {"done": 5, "skipped": 7}  # gamma (group bob) finished
+    out = tmp_path / "o"
+    assert (out / "gamma" / "total.json").exists() and (out / "bob" / "shape.ply").exists()
+    assert (out / "beta" / "total.json").exists() and not (out / "alpha" / "total.json").exists()
+    assert not (out / "report.json").exists()
+    log = (tmp_path / "c" / "failures" / f"{failed[0]['key']}.log").read_text()
+    assert "Traceback" in log and "toy failure" in log
+    assert not (tmp_path / "c" / "steps" / failed[0]["key"][:2] / f"{failed[0]['key']}.json").exists()
+    code, again = run(tmp_path, edit(double={"fail_frame": 1, "only_sequence": "alpha"}))
+    assert code == 1 and statuses(again, "double") == {"failed": 1, "cached": 11}
+
+
+def test_worker_crash_fails_only_its_step(tmp_path):
+    code, summary = run(tmp_path, edit(double={"crash_frame": 2, "only_sequence": "gamma"}))
+    assert code == 1
+    failed = [s for s in summary["steps"] if s["status"] == "failed"]
+    assert [(s["stage"], s["sequence"], s["frame"]) for s in failed] == [("double", "gamma", 2)]
+    assert "worker process died" in failed[0]["error"]
+    assert summary["failed_sequences"] == ["gamma"]
+    st = statuses(summary, "double")  # a step finished by the dying pool's other worker is "cached"
+    assert st.get("done", 0) + st.get("cached", 0) == 11 and st["failed"] == 1
+    assert (tmp_path / "o" / "ann" / "shape.ply").exists()
+
+
+def test_frames_slice_and_input_folders(tmp_path):
+    seqs = [write_toy_sequence(tmp_path / "in" / n, 6, subj, seed)
+            for n, subj, seed in (("s1", "ann", 1), ("s2", "bob", 2))]
+    args = ["--input", str(seqs[0]), "--input", str(seqs[1]), "--frames", "2:4"]
+    code, summary = run(tmp_path, PIPELINE, *args)
+    assert code == 0
+    out = tmp_path / "o"
+    assert sorted(p.name for p in (out / "s1" / "mesh").iterdir()) == ["000002.ply", "000003.ply"]
+    assert sorted(p.name for p in (out / "s2" / "depth").iterdir()) == ["000002.mcap", "000003.mcap"]
+    assert json.loads((out / "s1" / "total.json").read_text())["frames"] == 2
+    assert statuses(summary, "source") == {"done": 2}
+    # editing an input folder reruns its source (content-hashed), not the other one
+    np_path = seqs[1] / "frames.npy"
+    write_toy_sequence(tmp_path / "in" / "s2", 6, "bob", 99)
+    assert np_path.exists()
+    code, again = run(tmp_path, PIPELINE, *args)
+    assert code == 0
+    src = {s["sequence"]: s["status"] for s in again["steps"] if s["stage"] == "source"}
+    assert src == {"s1": "cached", "s2": "done"}
+
+
+def test_status_show_gc_and_dry_run(tmp_path, capsys):
+    assert run(tmp_path, PIPELINE, "--dry-run")[0] == 0
+    assert "never run" in capsys.readouterr().out and not (tmp_path / "o").exists()
+    code, summary = run(tmp_path)
+    capsys.readouterr()
+    assert main(["show", str(tmp_path / "o" / "alpha" / "mesh" / "000001.ply")]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["node"] == "frame_mesh" and shown["frame"] == 1 and shown["file_matches_artifact"] is True
+    assert shown["record"]["stage"] == "frame_mesh" and shown["record"]["partition"]["sequence"] == "alpha"
+    assert "tests.toy_stages" in shown["record"]["modules"]
+    orphan = tmp_path / "c" / "objects" / ("0" * 32 + ".mcap")
+    orphan.write_bytes(b"orphan")
+    stale_tmp = tmp_path / "c" / "objects" / ".tmp-1-abcd-x.mcap"
+    stale_tmp.write_bytes(b"partial")
+    assert main(["gc", "--cache", str(tmp_path / "c"), "--grace", "0"]) == 0
+    assert "removed 1 objects" in capsys.readouterr().out
+    assert not orphan.exists() and not stale_tmp.exists()
+    code, again = run(tmp_path)
+    assert code == 0 and statuses(again) == {"cached": 46}
+
+
+def test_finalizers_get_the_summary(tmp_path, capsys):
+    code, summary = run(tmp_path, reg="tests.toy_stages:REGISTRY_FIN")
+    assert code == 0
+    assert json.loads((tmp_path / "o" / "finalized.json").read_text()) == {"done": 46}
+    assert set(summary) == {"pipeline", "started", "finished", "sequences", "failed_sequences", "steps"}
+    assert set(summary["steps"][0]) >= {"stage", "sequence", "frame", "status", "seconds", "error", "key"}
+    capsys.readouterr()
+    code, _ = run(tmp_path, reg="tests.toy_stages:REGISTRY_BADFIN")
+    assert code == 1 and "toy finalizer failure" in capsys.readouterr().err
+    assert json.loads((tmp_path / "o" / "finalized.json").read_text()) == {"cached": 46}
