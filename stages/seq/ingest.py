@@ -21,7 +21,7 @@ import trimesh
 from runner.types import Mesh, Output, StageDef
 from stages.seq.camera import Camera
 from stages.seq.errors import SequenceError
-from stages.seq.joints import SMPL_JOINT_NAMES
+from stages.body.names import SMPL_JOINTS as SMPL_JOINT_NAMES
 from stages.seq.mcap_io import read_mcap
 from stages.seq.writer import KINDS
 

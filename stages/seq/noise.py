@@ -55,8 +55,8 @@ def axial_sigma_m(depth_m: np.ndarray, theta_rad: np.ndarray, theta_cap_deg: flo
     theta_rad : (...) float, angle between ray and surface normal, radians
     theta_cap_deg : the angle term is evaluated at min(theta, cap)
     """
-    z = np.asarray(depth_m, np.float64)
-    th = np.minimum(np.asarray(theta_rad, np.float64), np.deg2rad(theta_cap_deg))
+    z = np.asarray(depth_m)
+    th = np.minimum(np.asarray(theta_rad), np.float32(np.deg2rad(theta_cap_deg)))
     mm = 1.5 - 0.5 * z + 0.3 * z**2 + 0.1 * z**1.5 * th**2 / (np.pi / 2 - th) ** 2
     return mm * 1e-3
 
@@ -64,14 +64,22 @@ def axial_sigma_m(depth_m: np.ndarray, theta_rad: np.ndarray, theta_cap_deg: flo
 def _neighbour_far_depth(depth: np.ndarray, tail_m: float) -> np.ndarray:
     """(H, W): the largest depth among the 4-neighbours; empty neighbours count as depth + tail."""
     valid = depth > 0
-    far = np.where(valid, depth, 0.0)
     pad = np.pad(depth, 1, mode="constant")
     out = np.zeros_like(depth)
     for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
         n = pad[dy : dy + depth.shape[0], dx : dx + depth.shape[1]]
-        n = np.where(n > 0, n, depth + tail_m)
+        n = np.where(n > 0, n, depth + np.float32(tail_m))
         out = np.maximum(out, n)
-    return np.where(valid, out, far)
+    return np.where(valid, out, 0.0).astype(depth.dtype)
+
+
+def _valid_window(depth: np.ndarray) -> tuple[int, int, int, int]:
+    """(v0, v1, u0, u1) bounding the non-zero pixels, grown by one pixel (flying pixels)."""
+    rows, cols = np.flatnonzero(depth.any(1)), np.flatnonzero(depth.any(0))
+    if rows.size == 0:
+        return (0, 0, 0, 0)
+    h, w = depth.shape
+    return (max(rows[0] - 1, 0), min(rows[-1] + 2, h), max(cols[0] - 1, 0), min(cols[-1] + 2, w))
 
 
 def add_kinect_noise(render: Render, rng: np.random.Generator, params: KinectNoise = KinectNoise()) -> np.ndarray:
@@ -87,29 +95,35 @@ def add_kinect_noise(render: Render, rng: np.random.Generator, params: KinectNoi
     -------
     (H, W) float32 noisy depth in metres, 0 = no measurement.
     """
-    z = render.depth_m.astype(np.float64)
+    out = np.zeros(render.depth_m.shape, np.float32)
+    v0, v1, u0, u1 = _valid_window(render.depth_m)
+    if v1 <= v0:
+        return out
+    z = render.depth_m[v0:v1, u0:u1].astype(np.float32)
     valid = z > 0
-    theta = np.arccos(np.clip(render.cos_incidence.astype(np.float64), 0.0, 1.0))
-    noisy = z + rng.standard_normal(z.shape) * axial_sigma_m(z, theta, params.theta_cap_deg)
+    theta = np.arccos(np.clip(render.cos_incidence[v0:v1, u0:u1], 0.0, 1.0))
+    sigma = axial_sigma_m(z, theta, params.theta_cap_deg).astype(np.float32)
+    noisy = z + rng.standard_normal(z.shape, dtype=np.float32) * sigma
 
     far = _neighbour_far_depth(z, params.flying_tail_m)
     edge = valid & (far - z > params.flying_jump_m)
-    fly = edge & (rng.random(z.shape) < params.flying_prob)
-    noisy = np.where(fly, z + rng.random(z.shape) * (far - z), noisy)
+    u = rng.random(z.shape, dtype=np.float32)
+    fly = edge & (u < params.flying_prob)
+    noisy = np.where(fly, z + (u / max(params.flying_prob, 1e-9)) * (far - z), noisy)
 
     t0, t1 = np.deg2rad(params.dropout_start_deg), np.deg2rad(params.dropout_full_deg)
     p_drop = np.clip((theta - t0) / (t1 - t0), 0.0, 1.0)
-    drop = rng.random(z.shape) < p_drop
+    drop = rng.random(z.shape, dtype=np.float32) < p_drop
     keep = valid & ~drop & (noisy >= params.min_range_m) & (noisy <= params.max_range_m)
-    return np.where(keep, noisy, 0.0).astype(np.float32)
+    out[v0:v1, u0:u1] = np.where(keep, noisy, 0.0)
+    return out
 
 
-def lateral_offsets(camera: Camera, rng: np.random.Generator, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel ray shifts (du, dv), each (H, W) float32 pixels, N(0, sigma_px) independent."""
-    shape = (camera.height, camera.width)
+def lateral_offsets(shape: tuple[int, int], rng: np.random.Generator, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel ray shifts (du, dv), each ``shape`` float32 pixels, N(0, sigma_px) independent."""
     if sigma_px == 0:
         return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
-    d = rng.standard_normal((2,) + shape).astype(np.float32) * np.float32(sigma_px)
+    d = rng.standard_normal((2,) + tuple(shape), dtype=np.float32) * np.float32(sigma_px)
     return d[0], d[1]
 
 
@@ -132,5 +146,7 @@ def kinect_depth(
     -------
     (H, W) float32 noisy depth in metres, 0 = no measurement.
     """
-    du, dv = lateral_offsets(camera, rng, params.lateral_px)
-    return add_kinect_noise(render_depth(vertices, faces, camera, du, dv), rng, params)
+    used = np.asarray(vertices)[np.unique(np.asarray(faces))] if len(faces) else np.asarray(vertices)[:0]
+    win = camera.window(used, margin=4 + int(np.ceil(3 * params.lateral_px)))
+    du, dv = lateral_offsets((win[1] - win[0], win[3] - win[2]), rng, params.lateral_px)
+    return add_kinect_noise(render_depth(vertices, faces, camera, du, dv, win), rng, params)

@@ -38,6 +38,7 @@ def render_depth(
     camera: Camera,
     du: np.ndarray | None = None,
     dv: np.ndarray | None = None,
+    window: tuple[int, int, int, int] | None = None,
 ) -> Render:
     """Render the depth of a mesh seen by a pinhole camera at the origin.
 
@@ -46,12 +47,14 @@ def render_depth(
     vertices : (N, 3) float, metres, camera frame (OpenCV axes: x right, y down, z forward)
     faces : (F, 3) int, 0-based
     camera : intrinsics of the image to render
-    du, dv : (H, W) float, optional per-pixel shifts (pixels) of where each ray crosses
-        the image; lateral noise uses them
+    du, dv : (h, w) float, optional per-pixel shifts (pixels) of where each ray crosses
+        the image, over ``window``; lateral noise uses them
+    window : (v0, v1, u0, u1) pixels to cast rays through (default: where the mesh
+        projects, ``camera.window``); pixels outside it are empty
 
     Returns
     -------
-    Render with depth z (not ray length), incidence and hit triangle per pixel.
+    Render (full image size) with depth z (not ray length), incidence and hit triangle.
     """
     v = np.ascontiguousarray(vertices, np.float32)
     f = np.ascontiguousarray(faces, np.uint32)
@@ -60,21 +63,27 @@ def render_depth(
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must be (F, 3), got {f.shape}")
     h, w = camera.height, camera.width
-    if len(f) == 0:
-        return Render(np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.full((h, w), -1, np.int64))
+    depth, cos = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+    tri = np.full((h, w), -1, np.int64)
+    win = window if window is not None else camera.window(v[np.unique(f)] if len(f) else v[:0])
+    v0, v1, u0, u1 = win
+    if len(f) == 0 or v1 <= v0 or u1 <= u0:
+        return Render(depth, cos, tri)
+    if du is not None and du.shape != (v1 - v0, u1 - u0):
+        raise ValueError(f"du/dv must match the window {(v1 - v0, u1 - u0)}, got {du.shape}")
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
-    dirs = camera.rays(du, dv)
+    dirs = camera.rays(du, dv, win)
     rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).reshape(-1, 6)
     hit = scene.cast_rays(o3d.core.Tensor(rays))
-    t = hit["t_hit"].numpy().reshape(h, w)
+    shape = dirs.shape[:2]
+    t = hit["t_hit"].numpy().reshape(shape)
     ok = np.isfinite(t)
-    depth = np.where(ok, t, 0.0).astype(np.float32)  # ray direction has z = 1: t is depth
-    normals = hit["primitive_normals"].numpy().reshape(h, w, 3)
-    d = dirs.reshape(h, w, 3)
-    cos = np.abs(np.einsum("hwk,hwk->hw", normals, d)) / np.linalg.norm(d, axis=-1)
-    cos = np.where(ok, cos, 0.0).astype(np.float32)
-    tri = np.where(ok, hit["primitive_ids"].numpy().reshape(h, w).astype(np.int64), -1)
+    depth[v0:v1, u0:u1] = np.where(ok, t, 0.0)  # ray direction has z = 1: t is depth
+    normals = hit["primitive_normals"].numpy().reshape(shape + (3,))
+    c = np.abs(np.einsum("hwk,hwk->hw", normals, dirs)) / np.linalg.norm(dirs, axis=-1)
+    cos[v0:v1, u0:u1] = np.where(ok, c, 0.0)
+    tri[v0:v1, u0:u1] = np.where(ok, hit["primitive_ids"].numpy().reshape(shape).astype(np.int64), -1)
     return Render(depth_m=depth, cos_incidence=cos, triangle=tri)
 
 
@@ -83,7 +92,7 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
 
     Depths beyond 65.535 m or non-finite become 0 (no measurement).
     """
-    d = np.asarray(depth_m, np.float64)
-    mm = np.rint(np.where(np.isfinite(d), d, 0.0) * 1000.0)
-    mm = np.where((mm > 0) & (mm <= 65535), mm, 0)
-    return mm.astype(np.uint16)
+    d = np.asarray(depth_m)
+    mm = np.rint(d * np.asarray(1000.0, d.dtype))
+    ok = np.isfinite(mm) & (mm > 0) & (mm <= 65535)
+    return np.where(ok, mm, 0).astype(np.uint16)

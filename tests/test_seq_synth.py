@@ -1,0 +1,135 @@
+"""Synthesis: round trip through the sequence directory, true parameters, meshseq placement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.body.model import BodyModel
+from stages.body.toy import make_toy_model
+from stages.seq.camera import Camera
+from stages.seq.ingest import IngestParams, run as ingest
+from stages.seq.synth import STAGE, SynthParams, load_meshseq, meta_for, run, synth_meshseq
+from stages.seq.writer import write_sequence
+
+SMALL = dict(width=128, height=106, fx=91.25, fy=91.25, cx=64.0, cy=51.25)
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return make_toy_model(n_around=8, n_rings=4)
+
+
+@pytest.fixture(scope="module")
+def demo(toy):
+    params = SynthParams(motion="demo", n_frames=6, seed=4, **SMALL)
+    return params, run(params, model=toy, sequence="demo_motion")
+
+
+def test_round_trip_through_a_sequence_directory(tmp_path, demo):
+    params, out = demo
+    meta = out["meta"]
+    path = write_sequence(tmp_path / "demo_motion", [d["depth_mm"] for d in out["depth"]], params.camera,
+                          fps=meta["fps"], subject=meta["subject"], kind=meta["kind"],
+                          markers=out["markers"], gt=out["gt"])
+    back = ingest(IngestParams(), source=path)
+    assert len(back["depth"]) == 6
+    for a, b in zip(back["depth"], out["depth"]):
+        np.testing.assert_array_equal(a["depth_mm"], b["depth_mm"])
+    assert back["meta"] == meta
+    assert back["meta"]["camera"] == Camera(**SMALL).to_json()
+    assert back["markers"] == out["markers"]
+    np.testing.assert_allclose(back["gt"][5].vertices, out["gt"][5].vertices, atol=1e-6)
+    np.testing.assert_array_equal(back["gt"][5].faces, out["gt"][5].faces)
+
+
+def test_depth_shows_the_subject_where_the_ground_truth_is(demo):
+    params, out = demo
+    cam = params.camera
+    for d, gt in zip(out["depth"], out["gt"]):
+        z = d["depth_mm"] / 1000.0
+        assert (z > 0).sum() > 300
+        uv = cam.project(gt.vertices)
+        assert np.all(uv[:, 0] > 0) and np.all(uv[:, 0] < cam.width)
+        assert np.all(uv[:, 1] > 0) and np.all(uv[:, 1] < cam.height)
+        zin = z[z > 0]
+        assert gt.vertices[:, 2].min() - 0.02 < np.median(zin) < gt.vertices[:, 2].max() + 0.02
+
+
+def test_true_parameters_reproduce_the_joints_and_markers(toy, demo):
+    params, out = demo
+    p = out["gt_params"]
+    assert p["pose"].shape == (6, 72) and p["trans"].shape == (6, 3) and p["joints"].shape == (6, 24, 3)
+    again = BodyModel.from_arrays(toy).forward(p["pose"], p["betas"], p["trans"])
+    np.testing.assert_allclose(again.joints, p["joints"], atol=1e-9)
+    np.testing.assert_allclose(p["joints"][0, 0], [0.0, p["joints"][0, 0, 1], params.distance_m], atol=1e-9)
+    head, pelvis = p["joints"][0, 15], p["joints"][0, 0]
+    assert head[1] < pelvis[1] - 0.4  # y down: the head is above the pelvis
+    m = np.array([out["markers"]["joints"][n] for n in ("pelvis", "head", "left_wrist")])
+    err = np.linalg.norm(m - p["joints"][0, [0, 15, 20]], axis=1)
+    assert np.all(err < 5 * params.markers_noise_m) and np.any(err > 1e-3)
+
+
+def test_deterministic_given_seed(toy, demo):
+    params, out = demo
+    again = run(params, model=toy, sequence="demo_motion")
+    assert all(np.array_equal(a["depth_mm"], b["depth_mm"]) for a, b in zip(again["depth"], out["depth"]))
+    other = run(SynthParams(motion="demo", n_frames=6, seed=5, **SMALL), model=toy, sequence="x")
+    assert not np.array_equal(other["depth"][0]["depth_mm"], out["depth"][0]["depth_mm"])
+
+
+def test_noise_off_renders_the_ground_truth_surface(toy):
+    params = SynthParams(motion="still", n_frames=1, noise=False, garment="none", **SMALL)
+    out = run(params, model=toy, sequence="s")
+    z = out["depth"][0]["depth_mm"].astype(float) / 1000.0
+    pts = params.camera.unproject(z)[z > 0]
+    from stages.o3d import o3d
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(out["gt"][0].vertices.astype(np.float32)),
+                        o3d.core.Tensor(out["gt"][0].faces.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
+    assert np.percentile(d, 99) < 2e-3  # millimetre rounding, grazing pixels
+
+
+def test_turntable_kind_and_meta(toy):
+    params = SynthParams(motion="turntable", n_frames=4, **SMALL)
+    out = run(params, model=toy, sequence="demo_turntable")
+    assert out["meta"] == meta_for(params, "demo_turntable", 4) and out["meta"]["kind"] == "turntable"
+    yaw = np.arctan2(out["gt_params"]["joints"][:, 1, 0] - out["gt_params"]["joints"][:, 2, 0],
+                     out["gt_params"]["joints"][:, 1, 2] - out["gt_params"]["joints"][:, 2, 2])
+    steps = np.rad2deg(np.diff(np.unwrap(yaw)))
+    np.testing.assert_allclose(np.abs(steps), 90.0, atol=1.0)
+
+
+def test_meshseq_is_placed_in_front_of_the_camera(tmp_path):
+    rng = np.random.default_rng(2)
+    import trimesh
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    base = np.asarray(s.vertices) * [1.0, 3.0, 0.6] + [5.0, 10.9, -3.0]  # Y up, 1.8 m tall, off-centre
+    verts = np.stack([base + [0.02 * t, 0.0, 0.0] for t in range(5)]).astype(np.float32)
+    path = tmp_path / "blob.npz"
+    np.savez(path, vertices=verts, faces=np.asarray(s.faces, np.int32))
+    params = SynthParams(meshseq=str(path), n_frames=3, meshseq_step=2, seed=int(rng.integers(100)), **SMALL)
+    out = synth_meshseq(*load_meshseq(path), params)
+    assert len(out.gt) == 3 and out.markers is None and out.params is None
+    v0 = out.gt[0].vertices
+    np.testing.assert_allclose(0.5 * (v0.min(0) + v0.max(0)), [0.0, 0.0, params.distance_m], atol=1e-5)
+    top = v0[np.argmax(verts[0][:, 1])]
+    assert top[1] == pytest.approx(v0[:, 1].min())  # Y up becomes y down
+    np.testing.assert_allclose(out.gt[1].vertices - v0, np.broadcast_to([0.04, 0, 0], v0.shape), atol=1e-5)
+    assert all((d > 0).sum() > 100 for d in out.depth_mm)
+
+
+def test_bad_params_refused():
+    with pytest.raises(ValueError, match="motion must be one of .* got 'moonwalk'"):
+        SynthParams(motion="moonwalk")
+    with pytest.raises(ValueError, match="distance_m must exceed .* got 0.3"):
+        SynthParams(distance_m=0.3)
+    with pytest.raises(ValueError, match="needs the body model arrays"):
+        run(SynthParams(n_frames=1), model=None, sequence="x")
+
+
+def test_stage_declares_the_source_ports():
+    assert STAGE.name == "synth" and STAGE.scope == "sequence" and STAGE.inputs == ("model",)
+    assert set(STAGE.outputs) == {"depth", "meta", "markers", "gt", "gt_params"}
+    assert STAGE.outputs["depth"].fanout and STAGE.outputs["gt"].fanout and STAGE.outputs["gt"].optional
