@@ -56,6 +56,19 @@ class BodyJacobian:
     joint_positions: np.ndarray
 
 
+def _cross_matrix(omega: np.ndarray) -> np.ndarray:
+    """(72, 216) block-diagonal matrix X with ``(r @ X)[(a, k, c)] = (omega[k, c] x r[k])_a``.
+
+    omega : (24, 3, 3) angular velocities (joint k, pose component c, xyz); a row vector r
+    (72,) holds one 3-vector per joint. The output order (a, k, c) reshapes to (3, 72).
+    """
+    S = skew(omega)  # (k, c, a, b)
+    X = np.zeros((N_JOINTS, 3, 3, N_JOINTS, 3))  # (k, b, a, k', c)
+    k = np.arange(N_JOINTS)
+    X[k, :, :, k, :] = S.transpose(0, 3, 2, 1)  # (k, b, a, c)
+    return X.reshape(N_POSE, 3 * N_POSE)
+
+
 def _as_batch(a, width: int, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if a.ndim == 1:
@@ -93,6 +106,7 @@ class BodyModel:
     _J_template: np.ndarray = field(init=False, repr=False)
     _J_shapedirs: np.ndarray = field(init=False, repr=False)
     _subtree: np.ndarray = field(init=False, repr=False)
+    _subtree3: np.ndarray = field(init=False, repr=False)
     _has_posedirs: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -124,6 +138,8 @@ class BodyModel:
             "_J_template": self.J_regressor @ self.v_template,
             "_J_shapedirs": np.einsum("jn,nck->jck", self.J_regressor, self.shapedirs),
             "_subtree": subtree,
+            # (72, 72): (j, a) -> (k, a) sums over the subtree of k, per coordinate a
+            "_subtree3": np.kron(subtree.astype(np.float64), np.eye(3)),
         }
         for name, a in derived.items():
             a.setflags(write=False)
@@ -321,15 +337,14 @@ class BodyModel:
         Wloc = dR @ np.swapaxes(R, -1, -2)[:, None]  # (24,3,3,3) skew matrices
         omega_local = np.stack([Wloc[..., 2, 1], Wloc[..., 0, 2], Wloc[..., 1, 0]], -1)  # (24,3c,3)
         omega = np.einsum("kab,kcb->kca", GRp, omega_local)
-        S = skew(omega)  # (24, 3c, 3, 3)
         D = self._subtree.astype(np.float64)  # D[j, k]
-        u = np.einsum("jab,mb->mja", GR, v) + At  # (M,24,3): each joint's transform applied
-        Q = np.einsum("mja,jk->mka", w[..., None] * u, D)  # subtree-weighted sums
-        Wsub = w @ D  # (M,24)
-        rel = Q - Wsub[..., None] * Gt[None]
-        Jv = np.zeros((m, 3, N_PARAMS))
-        Jv[:, :, :N_POSE] = np.einsum("kcab,mkb->makc", S, rel).reshape(m, 3, N_POSE)
-        Rb = np.einsum("mj,jab->mab", w, GR)  # blended rotations (M,3,3)
+        # u[m, (j, a)]: joint j's skinning transform applied to vertex m, weighted by w[m, j]
+        w3 = np.repeat(w, 3, axis=1)  # (m, 72)
+        u = (v @ GR.reshape(N_JOINTS * 3, 3).T + At.ravel()) * w3
+        rel = u @ self._subtree3 - np.repeat(w @ D, 3, axis=1) * Gt.ravel()  # (m, (k, a)) subtree sums about joint k
+        Jv = np.empty((m, 3, N_PARAMS))
+        Jv[:, :, :N_POSE] = (rel @ _cross_matrix(omega)).reshape(m, 3, N_POSE)
+        Rb = (w @ GR.reshape(N_JOINTS, 9)).reshape(m, 3, 3)  # blended rotations
         if self._has_posedirs:
             dfeat = dR[1:].reshape(N_JOINTS - 1, 3, 9)  # d feature of joint k / d r_kc
             dvp = np.einsum("mcjk,jdk->mcjd", pdir, dfeat)  # (M,3,23,3)
@@ -343,12 +358,12 @@ class BodyModel:
         for j in range(1, N_JOINTS):
             dJp[j] = GR[p[j]] @ (JS[j] - JS[p[j]]) + dJp[p[j]]
         C = dJp - GR @ JS  # (24,3,10)
-        Jv[:, :, N_POSE:N_POSE + N_BETAS] = Rb @ self.shapedirs[ids] + np.einsum("mj,jak->mak", w, C)
+        Jv[:, :, N_POSE:N_POSE + N_BETAS] = Rb @ self.shapedirs[ids] + (w @ C.reshape(N_JOINTS, -1)).reshape(m, 3, N_BETAS)
         Jv[:, :, N_POSE + N_BETAS:] = np.eye(3)
 
         Jj = np.zeros((N_JOINTS, 3, N_PARAMS))
-        relj = (Gt[:, None] - Gt[None]) * D[..., None]  # (j, k, 3)
-        Jj[:, :, :N_POSE] = np.einsum("kcab,jkb->jakc", S, relj).reshape(N_JOINTS, 3, N_POSE)
+        relj = ((Gt[:, None] - Gt[None]) * D[..., None]).reshape(N_JOINTS, N_POSE)  # (j, (k, 3))
+        Jj[:, :, :N_POSE] = (relj @ _cross_matrix(omega)).reshape(N_JOINTS, 3, N_POSE)
         Jj[:, :, N_POSE:N_POSE + N_BETAS] = dJp
         Jj[:, :, N_POSE + N_BETAS:] = np.eye(3)
 
