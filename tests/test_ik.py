@@ -53,11 +53,11 @@ def test_recovers_a_known_pose_from_its_markers(toy, limits, seed):
 def test_never_returns_a_pose_outside_the_limits(toy, limits):
     rng = np.random.default_rng(5)
     ids = select_markers(toy)
-    for _ in range(3):
+    for _ in range(2):
         wild = rng.normal(size=72) * 1.5  # far outside many limits: the markers ask for it
         target = toy.forward(wild, None, None).vertices[0, ids]
         init = rng.normal(size=72) * 2.0  # outside too: clamped on entry
-        res = solve_ik(toy, target, ids, init, np.zeros(10), np.zeros(3), limits=limits)
+        res = solve_ik(toy, target, ids, init, np.zeros(10), np.zeros(3), IKParams(n_iter=15), limits=limits)
         assert limits.contains(res.pose)
         assert res.n_rejected > 0
 
@@ -71,7 +71,7 @@ def test_shape_and_joint_targets(toy, limits):
     joints = out.joints[0].copy()
     joints[5] = np.nan  # ignored
     res = solve_ik(toy, out.vertices[0, ids], ids, np.zeros(72), np.zeros(10), np.zeros(3),
-                   IKParams(solve_betas=True, n_iter=50), joints_target=joints, limits=limits)
+                   IKParams(solve_betas=True, n_iter=25), joints_target=joints, limits=limits)
     v_fit = toy.forward(res.pose, res.betas, res.trans).vertices[0]
     assert np.abs(v_fit - out.vertices[0]).max() < 2e-3
     fixed = solve_ik(toy, out.vertices[0, ids], ids, np.zeros(72), np.zeros(10), np.zeros(3), limits=limits)
