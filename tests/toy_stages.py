@@ -76,6 +76,7 @@ class DoubleParams:
     fail_frame: int = -1
     crash_frame: int = -1
     only_sequence: str = ""  # fail_frame / crash_frame apply to this sequence only ("" = all)
+    pad_bytes: int = 0  # add this many seeded random bytes to the output (slow writes, for kill tests)
     log: str = ""
 
 
@@ -93,8 +94,11 @@ def double(params: DoubleParams, *, depth: dict, sequence: str, frame: int) -> d
     while time.perf_counter() < end:  # CPU-bound work for the speed-up benchmark
         acc += float(np.sum(np.sqrt(np.arange(2000.0))))
     x = _scale(depth["depth_mm"].astype(np.float64), params.scale)
+    out = {"x": x}
+    if params.pad_bytes:
+        out["pad"] = np.frombuffer(np.random.default_rng(frame).bytes(params.pad_bytes), np.uint8)
     _side_log(params.log, "double", sequence, frame, t0)
-    return {"x": {"x": x}}
+    return {"x": out}
 
 
 def accum(params: DoubleParams, *, x: dict, prev: dict | None) -> dict:
