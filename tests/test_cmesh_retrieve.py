@@ -71,6 +71,14 @@ def test_motion_only_subject_uses_all_its_sequences(model):
     assert source_sequences({"x": {"kind": "turntable"}, "y": {}}) == ("turntable", ["x"])
 
 
+def test_subject_that_never_turns_gets_no_back_frames(model):
+    rng = np.random.default_rng(4)
+    turning = turntable_states(model, 36, rng)  # frame t turned by 10 t degrees
+    states = turning[:6] + turning[31:]          # never more than 50 degrees from the camera
+    _, sel = retrieve({"m": states}, {"m": {"kind": "motion"}}, RetrieveParams(max_facing_deg=90.0))
+    assert len(sel["front"]) == 5 and sel["back"] == []
+
+
 def test_turn_root_is_a_rotation_about_the_pelvis(model):
     rng = np.random.default_rng(3)
     s = turntable_states(model, 1, rng)[0]

@@ -165,13 +165,14 @@ def _frame_bodies(model: BodyModel, state: Mapping[str, list[dict]], picks: list
 
 def fuse_group(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
                meta: Mapping[str, dict], model: BodyModel, canon: Mapping[str, np.ndarray],
-               selection: dict) -> tuple[Mesh, Mesh]:
+               selection: dict) -> tuple[Mesh, Mesh | None]:
     """Front and back fused surfaces of one subject.
 
     Returns
     -------
     front : Mesh in the front canonical pose, camera frame, normals out of the body
-    back : Mesh in the back canonical pose (facing away from the camera), camera frame
+    back : Mesh in the back canonical pose (facing away from the camera), camera frame;
+        None when no frame was retrieved for the back (a subject that never turned away)
     """
     camera = camera_from_meta(meta[selection["sequences"][0]])
     canonical = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
@@ -179,6 +180,11 @@ def fuse_group(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Map
     out = []
     for side, body in zip(("front", "back"), canonical):
         picks = selection[side]
+        if not picks:
+            if side == "front":
+                raise ValueError("no frame retrieved for the front canonical pose")
+            out.append(None)
+            continue
         clouds = [(cloud[seq][int(i)].vertices, cloud[seq][int(i)].faces) for seq, i in picks]
         v, f, n = fuse_clouds(clouds, _frame_bodies(model, state, picks), body, camera, params)
         if len(f) == 0:
@@ -196,6 +202,6 @@ def run(params: FusionParams, *, cloud: Mapping[str, list[Mesh]], state: Mapping
 STAGE = StageDef(
     name="fusion", fn=run, scope="group",
     inputs=("cloud", "state", "meta", "model", "canon", "selection"),
-    outputs={"front": Output("mesh"), "back": Output("mesh")}, params=FusionParams,
+    outputs={"front": Output("mesh"), "back": Output("mesh", optional=True)}, params=FusionParams,
     libraries=("numpy", "open3d", "pykdtree"),
     doc="pose-aligned TSDF fusion of the retrieved frames, front and back (paper section 5)")

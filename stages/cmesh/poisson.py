@@ -290,14 +290,14 @@ EXTREMITY_JOINTS = ("left_wrist", "right_wrist", "left_hand", "right_hand",
                     "left_ankle", "right_ankle", "left_foot", "right_foot")
 
 
-def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh, model: BodyModel,
+def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model: BodyModel,
                    canon: Mapping[str, np.ndarray]) -> Mesh:
     """The subject's consensus mesh from its fused front and back surfaces.
 
     Parameters
     ----------
     front : Mesh in the front canonical pose (vertex normals out of the body)
-    back : Mesh in the back canonical pose
+    back : Mesh in the back canonical pose, or None (no back frames: the body model fills the back)
     canon : retrieve's canonical parameters (front_pose, back_pose, betas, trans)
 
     Returns
@@ -308,6 +308,8 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh, model: BodyMo
                                          canon["betas"], canon["trans"])
     surfaces = []
     for mesh, body in ((front, body_front), (back, body_back)):
+        if mesh is None:
+            continue
         n = mesh.vertex_normals
         if n is None:
             n = vertex_normals(mesh.vertices, mesh.faces)
@@ -319,7 +321,7 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh, model: BodyMo
     return Mesh(v, f, vertex_normals=vertex_normals(v, f).astype(np.float32))
 
 
-def run(params: PoissonParams, *, front: Mesh, back: Mesh, model: dict, canon: dict) -> dict:
+def run(params: PoissonParams, *, front: Mesh, back: Mesh | None, model: dict, canon: dict) -> dict:
     return {"cmesh": consensus_mesh(params, front, back, BodyModel.from_arrays(model), canon)}
 
 

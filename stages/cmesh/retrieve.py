@@ -62,6 +62,18 @@ def turn_root(pose: np.ndarray, joints: np.ndarray, axis: np.ndarray, angle_rad:
     return out, J_turned
 
 
+def facing(pose: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """(3,) float64 unit direction the subject faces, camera frame.
+
+    Parameters
+    ----------
+    pose : (72,) float, axis-angle, root first (the root rotation is camera from model)
+    forward : (3,) float, the subject's front in the body model's frame (SMPL: +z)
+    """
+    d = Rotation.from_rotvec(np.asarray(pose, np.float64)[:3]).apply(np.asarray(forward, np.float64))
+    return d / np.linalg.norm(d)
+
+
 def joint_distance(candidates: np.ndarray, target: np.ndarray, pivot: int) -> np.ndarray:
     """Mean per-joint distance between root-aligned joint sets.
 
@@ -123,10 +135,17 @@ def _joints(joints: np.ndarray) -> np.ndarray:
 class RetrieveParams:
     n_frames: int = 5              # frames retrieved per canonical pose (paper: 5)
     back_angle_deg: float = 180.0  # the back canonical pose: root turned by this about the vertical
+    max_facing_deg: float = 60.0   # a retrieved frame faces within this of its canonical pose
 
     def __post_init__(self) -> None:
         if self.n_frames < 1:
             raise ValueError(f"RetrieveParams.n_frames must be >= 1, got {self.n_frames}")
+        if not 0 < self.max_facing_deg <= 180:
+            raise ValueError(f"RetrieveParams.max_facing_deg must be in (0, 180], got {self.max_facing_deg}")
+
+
+# The subject's front in the body model's frame (SMPL convention, stages/body/model.py: Z to the front).
+MODEL_FORWARD = np.array([0.0, 0.0, 1.0])
 
 
 def source_sequences(meta: Mapping[str, dict]) -> tuple[str, list[str]]:
@@ -158,7 +177,10 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     canon : arrays dict: front_pose (72,), back_pose (72,), betas (10,), trans (3,) (the
         back pose shares the front's betas and trans), front_joints (24, 3), back_joints (24, 3)
     selection : json dict: {"source": "turntable" | "motion", "sequences": [...],
-        "front": [[sequence, frame], ...], "back": [[sequence, frame], ...]}, nearest first
+        "front": [[sequence, frame], ...], "back": [[sequence, frame], ...]}, nearest first.
+        Only frames facing within ``max_facing_deg`` of a canonical pose are retrieved for
+        it, so "back" is empty for a subject that never turned away from the camera (a
+        front-facing cloud fused as a back would put a second, inside-out front in the mesh).
     """
     kind, names = source_sequences(meta)
     missing = [n for n in names if not states.get(n)]
@@ -174,10 +196,15 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     front_joints = joints[0]
     axis = up_axis(front_joints, pelvis, neck)
     back_pose, back_joints = turn_root(front_pose, front_joints, axis, np.deg2rad(params.back_angle_deg), pelvis)
+    faces = np.stack([facing(s["pose"], MODEL_FORWARD) for s in frames])
+    cos_max = np.cos(np.deg2rad(params.max_facing_deg))
     picks = {}
-    for side, target in (("front", front_joints), ("back", back_joints)):
-        idx = nearest_frames(joints, target, params.n_frames, pelvis, valid)
+    for side, pose, target in (("front", front_pose, front_joints), ("back", back_pose, back_joints)):
+        ok = valid & (faces @ facing(pose, MODEL_FORWARD) >= cos_max)
+        idx = nearest_frames(joints, target, params.n_frames, pelvis, ok) if ok.any() else []
         picks[side] = [[refs[i][0], int(refs[i][1])] for i in idx]
+    if not picks["front"]:
+        raise ValueError(f"no unflagged frame of {names} faces like the first frame of {names[0]!r}")
     canon = {"front_pose": front_pose, "back_pose": back_pose,
              "betas": np.asarray(first["betas"], np.float64), "trans": np.asarray(first["trans"], np.float64),
              "front_joints": front_joints, "back_joints": back_joints}

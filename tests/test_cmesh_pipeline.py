@@ -1,0 +1,99 @@
+"""The consensus-mesh stages chained on a clothed toy body seen by a depth camera."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from runner.types import Mesh
+from stages.body.model import BodyModel
+from stages.body.toy import make_toy_model
+from stages.cmesh import arap, fusion, poisson, retrieve
+from stages.cmesh.arap import surface_distance
+from stages.cmesh.poisson import is_closed_manifold, vertex_normals
+from stages.cmesh.skinning import PosedBody
+from stages.seq.camera import KINECT_V2
+from stages.seq.render import depth_to_mm, render_depth
+from stages.track.triangulate import triangulate_depth
+
+R_CAM_FROM_MODEL = Rotation.from_rotvec([np.pi, 0.0, 0.0])
+CLOTH_M = 0.015  # the "clothes": the body surface pushed out by 1.5 cm
+TRANS = np.array([0.0, 0.1, 2.5])
+
+
+def clothed(model, pose, betas, trans):
+    v = model.forward(pose, betas, trans).vertices[0]
+    return v + CLOTH_M * vertex_normals(v, model.faces)
+
+
+def sequence(model, betas, turns_rad, rng):
+    """Ground-truth states (used as the 'tracked' body) and depth point-cloud meshes."""
+    states, clouds = [], []
+    for ang in turns_rad:
+        pose = np.zeros(72)
+        pose[3:] = rng.normal(size=69) * 0.03
+        pose[16 * 3 + 2], pose[17 * 3 + 2] = -1.1, 1.1   # arms down, an A pose
+        pose[:3] = (Rotation.from_rotvec([0.0, ang, 0.0]) * R_CAM_FROM_MODEL).as_rotvec()
+        out = model.forward(pose, betas, TRANS)
+        depth = render_depth(clothed(model, pose, betas, TRANS), model.faces, KINECT_V2).depth_m
+        v, f, n, _ = triangulate_depth(depth_to_mm(depth), KINECT_V2.to_json())
+        states.append({"pose": pose, "betas": betas, "trans": TRANS, "joints": out.joints[0],
+                       "flagged": np.array(False)})
+        clouds.append(Mesh(v, f, vertex_normals=n))
+    return states, clouds
+
+
+def build(arrays, states, clouds, kind):
+    meta = {"s": {"kind": kind, "camera": KINECT_V2.to_json(), "subject": "toy"}}
+    r = retrieve.run(retrieve.RetrieveParams(n_frames=3), state={"s": states}, meta=meta)
+    fu = fusion.run(fusion.FusionParams(), cloud={"s": clouds}, state={"s": states}, meta=meta,
+                    model=arrays, canon=r["canon"], selection=r["selection"])
+    cm = poisson.run(poisson.PoissonParams(depth=7, target_vertices=3000), front=fu["front"],
+                     back=fu["back"], model=arrays, canon=r["canon"])["cmesh"]
+    return r, fu, cm
+
+
+def distances_to(points, vertices, faces):
+    return surface_distance(points, PosedBody(vertices, np.zeros((len(vertices), 3, 3)), faces))
+
+
+@pytest.fixture(scope="module")
+def toy():
+    arrays = make_toy_model(n_around=10, n_rings=5)
+    return arrays, BodyModel.from_arrays(arrays), np.random.default_rng(0).normal(size=10) * 0.3
+
+
+def test_turntable_consensus_mesh_is_closed_and_fits_the_clothes(toy):
+    arrays, model, betas = toy
+    rng = np.random.default_rng(1)
+    states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng)
+    r, fu, cm = build(arrays, states, clouds, "turntable")
+    assert [f for _, f in r["selection"]["back"]][0] == 6
+    assert fu["back"] is not None
+    assert is_closed_manifold(cm.vertices, cm.faces)
+    c = r["canon"]
+    gt = clothed(model, c["front_pose"], c["betas"], c["trans"])
+    body = model.forward(c["front_pose"], c["betas"], c["trans"]).vertices[0]
+    d_cmesh = np.median(distances_to(cm.vertices, gt, model.faces))
+    d_body = np.median(distances_to(body, gt, model.faces))
+    assert d_cmesh < 0.5 * d_body  # the consensus mesh is nearer the clothes than the body model
+    # reposed to another frame, it stays near that frame's clothes
+    t = 4
+    posed = arap.run(arap.ArapParams(), cmesh=cm, canon=c, state=states[t], model=arrays)["cmesh_posed"]
+    gt_t = clothed(model, states[t]["pose"], betas, TRANS)
+    assert np.median(distances_to(posed.vertices, gt_t, model.faces)) < 0.5 * CLOTH_M
+    np.testing.assert_array_equal(posed.faces, cm.faces)
+
+
+def test_motion_only_subject_still_gets_a_consensus_mesh(toy):
+    """Issue 6: a subject with only a motion sequence still gets a consensus mesh."""
+    arrays, model, betas = toy
+    rng = np.random.default_rng(2)
+    states, clouds = sequence(model, betas, np.deg2rad([0, 10, -10, 20, -20, 5]), rng)
+    r, fu, cm = build(arrays, states, clouds, "motion")
+    assert r["selection"]["source"] == "motion" and r["selection"]["back"] == []
+    assert fu["back"] is None
+    assert is_closed_manifold(cm.vertices, cm.faces)
+    c = r["canon"]
+    gt = clothed(model, c["front_pose"], c["betas"], c["trans"])
+    front = cm.vertices[:, 2] < TRANS[2] - 0.05   # the side the camera saw
+    assert np.median(distances_to(cm.vertices[front], gt, model.faces)) < 0.5 * CLOTH_M
