@@ -1,0 +1,353 @@
+"""Optimal-step non-rigid ICP (Amberg, Romdhani and Vetter 2007; paper, section 3.3).
+
+Every source vertex v_i has an affine transform X_i (4 x 3): v_i' = [v_i, 1] X_i. For a
+stiffness alpha and a landmark weight beta, X minimises
+
+    || W (D X - U) ||^2 + alpha^2 || (M kron G) X ||^2 + beta^2 || D_L X - U_L ||^2
+    + damping || X - X_prev ||^2
+
+with each landmark row weighted by N / L (L landmarks), so that at beta = 1 the
+landmarks weigh as much as all N data rows together whatever their number (the data
+term anchors the source tangentially at each iteration; a handful of landmarks with the
+weight of one vertex each could not move it).
+
+with D the (N, 4N) data matrix of the source, U the current closest target points, W
+the correspondence weights (0 or 1), M the (E, N) node-arc incidence matrix of the
+source's edges, G = diag(1, 1, 1, gamma) and (D_L, U_L) the landmarks. ``damping`` is
+a tiny Tikhonov term that keeps X where nothing constrains it (a component without a
+correspondence, or a target with no valid match at all) and the system positive
+definite, so that it is solved by a sparse Cholesky factorisation (cholespy) of the
+(4N, 4N) normal equations, three right-hand sides at once. The sparsity pattern and
+the stiffness part are assembled once; each solve only refills the 4 x 4 diagonal
+blocks. Closest points come from a k-d tree (pykdtree) over the target vertices.
+
+A correspondence (v_i', u_i) counts (w_i = 1) only when u_i is closer than
+``max_distance_m``, not on the target's border (Amberg), the normals at v_i' (of the
+deformed source) and u_i are within ``max_normal_angle_deg`` (45 in the paper), and
+v_i' is visible to the camera at the origin (paper): its normal faces the camera and
+no face of the deformed source lies in front of it along the camera ray
+(``meshops.visible_vertex_mask``).
+
+Stiffness falls geometrically from ``alpha_start`` to ``alpha_end`` (10 to 0.1) over
+``n_steps``; beta falls linearly from ``beta_start`` to ``beta_end`` (1 to 0). As in
+trimesh's implementation, the problem is solved in coordinates centred on the source's
+centroid and scaled by its bounding-box diagonal, so that the weights do not depend on
+the subject's size; inputs are never modified.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cholespy
+import numpy as np
+import scipy.sparse as sp
+from pykdtree.kdtree import KDTree
+from scipy.sparse.linalg import LinearOperator, cg
+
+from runner.types import Mesh
+from stages.track.meshops import (
+    boundary_vertex_mask,
+    check_mesh_arrays,
+    unique_edges,
+    vertex_normals,
+    visible_vertex_mask,
+)
+
+
+@dataclass(frozen=True)
+class NricpParams:
+    """Schedule and correspondence rules (distances in metres, angles in degrees)."""
+
+    alpha_start: float = 10.0
+    alpha_end: float = 0.1
+    beta_start: float = 1.0
+    beta_end: float = 0.0
+    n_steps: int = 5
+    iters_per_step: int = 3
+    gamma: float = 1.0
+    max_distance_m: float = 0.1
+    max_normal_angle_deg: float = 45.0
+    use_visibility: bool = True
+    occlusion_tol_m: float = 0.01
+    drop_target_border: bool = True
+    damping: float = 1e-4
+    point_to_plane: bool = True
+    tol: float = 1e-4
+    cg_rtol: float = 1e-8
+    cg_maxiter: int = 30
+
+    def __post_init__(self) -> None:
+        if not (self.alpha_start > 0 and self.alpha_end > 0):
+            raise ValueError(f"stiffness must be > 0, got {self.alpha_start} -> {self.alpha_end}")
+        if self.beta_start < 0 or self.beta_end < 0:
+            raise ValueError(f"landmark weights must be >= 0, got {self.beta_start} -> {self.beta_end}")
+        if self.n_steps < 1 or self.iters_per_step < 1:
+            raise ValueError(f"need n_steps, iters_per_step >= 1, got {self.n_steps}, {self.iters_per_step}")
+        if not 0 < self.max_normal_angle_deg <= 180:
+            raise ValueError(f"max_normal_angle_deg must be in (0, 180], got {self.max_normal_angle_deg}")
+        if not (self.max_distance_m > 0 and self.damping > 0 and self.gamma > 0):
+            raise ValueError(
+                f"max_distance_m, damping, gamma must be > 0, got {self.max_distance_m}, {self.damping}, {self.gamma}"
+            )
+
+    def schedule(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n_steps,) stiffness alphas (geometric) and landmark betas (linear)."""
+        alphas = np.geomspace(self.alpha_start, self.alpha_end, self.n_steps)
+        betas = np.linspace(self.beta_start, self.beta_end, self.n_steps)
+        return alphas, betas
+
+
+class _NormalEquations:
+    """The (4N, 4N) normal matrix on a fixed CSR pattern: stiffness plus 4 x 4 diagonal blocks.
+
+    Edges are weighted by 1 / length (normalised coordinates), as in trimesh's
+    implementation, so that the stiffness term approximates the integral of |grad X|^2
+    and the weights mean the same at any source resolution.
+    """
+
+    def __init__(self, vh: np.ndarray, edges: np.ndarray, gamma: float) -> None:
+        n = len(vh)
+        self.n = n
+        length = np.linalg.norm(vh[edges[:, 0], :3] - vh[edges[:, 1], :3], axis=1)
+        floor = np.median(length) * 1e-3 if len(length) else 1.0
+        inv = 1.0 / np.maximum(length, floor)
+        inc = sp.coo_matrix(
+            ((np.array([[-1.0, 1.0]]) * inv[:, None]).ravel(), (np.repeat(np.arange(len(edges)), 2), edges.ravel())),
+            shape=(len(edges), n),
+        ).tocsr()
+        stiff = sp.kron(inc.T @ inc, sp.diags([1.0, 1.0, 1.0, gamma**2]), format="csr")
+        r = np.repeat(np.arange(n) * 4, 16) + np.tile(np.repeat(np.arange(4), 4), n)
+        c = np.repeat(np.arange(n) * 4, 16) + np.tile(np.tile(np.arange(4), 4), n)
+        pattern = (abs(stiff) + sp.csr_matrix((np.ones(16 * n), (r, c)), shape=(4 * n, 4 * n))).tocsr()
+        pattern.sort_indices()
+        self.indptr = pattern.indptr.astype(np.int32)
+        self.indices = pattern.indices.astype(np.int32)
+        self.shape = pattern.shape
+        # where the stiffness entries and the diagonal-block entries sit in the pattern's data
+        lookup = sp.csr_matrix((np.arange(pattern.nnz) + 1.0, pattern.indices, pattern.indptr), shape=pattern.shape)
+        stiff = stiff.tocoo()
+        self.stiff_pos = np.asarray(lookup[stiff.row, stiff.col]).ravel().astype(np.int64) - 1
+        self.stiff_val = stiff.data
+        self.block_pos = np.asarray(lookup[r, c]).ravel().astype(np.int64) - 1
+        self.outer = np.einsum("ni,nj->nij", vh, vh)  # (N, 4, 4)
+        self.nnz = pattern.nnz
+
+    def values(self, alpha: float, diag_w: np.ndarray, damping: float) -> np.ndarray:
+        """(nnz,) data of alpha^2 S + blockdiag(diag_w_i vh_i vh_i^T + damping I)."""
+        data = np.zeros(self.nnz)
+        data[self.stiff_pos] = alpha**2 * self.stiff_val
+        data[self.block_pos] += (diag_w[:, None, None] * self.outer + damping * np.eye(4)).ravel()
+        return data
+
+    def factor(self, data: np.ndarray) -> cholespy.CholeskySolverD:
+        return cholespy.CholeskySolverD(4 * self.n, self.indptr, self.indices, data, cholespy.MatrixType.CSR)
+
+    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+def _chol_solve(factor: cholespy.CholeskySolverD, b: np.ndarray) -> np.ndarray:
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    x = np.zeros_like(b)
+    factor.solve(b, x)
+    return x
+
+
+def _pcg(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, factor, rtol: float, maxiter: int) -> np.ndarray | None:
+    """Solve A X = B column by column by conjugate gradients preconditioned with an earlier
+    factorisation of a nearby matrix (same stiffness, slightly different weights); None
+    when a column does not converge in ``maxiter`` iterations."""
+    M = LinearOperator(A.shape, matvec=lambda r: _chol_solve(factor, r.ravel()), dtype=np.float64)
+    out = np.empty_like(B)
+    for k in range(B.shape[1]):
+        x, info = cg(A, B[:, k], x0=X0[:, k], rtol=rtol, atol=0.0, maxiter=maxiter, M=M)
+        if info != 0:
+            return None
+        out[:, k] = x
+    return out
+
+
+def _closest_on_tangent_plane(p: np.ndarray, q: np.ndarray, nq: np.ndarray) -> np.ndarray:
+    """(N, 3) foot of p on the plane through its closest target vertex q with normal nq:
+    a first-order closest point on the target surface (Amberg's closest points), free of
+    the bias of snapping to the target's vertices."""
+    return p - np.einsum("ij,ij->i", p - q, nq)[:, None] * nq
+
+
+def _normalise(src_v: np.ndarray) -> tuple[np.ndarray, float]:
+    centroid = src_v.mean(axis=0)
+    extent = src_v.max(axis=0) - src_v.min(axis=0)
+    scale = float(np.linalg.norm(extent))
+    if not scale > 0:
+        raise ValueError(f"source mesh has zero extent: bounding box {extent}")
+    return centroid, scale
+
+
+def nricp(
+    src: Mesh,
+    dst: Mesh,
+    landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+    params: NricpParams = NricpParams(),
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Deform ``src`` onto ``dst`` (both in the camera frame, metres).
+
+    Parameters
+    ----------
+    src : Mesh, source (N vertices, F faces; faces give edges, normals and visibility)
+    dst : Mesh, target; its vertex_normals are used when present, else computed from its
+        faces (a target without faces needs vertex_normals)
+    landmarks : optional ((L,) int source vertex indices, (L, 3) float target positions, metres)
+    params : NricpParams
+
+    Returns
+    -------
+    vertices : (N, 3) float64, deformed source, metres, camera frame
+    diagnostics : dict of (I,) arrays over the I iterations run: ``residual_m`` (mean
+        distance of the valid correspondences before each solve), ``n_valid``, ``alpha``,
+        ``beta``; and ``final_residual_m`` (0-d, after the last solve, same rules)
+    """
+    sv, sf = check_mesh_arrays(src.vertices, src.faces)
+    dv, df = check_mesh_arrays(dst.vertices, dst.faces)
+    if len(sf) == 0:
+        raise ValueError(f"source mesh needs faces for its edges, got {sf.shape}")
+    if len(dv) == 0:
+        raise ValueError(f"target mesh is empty: {dv.shape}")
+    if dst.vertex_normals is not None:
+        dn = np.asarray(dst.vertex_normals, dtype=np.float64)
+    elif len(df):
+        dn = vertex_normals(dv, df)
+    else:
+        raise ValueError("target without faces needs vertex_normals")
+    lm_idx, lm_pos = _check_landmarks(landmarks, len(sv))
+
+    n = len(sv)
+    centroid, scale = _normalise(sv)
+    vh = np.concatenate([(sv - centroid) / scale, np.ones((n, 1))], axis=1)  # (N, 4)
+    system = _NormalEquations(vh, unique_edges(sf), params.gamma)
+    X = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (n, 1))  # (4N, 3)
+    tree = KDTree(dv)
+    dst_ok = ~boundary_vertex_mask(df, len(dv)) if (params.drop_target_border and len(df)) else np.ones(len(dv), bool)
+    cos_max = np.cos(np.deg2rad(params.max_normal_angle_deg))
+    lm_target = (lm_pos - centroid) / scale
+
+    def correspondences(X):
+        cur = np.einsum("ni,nij->nj", vh, X.reshape(n, 4, 3)) * scale + centroid
+        dist, j = tree.query(cur, k=1)
+        j = j.astype(np.int64)
+        nrm = vertex_normals(cur, sf)
+        ok = (dist < params.max_distance_m) & dst_ok[j]
+        ok &= np.einsum("ij,ij->i", nrm, dn[j]) >= cos_max
+        if params.use_visibility:
+            ok &= visible_vertex_mask(cur, sf, nrm, occlusion_tol_m=params.occlusion_tol_m)
+        return ok, j, dist, cur
+
+    record = {"residual_m": [], "n_valid": [], "alpha": [], "beta": []}
+    alphas, betas = params.schedule()
+    for alpha, beta in zip(alphas, betas):
+        factor = None
+        for _ in range(params.iters_per_step):
+            ok, j, dist, cur = correspondences(X)
+            record["residual_m"].append(float(dist[ok].mean()) if ok.any() else np.nan)
+            record["n_valid"].append(int(ok.sum()))
+            record["alpha"].append(alpha)
+            record["beta"].append(beta)
+            w = ok.astype(np.float64)
+            foot = _closest_on_tangent_plane(cur, dv[j], dn[j]) if params.point_to_plane else dv[j]
+            target = (foot - centroid) / scale
+            rhs = (w[:, None, None] * vh[:, :, None] * target[:, None, :]).copy()  # (N, 4, 3)
+            diag_w = w.copy()
+            if len(lm_idx) and beta > 0:
+                w_lm = beta**2 * n / len(lm_idx)  # at beta = 1 landmarks weigh as much as all data rows
+                np.add.at(diag_w, lm_idx, w_lm)
+                np.add.at(rhs, lm_idx, w_lm * vh[lm_idx, :, None] * lm_target[:, None, :])
+            if not diag_w.any():
+                break  # nothing pulls: X stays (the damping term alone would keep it)
+            rhs += params.damping * X.reshape(n, 4, 3)
+            data = system.values(alpha, diag_w, params.damping)
+            # solve for the increment: A dX = B - A X, better conditioned than A X = B
+            resid = rhs.reshape(4 * n, 3) - system.matrix(data) @ X
+            dX = None
+            if factor is not None:  # reuse this stiffness step's factorisation as a preconditioner
+                dX = _pcg(system.matrix(data), resid, np.zeros_like(resid), factor, params.cg_rtol, params.cg_maxiter)
+            if dX is None:
+                factor = system.factor(data)
+                dX = _chol_solve(factor, resid)
+            X_new = X + dX
+            change = np.linalg.norm(X_new - X) / np.sqrt(n)
+            X = X_new
+            if change < params.tol:
+                break
+    ok, _, dist, _ = correspondences(X)
+    vertices = np.einsum("ni,nij->nj", vh, X.reshape(n, 4, 3)) * scale + centroid
+    diagnostics = {k: np.asarray(v) for k, v in record.items()}
+    diagnostics["final_residual_m"] = np.asarray(float(dist[ok].mean()) if ok.any() else np.nan)
+    return vertices, diagnostics
+
+
+def _check_landmarks(landmarks, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if landmarks is None:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    idx, pos = landmarks
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    pos = np.asarray(pos, dtype=np.float64)
+    if pos.shape != (len(idx), 3):
+        raise ValueError(f"landmark positions must be ({len(idx)}, 3), got {pos.shape}")
+    if len(idx) and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"landmark indices must be in [0, {n}), got min {idx.min()}, max {idx.max()}")
+    return idx, pos
+
+
+def sihks_landmarks(
+    src_pts: np.ndarray,
+    src_desc: np.ndarray,
+    dst_pts: np.ndarray,
+    dst_desc: np.ndarray,
+    radius: float,
+    *,
+    dst_valid: np.ndarray | None = None,
+    k: int = 32,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks from SIHKS matches searched only within a small spatial neighbourhood.
+
+    SIHKS cannot tell symmetric body parts apart (paper, section 4), so each source point
+    is matched to the target point of most similar descriptor (Euclidean) among the ``k``
+    target points nearest to its own position and closer than ``radius``.
+
+    Parameters
+    ----------
+    src_pts : (L, 3) float, metres, camera frame: the landmark candidates (e.g. M_t's
+        vertices near the joints)
+    src_desc : (L, D) float, their SIHKS
+    dst_pts : (P, 3) float, metres, camera frame (e.g. M_t+1's vertices)
+    dst_desc : (P, D) float
+    radius : float, metres
+    dst_valid : optional (P,) bool, target points allowed (e.g. sihks' ``valid``)
+    k : int, candidates examined per source point
+
+    Returns
+    -------
+    src_index : (L',) int64, rows of src_pts that found a match
+    dst_index : (L',) int64, the matched rows of dst_pts
+    """
+    sp_ = np.asarray(src_pts, dtype=np.float64).reshape(-1, 3)
+    dp = np.asarray(dst_pts, dtype=np.float64).reshape(-1, 3)
+    sd, dd = np.asarray(src_desc, dtype=np.float64), np.asarray(dst_desc, dtype=np.float64)
+    if sd.shape[0] != len(sp_) or dd.shape[0] != len(dp) or sd.shape[1:] != dd.shape[1:]:
+        raise ValueError(f"descriptors {sd.shape}, {dd.shape} do not fit points {sp_.shape}, {dp.shape}")
+    if not radius > 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    allowed = np.flatnonzero(np.ones(len(dp), bool) if dst_valid is None else np.asarray(dst_valid, bool))
+    empty = np.zeros(0, np.int64)
+    if len(sp_) == 0 or len(allowed) == 0:
+        return empty, empty
+    k = min(k, len(allowed))
+    dist, nn = KDTree(dp[allowed]).query(sp_, k=k, distance_upper_bound=radius)
+    dist, nn = dist.reshape(len(sp_), k), nn.reshape(len(sp_), k).astype(np.int64)
+    found = np.isfinite(dist)
+    cand = allowed[np.where(found, nn, 0)]
+    cost = np.where(found, np.linalg.norm(dd[cand] - sd[:, None, :], axis=2), np.inf)
+    best = np.argmin(cost, axis=1)
+    ok = np.isfinite(cost[np.arange(len(sp_)), best])
+    return np.flatnonzero(ok).astype(np.int64), cand[np.arange(len(sp_)), best][ok]
+
