@@ -169,7 +169,8 @@ def drift_per_pair(tracked: np.ndarray, reference: np.ndarray) -> np.ndarray:
     if len(a) != len(b) or len(a) == 0:
         raise ValueError(f"tracked has {len(a)} frames and reference {len(b)}; need the same, at least 1")
     corr = nearest_index(a[0], b[0])
-    d = np.linalg.norm(a - b[:, corr], axis=2)
+    diff = a - b[:, corr]
+    d = np.sqrt(np.einsum("tni,tni->tn", diff, diff))
     return np.diff(d, axis=0)
 
 

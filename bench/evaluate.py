@@ -1,0 +1,67 @@
+"""Benchmark: the evaluate stage on a 300-frame sequence against 10k-vertex ground truth.
+
+Target (issue 7): at most 5 s. Synthetic but surface-like data: the ground truth is a
+10k-vertex ellipsoid surface moving over 300 frames, the tracked body a 7k-vertex
+surface near it, the posed consensus mesh a 10k-vertex one, with per-frame noise.
+Prints medians over repeats; the machine is shared with other engineers, so figures
+are upper bounds of what an idle machine gives.
+
+    .venv/bin/python bench/evaluate.py [--frames 300] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from runner.types import Mesh, NoParams  # noqa: E402
+from stages.evaluate import evaluate  # noqa: E402
+
+
+def surface(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) float64 points on an ellipsoid roughly a body's size, metres."""
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return v * [0.25, 0.85, 0.15]
+
+
+def sequence(T: int, rng: np.random.Generator) -> dict:
+    gt0, body0, cm0 = surface(rng, 10_000), surface(rng, 7_000), surface(rng, 10_000)
+    path = np.cumsum(rng.normal(scale=0.005, size=(T, 3)), axis=0) + [0.0, 0.0, 2.5]
+    empty = np.zeros((0, 3), np.int32)
+    gt = [Mesh(gt0 + p, empty) for p in path]
+    body = [Mesh(body0 * 1.02 + p + rng.normal(scale=0.003, size=body0.shape), empty) for p in path]
+    cmesh = [Mesh(cm0 * 1.01 + p + rng.normal(scale=0.002, size=cm0.shape), empty) for p in path]
+    state = [{"residual_m": np.array(0.0)} for _ in range(T)]
+    return dict(body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    inputs = sequence(args.frames, np.random.default_rng(0))
+    times, cpu = [], []
+    for _ in range(args.repeats):
+        t, c = time.perf_counter(), time.process_time()
+        m = evaluate.run(NoParams(), **inputs)["metrics"]
+        times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    print(f"evaluate: {args.frames} frames, gt 10000 / body 7000 / cmesh 10000 vertices, "
+          f"body + cmesh vs gt: median {np.median(times):.2f} s over {args.repeats} "
+          f"(min {min(times):.2f} s; target <= 5 s); CPU time median {np.median(cpu):.2f} s "
+          f"(2 cores; load average {os.getloadavg()[0]:.2f})")
+    print(f"  body d95 {1000 * m['body']['hausdorff_m']['95']:.2f} mm, cmesh d95 "
+          f"{1000 * m['cmesh']['hausdorff_m']['95']:.2f} mm, reduction d95 {m['reduction_pct']['95']:.1f}%")
+
+
+if __name__ == "__main__":
+    main()
