@@ -1,0 +1,237 @@
+"""Pose and shape refinement by local energy minimisation (paper section 3.5).
+
+E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
+
+- E1 = mean_i |V_f(i) - V_i|^2: each target point V_i (the depth point cloud, metres) and
+  its nearest neighbour V_f(i) among the *visible* body-model vertices (normal facing the
+  camera at the origin of the frame). The mean (rather than the paper's sum) keeps alpha
+  independent of the number of points. Pairs farther than ``max_pair_m`` are dropped.
+- E2 = sum_j |theta_j - clamp(theta_j)|^2 over the 72 pose components (joint limits).
+- E3 = sum_k |theta_k - theta_k^prev|^2 over the 72 pose components (temporal smoothness),
+  when the previous frame's pose is given.
+- The shape prior (not in the paper) keeps betas near the population when the visible
+  data say little about shape; set it to 0 to follow the paper exactly.
+
+Theta = pose (72), betas (10), trans (3). E is a sum of squares; it is minimised either by
+L-BFGS-B (scipy, the paper's quasi-Newton choice) with exact gradients from the body
+model's Jacobian, or (``method="least_squares"``) by scipy's trust-region least squares
+with the exact Jacobian of the residuals, which needs far fewer evaluations. Never by
+finite differences. Correspondences and visibility are recomputed ``n_outer`` times
+(each time the optimiser runs with them fixed). All geometry in the camera frame, metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import trimesh
+from pykdtree.kdtree import KDTree
+from scipy.optimize import least_squares, minimize
+
+from stages.body.limits import DEFAULT_LIMITS_CSV, JointLimits, load_joint_limits
+from stages.body.model import BodyModel
+from stages.body.names import N_BETAS, N_POSE
+
+N_THETA = N_POSE + N_BETAS + 3
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    alpha: float = 1e4  # per m^2 of mean squared distance: 1 cm RMS costs 1
+    beta: float = 100.0  # per rad^2 outside the joint limits
+    gamma: float = 1.0  # per rad^2 of change since the previous frame
+    shape_prior: float = 1e-2  # per unit beta^2
+    n_outer: int = 3  # correspondence / visibility updates
+    max_iter: int = 30  # L-BFGS-B iterations per outer step
+    max_pair_m: float = 0.1
+    n_model_vertices: int = 2000  # body-model vertices considered (evenly subsampled)
+    optimise_shape: bool = True
+    method: Literal["lbfgsb", "least_squares"] = "lbfgsb"
+    limits_csv: Path = DEFAULT_LIMITS_CSV
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """pose (72,), betas (10,), trans (3,); energy before/after; rms_m of the final pairs."""
+
+    pose: np.ndarray
+    betas: np.ndarray
+    trans: np.ndarray
+    energy_start: float
+    energy_end: float
+    rms_m: float
+    n_pairs: int
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """Fixed correspondences: target point i pairs with model vertex vertex_ids[slot[i]].
+
+    vertex_ids : (K,) int, unique model vertices used; slot : (P,) int into vertex_ids;
+    points : (P, 3) float64 target points, metres
+    """
+
+    vertex_ids: np.ndarray
+    slot: np.ndarray
+    points: np.ndarray
+
+
+def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
+                        pose_prev: np.ndarray | None, params: RefineParams) -> tuple[float, np.ndarray]:
+    """E(Theta) for fixed pairs, and its exact gradient.
+
+    Parameters
+    ----------
+    theta : (85,) float, pose (72), betas (10), trans (3)
+
+    Returns
+    -------
+    (float, (85,) float64)
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    pose, betas, trans = theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]
+    grad = np.zeros(N_THETA)
+    e = 0.0
+    n = len(pairs.points)
+    if n:
+        jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
+        diff = jac.vertex_positions[pairs.slot] - pairs.points  # (P, 3)
+        e += params.alpha * float(np.sum(diff * diff)) / n
+        # sum of residuals per model vertex, then one contraction with its Jacobian
+        r = np.zeros((len(pairs.vertex_ids), 3))
+        np.add.at(r, pairs.slot, diff)
+        grad += (2.0 * params.alpha / n) * np.einsum("kc,kcp->p", r, jac.vertices)
+    viol = limits.violation(pose)
+    e += params.beta * float(viol @ viol)
+    grad[:N_POSE] += 2.0 * params.beta * viol
+    if pose_prev is not None:
+        dp = pose - pose_prev
+        e += params.gamma * float(dp @ dp)
+        grad[:N_POSE] += 2.0 * params.gamma * dp
+    e += params.shape_prior * float(betas @ betas)
+    grad[N_POSE:N_POSE + N_BETAS] += 2.0 * params.shape_prior * betas
+    return e, grad
+
+
+def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
+                           pose_prev: np.ndarray | None, params: RefineParams) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals r (R,) with ``E = r @ r`` for fixed pairs, and their exact Jacobian (R, 85)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    pose, betas, trans = theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]
+    r, rows = [], []
+    n = len(pairs.points)
+    if n:
+        jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
+        s = np.sqrt(params.alpha / n)
+        r.append(s * (jac.vertex_positions[pairs.slot] - pairs.points).ravel())
+        rows.append(s * jac.vertices[pairs.slot].reshape(-1, N_THETA))
+    eye = np.eye(N_THETA)
+    viol = limits.violation(pose)
+    r.append(np.sqrt(params.beta) * viol)
+    rows.append(np.sqrt(params.beta) * eye[:N_POSE] * (viol != 0)[:, None])
+    if pose_prev is not None:
+        r.append(np.sqrt(params.gamma) * (pose - pose_prev))
+        rows.append(np.sqrt(params.gamma) * eye[:N_POSE])
+    r.append(np.sqrt(params.shape_prior) * betas)
+    rows.append(np.sqrt(params.shape_prior) * eye[N_POSE:N_POSE + N_BETAS])
+    return np.concatenate(r), np.concatenate(rows)
+
+
+def _solve_least_squares(theta, free, model, pairs, lim, pose_prev, params):
+    """Trust-region least squares over the free components; returns (theta, energy)."""
+    last = {}  # this call's cache: residuals and Jacobian share one model evaluation
+
+    def full(x):
+        t = theta.copy()
+        t[free] = x
+        return t
+
+    def both(x):
+        if last.get("x") is None or not np.array_equal(last["x"], x):
+            r, J = residuals_and_jacobian(full(x), model, pairs, lim, pose_prev, params)
+            last.update(x=x.copy(), r=r, J=J[:, free])
+        return last
+
+    res = least_squares(lambda x: both(x)["r"], theta[free], jac=lambda x: both(x)["J"], method="trf",
+                        max_nfev=params.max_iter, x_scale="jac")
+    return full(res.x), float(2.0 * res.cost)
+
+
+def _subsample(n_verts: int, k: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n_verts - 1, min(k, n_verts)).astype(np.int64))
+
+
+def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidates: np.ndarray,
+               max_pair_m: float) -> Pairs:
+    """Nearest visible model vertex (among ``candidates``) for every target point.
+
+    Visible: the posed vertex normal faces the camera at the frame's origin
+    (``dot(n, v) < 0``); self-occlusion is not modelled.
+    """
+    out = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:])
+    v = out.vertices[0]
+    normals = trimesh.Trimesh(v, model.faces, process=False).vertex_normals
+    cand = candidates[np.einsum("nc,nc->n", normals[candidates], v[candidates]) < 0]
+    if cand.size == 0 or len(points) == 0:
+        return Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+    dist, idx = KDTree(v[cand]).query(points, k=1)
+    keep = dist <= max_pair_m
+    used, slot = np.unique(cand[idx[keep]], return_inverse=True)
+    return Pairs(used, slot.astype(np.int64), points[keep])
+
+
+def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
+           params: RefineParams = RefineParams(), pose_prev: np.ndarray | None = None,
+           limits: JointLimits | None = None) -> RefineResult:
+    """Refine pose, shape and translation against a target point cloud.
+
+    Parameters
+    ----------
+    model : BodyModel
+    points : (P, 3) float, target points (the frame's point cloud), camera frame, metres
+    pose : (72,), betas : (10,), trans : (3,): the starting estimate (e.g. from IK)
+    params : RefineParams
+    pose_prev : (72,) previous frame's pose for E3, or None
+    limits : JointLimits (default: read from ``params.limits_csv``)
+
+    Returns
+    -------
+    RefineResult (inputs are not modified)
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got {points.shape}")
+    if pose_prev is not None:
+        pose_prev = np.asarray(pose_prev, dtype=np.float64).reshape(N_POSE)
+    if params.method not in ("lbfgsb", "least_squares"):
+        raise ValueError(f"method must be 'lbfgsb' or 'least_squares', got {params.method!r}")
+    lim = limits if limits is not None else load_joint_limits(params.limits_csv)
+    theta = np.concatenate([np.asarray(pose, float).reshape(N_POSE), np.asarray(betas, float).reshape(N_BETAS),
+                            np.asarray(trans, float).reshape(3)])
+    candidates = _subsample(model.n_verts, params.n_model_vertices)
+    bounds = [(None, None)] * N_THETA
+    free = np.ones(N_THETA, dtype=bool)
+    if not params.optimise_shape:
+        bounds[N_POSE:N_POSE + N_BETAS] = [(b, b) for b in theta[N_POSE:N_POSE + N_BETAS]]
+        free[N_POSE:N_POSE + N_BETAS] = False
+    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+    e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
+    e_end = e_start
+    for outer in range(params.n_outer):
+        if outer:
+            pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+        if params.method == "least_squares":
+            theta, e_end = _solve_least_squares(theta, free, model, pairs, lim, pose_prev, params)
+        else:
+            res = minimize(energy_and_gradient, theta, args=(model, pairs, lim, pose_prev, params), jac=True,
+                           method="L-BFGS-B", bounds=bounds, options={"maxiter": params.max_iter})
+            theta, e_end = res.x, float(res.fun)
+    diff = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]).vertices[0][
+        pairs.vertex_ids[pairs.slot]] - pairs.points
+    rms = float(np.sqrt(np.mean(np.sum(diff ** 2, axis=1)))) if len(diff) else float("nan")
+    return RefineResult(pose=theta[:N_POSE].copy(), betas=theta[N_POSE:N_POSE + N_BETAS].copy(),
+                        trans=theta[N_POSE + N_BETAS:].copy(), energy_start=e_start, energy_end=e_end,
+                        rms_m=rms, n_pairs=len(pairs.points))

@@ -1,0 +1,91 @@
+"""Refinement energy (paper eq. 2-3): exact gradient, energy decreases, pose recovered (issue 5)."""
+
+import numpy as np
+import pytest
+
+from stages.body.limits import load_joint_limits
+from stages.body.model import BodyModel
+from stages.body.toy import make_toy_model
+from stages.track.refine import RefineParams, energy_and_gradient, make_pairs, refine, residuals_and_jacobian
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return BodyModel.from_arrays(make_toy_model())
+
+
+@pytest.fixture(scope="module")
+def limits():
+    return load_joint_limits()
+
+
+def _scene(toy, limits, seed):
+    """A posed toy body 2.5 m in front of the camera and its visible points (with 2 mm noise)."""
+    rng = np.random.default_rng(seed)
+    pose = limits.clamp(rng.normal(size=72) * 0.2)
+    pose[:3] = [np.pi, 0.0, 0.0]  # camera frame: y down, so turn the model upside up
+    trans = np.array([0.0, 0.0, 2.5])
+    betas = rng.normal(size=10) * 0.5
+    pairs = make_pairs(toy, np.r_[pose, betas, trans], toy.forward(pose, betas, trans).vertices[0],
+                       np.arange(toy.n_verts), max_pair_m=1e-9)
+    points = pairs.points + rng.normal(size=pairs.points.shape) * 0.002
+    return pose, betas, trans, points, rng
+
+
+def test_gradient_matches_central_differences(toy, limits):
+    pose, betas, trans, points, rng = _scene(toy, limits, 0)
+    theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
+    theta[5] += 1.0  # push a component outside its limits so that E2 is active
+    prev = pose + rng.normal(size=72) * 0.1
+    params = RefineParams()
+    pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
+    assert len(pairs.points) > 50
+    e, g = energy_and_gradient(theta, toy, pairs, limits, prev, params)
+    h = 1e-6
+    dirs = rng.normal(size=(12, 85))  # directional derivatives along random directions
+    fd = np.array([(energy_and_gradient(theta + h * d, toy, pairs, limits, prev, params)[0]
+                    - energy_and_gradient(theta - h * d, toy, pairs, limits, prev, params)[0]) / (2 * h)
+                   for d in dirs])
+    assert np.abs(dirs @ g - fd).max() / np.abs(fd).max() < 1e-5
+    r, J = residuals_and_jacobian(theta, toy, pairs, limits, prev, params)  # same energy as squares
+    np.testing.assert_allclose(r @ r, e, rtol=1e-12)
+    np.testing.assert_allclose(2 * J.T @ r, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+@pytest.mark.parametrize("method,max_iter", [("lbfgsb", 60), ("least_squares", 10)])
+def test_refine_lowers_the_energy_and_recovers_the_pose(toy, limits, method, max_iter):
+    pose, betas, trans, points, rng = _scene(toy, limits, 1)
+    start_pose = limits.clamp(pose + rng.normal(size=72) * 0.05)
+    start_trans = trans + rng.normal(size=3) * 0.02
+    copies = start_pose.copy(), points.copy()
+    params = RefineParams(n_outer=3, max_iter=max_iter, method=method)
+    res = refine(toy, points, start_pose, betas, start_trans, params, pose_prev=pose, limits=limits)
+    assert res.energy_end < 0.5 * res.energy_start
+    assert np.array_equal(start_pose, copies[0]) and np.array_equal(points, copies[1])
+    v_true = toy.forward(pose, betas, trans).vertices[0]
+    err_start = np.linalg.norm(toy.forward(start_pose, betas, start_trans).vertices[0] - v_true, axis=1).mean()
+    err_end = np.linalg.norm(toy.forward(res.pose, res.betas, res.trans).vertices[0] - v_true, axis=1).mean()
+    assert err_end < 0.5 * err_start and err_end < 0.006
+    assert res.rms_m < 0.015  # nearest-vertex pairs on the coarse toy; the noise alone gives 3.5 mm
+
+
+def test_single_outer_step_is_monotone_for_fixed_pairs(toy, limits):
+    pose, betas, trans, points, rng = _scene(toy, limits, 2)
+    start = np.r_[limits.clamp(pose + rng.normal(size=72) * 0.05), betas, trans]
+    params = RefineParams(n_outer=1, max_iter=20, optimise_shape=False)
+    res = refine(toy, points, start[:72], start[72:82], start[82:], params, limits=limits)
+    assert res.energy_end <= res.energy_start
+    np.testing.assert_array_equal(res.betas, betas)  # shape held fixed
+
+
+def test_limits_pull_the_pose_back(toy, limits):
+    pose = np.zeros(72)
+    pose[3 * 4] = -1.0  # left knee bent backwards, far outside its limits
+    params = RefineParams(alpha=0.0, gamma=0.0, shape_prior=0.0, n_outer=1, max_iter=50)
+    res = refine(toy, np.zeros((0, 3)), pose, np.zeros(10), np.zeros(3), params, limits=limits)
+    assert limits.contains(res.pose, tol=1e-4) and res.energy_end < 1e-6 < res.energy_start
+
+
+def test_bad_points_shape(toy):
+    with pytest.raises(ValueError, match="points"):
+        refine(toy, np.zeros((4, 2)), np.zeros(72), np.zeros(10), np.zeros(3))
