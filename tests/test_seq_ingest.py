@@ -190,3 +190,21 @@ def test_unreadable_gt(tmp_path):
 def test_mcap_needs_subject(tmp_path):
     with pytest.raises(SequenceError, match=r"rec\.mcap: an MCAP recording needs the 'subject' parameter"):
         run(IngestParams(), source=tmp_path / "rec.mcap")
+
+
+KINECT_V1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect_v1" / "skeltrack_depth.npz"
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not KINECT_V1.is_file(), reason="../shared/data/kinect_v1 is absent")
+def test_real_kinect_v1_frames_ingest(tmp_path):
+    with np.load(KINECT_V1, allow_pickle=False) as z:
+        frames = z["depth_mm"]
+    cam = Camera(width=640, height=480, fx=585.0, fy=585.0, cx=320.0, cy=240.0)
+    path = write_sequence(tmp_path / "skeltrack", list(frames), cam, fps=30.0, subject="skeltrack")
+    out = run(IngestParams(), source=path)
+    assert len(out["depth"]) == len(frames) == 12
+    for d, f in zip(out["depth"], frames):
+        np.testing.assert_array_equal(d["depth_mm"], f)
+    pts = cam.unproject(out["depth"][0]["depth_mm"] / 1000.0)[out["depth"][0]["depth_mm"] > 0]
+    assert len(pts) > 5000 and 0.8 < np.median(pts[:, 2]) < 1.8  # a person about 1.2-1.4 m away

@@ -133,3 +133,14 @@ def test_stage_declares_the_source_ports():
     assert STAGE.name == "synth" and STAGE.scope == "sequence" and STAGE.inputs == ("model",)
     assert set(STAGE.outputs) == {"depth", "meta", "markers", "gt", "gt_params"}
     assert STAGE.outputs["depth"].fanout and STAGE.outputs["gt"].fanout and STAGE.outputs["gt"].optional
+
+
+def test_cli_writes_an_ingestible_sequence(tmp_path, capsys):
+    from stages.seq.cli import main
+
+    main([str(tmp_path / "kick3"), "--toy-model", "--motion", "kick", "--frames", "3", "--garment", "dress"])
+    assert "wrote" in capsys.readouterr().out
+    back = ingest(IngestParams(), source=tmp_path / "kick3")
+    assert back["meta"]["name"] == "kick3" and back["meta"]["n_frames"] == 3
+    assert back["meta"]["camera"] == {"width": 512, "height": 424, "fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0}
+    assert len(back["gt"]) == 3 and set(back["markers"]["joints"]) >= {"pelvis", "head"}

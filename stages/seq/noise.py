@@ -146,7 +146,6 @@ def kinect_depth(
     -------
     (H, W) float32 noisy depth in metres, 0 = no measurement.
     """
-    used = np.asarray(vertices)[np.unique(np.asarray(faces))] if len(faces) else np.asarray(vertices)[:0]
-    win = camera.window(used, margin=4 + int(np.ceil(3 * params.lateral_px)))
+    win = camera.window(np.asarray(vertices), margin=4 + int(np.ceil(3 * params.lateral_px)))
     du, dv = lateral_offsets((win[1] - win[0], win[3] - win[2]), rng, params.lateral_px)
     return add_kinect_noise(render_depth(vertices, faces, camera, du, dv, win), rng, params)

@@ -65,25 +65,24 @@ def render_depth(
     h, w = camera.height, camera.width
     depth, cos = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
     tri = np.full((h, w), -1, np.int64)
-    win = window if window is not None else camera.window(v[np.unique(f)] if len(f) else v[:0])
-    v0, v1, u0, u1 = win
+    v0, v1, u0, u1 = win = window if window is not None else camera.window(v)
     if len(f) == 0 or v1 <= v0 or u1 <= u0:
         return Render(depth, cos, tri)
     if du is not None and du.shape != (v1 - v0, u1 - u0):
         raise ValueError(f"du/dv must match the window {(v1 - v0, u1 - u0)}, got {du.shape}")
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
-    dirs = camera.rays(du, dv, win)
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).reshape(-1, 6)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    shape = dirs.shape[:2]
+    rays = np.zeros((v1 - v0, u1 - u0, 6), np.float32)
+    rays[..., 3:] = camera.rays(du, dv, win)
+    hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
+    shape = rays.shape[:2]
     t = hit["t_hit"].numpy().reshape(shape)
     ok = np.isfinite(t)
-    depth[v0:v1, u0:u1] = np.where(ok, t, 0.0)  # ray direction has z = 1: t is depth
-    normals = hit["primitive_normals"].numpy().reshape(shape + (3,))
-    c = np.abs(np.einsum("hwk,hwk->hw", normals, dirs)) / np.linalg.norm(dirs, axis=-1)
-    cos[v0:v1, u0:u1] = np.where(ok, c, 0.0)
-    tri[v0:v1, u0:u1] = np.where(ok, hit["primitive_ids"].numpy().reshape(shape).astype(np.int64), -1)
+    d = rays[ok][:, 3:]  # rays that hit, (K, 3)
+    n = hit["primitive_normals"].numpy().reshape(-1, 3)[ok.ravel()]
+    depth[v0:v1, u0:u1][ok] = t[ok]  # ray direction has z = 1: t is depth
+    cos[v0:v1, u0:u1][ok] = np.abs((n * d).sum(1)) / np.sqrt((d * d).sum(1))
+    tri[v0:v1, u0:u1][ok] = hit["primitive_ids"].numpy().reshape(shape)[ok]
     return Render(depth_m=depth, cos_incidence=cos, triangle=tri)
 
 

@@ -46,7 +46,9 @@ class SynthParams:
     meshseq : path of a meshseq npz; when set, the body model is not used
     bvh, bvh_start, bvh_step : BVH file, first frame, frame stride (120 fps -> 30: 4)
     betas : body shape (empty = zeros)
-    garment : "none" | "shirt_trousers" | "dress"
+    garment, cloth_seed : "none" | "shirt_trousers" | "dress", and the seed of its wrinkles
+        (keep it, with betas, the same for every sequence of one subject)
+    seed : depth noise and marker noise
     """
 
     motion: str = "demo"
@@ -56,6 +58,7 @@ class SynthParams:
     subject: str = "demo"
     kind: str = ""
     garment: str = "shirt_trousers"
+    cloth_seed: int = 0
     distance_m: float = 2.4
     yaw_deg: float = 0.0
     noise: bool = True
@@ -155,7 +158,7 @@ def synth_body(bm: BodyModel, params: SynthParams, clothing: ClothingParams | No
     offset = np.einsum("tij,tj->ti", R_CAM_FROM_MODEL @ _yaw(params, n), motion.root_offset)
     trans = pelvis_cam + offset - J[0]
     out = bm.forward(pose, betas, trans)
-    clothing = clothing or ClothingParams(garment=params.garment, seed=params.seed)
+    clothing = clothing or ClothingParams(garment=params.garment, seed=params.cloth_seed)
     garment = dress_rest(v_rest, bm.faces, bm.weights, J, clothing)
     surfaces = animate(garment, out.T_world_from_rest, clothing)
     rng = np.random.default_rng([params.seed, 1_000_003])
@@ -231,3 +234,9 @@ STAGE = StageDef(
     libraries=("numpy", "scipy", "open3d", "trimesh"),
     doc="Synthesise a clothed Kinect v2 depth sequence with ground truth (body model or meshseq).",
 )
+
+
+if __name__ == "__main__":
+    from stages.seq.cli import main
+
+    main()
