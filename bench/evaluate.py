@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runner.types import Mesh, NoParams  # noqa: E402
+from runner.types import Mesh  # noqa: E402
 from stages.evaluate import evaluate  # noqa: E402
 
 
@@ -52,7 +52,7 @@ def main() -> None:
     times, cpu = [], []
     for _ in range(args.repeats):
         t, c = time.perf_counter(), time.process_time()
-        m = evaluate.run(NoParams(), **inputs)["metrics"]
+        m = evaluate.run(evaluate.EvaluateParams(), **inputs)["metrics"]
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     print(f"evaluate: {args.frames} frames, gt 10000 / body 7000 / cmesh 10000 vertices, "

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from runner.types import Mesh, NoParams
+from runner.types import Mesh
 from stages.evaluate import evaluate, metrics
 
 
@@ -117,7 +117,7 @@ def test_evaluate_stage_layout_with_gt(rng):
     cmesh = [Mesh(v + [0.01, 0, 0], np.zeros((0, 3))) for v in gt_v]
     gt = [Mesh(v, np.zeros((0, 3))) for v in gt_v]
     state = [{"residual_m": np.array(0.01), "flagged": np.array(False)} for _ in range(T)]
-    m = evaluate.run(NoParams(), body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)["metrics"]
+    m = evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)["metrics"]
     json.dumps(m, allow_nan=False)
     assert list(m) == ["frames", "body", "cmesh", "reduction_pct", "per_frame"]
     assert m["frames"] == T
@@ -131,7 +131,7 @@ def test_evaluate_stage_layout_with_gt(rng):
     assert zero["drift"] is None and zero["95"] == pytest.approx(50.0)
     assert len(m["per_frame"]["body"]["drift_m"]) == T - 1
     assert len(m["per_frame"]["cmesh"]["hausdorff_m"]["75"]) == T
-    m2 = evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
+    m2 = evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
     assert list(m2) == ["frames", "body", "per_frame"] and list(m2["per_frame"]) == ["body"]
 
 
@@ -139,10 +139,10 @@ def test_evaluate_stage_varying_gt_topology_gives_null_drift(rng):
     gt = [Mesh(rng.normal(size=(20 + t, 3)), np.zeros((0, 3))) for t in range(3)]
     body = [Mesh(rng.normal(size=(15, 3)), np.zeros((0, 3))) for _ in range(3)]
     state = [{"residual_m": np.array(0.0)}] * 3
-    m = evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
+    m = evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body)["metrics"]
     assert m["body"]["drift_mean_abs_m"] is None and m["per_frame"]["body"]["drift_m"] == []
     with pytest.raises(ValueError, match="gt has 2 frames"):
-        evaluate.run(NoParams(), body=body, cmesh_posed=None, gt=gt[:2], state=state, cloud=body)
+        evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt[:2], state=state, cloud=body)
 
 
 def test_evaluate_stage_without_gt_reports_residuals():
@@ -153,9 +153,17 @@ def test_evaluate_stage_without_gt_reports_residuals():
     pts = np.array([[0.2, 0.3, 1.99], [0.5, 0.5, 1.99], [0.7, 0.1, 1.99]])
     cloud = [Mesh(pts, np.zeros((0, 3))), Mesh(np.zeros((0, 3)), np.zeros((0, 3)))]
     state = [{"residual_m": np.array(0.004)}, {"residual_m": np.array(0.006)}]
-    m = evaluate.run(NoParams(), body=[sq, sq], cmesh_posed=[sq, sq], gt=None, state=state, cloud=cloud)["metrics"]
+    m = evaluate.run(evaluate.EvaluateParams(), body=[sq, sq], cmesh_posed=[sq, sq], gt=None, state=state, cloud=cloud)["metrics"]
     json.dumps(m, allow_nan=False)
     assert m["body"]["fit_residual_m"] == pytest.approx(0.005)
     assert m["body"]["cloud_distance_m"]["95"] == pytest.approx(0.01, abs=1e-6)
     assert m["per_frame"]["cmesh"]["cloud_distance_m"]["50"][1] is None
     assert "hausdorff_m" not in m["body"]
+
+
+def test_strided_subsample_is_even_and_bounded():
+    pts = np.arange(30, dtype=float).reshape(10, 3)
+    np.testing.assert_array_equal(evaluate.strided(pts, 4), pts[[0, 3, 6, 9]])
+    np.testing.assert_array_equal(evaluate.strided(pts, 100), pts)
+    with pytest.raises(ValueError, match="0"):
+        evaluate.EvaluateParams(residual_points=0)

@@ -4,7 +4,8 @@ With ground truth (``gt``): drift and 50/75/95 percentile Hausdorff distance of 
 tracked body, and of the posed consensus mesh when there is one, per frame and per
 sequence, plus ``reduction_pct`` (the paper's Table 1). Without ground truth, the
 fit residuals instead (layout in docs/outputs.md): the tracker's own ``residual_m`` per
-frame, and percentiles of the distance from every input point to the tracked surface.
+frame, and percentiles of the distance from the input points (an even subsample of at most
+``EvaluateParams.residual_points``) to the tracked surface.
 
 Per-frame lists: ``hausdorff_m`` and residual lists have one entry per frame;
 ``drift_m`` has one entry per transition (T - 1 entries; entry t is frame t -> t+1).
@@ -15,15 +16,29 @@ reduction whose body figure is 0.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from runner.types import Mesh, NoParams, Output, StageDef
+from runner.types import Mesh, Output, StageDef
 from stages.evaluate.metrics import PERCENTILES, hausdorff_from_distances, mean_abs_drift, sequence_hausdorff
 from stages.o3d import o3d
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """residual_points: without ground truth, at most this many input points per frame enter the
+    cloud-to-surface percentiles (an even stride over the cloud's vertex order, deterministic;
+    point-to-triangle distance costs about 4 us a point, so all of a 25k-point frame would dominate)."""
+
+    residual_points: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.residual_points < 1:
+            raise ValueError(f"residual_points must be >= 1, got {self.residual_points}")
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -136,8 +151,14 @@ def cloud_to_surface(cloud: np.ndarray, mesh: Mesh) -> np.ndarray:
     return scene.compute_distance(q).numpy().astype(np.float64)
 
 
+def strided(points: np.ndarray, max_points: int) -> np.ndarray:
+    """(min(P, ~max_points), 3): every k-th point, k = ceil(P / max_points), first point kept."""
+    step = max(1, -(-len(points) // max_points))
+    return np.asarray(points)[::step]
+
+
 def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud: Sequence[Mesh],
-                       state: Sequence[Mapping[str, np.ndarray]]) -> dict:
+                       state: Sequence[Mapping[str, np.ndarray]], max_points: int = 2000) -> dict:
     """metrics.json without ground truth: fit residuals (docs/outputs.md).
 
     Parameters
@@ -146,6 +167,7 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     cmesh : T Mesh or None, posed consensus mesh
     cloud : T Mesh, input point clouds (vertices used), camera frame, metres
     state : T dicts with ``residual_m`` 0-d float, metres (the tracker's own figure)
+    max_points : at most this many input points per frame (see :func:`strided`)
 
     Returns
     -------
@@ -159,7 +181,7 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
         pct = np.full((len(meshes), len(PERCENTILES)), np.nan)
         for t, (m, c) in enumerate(zip(meshes, cloud)):
             if len(c.vertices):
-                pct[t] = np.percentile(cloud_to_surface(c.vertices, m), PERCENTILES)
+                pct[t] = np.percentile(cloud_to_surface(strided(c.vertices, max_points), m), PERCENTILES)
         summary = {"cloud_distance_m": {k: _finite_or_none(np.nanmean(pct[:, i])) if np.isfinite(pct[:, i]).any()
                                         else None for i, k in enumerate(KEYS)}}
         frames = {"cloud_distance_m": {k: [_finite_or_none(x) for x in pct[:, i]] for i, k in enumerate(KEYS)}}
@@ -179,7 +201,7 @@ def _check_lengths(n: int, **lists: Sequence | None) -> None:
             raise ValueError(f"evaluate: {name} has {len(value)} frames, body has {n}")
 
 
-def run(params: NoParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
+def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
         state: list[dict], cloud: list[Mesh]) -> dict:
     """Runner entry point (sequence scope): ``{"metrics": metrics.json dict}``."""
     n = len(body)
@@ -191,12 +213,12 @@ def run(params: NoParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, g
                               None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
                               [m.vertices for m in gt])
     else:
-        metrics = evaluate_residuals(body, cmesh_posed, cloud, state)
+        metrics = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points)
     return {"metrics": metrics}
 
 
 STAGE = StageDef(name="evaluate", fn=run, scope="sequence",
                  inputs=("body", "cmesh_posed", "gt", "state", "cloud"),
-                 outputs={"metrics": Output("json")}, params=NoParams,
+                 outputs={"metrics": Output("json")}, params=EvaluateParams,
                  libraries=("numpy", "pykdtree", "open3d"),
                  doc="drift and percentile Hausdorff vs gt (or fit residuals), outputs.md metrics.json")
