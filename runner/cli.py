@@ -118,12 +118,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             sched = Scheduler(plan, store, cfg, executor, on_change=progress.change, on_new=progress.new)
             try:
                 sched.run()
+                sched.save_index()
                 for _ in range(3):  # an artifact that fails its check at export is recomputed
                     res = export_all(plan, store, out)
                     if not res.corrupt:
                         break
                     reset_for_recompute(sched, res.corrupt)
                     sched.run_more()
+                    sched.save_index()
             except KeyboardInterrupt:
                 print("interrupted: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
                 return 130
@@ -137,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
                "steps": summary_steps(plan)}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "run.json").write_text(json.dumps(summary, indent=1))
+    (out / "run.json").write_text(json.dumps(summary, separators=(",", ":")))
     for fin in registry.finalizers:
         try:
             fin(summary, out)

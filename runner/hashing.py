@@ -109,15 +109,30 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
 
 
+STATIC_FIELDS = ("stage", "version", "code", "params", "libraries")
+DYNAMIC_FIELDS = ("inputs", "context")
+
+
+def static_prefix(components: Mapping[str, Any]) -> bytes:
+    """The part of a key shared by every step of one stage entry (hashed once per run)."""
+    return KEY_SCHEME.encode() + b"|" + dumps({k: components[k] for k in STATIC_FIELDS}) + b"|"
+
+
+def step_key_from(prefix: bytes, inputs: Any, context: Any) -> str:
+    """The step key from a :func:`static_prefix` and the step's input digests and context."""
+    return blake(prefix + dumps({"inputs": inputs, "context": context}))
+
+
 def step_key(components: Mapping[str, Any]) -> str:
     """The step key: blake2b-128 of the canonical JSON of a step's key components.
 
     Parameters
     ----------
     components : dict with ``stage``, ``version``, ``code`` (digest), ``params``
-        (canonical), ``inputs`` (port -> digest structure), ``context`` and ``libraries``.
+        (canonical), ``libraries`` (the static part) and ``inputs`` (port -> digest
+        structure), ``context`` (the per-step part).
     """
-    return blake(KEY_SCHEME.encode() + b"|" + dumps(components))
+    return step_key_from(static_prefix(components), components["inputs"], components["context"])
 
 
 # ---------------------------------------------------------------- code digests

@@ -18,7 +18,8 @@ from typing import Any, Callable
 
 from runner.codec import ArtifactError, decode
 from runner.executors import Executor, PoolBroken
-from runner.hashing import canonical_params, code_closure, code_digest, library_versions, step_key, tree_digest
+from runner.hashing import (canonical_params, code_closure, code_digest, library_versions, static_prefix,
+                            step_key_from, tree_digest)
 from runner.paramtypes import params_to_plain
 from runner.plan import (CACHED, DONE, FAILED, READY, RESOLVED_BAD, RESOLVED_OK, RUNNING, SKIPPED, WAITING,
                          WOULD_RUN, Plan, Step)
@@ -69,7 +70,8 @@ class Scheduler:
         self.timing: dict[str, _StageTiming] = {}
         self._code: dict[str, tuple[str, dict]] = {}
         self._libs: dict[str, dict] = {}
-        self._params: dict[int, tuple[list, dict]] = {}
+        self._statics: dict[tuple, tuple] = {}
+        self.known: dict[str, dict] = store.read_index(plan.pipeline.path) if not cfg.dry_run else {}
         self._trees: dict[str, str] = {}
         self._modules: dict = {}
         self.group_errors: list[str] = []
@@ -86,63 +88,86 @@ class Scheduler:
             self._code[stage] = (code_digest(closure), closure)
         return self._code[stage]
 
-    def _params_of(self, step: Step) -> tuple[list, dict]:
+    def _static(self, step: Step) -> tuple[Any, bytes, dict]:
+        """(stage def, key prefix, static components) of a step's stage entry (memoised)."""
         params = self.plan.params_of(step)
-        if id(params) not in self._params:
-            self._params[id(params)] = (canonical_params(params), params_to_plain(params))
-        return self._params[id(params)]
+        sd = self.plan.stage_of(step.node, step.seq)
+        memo_key = (sd.name, id(params))
+        if memo_key not in self._statics:
+            digest, closure = self._code_of(sd.name)
+            comps = {"stage": sd.name, "version": sd.version, "code": digest, "params": canonical_params(params),
+                     "libraries": library_versions(tuple(sd.libraries))}
+            self._statics[memo_key] = (sd, static_prefix(comps), comps, params_to_plain(params), closure,
+                                       self.plan.context[sd.name])
+        return self._statics[memo_key]
 
-    def _sel(self, sel: tuple) -> tuple[Any, Any]:
-        """A selector -> (digest structure for the key, ref for the payload)."""
+    def _artifact(self, sel: tuple) -> Any:
+        prod = self.plan.steps[sel[1]]
+        value = prod.outputs[sel[2]]
+        if sel[0] == "elem":
+            if value is None or sel[3] >= len(value):
+                raise ValueError(f"{prod.label()}.{sel[2]} has {0 if value is None else len(value)} frames, "
+                                 f"frame {sel[3]} was asked for")
+            return value[sel[3]]
+        if sel[0] == "slice":
+            return [] if value is None else value[sel[3]:sel[4]]
+        return value
+
+    def _digest(self, sel: tuple) -> Any:
+        """A selector -> the digest structure that enters the key."""
+        tag = sel[0]
+        if tag in ("one", "elem"):
+            art = self._artifact(sel)
+            return None if art is None else art["d"]
+        if tag == "none":
+            return None
+        if tag == "slice":
+            return [None if a is None else a["d"] for a in self._artifact(sel)]
+        if tag == "list":
+            return [self._digest(s) for s in sel[1]]
+        if tag == "dict":
+            return {k: self._digest(s) for k, s in sel[1].items()}
+        if sel[1] not in self._trees:  # "path": an --input folder, hashed by content
+            self._trees[sel[1]] = tree_digest(Path(sel[1]))
+        return ["path", self._trees[sel[1]]]
+
+    def _ref(self, sel: tuple) -> Any:
+        """A selector -> the payload's reference (artifact kind, extension, digest)."""
         tag = sel[0]
         if tag == "none":
-            return None, None
+            return None
         if tag == "path":
-            if sel[1] not in self._trees:
-                self._trees[sel[1]] = tree_digest(Path(sel[1]))
-            return ["path", self._trees[sel[1]]], ["path", sel[1]]
+            return ["path", sel[1]]
         if tag == "list":
-            pairs = [self._sel(s) for s in sel[1]]
-            return [p[0] for p in pairs], ["list", [p[1] for p in pairs]]
+            return ["list", [self._ref(s) for s in sel[1]]]
         if tag == "dict":
-            pairs = {k: self._sel(s) for k, s in sel[1].items()}
-            return {k: p[0] for k, p in pairs.items()}, ["dict", {k: p[1] for k, p in pairs.items()}]
+            return ["dict", {k: self._ref(s) for k, s in sel[1].items()}]
         prod = self.plan.steps[sel[1]]
-        port = sel[2]
-        kind = self.plan.stage_of(prod.node, prod.seq).outputs[port].kind
-        value = prod.outputs[port]
-        if tag == "elem":
-            if value is None or sel[3] >= len(value):
-                raise ValueError(f"{prod.label()}.{port} has {0 if value is None else len(value)} frames, "
-                                 f"frame {sel[3]} was asked for")
-            value = value[sel[3]]
-        elif tag == "slice":
-            arts = [] if value is None else value[sel[3]:sel[4]]
-            return [None if a is None else a["d"] for a in arts], \
-                ["list", [None if a is None else ["a", kind, a["x"], a["d"]] for a in arts]]
-        if value is None:
-            return None, None
-        return value["d"], ["a", kind, value["x"], value["d"]]
+        kind = self.plan.stage_of(prod.node, prod.seq).outputs[sel[2]].kind
+        art = self._artifact(sel)
+        if tag == "slice":
+            return ["list", [None if a is None else ["a", kind, a["x"], a["d"]] for a in art]]
+        return None if art is None else ["a", kind, art["x"], art["d"]]
 
-    def payload(self, step: Step) -> dict:
-        """The step's key components and its picklable payload (sets ``step.key``)."""
-        sd = self.plan.stage_of(step.node, step.seq)
-        digest, closure = self._code_of(sd.name)
-        if sd.name not in self._libs:
-            self._libs[sd.name] = library_versions(tuple(sd.libraries))
-        canon, plain = self._params_of(step)
-        digests, refs = {}, {}
-        for port, sel in step.inputs.items():
-            digests[port], refs[port] = self._sel(sel)
-        ctx_all = {"sequence": step.seq, "frame": step.frame, "group": step.group}
-        context = {c: ctx_all[c] for c in self.plan.context[sd.name]}
-        components = {"stage": sd.name, "version": sd.version, "code": digest, "params": canon,
-                      "inputs": digests, "context": context, "libraries": self._libs[sd.name]}
-        step.key = step_key(components)
+    def key(self, step: Step) -> tuple[dict, dict]:
+        """Set ``step.key``; returns (input digests, context)."""
+        _, prefix, _, _, _, ctx_names = self._static(step)
+        digests = {port: self._digest(sel) for port, sel in step.inputs.items()}
+        context = {}
+        for c in ctx_names:
+            context[c] = step.seq if c == "sequence" else step.frame if c == "frame" else step.group
+        step.key = step_key_from(prefix, digests, context)
+        return digests, context
+
+    def payload(self, step: Step, digests: dict, context: dict) -> dict:
+        """The picklable payload of a keyed step (see runner.worker)."""
+        sd, _, comps, plain, closure, _ = self._static(step)
+        components = dict(comps, inputs=digests, context=context)
         partition = {"sequence": step.seq, "frame": step.frame, "group": step.group}
         return {"key": step.key, "node": step.node, "stage": sd.name, "registry": self.cfg.registry_spec,
                 "sys_path": list(self.cfg.sys_path), "cache": str(self.cfg.cache), "params": plain,
-                "inputs": refs, "context": context, "components": components,
+                "inputs": {port: self._ref(sel) for port, sel in step.inputs.items()},
+                "context": context, "components": components,
                 "extra": {"modules": closure}, "partition": partition, "last": step.partition_name(),
                 "pipeline_root": str(self.plan.pipeline.root)}
 
@@ -226,14 +251,20 @@ class Scheduler:
             if step.status != READY:
                 continue
             try:
-                payload = self.payload(step)
+                digests, context = self.key(step)
+                known = self.known.get(step.key)
+                if known is not None and self.store.complete_fast(step.key, known):
+                    self._finish(step, CACHED, known)
+                    continue
+                rec = self.store.complete(step.key)
+                if rec is not None:
+                    self._finish(step, CACHED, rec["outputs"])
+                    continue
+                payload = self.payload(step, digests, context)
             except (ValueError, TypeError, OSError) as exc:
                 self._finish(step, FAILED, error=f"cannot prepare step: {exc}")
                 continue
-            rec = self.store.complete(step.key)
-            if rec is not None:
-                self._finish(step, CACHED, rec["outputs"])
-            elif self.cfg.dry_run:
+            if self.cfg.dry_run:
                 step.reason = self.explainer(step, payload) if self.explainer else "not cached"
                 self._finish(step, WOULD_RUN)
             else:
@@ -253,7 +284,7 @@ class Scheduler:
             if not self.inflight:
                 sid = self.suspects.popleft()
                 step = self.plan.steps[sid]
-                self.inflight[self.executor.submit([self.payload(step)])] = [sid]
+                self.inflight[self.executor.submit([self.payload(step, *self.key(step))])] = [sid]
             return
         while self.queue and len(self.inflight) < limit:
             per_worker = max(1, math.ceil(len(self.queue) / max(1, self.cfg.jobs)))
@@ -317,6 +348,12 @@ class Scheduler:
             if prod.status in RESOLVED_OK:
                 prod.status = READY
                 self.ready.append(prod.id)
+
+    def save_index(self) -> None:
+        """Remember key -> outputs of every resolved step (a fast path for the next run)."""
+        if not self.cfg.dry_run:
+            self.store.write_index(self.plan.pipeline.path, {s.key: s.outputs for s in self.plan.steps
+                                                             if s.status in RESOLVED_OK and s.key})
 
     def run(self) -> None:
         """Run until every step is resolved; on KeyboardInterrupt cancel and re-raise."""

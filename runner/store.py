@@ -3,9 +3,10 @@
 Layout under the cache root::
 
     objects/<digest><ext>          artifacts, named by content (written by runner.codec)
-    steps/<kk>/<key>.json          step records, written atomically and LAST
+    steps/<kk>/<key>.json          step records, written atomically (temp + rename) and LAST
     locks/<kk>/<key>.lock          fcntl.flock per step (the kernel drops a dead holder's lock)
     last/<node>/<partition>.json   the key last computed for (node, partition): status explains reruns
+    index/<pipeline>.json          key -> outputs of the last run's steps (a stat-only fast path)
     failures/<key>.log             message and traceback of a failed step (never a result)
 
 A step is complete when its record exists and every output it lists verifies: the
@@ -20,11 +21,12 @@ import errno
 import fcntl
 import json
 import os
+import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from runner.codec import ArtifactError, atomic_write_bytes, file_digest
+from runner.codec import ArtifactError, file_digest
 
 
 @dataclass(frozen=True)
@@ -35,14 +37,14 @@ class Store:
 
     def object_path(self, digest: str, ext: str) -> Path:
         """Path of the artifact with content ``digest`` and extension ``ext``."""
-        return self.root / "objects" / f"{digest}{ext}"
+        return Path(f"{self.root}/objects/{digest}{ext}")
 
     @property
     def objects(self) -> Path:
         return self.root / "objects"
 
     def record_path(self, key: str) -> Path:
-        return self.root / "steps" / key[:2] / f"{key}.json"
+        return Path(f"{self.root}/steps/{key[:2]}/{key}.json")
 
     def lock_path(self, key: str) -> Path:
         return self.root / "locks" / key[:2] / f"{key}.lock"
@@ -65,9 +67,24 @@ class Store:
         return rec if isinstance(rec, dict) and rec.get("key") == key else None
 
     def write_record(self, record: dict) -> None:
-        """Write a step record atomically (temp, fsync, rename): the step's commit point."""
+        """Write a step record atomically (temp, rename): the step's commit point.
+
+        The outputs it lists were fsynced by the codec before; the record itself is not
+        fsynced (on this shared disk an fsync costs 2-20 ms, more than a trivial step):
+        a rename never exposes a torn record, and after a power loss a record that did
+        not reach the disk, or reads as empty, only means the step is computed again.
+        """
         data = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
-        atomic_write_bytes(self.record_path(record["key"]), data)
+        path = self.record_path(record["key"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".tmp-{os.getpid()}-{secrets.token_hex(4)}-{path.name}")
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
     def write_last(self, node: str, partition: str, key: str) -> None:
         """Remember the key last computed for (node, partition); advisory, so no fsync."""
@@ -84,6 +101,43 @@ class Store:
             return None
 
     # ------------------------------------------------------------ verification
+
+    def complete_fast(self, key: str, outputs: dict) -> bool:
+        """True when the record of ``key`` exists and the artifacts of ``outputs`` (from
+        the index of the last run) have their recorded (size, mtime_ns): stats only."""
+        root = str(self.root)
+        try:
+            os.stat(f"{root}/steps/{key[:2]}/{key}.json")
+            for value in outputs.values():
+                for art in (value if isinstance(value, list) else (value,)):
+                    if art is not None:
+                        st = os.stat(f"{root}/objects/{art['d']}{art['x']}")
+                        if st.st_size != art["s"] or st.st_mtime_ns != art["m"]:
+                            return False
+        except OSError:
+            return False
+        return True
+
+    def index_path(self, pipeline: Path) -> Path:
+        from runner.hashing import blake
+        return self.root / "index" / f"{blake(str(pipeline).encode())[:16]}.json"
+
+    def read_index(self, pipeline: Path) -> dict[str, dict]:
+        """key -> outputs of the steps the last run of ``pipeline`` resolved (a cache of
+        records, never the truth: :meth:`complete_fast` still checks every file)."""
+        try:
+            data = json.loads(self.index_path(pipeline).read_bytes())
+        except (OSError, ValueError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    def write_index(self, pipeline: Path, entries: dict[str, dict]) -> None:
+        data = json.dumps(entries, separators=(",", ":")).encode()
+        path = self.index_path(pipeline)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
 
     def verify_artifact(self, art: dict, *, full: bool = False) -> bool:
         """Check one recorded artifact ``{"d", "x", "s", "m"}``; delete it when corrupt.

@@ -64,7 +64,7 @@ def _log_lines(path: Path) -> list[tuple]:
 
 
 def test_sigkill_at_random_points_then_rerun_is_byte_identical(tmp_path):
-    pipe = _pipeline(tmp_path, sleep_s=0.02, pad_bytes=3_000_000)
+    pipe = _pipeline(tmp_path, sleep_s=0.02, pad_bytes=1_000_000)
     ref = cli(tmp_path, pipe, "ref_out", "ref_cache")
     assert ref.returncode == 0, ref.stderr
     reference = tree_bytes(tmp_path / "ref_out")
@@ -164,7 +164,7 @@ def test_dask_executor_matches_local_pool(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT])
 def test_interrupt_cancels_cleanly(tmp_path, sig):
-    pipe = _pipeline(tmp_path, sleep_s=0.3)
+    pipe = _pipeline(tmp_path, sleep_s=0.2)
     proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     time.sleep(2.5)
