@@ -109,7 +109,7 @@ def test_meshseq_is_placed_in_front_of_the_camera(tmp_path):
     verts = np.stack([base + [0.02 * t, 0.0, 0.0] for t in range(5)]).astype(np.float32)
     path = tmp_path / "blob.npz"
     np.savez(path, vertices=verts, faces=np.asarray(s.faces, np.int32))
-    params = SynthParams(meshseq=str(path), n_frames=3, meshseq_step=2, seed=int(rng.integers(100)), **SMALL)
+    params = SynthParams(meshseq=path, n_frames=3, meshseq_step=2, seed=int(rng.integers(100)), **SMALL)
     out = synth_meshseq(*load_meshseq(path), params)
     assert len(out.gt) == 3 and out.markers is None and out.params is None
     v0 = out.gt[0].vertices
@@ -144,3 +144,24 @@ def test_cli_writes_an_ingestible_sequence(tmp_path, capsys):
     assert back["meta"]["name"] == "kick3" and back["meta"]["n_frames"] == 3
     assert back["meta"]["camera"] == {"width": 512, "height": 424, "fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0}
     assert len(back["gt"]) == 3 and set(back["markers"]["joints"]) >= {"pelvis", "head"}
+
+
+def test_outputs_survive_the_runner_codec(demo):
+    """Every port value encodes and decodes through runner.codec as its Output declares."""
+    from runner.codec import from_bytes, to_bytes
+
+    _, out = demo
+    for port, spec in STAGE.outputs.items():
+        value = out[port]
+        items = value if spec.fanout else [value]
+        for item in items[:2]:
+            back = from_bytes(spec, to_bytes(spec, item), port)
+            if spec.kind == "json":
+                assert back == item
+            elif spec.kind == "mesh":
+                np.testing.assert_allclose(back.vertices, item.vertices)
+                np.testing.assert_array_equal(back.faces, item.faces)
+            else:
+                assert set(back) == set(item)
+                for k in item:
+                    np.testing.assert_array_equal(back[k], item[k])

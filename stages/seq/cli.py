@@ -29,7 +29,7 @@ DEMO = MappingProxyType({
 
 
 def _model(args) -> dict | None:
-    if args.meshseq and not args.demo:
+    if args.meshseq is not None and not args.demo:
         return None
     if args.model:
         from stages.body.model import BodyModel
@@ -70,10 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--yaw", type=float, default=d.yaw_deg, help="degrees about the vertical")
     ap.add_argument("--no-noise", action="store_true", help="render without Kinect v2 noise")
     ap.add_argument("--betas", type=float, nargs=10, help="body shape (10 values)")
-    ap.add_argument("--meshseq", default="", help="meshseq npz to render instead of the body model")
+    ap.add_argument("--meshseq", type=Path, help="meshseq npz to render instead of the body model")
     ap.add_argument("--meshseq-start", type=int, default=0)
     ap.add_argument("--meshseq-step", type=int, default=1)
-    ap.add_argument("--bvh", default="", help="BVH file (with --motion bvh)")
+    ap.add_argument("--bvh", type=Path, help="BVH file (with --motion bvh)")
     ap.add_argument("--bvh-start", type=int, default=0)
     ap.add_argument("--bvh-step", type=int, default=d.bvh_step)
     ap.add_argument("--model", type=Path, help="SMPL-layout body model .npz/.pkl")

@@ -63,11 +63,11 @@ class SynthParams:
     yaw_deg: float = 0.0
     noise: bool = True
     markers_noise_m: float = 0.02
-    betas: tuple = ()
-    meshseq: str = ""
+    betas: tuple[float, ...] = ()
+    meshseq: Path | None = None
     meshseq_start: int = 0
     meshseq_step: int = 1
-    bvh: str = ""
+    bvh: Path | None = None
     bvh_start: int = 0
     bvh_step: int = 4
     width: int = 512
@@ -80,7 +80,7 @@ class SynthParams:
     def __post_init__(self) -> None:
         if self.motion not in PROCEDURAL + ("bvh",):
             raise ValueError(f"motion must be one of {PROCEDURAL + ('bvh',)}, got {self.motion!r}")
-        if self.motion == "bvh" and not self.bvh and not self.meshseq:
+        if self.motion == "bvh" and self.bvh is None and self.meshseq is None:
             raise ValueError("motion 'bvh' needs the 'bvh' file parameter, got none")
         if self.n_frames < 1:
             raise ValueError(f"n_frames must be >= 1, got {self.n_frames}")
@@ -119,7 +119,7 @@ class Synthesis:
 def _yaw(params: SynthParams, n: int) -> np.ndarray:
     """(T, 3, 3) extra rotation about the model's vertical axis (turntable for meshseq)."""
     deg = np.full(n, params.yaw_deg)
-    if params.motion == "turntable" and params.meshseq:
+    if params.motion == "turntable" and params.meshseq is not None:
         deg = deg + 360.0 * np.arange(n) / n
     return Rotation.from_euler("y", deg[:, None], degrees=True).as_matrix()
 
@@ -204,7 +204,7 @@ def synth_meshseq(vertices: np.ndarray, faces: np.ndarray, params: SynthParams) 
 
 def synthesise(params: SynthParams, model: dict | None = None) -> Synthesis:
     """Synthesise the sequence the parameters describe (body model arrays needed unless meshseq)."""
-    if params.meshseq:
+    if params.meshseq is not None:
         return synth_meshseq(*load_meshseq(Path(params.meshseq)), params)
     if model is None:
         raise ValueError("body-model synthesis needs the body model arrays, got None")
