@@ -111,7 +111,7 @@ class Plan:
         self.frames: dict[str, range] = {}
         self.groups: dict[str, dict[str, str]] = {}  # str(group_by) -> {seq: group key}
         self.late_done = False
-        self.late = {n for n in pipeline.order if self._is_late(n)}
+        self.late = self._late_nodes()
         self.context = {name: self._context_names(sd) for name, sd in registry.stages.items()}
 
     # ------------------------------------------------------------ static facts
@@ -129,15 +129,23 @@ class Plan:
             return ()
         return tuple(c for c in CONTEXT_KEYWORDS if c in params)
 
-    def _reaches_source(self, name: str) -> bool:
-        node = self.nodes[name]
-        return name == SOURCE or any(self._reaches_source(w.node) for w in node.inputs.values() if w.node != name)
+    def _closure(self, seeds: set[str]) -> set[str]:
+        """Seeds plus every node that consumes (also through ``@prev``) one of them."""
+        found = set(seeds)
+        changed = True
+        while changed:
+            changed = False
+            for name, node in self.nodes.items():
+                if name not in found and any(w.node in found for w in node.inputs.values()):
+                    found.add(name)
+                    changed = True
+        return found
 
-    def _is_late(self, name: str) -> bool:
-        node = self.nodes[name]
-        if node.scope == "group" or (node.scope == "global" and self._reaches_source(name)):
-            return True
-        return any(self._is_late(w.node) for w in node.inputs.values() if w.node != name)
+    def _late_nodes(self) -> set[str]:
+        per_seq = self._closure({SOURCE})
+        seeds = {n for n, node in self.nodes.items()
+                 if node.scope == "group" or (node.scope == "global" and n in per_seq)}
+        return self._closure(seeds)
 
     # ------------------------------------------------------------ step creation
 
