@@ -88,6 +88,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
     return n
 
 
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """(3F,) int64 keys i * base + j (i < j) of every face edge, and the base."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(axis=1)
+    base = int(f.max()) + 1 if f.size else 1
+    return e[:, 0] * base + e[:, 1], base
+
+
 def unique_edges(faces: np.ndarray) -> np.ndarray:
     """Undirected edges of a triangle mesh.
 
@@ -95,11 +104,10 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     -------
     (E, 2) int64, each row (i, j) with i < j, rows sorted, no duplicates.
     """
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    e = e[e[:, 0] != e[:, 1]]
-    return np.unique(e, axis=0)
+    keys, base = _edge_keys(faces)
+    keys = np.unique(keys)
+    e = np.stack([keys // base, keys % base], axis=1)
+    return e[e[:, 0] != e[:, 1]]
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -109,11 +117,12 @@ def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     -------
     (N,) bool
     """
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    keys, base = _edge_keys(faces)
+    uniq, counts = np.unique(keys, return_counts=True)
+    once = uniq[counts == 1]
     mask = np.zeros(n_vertices, bool)
-    mask[uniq[counts == 1].ravel()] = True
+    mask[once // base] = True
+    mask[once % base] = True
     return mask
 
 

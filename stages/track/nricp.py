@@ -16,10 +16,12 @@ the correspondence weights (0 or 1), M the (E, N) node-arc incidence matrix of t
 source's edges, G = diag(1, 1, 1, gamma) and (D_L, U_L) the landmarks. ``damping`` is
 a tiny Tikhonov term that keeps X where nothing constrains it (a component without a
 correspondence, or a target with no valid match at all) and the system positive
-definite, so that it is solved by a sparse Cholesky factorisation (cholespy) of the
-(4N, 4N) normal equations, three right-hand sides at once. The sparsity pattern and
-the stiffness part are assembled once; each solve only refills the 4 x 4 diagonal
-blocks. Closest points come from a k-d tree (pykdtree) over the target vertices.
+definite. The (4N, 4N) normal equations (three right-hand sides) keep one sparsity
+pattern for the whole run: it and the stiffness part are assembled once, each solve
+only refills the 4 x 4 diagonal blocks, and qdldl's LDL^T refactorises on the ordering
+and symbolic factorisation of the first solve (cholespy, which cannot reuse them, took
+5x longer per factorisation here). Closest points come from a k-d tree (pykdtree) over
+the target vertices.
 
 A correspondence (v_i', u_i) counts (w_i = 1) only when u_i is closer than
 ``max_distance_m``, not on the target's border (Amberg), the normals at v_i' (of the
@@ -39,11 +41,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cholespy
 import numpy as np
+import qdldl
 import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
-from scipy.sparse.linalg import LinearOperator, cg
 
 from runner.types import Mesh
 from stages.track.meshops import (
@@ -74,8 +75,6 @@ class NricpParams:
     damping: float = 1e-4
     point_to_plane: bool = True
     tol: float = 1e-4
-    cg_rtol: float = 1e-8
-    cg_maxiter: int = 30
 
     def __post_init__(self) -> None:
         if not (self.alpha_start > 0 and self.alpha_end > 0):
@@ -99,7 +98,9 @@ class NricpParams:
 
 
 class _NormalEquations:
-    """The (4N, 4N) normal matrix on a fixed CSR pattern: stiffness plus 4 x 4 diagonal blocks.
+    """The (4N, 4N) normal matrix on a fixed sparsity pattern: stiffness plus 4 x 4 diagonal
+    blocks, factorised by qdldl, whose ``update`` reuses the ordering and symbolic
+    factorisation of the first call for every later matrix of the same pattern.
 
     Edges are weighted by 1 / length (normalised coordinates), as in trimesh's
     implementation, so that the stiffness term approximates the integral of |grad X|^2
@@ -116,56 +117,44 @@ class _NormalEquations:
             ((np.array([[-1.0, 1.0]]) * inv[:, None]).ravel(), (np.repeat(np.arange(len(edges)), 2), edges.ravel())),
             shape=(len(edges), n),
         ).tocsr()
-        stiff = sp.kron(inc.T @ inc, sp.diags([1.0, 1.0, 1.0, gamma**2]), format="csr")
+        stiff = sp.triu(sp.kron(inc.T @ inc, sp.diags([1.0, 1.0, 1.0, gamma**2])), format="coo")
         r = np.repeat(np.arange(n) * 4, 16) + np.tile(np.repeat(np.arange(4), 4), n)
         c = np.repeat(np.arange(n) * 4, 16) + np.tile(np.tile(np.arange(4), 4), n)
-        pattern = (abs(stiff) + sp.csr_matrix((np.ones(16 * n), (r, c)), shape=(4 * n, 4 * n))).tocsr()
+        upper = r <= c
+        self.block_entry = np.flatnonzero(upper)  # which of the 16 N block entries are stored
+        r, c = r[upper], c[upper]
+        # the pattern: upper triangle, CSC; entries numbered 1..nnz so that none is pruned
+        pattern = (abs(stiff) + sp.coo_matrix((np.ones(len(r)), (r, c)), shape=(4 * n, 4 * n))).tocsc()
         pattern.sort_indices()
-        self.indptr = pattern.indptr.astype(np.int32)
-        self.indices = pattern.indices.astype(np.int32)
+        self.indptr, self.indices = pattern.indptr, pattern.indices
         self.shape = pattern.shape
-        # where the stiffness entries and the diagonal-block entries sit in the pattern's data
-        lookup = sp.csr_matrix((np.arange(pattern.nnz) + 1.0, pattern.indices, pattern.indptr), shape=pattern.shape)
-        stiff = stiff.tocoo()
+        self.nnz = pattern.nnz
+        lookup = sp.csc_matrix((np.arange(1.0, pattern.nnz + 1), pattern.indices, pattern.indptr), shape=pattern.shape)
         self.stiff_pos = np.asarray(lookup[stiff.row, stiff.col]).ravel().astype(np.int64) - 1
         self.stiff_val = stiff.data
         self.block_pos = np.asarray(lookup[r, c]).ravel().astype(np.int64) - 1
         self.outer = np.einsum("ni,nj->nij", vh, vh)  # (N, 4, 4)
-        self.nnz = pattern.nnz
+        self._solver = None
 
-    def values(self, alpha: float, diag_w: np.ndarray, damping: float) -> np.ndarray:
-        """(nnz,) data of alpha^2 S + blockdiag(diag_w_i vh_i vh_i^T + damping I)."""
+    def matrix(self, alpha: float, diag_w: np.ndarray, damping: float) -> sp.csc_matrix:
+        """Upper triangle of alpha^2 S + blockdiag(diag_w_i vh_i vh_i^T + damping I), CSC."""
         data = np.zeros(self.nnz)
         data[self.stiff_pos] = alpha**2 * self.stiff_val
-        data[self.block_pos] += (diag_w[:, None, None] * self.outer + damping * np.eye(4)).ravel()
-        return data
+        blocks = diag_w[:, None, None] * self.outer + damping * np.eye(4)
+        data[self.block_pos] += blocks.ravel()[self.block_entry]
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
 
-    def factor(self, data: np.ndarray) -> cholespy.CholeskySolverD:
-        return cholespy.CholeskySolverD(4 * self.n, self.indptr, self.indices, data, cholespy.MatrixType.CSR)
+    def solve(self, A_upper: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+        """X (4N, 3) with A X = rhs, refactorising A on the kept symbolic factorisation."""
+        if self._solver is None:
+            self._solver = qdldl.Solver(A_upper, upper=True)
+        else:
+            self._solver.update(A_upper, upper=True)
+        return np.stack([self._solver.solve(np.ascontiguousarray(rhs[:, k])) for k in range(rhs.shape[1])], axis=1)
 
-    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
-
-
-def _chol_solve(factor: cholespy.CholeskySolverD, b: np.ndarray) -> np.ndarray:
-    b = np.ascontiguousarray(b, dtype=np.float64)
-    x = np.zeros_like(b)
-    factor.solve(b, x)
-    return x
-
-
-def _pcg(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, factor, rtol: float, maxiter: int) -> np.ndarray | None:
-    """Solve A X = B column by column by conjugate gradients preconditioned with an earlier
-    factorisation of a nearby matrix (same stiffness, slightly different weights); None
-    when a column does not converge in ``maxiter`` iterations."""
-    M = LinearOperator(A.shape, matvec=lambda r: _chol_solve(factor, r.ravel()), dtype=np.float64)
-    out = np.empty_like(B)
-    for k in range(B.shape[1]):
-        x, info = cg(A, B[:, k], x0=X0[:, k], rtol=rtol, atol=0.0, maxiter=maxiter, M=M)
-        if info != 0:
-            return None
-        out[:, k] = x
-    return out
+    def full_matvec(self, A_upper: sp.csc_matrix, X: np.ndarray) -> np.ndarray:
+        """A X for the symmetric A whose upper triangle is given."""
+        return A_upper @ X + A_upper.T @ X - A_upper.diagonal()[:, None] * X
 
 
 def _closest_on_tangent_plane(p: np.ndarray, q: np.ndarray, nq: np.ndarray) -> np.ndarray:
@@ -245,7 +234,6 @@ def nricp(
     record = {"residual_m": [], "n_valid": [], "alpha": [], "beta": []}
     alphas, betas = params.schedule()
     for alpha, beta in zip(alphas, betas):
-        factor = None
         for _ in range(params.iters_per_step):
             ok, j, dist, cur = correspondences(X)
             record["residual_m"].append(float(dist[ok].mean()) if ok.any() else np.nan)
@@ -264,16 +252,9 @@ def nricp(
             if not diag_w.any():
                 break  # nothing pulls: X stays (the damping term alone would keep it)
             rhs += params.damping * X.reshape(n, 4, 3)
-            data = system.values(alpha, diag_w, params.damping)
-            # solve for the increment: A dX = B - A X, better conditioned than A X = B
-            resid = rhs.reshape(4 * n, 3) - system.matrix(data) @ X
-            dX = None
-            if factor is not None:  # reuse this stiffness step's factorisation as a preconditioner
-                dX = _pcg(system.matrix(data), resid, np.zeros_like(resid), factor, params.cg_rtol, params.cg_maxiter)
-            if dX is None:
-                factor = system.factor(data)
-                dX = _chol_solve(factor, resid)
-            X_new = X + dX
+            A = system.matrix(alpha, diag_w, params.damping)
+            # solve for the increment, A dX = B - A X: better conditioned than A X = B
+            X_new = X + system.solve(A, rhs.reshape(4 * n, 3) - system.full_matvec(A, X))
             change = np.linalg.norm(X_new - X) / np.sqrt(n)
             X = X_new
             if change < params.tol:

@@ -30,7 +30,7 @@ class TriangulateParams:
     """max_edge_m: longest 3D edge kept (metres); sub_target_vertices: size of mesh_sub."""
 
     max_edge_m: float = 0.05
-    sub_target_vertices: int = 3000
+    sub_target_vertices: int = 2000
 
     def __post_init__(self) -> None:
         if not self.max_edge_m > 0:
@@ -211,5 +211,5 @@ STAGE = StageDef(
     outputs={"mesh": Output("mesh"), "mesh_sub": Output("mesh")},
     params=TriangulateParams,
     libraries=("numpy", "fast-simplification"),
-    doc="depth frame -> point-cloud mesh (camera frame, metres) and a ~3k-vertex subsample",
+    doc="depth frame -> point-cloud mesh (camera frame, metres) and a ~2k-vertex subsample",
 )
