@@ -1,0 +1,117 @@
+"""Unit checks of the plan waves, the store's verification and locks, and progress."""
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from runner.codec import encode
+from runner.plan import READY, SKIPPED, WAITING, FrameSlice, Plan
+from runner.progress import Progress
+from runner.spec import load_pipeline
+from runner.store import Store, artifact_entry
+from runner.types import Output
+from tests.toy_stages import PIPELINE, REGISTRY
+
+
+@pytest.fixture
+def plan(tmp_path):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    p = load_pipeline(path, REGISTRY)
+    return Plan(p, REGISTRY, p.sequences, FrameSlice(1, 3))
+
+
+def test_frame_slice():
+    assert FrameSlice().frames(5) == range(0, 5)
+    assert FrameSlice(1, 3).frames(5) == range(1, 3)
+    assert FrameSlice(4, None).frames(3) == range(3, 3)
+    assert FrameSlice(None, 99).frames(3) == range(0, 3)
+
+
+def test_plan_waves_and_selectors(plan):
+    first = plan.initial()
+    assert sorted((s.node, s.seq) for s in first) == [("const", None), ("source", "alpha"), ("source", "beta"),
+                                                      ("source", "gamma")]
+    assert all(s.status == READY for s in first)
+    assert plan.late == {"subject_shape", "overall", "frame_mesh"}
+    made = plan.expand_sequence("alpha", 4)
+    by = {(s.node, s.frame): s for s in made}
+    assert sorted(f for n, f in by if n == "double") == [1, 2]  # the slice 1:3
+    src = plan.index[("source", "alpha", None, None)]
+    assert by[("double", 1)].inputs == {"depth": ("elem", src, "depth", 1)}
+    assert by[("accum", 1)].inputs["prev"] == ("none",)  # first frame of the slice
+    assert by[("accum", 2)].inputs["prev"] == ("one", by[("accum", 1)].id, "state")
+    total = by[("total", None)]
+    assert total.inputs["states"] == ("list", [("one", by[("accum", f)].id, "state") for f in (1, 2)])
+    assert total.status == WAITING and total.waiting == 3
+    assert not plan.late_ready()
+    # a failed source: its sequence gets no steps; gathering steps are made skipped
+    plan.steps[plan.index[("source", "beta", None, None)]].status = "failed"
+    assert plan.expand_sequence("beta", None) == []
+    plan.expand_sequence("gamma", 2)
+    for s in plan.steps:
+        if s.node in ("source", "total") and s.status != "failed":
+            s.status = "done"
+    assert plan.late_ready()
+    late = plan.expand_late({"source.meta.subject": {"alpha": "ann", "gamma": "bob"}})
+    overall = next(s for s in late if s.node == "overall")
+    assert overall.status == SKIPPED and "beta" in overall.reason
+    shapes = {s.group: s for s in late if s.node == "subject_shape"}
+    assert set(shapes) == {"ann", "bob"}
+    assert list(shapes["ann"].inputs["summaries"][1]) == ["alpha"]
+
+
+def test_store_verification_deletes_corrupt_objects(tmp_path):
+    store = Store(tmp_path)
+    out = Output("arrays")
+    path, digest = encode(out, {"a": np.arange(3)}, store.objects)
+    art = artifact_entry(path, digest, ".mcap")
+    assert store.verify_artifact(art) and store.verify_artifact(art, full=True)
+    st = path.stat()
+    data = bytearray(path.read_bytes())
+    data[5] ^= 1
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert store.verify_artifact(art)  # the stat shortcut trusts equal (size, mtime)
+    assert not store.verify_artifact(art, full=True) and not path.exists()
+    record = {"key": "k" * 32, "outputs": {"a": art}}
+    store.write_record(record)
+    assert store.read_record("k" * 32) == record and store.complete("k" * 32) is None
+    assert store.read_record("z" * 32) is None
+
+
+def test_lock_excludes_and_gc_removes_only_free_locks(tmp_path):
+    store = Store(tmp_path)
+    events = []
+
+    def hold():
+        with store.lock("a" * 32):
+            events.append("held")
+            time.sleep(0.3)
+            events.append("released")
+
+    t = threading.Thread(target=hold)
+    t.start()
+    while not events:
+        time.sleep(0.01)
+    assert not store.try_remove_lock(store.lock_path("a" * 32))  # held (another open file description)
+    with store.lock("a" * 32):
+        events.append("second")
+    t.join()
+    assert events == ["held", "released", "second"]
+    assert store.try_remove_lock(store.lock_path("a" * 32)) and not store.lock_path("a" * 32).exists()
+
+
+def test_progress_counts_and_table(plan):
+    steps = plan.initial()
+    prog = Progress(live=False)
+    prog.new(steps)
+    for s in steps:
+        s.status = "done"
+        prog.change(s)
+    assert prog.counts[("alpha", "source")]["done"] == 1
+    table = prog._table()
+    assert table.row_count == 4 and [c.header for c in table.columns] == ["sequence", "const", "source"]
