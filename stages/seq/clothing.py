@@ -50,6 +50,8 @@ class ClothingParams:
     smooth_iters: int = 12
     lag: float = 0.35
     max_lag_m: float = 0.03
+    min_gap_m: float = 0.002
+    max_offset_m: float = 0.08
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -200,7 +202,19 @@ def skin_garment(garment: Garment, T_world_from_rest: np.ndarray) -> np.ndarray:
     return (M[..., :3] @ garment.rest[..., None])[..., 0] + M[..., 3]
 
 
-def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingParams) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(T, N, 3) unit area-weighted vertex normals of (T, N, 3) vertices on one face list."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (T, F, 3)
+    n_v, n_f = v.shape[1], len(f)
+    inc = sp.csr_matrix((np.ones(3 * n_f), (f.T.ravel(), np.tile(np.arange(n_f), 3))), shape=(n_v, n_f))
+    vn = np.stack([inc @ fn_t for fn_t in fn])
+    return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-12)
+
+
+def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingParams,
+            body_vertices: np.ndarray | None = None, faces: np.ndarray | None = None) -> np.ndarray:
     """Garment surfaces over a sequence: skinned, with lag behind motion and drifting wrinkles.
 
     Parameters
@@ -208,6 +222,9 @@ def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingPar
     garment : from :func:`dress_rest`
     T_world_from_rest : (T, 24, 4, 4) float, per-frame skinning transforms, in frame order
     params : as used for :func:`dress_rest`
+    body_vertices, faces : optional (T, N, 3) posed body and its faces: then each garment
+        vertex is kept at least ``min_gap_m`` outside its body vertex (along the body's
+        normal) and at most ``max_offset_m`` from it
 
     Returns
     -------
@@ -222,14 +239,23 @@ def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingPar
     phases = params.wrinkle_drift * np.arange(len(skinned))
     dw = np.stack([_wrinkles(garment.rest, params, ph) for ph in phases]) - base  # (T, N)
     cur_all = skinned + normals * (params.wrinkle_m * garment.covered * dw)[..., None]
+    body_n = None if body_vertices is None else vertex_normals(body_vertices, faces)
+    cov = garment.covered[:, None]
     out = np.empty_like(skinned)
     prev = None
     for t in range(len(skinned)):
         cur = cur_all[t]
         if prev is not None and params.lag > 0:
-            d = params.lag * (prev - cur) * garment.covered[:, None]
+            d = params.lag * (prev - cur) * cov
             norm = np.linalg.norm(d, axis=1, keepdims=True)
             cur = cur + d * np.minimum(1.0, params.max_lag_m / np.maximum(norm, 1e-12))
+        if body_n is not None:
+            b, n = body_vertices[t], body_n[t]
+            along = ((cur - b) * n).sum(1, keepdims=True)
+            cur = cur + n * np.maximum(params.min_gap_m - along, 0.0) * cov
+            off = cur - b
+            dist = np.linalg.norm(off, axis=1, keepdims=True)
+            cur = np.where(dist > params.max_offset_m, b + off * (params.max_offset_m / np.maximum(dist, 1e-12)), cur)
         out[t] = cur
         prev = cur
     return out
