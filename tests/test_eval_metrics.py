@@ -167,3 +167,11 @@ def test_strided_subsample_is_even_and_bounded():
     np.testing.assert_array_equal(evaluate.strided(pts, 100), pts)
     with pytest.raises(ValueError, match="0"):
         evaluate.EvaluateParams(residual_points=0)
+
+
+def test_sequence_hausdorff_does_not_depend_on_threads(rng):
+    ref = [rng.normal(size=(50, 3)) for _ in range(7)]
+    a = [rng.normal(size=(40, 3)) for _ in range(7)]
+    one = metrics.sequence_hausdorff({"a": a}, ref, workers=1)["a"]
+    three = metrics.sequence_hausdorff({"a": a}, ref, workers=3)["a"]
+    np.testing.assert_array_equal(one, three)

@@ -16,6 +16,8 @@ which frame it is, only that both sets share it.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -116,17 +118,34 @@ def percentile_hausdorff(P: np.ndarray, Q: np.ndarray,
     return hausdorff_from_distances(d_pq, d_qp, percentiles)
 
 
+def _frame_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
+                     percentiles: Sequence[float], t: int) -> dict[str, np.ndarray]:
+    r = _points(reference[t], f"reference[{t}]")
+    ref_tree = KDTree(r)
+    out = {}
+    for name, frames in tracked.items():
+        p = _points(frames[t], f"{name}[{t}]")
+        d_pr, _ = ref_tree.query(p, k=1)
+        d_rp, _ = KDTree(p).query(r, k=1)
+        out[name] = hausdorff_from_distances(d_pr, d_rp, percentiles)
+    return out
+
+
 def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
-                       percentiles: Sequence[float] = PERCENTILES) -> dict[str, np.ndarray]:
+                       percentiles: Sequence[float] = PERCENTILES, workers: int = 2) -> dict[str, np.ndarray]:
     """Percentile Hausdorff distance per frame of one or more tracked sequences.
 
     The reference's k-d tree is built once per frame and shared by every tracked set.
+    Frames are independent and run on ``workers`` threads (pykdtree and numpy release the
+    GIL); the result does not depend on ``workers``. Measured on the shared 2-core machine,
+    2 threads took a third less wall and CPU time than 1 (bench/evaluate.py).
 
     Parameters
     ----------
     tracked : {name: T arrays (N_t, 3) float, metres}; vertex counts may change per frame
     reference : T arrays (M_t, 3) float, metres, same frames as every tracked sequence
     percentiles : K values in [0, 100]
+    workers : threads, >= 1
 
     Returns
     -------
@@ -135,15 +154,14 @@ def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: S
     for name, frames in tracked.items():
         if len(frames) != len(reference):
             raise ValueError(f"{name} has {len(frames)} frames but the reference has {len(reference)}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = {name: np.zeros((len(reference), len(percentiles)), np.float64) for name in tracked}
-    for t, ref in enumerate(reference):
-        r = _points(ref, f"reference[{t}]")
-        ref_tree = KDTree(r)
-        for name, frames in tracked.items():
-            p = _points(frames[t], f"{name}[{t}]")
-            d_pr, _ = ref_tree.query(p, k=1)
-            d_rp, _ = KDTree(p).query(r, k=1)
-            out[name][t] = hausdorff_from_distances(d_pr, d_rp, percentiles)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        per_frame = pool.map(partial(_frame_hausdorff, tracked, reference, percentiles), range(len(reference)))
+        for t, frame in enumerate(per_frame):
+            for name, row in frame.items():
+                out[name][t] = row
     return out
 
 
