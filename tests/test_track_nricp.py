@@ -149,3 +149,19 @@ def test_validation():
         nricp(Mesh(sv, sf), Mesh(sv, sf), landmarks=(np.array([25]), np.zeros((1, 3))))
     with pytest.raises(ValueError, match="faces"):
         nricp(Mesh(sv, np.zeros((0, 3), int)), Mesh(sv, sf))
+
+
+def test_align_stage_moves_the_previous_cloud_onto_the_current(pair):
+    from stages.track.nricp import STAGE, AlignParams, run_align
+
+    sv, sf, tv, tf, gt = pair
+    rng = np.random.default_rng(3)
+    desc = {"sihks": rng.normal(size=(len(sv), 19)).astype(np.float32), "valid": np.ones(len(sv), bool)}
+    sub = Mesh(gt, sf)  # the current frame's subsample: the true positions, same descriptors
+    first = run_align(AlignParams(), mesh=Mesh(tv, tf), mesh_sub=sub, sihks=desc, mesh_sub_prev=None, sihks_prev=None)
+    assert first == {"aligned": None} and set(STAGE.outputs) == {"aligned"}
+    out = run_align(AlignParams(), mesh=Mesh(tv, tf), mesh_sub=sub, sihks=desc, mesh_sub_prev=Mesh(sv, sf), sihks_prev=desc)
+    a = out["aligned"]
+    assert np.array_equal(a["landmark_src"], a["landmark_dst"]) and len(a["landmark_src"]) > 30
+    err = np.linalg.norm(a["vertices"] - gt, axis=1).mean()
+    assert a["vertices"].shape == sv.shape and err < 0.2 * np.linalg.norm(gt - sv, axis=1).mean()

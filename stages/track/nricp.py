@@ -46,7 +46,7 @@ import qdldl
 import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
 
-from runner.types import Mesh
+from runner.types import Mesh, Output, StageDef
 from stages.track.meshops import (
     boundary_vertex_mask,
     check_mesh_arrays,
@@ -332,3 +332,51 @@ def sihks_landmarks(
     ok = np.isfinite(cost[np.arange(len(sp_)), best])
     return np.flatnonzero(ok).astype(np.int64), cand[np.arange(len(sp_)), best][ok]
 
+
+
+@dataclass(frozen=True)
+class AlignParams:
+    """Frame-to-frame alignment M_t-1 -> M'_t-1 (paper, section 4): NRICP of the previous
+    subsampled cloud onto the current full cloud, with SIHKS landmarks from
+    ``n_landmarks`` evenly spaced source vertices matched within ``landmark_radius_m``."""
+
+    n_landmarks: int = 64
+    landmark_radius_m: float = 0.08
+    n_steps: int = 4
+    iters_per_step: int = 2
+    max_distance_m: float = 0.1
+
+
+def run_align(params: AlignParams, *, mesh: Mesh, mesh_sub: Mesh, sihks: dict,
+              mesh_sub_prev: Mesh | None, sihks_prev: dict | None) -> dict:
+    """Runner entry point (chain scope): ``mesh_sub_prev``/``sihks_prev`` wired ``@prev``.
+
+    Output ``aligned`` (None at the first frame): arrays ``vertices`` (N, 3) float32, the
+    previous subsampled cloud moved onto the current frame (metres, camera frame),
+    ``landmark_src`` / ``landmark_dst`` (L,) int64 (rows of mesh_sub_prev / mesh_sub),
+    ``residual_m`` and ``n_valid`` per NRICP iteration.
+    """
+    if mesh_sub_prev is None or sihks_prev is None or len(mesh_sub_prev.faces) == 0 or len(mesh.vertices) == 0:
+        return {"aligned": None}
+    src_valid = np.flatnonzero(np.asarray(sihks_prev["valid"], bool))
+    cand = src_valid[np.linspace(0, len(src_valid) - 1, min(params.n_landmarks, len(src_valid))).astype(np.int64)]
+    si, di = sihks_landmarks(mesh_sub_prev.vertices[cand], sihks_prev["sihks"][cand], mesh_sub.vertices,
+                             sihks["sihks"], params.landmark_radius_m, dst_valid=sihks["valid"])
+    src_idx, dst_idx = cand[si], di
+    nparams = NricpParams(n_steps=params.n_steps, iters_per_step=params.iters_per_step,
+                          max_distance_m=params.max_distance_m)
+    landmarks = (src_idx, np.asarray(mesh_sub.vertices, np.float64)[dst_idx]) if len(src_idx) else None
+    moved, diag = nricp(mesh_sub_prev, mesh, landmarks, nparams)
+    return {"aligned": {
+        "vertices": moved.astype(np.float32), "landmark_src": src_idx, "landmark_dst": dst_idx,
+        "residual_m": diag["residual_m"], "n_valid": diag["n_valid"],
+    }}
+
+
+STAGE = StageDef(
+    name="align", fn=run_align, scope="chain",
+    inputs=("mesh", "mesh_sub", "sihks", "mesh_sub_prev", "sihks_prev"),
+    outputs={"aligned": Output("arrays", optional=True)},
+    params=AlignParams, libraries=("numpy", "scipy", "qdldl", "pykdtree", "open3d"),
+    doc="previous frame's subsampled cloud non-rigidly aligned onto the current cloud (SIHKS landmarks)",
+)
