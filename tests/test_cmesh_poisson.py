@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.cmesh.poisson import (PoissonParams, assemble_points, consensus_surface, decimate_closed,
+from stages.cmesh.poisson import (PoissonParams, assemble_points, clean_closed, consensus_surface, decimate_closed,
                                   is_closed_manifold, largest_component, vertex_normals)
 from stages.o3d import o3d
 
@@ -28,6 +28,17 @@ def test_is_closed_manifold_detects_holes_parts_and_flips():
     assert not is_closed_manifold(v, flipped)                       # inconsistent winding
     lv, lf = largest_component(np.concatenate([v, v[:3] + 5.0]), np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]]))
     assert len(lv) == len(v) and is_closed_manifold(lv, lf)
+
+
+def test_clean_closed_repairs_holes_flips_and_debris():
+    v, f, _ = ellipsoid(res=20)
+    broken = f[3:].copy()                       # a hole of three faces
+    broken[10] = broken[10, ::-1]               # a face wound against its neighbours
+    debris_v = np.concatenate([v, v[:3] + 2.0])
+    debris_f = np.concatenate([broken, [[len(v), len(v) + 1, len(v) + 2]]])
+    cv, cf = clean_closed(debris_v, debris_f)
+    assert is_closed_manifold(cv, cf)
+    assert len(cv) == len(v)
 
 
 def test_vertex_normals_point_outwards_for_either_winding():

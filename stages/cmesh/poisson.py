@@ -193,11 +193,14 @@ def is_closed_manifold(vertices: np.ndarray, faces: np.ndarray) -> bool:
     return bool(om.is_vertex_manifold())
 
 
-def clean_closed(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Clean a Poisson surface to one closed 2-manifold component.
 
-    Keeps the largest component; if it is not closed and manifold, repairs non-manifold
-    edges and vertices and closes holes (pymeshlab), then keeps the largest component again.
+    Keeps the largest component; while it is not closed and manifold (a few edges of
+    marching cubes' ambiguous cells are shared by four faces), repairs non-manifold edges
+    and vertices, closes the holes that leaves and re-winds the faces coherently
+    (pymeshlab; measured here: a closed hole was sometimes wound backwards), then keeps the largest
+    component again; at most ``rounds`` times.
 
     Raises
     ------
@@ -205,20 +208,22 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
         when the repaired surface still is not a closed 2-manifold.
     """
     v, f = largest_component(vertices, faces)
-    if is_closed_manifold(v, f):
-        return v, f
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
-    ms.meshing_remove_duplicate_faces()
-    ms.meshing_repair_non_manifold_edges()
-    ms.meshing_repair_non_manifold_vertices()
-    ms.meshing_close_holes(maxholesize=1000)
-    m = ms.current_mesh()
-    v = np.array(m.vertex_matrix(), np.float64)
-    f = np.array(m.face_matrix(), np.int32)
-    v, f = largest_component(v, f)
+    for _ in range(rounds):
+        if is_closed_manifold(v, f):
+            return v, f
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
+        ms.set_selection_none(allfaces=True, allverts=True)  # hole closing must not see stray flags
+        ms.meshing_remove_duplicate_faces()
+        ms.meshing_repair_non_manifold_edges()
+        ms.meshing_repair_non_manifold_vertices()
+        ms.meshing_close_holes(maxholesize=1000, selected=False)
+        ms.meshing_re_orient_faces_coherently()  # closed holes may come wound against their rim
+        m = ms.current_mesh()
+        v, f = largest_component(np.array(m.vertex_matrix(), np.float64), np.array(m.face_matrix(), np.int64))
     if not is_closed_manifold(v, f):
-        raise ValueError(f"Poisson surface ({len(v)} vertices, {len(f)} faces) is not a closed 2-manifold after repair")
+        raise ValueError(f"Poisson surface ({len(v)} vertices, {len(f)} faces) is not a closed "
+                         f"2-manifold after {rounds} rounds of repair")
     return v, f
 
 
