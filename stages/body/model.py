@@ -246,7 +246,7 @@ class BodyModel:
         Gt[:, 0] = J[:, 0]
         for j in range(1, N_JOINTS):
             GR[:, j] = GR[:, p[j]] @ R[:, j]
-            Gt[:, j] = np.einsum("bij,bj->bi", GR[:, p[j]], rel[:, j]) + Gt[:, p[j]]
+            Gt[:, j] = (GR[:, p[j]] @ rel[:, j, :, None])[..., 0] + Gt[:, p[j]]
         return GR, Gt
 
     def _shaped(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -12,12 +12,20 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
 - The shape prior (not in the paper) keeps betas near the population when the visible
   data say little about shape; set it to 0 to follow the paper exactly.
 
-Theta = pose (72), betas (10), trans (3). E is a sum of squares; it is minimised either by
-L-BFGS-B (scipy, the paper's quasi-Newton choice) with exact gradients from the body
-model's Jacobian, or (``method="least_squares"``) by scipy's trust-region least squares
-with the exact Jacobian of the residuals, which needs far fewer evaluations. Never by
-finite differences. Correspondences and visibility are recomputed ``n_outer`` times
-(each time the optimiser runs with them fixed). All geometry in the camera frame, metres.
+Theta = pose (72), betas (10), trans (3). E is a sum of squares, minimised (never with
+finite differences) by one of:
+
+- ``lbfgsb``: scipy's L-BFGS-B (the paper's quasi-Newton choice) with the exact gradient;
+  correspondences and visibility are recomputed ``n_outer`` times, each time the optimiser
+  runs ``max_iter`` iterations with them fixed.
+- ``least_squares``: scipy's trust-region least squares with the exact residual Jacobian,
+  same outer loop.
+- ``gauss_newton``: Levenberg-Marquardt on the exact residual Jacobian with the pairs
+  recomputed at every accepted step (ICP style), ``max_iter`` steps in all. No library
+  optimiser can re-pair inside its loop, and re-pairing is what makes the data term
+  converge in a few steps; the 85 x 85 normal equations cost nothing next to the Jacobian.
+
+All geometry in the camera frame, metres.
 """
 
 from __future__ import annotations
@@ -27,7 +35,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import trimesh
 from pykdtree.kdtree import KDTree
 from scipy.optimize import least_squares, minimize
 
@@ -44,12 +51,13 @@ class RefineParams:
     beta: float = 100.0  # per rad^2 outside the joint limits
     gamma: float = 1.0  # per rad^2 of change since the previous frame
     shape_prior: float = 1e-2  # per unit beta^2
-    n_outer: int = 3  # correspondence / visibility updates
-    max_iter: int = 30  # L-BFGS-B iterations per outer step
+    n_outer: int = 3  # lbfgsb / least_squares: correspondence and visibility updates
+    max_iter: int = 15  # gauss_newton: steps in all; lbfgsb / least_squares: iterations per outer update
     max_pair_m: float = 0.1
-    n_model_vertices: int = 2000  # body-model vertices considered (evenly subsampled)
+    n_points: int = 1500  # target points used (evenly subsampled); each pairs with one model vertex
     optimise_shape: bool = True
-    method: Literal["lbfgsb", "least_squares"] = "lbfgsb"
+    method: Literal["lbfgsb", "least_squares", "gauss_newton"] = "gauss_newton"
+    damping: float = 1e-3  # gauss_newton: initial Levenberg-Marquardt damping (relative to diag)
     limits_csv: Path = DEFAULT_LIMITS_CSV
 
 
@@ -156,12 +164,64 @@ def _solve_least_squares(theta, free, model, pairs, lim, pose_prev, params):
         return last
 
     res = least_squares(lambda x: both(x)["r"], theta[free], jac=lambda x: both(x)["J"], method="trf",
-                        max_nfev=params.max_iter, x_scale="jac")
+                        max_nfev=params.max_iter, x_scale="jac", tr_solver="lsmr")
     return full(res.x), float(2.0 * res.cost)
 
 
-def _subsample(n_verts: int, k: int) -> np.ndarray:
-    return np.unique(np.linspace(0, n_verts - 1, min(k, n_verts)).astype(np.int64))
+def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
+    """E(Theta) for fixed pairs from a forward pass only (no Jacobian)."""
+    pose, betas = theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS]
+    e = 0.0
+    if len(pairs.points):
+        v = model.forward(pose, betas, theta[N_POSE + N_BETAS:]).vertices[0][pairs.vertex_ids[pairs.slot]]
+        e += params.alpha * float(np.sum((v - pairs.points) ** 2)) / len(pairs.points)
+    viol = lim.violation(pose)
+    e += params.beta * float(viol @ viol) + params.shape_prior * float(betas @ betas)
+    if pose_prev is not None:
+        e += params.gamma * float(np.sum((pose - pose_prev) ** 2))
+    return e
+
+
+def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params):
+    """Levenberg-Marquardt with re-pairing after each accepted step; returns (theta, energy, pairs)."""
+    lam = params.damping
+    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+    r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
+    e = float(r @ r)
+    for _ in range(params.max_iter):
+        Jf = J[:, free]
+        A = Jf.T @ Jf
+        g = Jf.T @ r
+        step = np.zeros_like(theta)
+        step[free] = -np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(len(A))), g)
+        cand = theta + step
+        e_new = _energy(cand, model, pairs, lim, pose_prev, params)
+        if e_new >= e:
+            lam *= 4.0
+            if lam > 1e8:
+                break
+            continue
+        lam = max(lam / 3.0, 1e-9)
+        theta = cand
+        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+        r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
+        e = float(r @ r)
+    return theta, e, pairs
+
+
+def _subsample(n: int, k: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(k, n)).astype(np.int64))
+
+
+def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, 3) area-weighted vertex normals (not normalised: only their direction is used).
+
+    v : (N, 3) float vertices; faces : (F, 3) int, counter-clockwise seen from outside.
+    """
+    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])  # 2 * area * normal
+    idx = faces.ravel()
+    w = np.repeat(fn, 3, axis=0)
+    return np.stack([np.bincount(idx, w[:, c], minlength=len(v)) for c in range(3)], axis=1)
 
 
 def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidates: np.ndarray,
@@ -173,7 +233,7 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
     """
     out = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:])
     v = out.vertices[0]
-    normals = trimesh.Trimesh(v, model.faces, process=False).vertex_normals
+    normals = vertex_normals(v, model.faces)
     cand = candidates[np.einsum("nc,nc->n", normals[candidates], v[candidates]) < 0]
     if cand.size == 0 or len(points) == 0:
         return Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
@@ -206,12 +266,13 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
         raise ValueError(f"points must be (P, 3), got {points.shape}")
     if pose_prev is not None:
         pose_prev = np.asarray(pose_prev, dtype=np.float64).reshape(N_POSE)
-    if params.method not in ("lbfgsb", "least_squares"):
-        raise ValueError(f"method must be 'lbfgsb' or 'least_squares', got {params.method!r}")
+    if params.method not in ("lbfgsb", "least_squares", "gauss_newton"):
+        raise ValueError(f"method must be 'lbfgsb', 'least_squares' or 'gauss_newton', got {params.method!r}")
     lim = limits if limits is not None else load_joint_limits(params.limits_csv)
     theta = np.concatenate([np.asarray(pose, float).reshape(N_POSE), np.asarray(betas, float).reshape(N_BETAS),
                             np.asarray(trans, float).reshape(3)])
-    candidates = _subsample(model.n_verts, params.n_model_vertices)
+    candidates = np.arange(model.n_verts)
+    points = points[_subsample(len(points), params.n_points)] if len(points) else points
     bounds = [(None, None)] * N_THETA
     free = np.ones(N_THETA, dtype=bool)
     if not params.optimise_shape:
@@ -220,7 +281,9 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
     pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
     e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
     e_end = e_start
-    for outer in range(params.n_outer):
+    if params.method == "gauss_newton":
+        theta, e_end, pairs = _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params)
+    for outer in range(params.n_outer if params.method != "gauss_newton" else 0):
         if outer:
             pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
         if params.method == "least_squares":
