@@ -6,7 +6,7 @@ from collections import defaultdict
 from typing import Any
 
 from runner.plan import CACHED, DONE, FAILED, SKIPPED, WOULD_RUN, Plan, Step
-from runner.spec import SOURCE, Pipeline
+from runner.spec import Pipeline
 from runner.store import Store
 
 MAX_DIFFS = 4
@@ -127,4 +127,4 @@ def failed_sequences(plan: Plan) -> list[str]:
     return sorted(bad)
 
 
-__all__ = ["explain", "status_lines", "dag_text", "summary_text", "failed_sequences", "SOURCE"]
+__all__ = ["explain", "status_lines", "dag_text", "summary_text", "failed_sequences"]

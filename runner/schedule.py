@@ -10,17 +10,14 @@ skips only the steps that depend on it.
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 from runner.codec import ArtifactError, decode
 from runner.executors import Executor, PoolBroken
-from runner.hashing import (canonical_params, code_closure, code_digest, library_versions, static_prefix,
-                            step_key_from, tree_digest)
-from runner.paramtypes import params_to_plain
+from runner.keys import StepKeys
 from runner.plan import (CACHED, DONE, FAILED, READY, RESOLVED_BAD, RESOLVED_OK, RUNNING, SKIPPED, WAITING,
                          WOULD_RUN, Plan, Step)
 from runner.spec import SOURCE
@@ -68,108 +65,12 @@ class Scheduler:
         self.inflight: dict[Any, list[int]] = {}
         self.suspects: deque[int] = deque()
         self.timing: dict[str, _StageTiming] = {}
-        self._code: dict[str, tuple[str, dict]] = {}
-        self._libs: dict[str, dict] = {}
-        self._statics: dict[tuple, tuple] = {}
-        self.known: dict[str, dict] = store.read_index(plan.pipeline.path) if not cfg.dry_run else {}
-        self._trees: dict[str, str] = {}
-        self._modules: dict = {}
+        self.keys = StepKeys(plan, cfg)
+        self.known: dict[str, dict] = store.read_index(plan.pipeline.path)
         self.group_errors: list[str] = []
         self.rewait: dict[int, list[int]] = {}
         self.expanded: set[str] = set()
         self.group_nodes = {v[0] for v in plan.group_by_sources().values()}
-
-    # ------------------------------------------------------------ key of a ready step
-
-    def _code_of(self, stage: str) -> tuple[str, dict]:
-        if stage not in self._code:
-            sd = self.plan.registry.stages[stage]
-            closure = code_closure(sd.fn.__module__, self.cfg.project_root, self._modules)
-            self._code[stage] = (code_digest(closure), closure)
-        return self._code[stage]
-
-    def _static(self, step: Step) -> tuple[Any, bytes, dict]:
-        """(stage def, key prefix, static components) of a step's stage entry (memoised)."""
-        params = self.plan.params_of(step)
-        sd = self.plan.stage_of(step.node, step.seq)
-        memo_key = (sd.name, id(params))
-        if memo_key not in self._statics:
-            digest, closure = self._code_of(sd.name)
-            comps = {"stage": sd.name, "version": sd.version, "code": digest, "params": canonical_params(params),
-                     "libraries": library_versions(tuple(sd.libraries))}
-            self._statics[memo_key] = (sd, static_prefix(comps), comps, params_to_plain(params), closure,
-                                       self.plan.context[sd.name])
-        return self._statics[memo_key]
-
-    def _artifact(self, sel: tuple) -> Any:
-        prod = self.plan.steps[sel[1]]
-        value = prod.outputs[sel[2]]
-        if sel[0] == "elem":
-            if value is None or sel[3] >= len(value):
-                raise ValueError(f"{prod.label()}.{sel[2]} has {0 if value is None else len(value)} frames, "
-                                 f"frame {sel[3]} was asked for")
-            return value[sel[3]]
-        if sel[0] == "slice":
-            return [] if value is None else value[sel[3]:sel[4]]
-        return value
-
-    def _digest(self, sel: tuple) -> Any:
-        """A selector -> the digest structure that enters the key."""
-        tag = sel[0]
-        if tag in ("one", "elem"):
-            art = self._artifact(sel)
-            return None if art is None else art["d"]
-        if tag == "none":
-            return None
-        if tag == "slice":
-            return [None if a is None else a["d"] for a in self._artifact(sel)]
-        if tag == "list":
-            return [self._digest(s) for s in sel[1]]
-        if tag == "dict":
-            return {k: self._digest(s) for k, s in sel[1].items()}
-        if sel[1] not in self._trees:  # "path": an --input folder, hashed by content
-            self._trees[sel[1]] = tree_digest(Path(sel[1]))
-        return ["path", self._trees[sel[1]]]
-
-    def _ref(self, sel: tuple) -> Any:
-        """A selector -> the payload's reference (artifact kind, extension, digest)."""
-        tag = sel[0]
-        if tag == "none":
-            return None
-        if tag == "path":
-            return ["path", sel[1]]
-        if tag == "list":
-            return ["list", [self._ref(s) for s in sel[1]]]
-        if tag == "dict":
-            return ["dict", {k: self._ref(s) for k, s in sel[1].items()}]
-        prod = self.plan.steps[sel[1]]
-        kind = self.plan.stage_of(prod.node, prod.seq).outputs[sel[2]].kind
-        art = self._artifact(sel)
-        if tag == "slice":
-            return ["list", [None if a is None else ["a", kind, a["x"], a["d"]] for a in art]]
-        return None if art is None else ["a", kind, art["x"], art["d"]]
-
-    def key(self, step: Step) -> tuple[dict, dict]:
-        """Set ``step.key``; returns (input digests, context)."""
-        _, prefix, _, _, _, ctx_names = self._static(step)
-        digests = {port: self._digest(sel) for port, sel in step.inputs.items()}
-        context = {}
-        for c in ctx_names:
-            context[c] = step.seq if c == "sequence" else step.frame if c == "frame" else step.group
-        step.key = step_key_from(prefix, digests, context)
-        return digests, context
-
-    def payload(self, step: Step, digests: dict, context: dict) -> dict:
-        """The picklable payload of a keyed step (see runner.worker)."""
-        sd, _, comps, plain, closure, _ = self._static(step)
-        components = dict(comps, inputs=digests, context=context)
-        partition = {"sequence": step.seq, "frame": step.frame, "group": step.group}
-        return {"key": step.key, "node": step.node, "stage": sd.name, "registry": self.cfg.registry_spec,
-                "sys_path": list(self.cfg.sys_path), "cache": str(self.cfg.cache), "params": plain,
-                "inputs": {port: self._ref(sel) for port, sel in step.inputs.items()},
-                "context": context, "components": components,
-                "extra": {"modules": closure}, "partition": partition, "last": step.partition_name(),
-                "pipeline_root": str(self.plan.pipeline.root)}
 
     # ------------------------------------------------------------ state changes
 
@@ -251,7 +152,7 @@ class Scheduler:
             if step.status != READY:
                 continue
             try:
-                digests, context = self.key(step)
+                digests, context = self.keys.key(step)
                 known = self.known.get(step.key)
                 if known is not None and self.store.complete_fast(step.key, known):
                     self._finish(step, CACHED, known)
@@ -260,7 +161,7 @@ class Scheduler:
                 if rec is not None:
                     self._finish(step, CACHED, rec["outputs"])
                     continue
-                payload = self.payload(step, digests, context)
+                payload = self.keys.payload(step, digests, context)
             except (ValueError, TypeError, OSError) as exc:
                 self._finish(step, FAILED, error=f"cannot prepare step: {exc}")
                 continue
@@ -284,7 +185,7 @@ class Scheduler:
             if not self.inflight:
                 sid = self.suspects.popleft()
                 step = self.plan.steps[sid]
-                self.inflight[self.executor.submit([self.payload(step, *self.key(step))])] = [sid]
+                self.inflight[self.executor.submit([self.keys.payload(step, *self.keys.key(step))])] = [sid]
             return
         while self.queue and len(self.inflight) < limit:
             per_worker = max(1, math.ceil(len(self.queue) / max(1, self.cfg.jobs)))
@@ -410,4 +311,4 @@ def counts(plan: Plan) -> dict[str, int]:
     return out
 
 
-__all__ = ["RunConfig", "Scheduler", "summary_steps", "counts", "reset_for_recompute", "field"]
+__all__ = ["RunConfig", "Scheduler", "summary_steps", "counts", "reset_for_recompute"]
