@@ -63,9 +63,10 @@ def test_track_mcap_topics_schemas_counts_and_decoding():
         pts = np.frombuffer(pc.data, "<f4").reshape(-1, 3)
         np.testing.assert_array_equal(pts, inp["cloud"][i].vertices.astype(np.float32))
         assert [f.name for f in pc.fields] == ["x", "y", "z"] and pc.point_stride == 12
+        assert pc.pose.orientation.w == 1.0
     for i, m in enumerate(by_topic["/body/mesh"]):
         tri = m.decoded_message.entities[0].triangles[0]
-        assert m.decoded_message.entities[0].id == "body"
+        assert m.decoded_message.entities[0].id == "body" and tri.pose.orientation.w == 1.0
         v = np.array([[p.x, p.y, p.z] for p in tri.points])
         np.testing.assert_array_equal(v, inp["body"][i].vertices)
         np.testing.assert_array_equal(np.array(tri.indices).reshape(-1, 3), inp["body"][i].faces)

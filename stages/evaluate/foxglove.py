@@ -79,7 +79,9 @@ def point_cloud(points: np.ndarray, ns: int) -> PointCloud:
     """foxglove.PointCloud of (P, 3) points (metres, camera frame), packed float32 x, y, z."""
     p = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
     fields = [PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32) for i, n in enumerate("xyz")]
-    return PointCloud(timestamp=_stamp(ns), frame_id=FRAME_ID, point_stride=12, fields=fields, data=p.tobytes())
+    pc = PointCloud(timestamp=_stamp(ns), frame_id=FRAME_ID, point_stride=12, fields=fields, data=p.tobytes())
+    pc.pose.orientation.w = 1.0  # identity: an unset quaternion would be (0, 0, 0, 0)
+    return pc
 
 
 def mesh_update(mesh: Mesh, entity_id: str, rgba: Sequence[float], ns: int) -> SceneUpdate:
