@@ -10,17 +10,16 @@ from __future__ import annotations
 import inspect
 import re
 import string
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import yaml
 
 from runner.paramtypes import build_params
+from runner.spec_model import (CONTEXT_KEYWORDS, SOURCE, ExportSpec, GroupBy, NodeSpec, Pipeline, SequenceSpec,
+                               SpecError, Wire)
 from runner.types import Registry, StageDef
 
-SOURCE = "source"
-CONTEXT_KEYWORDS = ("sequence", "frame", "group")
 _TOP_KEYS = {"stages", "source", "sequences", "exports"}
 _STAGE_KEYS = {"stage", "inputs", "params", "group_by"}
 _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
@@ -28,85 +27,6 @@ _SEQ_KEYS = {"name", "generator", "params", "inputs"}
 _WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(@prev)?$")
 _NAME = re.compile(r"^[A-Za-z_][\w-]*$")
 _SEQ_NAME = re.compile(r"^[\w.-]+$")
-
-
-class SpecError(Exception):
-    """pipeline.yaml or the command line has problems; ``problems`` lists each one."""
-
-    def __init__(self, problems: list[str]):
-        super().__init__("\n".join(problems))
-        self.problems = list(problems)
-
-
-@dataclass(frozen=True)
-class Wire:
-    """An input's source: ``node.port`` or ``node.port@prev`` (previous frame)."""
-
-    node: str
-    port: str
-    prev: bool = False
-
-    def __str__(self) -> str:
-        return f"{self.node}.{self.port}" + ("@prev" if self.prev else "")
-
-
-@dataclass(frozen=True)
-class GroupBy:
-    """``node.port.field``: the field of a sequence-scope json output that keys groups."""
-
-    node: str
-    port: str
-    field: str
-
-    def __str__(self) -> str:
-        return f"{self.node}.{self.port}.{self.field}"
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """One entry of ``stages:`` (or the source): a registered stage, wired and parametrised."""
-
-    name: str
-    stage: str
-    scope: str
-    inputs: Mapping[str, Wire]
-    params: Any
-    group_by: GroupBy | None = None
-
-
-@dataclass(frozen=True)
-class SequenceSpec:
-    """One sequence: an --input path through the source stage, or a generator stage."""
-
-    name: str
-    stage: str
-    params: Any
-    inputs: Mapping[str, Wire]
-    path: Path | None = None
-
-
-@dataclass(frozen=True)
-class ExportSpec:
-    """``pattern: node.port``; pattern fields among {sequence}, {frame}, {group}."""
-
-    pattern: str
-    node: str
-    port: str
-    fields: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class Pipeline:
-    """A validated pipeline: nodes in topological order (the source first)."""
-
-    path: Path
-    root: Path
-    nodes: Mapping[str, NodeSpec]
-    order: tuple[str, ...]
-    source_input: str
-    frames_port: str
-    sequences: tuple[SequenceSpec, ...]
-    exports: tuple[ExportSpec, ...]
 
 
 def _mapping(value: Any, where: str, problems: list[str]) -> dict:
@@ -436,3 +356,7 @@ def _reaches_source(name: str, nodes: dict[str, NodeSpec], seen: set[str] | None
         return False
     seen.add(name)
     return any(_reaches_source(w.node, nodes, seen) for w in nodes[name].inputs.values())
+
+
+__all__ = ["load_pipeline", "SpecError", "Pipeline", "NodeSpec", "SequenceSpec", "ExportSpec", "Wire", "GroupBy",
+           "SOURCE", "CONTEXT_KEYWORDS"]

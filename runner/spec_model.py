@@ -1,0 +1,89 @@
+"""The validated form of pipeline.yaml: frozen dataclasses (built by runner.spec)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+SOURCE = "source"
+CONTEXT_KEYWORDS = ("sequence", "frame", "group")
+
+
+class SpecError(Exception):
+    """pipeline.yaml or the command line has problems; ``problems`` lists each one."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("\n".join(problems))
+        self.problems = list(problems)
+
+
+@dataclass(frozen=True)
+class Wire:
+    """An input's source: ``node.port`` or ``node.port@prev`` (previous frame)."""
+
+    node: str
+    port: str
+    prev: bool = False
+
+    def __str__(self) -> str:
+        return f"{self.node}.{self.port}" + ("@prev" if self.prev else "")
+
+
+@dataclass(frozen=True)
+class GroupBy:
+    """``node.port.field``: the field of a sequence-scope json output that keys groups."""
+
+    node: str
+    port: str
+    field: str
+
+    def __str__(self) -> str:
+        return f"{self.node}.{self.port}.{self.field}"
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One entry of ``stages:`` (or the source): a registered stage, wired and parametrised."""
+
+    name: str
+    stage: str
+    scope: str
+    inputs: Mapping[str, Wire]
+    params: Any
+    group_by: GroupBy | None = None
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """One sequence: an --input path through the source stage, or a generator stage."""
+
+    name: str
+    stage: str
+    params: Any
+    inputs: Mapping[str, Wire]
+    path: Path | None = None
+
+
+@dataclass(frozen=True)
+class ExportSpec:
+    """``pattern: node.port``; pattern fields among {sequence}, {frame}, {group}."""
+
+    pattern: str
+    node: str
+    port: str
+    fields: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """A validated pipeline: nodes in topological order (the source first)."""
+
+    path: Path
+    root: Path
+    nodes: Mapping[str, NodeSpec]
+    order: tuple[str, ...]
+    source_input: str
+    frames_port: str
+    sequences: tuple[SequenceSpec, ...]
+    exports: tuple[ExportSpec, ...]
