@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages.body.build_default import STAGE, BodyModelParams, build_default_model, installed_anny_data_dir
+from stages.body.build_default import STAGE, BodyModelParams, installed_anny_data_dir, load_or_build_default
 from stages.body.model import BodyModel
 from stages.body.names import JOINT_INDEX, SMPL_JOINTS
 from stages.body.smpl_io import save_smpl_npz
@@ -15,8 +15,8 @@ pytestmark = pytest.mark.skipif(not (installed_anny_data_dir() / "3dobjs" / "bas
 
 
 @pytest.fixture(scope="module")
-def arrays():
-    return build_default_model(BodyModelParams())
+def arrays(tmp_path_factory):
+    return load_or_build_default(tmp_path_factory.getbasetemp() / "default_body.npz", BodyModelParams())
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +109,11 @@ def test_jacobian_matches_central_differences(bm):
     fdj = np.moveaxis((o1.joints - o0.joints) / (2 * h), 0, -1)
     assert np.abs(jac.vertices - fdv).max() / np.abs(fdv).max() < 1e-5
     assert np.abs(jac.joints - fdj).max() / np.abs(fdj).max() < 1e-5
+
+
+def test_cached_copy_is_identical(arrays, tmp_path_factory):
+    again = load_or_build_default(tmp_path_factory.getbasetemp() / "default_body.npz")
+    assert sorted(again) == sorted(arrays) and all(np.array_equal(again[k], arrays[k]) for k in arrays)
 
 
 def test_npz_written_reproduces_forward_exactly(arrays, bm, tmp_path):

@@ -27,6 +27,7 @@ Model frame: metres, Y up, X to the subject's left, Z to the front (SMPL's).
 from __future__ import annotations
 
 import importlib.util
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -198,6 +199,25 @@ def build_default_model(params: BodyModelParams = BodyModelParams()) -> dict[str
         "explained_variance": explained, "joint_names": np.array(SMPL_JOINTS),
         "rest_pose_from_makehuman": pose,
     }
+
+
+def load_or_build_default(path: str | Path, params: BodyModelParams = BodyModelParams()) -> dict[str, np.ndarray]:
+    """The default model's arrays from ``path`` (an ``.npz`` this function wrote), building it once.
+
+    For tests and benchmarks elsewhere: e.g. a session fixture passing
+    ``tmp_path_factory.getbasetemp() / "default_body.npz"``. The file is written atomically
+    (temporary name, then rename); it is not keyed by ``params``, so use one path per
+    parameter set.
+    """
+    path = Path(path)
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    arrays = build_default_model(params)
+    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return arrays
 
 
 def run(params: BodyModelParams) -> dict:
