@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from runner.types import Mesh
+from runner import codec
+from runner.types import Mesh, Output
 from stages.evaluate import evaluate, metrics
 
 
@@ -119,6 +120,7 @@ def test_evaluate_stage_layout_with_gt(rng):
     state = [{"residual_m": np.array(0.01), "flagged": np.array(False)} for _ in range(T)]
     m = evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)["metrics"]
     json.dumps(m, allow_nan=False)
+    assert codec.from_bytes(Output("json"), codec.to_bytes(Output("json"), m)) == m  # the runner stores it as is
     assert list(m) == ["frames", "body", "cmesh", "reduction_pct", "per_frame"]
     assert m["frames"] == T
     assert set(m["body"]) == {"drift_mean_abs_m", "hausdorff_m"}
