@@ -158,7 +158,7 @@ def _status(args, root, spec, registry, pipeline, frames) -> int:
     cfg = _run_config(args, root, spec, True)
     store = Store(cfg.cache)
     plan = Plan(pipeline, registry, pipeline.sequences, frames)
-    sched = Scheduler(plan, store, cfg, None, explainer=lambda step, p: explain(store, step, p))
+    sched = Scheduler(plan, store, cfg, None, explainer=lambda step, p: explain(store, plan, step, p))
     sched.run()
     unexpanded = [s.name for s in plan.sequences if s.name not in plan.frames]
     for line in status_lines(plan, unexpanded):

@@ -17,7 +17,21 @@ def _short(v: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def explain(store: Store, step: Step, payload: dict) -> str:
+def _producers(plan: Plan, sel: tuple, acc: set[str]) -> set[str]:
+    if sel[0] in ("one", "elem", "slice"):
+        acc.add(plan.steps[sel[1]].node)
+    elif sel[0] == "list":
+        for s in sel[1]:
+            _producers(plan, s, acc)
+    elif sel[0] == "dict":
+        for s in sel[1].values():
+            _producers(plan, s, acc)
+    elif sel[0] == "path":
+        acc.add("--input folder content")
+    return acc
+
+
+def explain(store: Store, plan: Plan, step: Step, payload: dict) -> str:
     """Why a not-cached step would run, from the key last computed for its partition."""
     last = store.read_last(payload["node"], payload["last"])
     if last is None:
@@ -44,7 +58,9 @@ def explain(store: Store, step: Step, payload: dict) -> str:
     old_i, new_i = rec.get("inputs") or {}, comps["inputs"]
     ports = sorted(p for p in set(old_i) | set(new_i) if old_i.get(p) != new_i.get(p))
     if ports:
-        reasons.append(f"input changed ({', '.join(ports)})")
+        named = [f"{p} from {'/'.join(sorted(_producers(plan, step.inputs[p], set())))}" if p in step.inputs else p
+                 for p in ports]
+        reasons.append(f"input changed ({', '.join(named)})")
     if rec.get("context") != comps["context"]:
         reasons.append("context changed")
     old_l, new_l = rec.get("libraries") or {}, comps["libraries"]

@@ -103,7 +103,9 @@ class Scheduler:
         while stack:
             ds = self.plan.steps[stack.pop()]
             if ds.status in (WAITING, READY):
-                ds.status, ds.reason = mark, f"needs {step.label()} ({step.status})"
+                ds.status = mark
+                ds.reason = (f"upstream {step.node} will run" if mark == WOULD_RUN
+                             else f"needs {step.label()} ({step.status})")
                 self.on_change(ds)
                 stack.extend(ds.dependents)
                 if ds.node == SOURCE:

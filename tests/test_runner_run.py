@@ -74,6 +74,7 @@ def test_param_change_reruns_the_stage_and_its_dependents_only(tmp_path, capsys)
     assert run(tmp_path, changed, command="status")[0] == 0
     status = capsys.readouterr().out
     assert "params changed (scale: 2.0 -> 3.0)" in status
+    assert "upstream double will run" in status  # accum's steps
     assert any(line.startswith("alpha") and "source" in line and "UP-TO-DATE" in line for line in status.splitlines())
     code, second = run(tmp_path, changed)
     assert code == 0
@@ -143,7 +144,7 @@ def test_worker_crash_fails_only_its_step(tmp_path):
     assert (tmp_path / "o" / "ann" / "shape.ply").exists()
 
 
-def test_frames_slice_and_input_folders(tmp_path):
+def test_frames_slice_and_input_folders(tmp_path, capsys):
     seqs = [write_toy_sequence(tmp_path / "in" / n, 6, subj, seed)
             for n, subj, seed in (("s1", "ann", 1), ("s2", "bob", 2))]
     args = ["--input", str(seqs[0]), "--input", str(seqs[1]), "--frames", "2:4"]
@@ -158,6 +159,8 @@ def test_frames_slice_and_input_folders(tmp_path):
     np_path = seqs[1] / "frames.npy"
     write_toy_sequence(tmp_path / "in" / "s2", 6, "bob", 99)
     assert np_path.exists()
+    assert run(tmp_path, PIPELINE, *args, command="status")[0] == 0
+    assert "input changed (source from --input folder content)" in capsys.readouterr().out
     code, again = run(tmp_path, PIPELINE, *args)
     assert code == 0
     src = {s["sequence"]: s["status"] for s in again["steps"] if s["stage"] == "source"}
