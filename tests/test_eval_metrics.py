@@ -161,6 +161,9 @@ def test_evaluate_stage_without_gt_reports_residuals():
     assert m["body"]["cloud_distance_m"]["95"] == pytest.approx(0.01, abs=1e-6)
     assert m["per_frame"]["cmesh"]["cloud_distance_m"]["50"][1] is None
     assert "hausdorff_m" not in m["body"]
+    # the runner hands an absent optional fanout port over as an empty list
+    m2 = evaluate.run(evaluate.EvaluateParams(), body=[sq, sq], cmesh_posed=[], gt=[], state=state, cloud=cloud)
+    assert list(m2["metrics"]) == ["frames", "body", "per_frame"]
 
 
 def test_strided_subsample_is_even_and_bounded():

@@ -207,6 +207,9 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     n = len(body)
     if n == 0:
         raise ValueError("evaluate: body has 0 frames")
+    # An absent optional fanout port may arrive as None or as an empty list.
+    gt = gt if gt else None
+    cmesh_posed = cmesh_posed if cmesh_posed else None
     _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud)
     if gt is not None:
         metrics = evaluate_gt([m.vertices for m in body],

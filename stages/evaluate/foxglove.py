@@ -192,7 +192,8 @@ def run(params: TrackMcapParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_p
     for t, j in enumerate(joints):
         if j.shape != (len(parents), 3):
             raise ValueError(f"track_mcap: state[{t}]['joints'] must be ({len(parents)}, 3), got {j.shape}")
-    data = write_track(cloud, body, cmesh_posed, joints, parents, float(meta["fps"]), params)
+    cmesh = cmesh_posed if cmesh_posed else None  # an absent optional port: None or []
+    data = write_track(cloud, body, cmesh, joints, parents, float(meta["fps"]), params)
     return {"mcap": data}
 
 

@@ -211,7 +211,8 @@ def run(params: RenderParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_pose
     if "camera" not in meta:
         raise ValueError(f"render: meta has no 'camera'; keys are {sorted(meta)}")
     cam = Camera.from_meta(meta["camera"])
-    return {"sheet": encode_png(render_sheet(cloud, body, cmesh_posed, cam, params))}
+    cmesh = cmesh_posed if cmesh_posed else None  # an absent optional port: None or []
+    return {"sheet": encode_png(render_sheet(cloud, body, cmesh, cam, params))}
 
 
 STAGE = StageDef(name="render", fn=run, scope="sequence", inputs=("cloud", "body", "cmesh_posed", "meta"),
