@@ -77,15 +77,15 @@ def axis_angle_to_matrix(r: np.ndarray) -> np.ndarray:
     Returns
     -------
     (..., 3, 3) float64
-        Rotation matrices ``R = I + a K + b K^2`` with ``K = skew(r)``.
+        Rotation matrices ``R = I + a K + b K^2`` with ``K = skew(r)`` (scipy's conversion,
+        the same to rounding as the closed form in the derivative below).
     """
     r = np.asarray(r, dtype=np.float64)
     if r.shape[-1:] != (3,):
         raise ValueError(f"axis-angle vectors must be (..., 3), got shape {r.shape}")
-    theta = np.linalg.norm(r, axis=-1)
-    a, b, _, _ = _coefficients(theta)
-    K = skew(r)
-    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    if r.size == 0:
+        return np.zeros(r.shape[:-1] + (3, 3))
+    return Rotation.from_rotvec(np.array(r.reshape(-1, 3))).as_matrix().reshape(r.shape[:-1] + (3, 3))
 
 
 # skew(e_i) for the three unit vectors, (3, 3, 3): _E[i] = skew(e_i).

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Mapping
 
 import numpy as np
+import scipy.sparse
 
 from stages.body.names import N_BETAS, N_JOINTS, N_PARAMS, N_POSE, SMPL_JOINTS
 from stages.rotation import axis_angle_to_matrix, axis_angle_to_matrix_with_jacobian, skew
@@ -107,6 +108,8 @@ class BodyModel:
     _J_shapedirs: np.ndarray = field(init=False, repr=False)
     _subtree: np.ndarray = field(init=False, repr=False)
     _subtree3: np.ndarray = field(init=False, repr=False)
+    _weights_csr: object = field(init=False, repr=False)
+    _levels: tuple = field(init=False, repr=False)
     _has_posedirs: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -145,6 +148,12 @@ class BodyModel:
             a.setflags(write=False)
             object.__setattr__(self, name, a)
         object.__setattr__(self, "_has_posedirs", bool(np.any(self.posedirs)))
+        object.__setattr__(self, "_weights_csr", scipy.sparse.csr_matrix(self.weights))
+        depth = np.zeros(N_JOINTS, dtype=np.int64)
+        for j in range(1, N_JOINTS):
+            depth[j] = depth[p[j]] + 1
+        # joints grouped by depth in the tree: the chain is one batched step per level
+        object.__setattr__(self, "_levels", tuple(np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -244,16 +253,20 @@ class BodyModel:
         Gt = np.empty_like(J)
         GR[:, 0] = R[:, 0]
         Gt[:, 0] = J[:, 0]
-        for j in range(1, N_JOINTS):
-            GR[:, j] = GR[:, p[j]] @ R[:, j]
-            Gt[:, j] = (GR[:, p[j]] @ rel[:, j, :, None])[..., 0] + Gt[:, p[j]]
+        for js in self._levels:
+            pj = p[js]
+            GR[:, js] = GR[:, pj] @ R[:, js]
+            Gt[:, js] = (GR[:, pj] @ rel[:, js, :, None])[..., 0] + Gt[:, pj]
         return GR, Gt
 
     def _shaped(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """v_shaped (B,N,3) and rest joints (B,24,3) for betas (B,10)."""
         n = self.n_verts
-        v = self.v_template + (self.shapedirs.reshape(n * 3, N_BETAS) @ betas.T).T.reshape(-1, n, 3)
-        J = self._J_template + np.einsum("jck,bk->bjc", self._J_shapedirs, betas)
+        if not betas.any():  # the common case of a fixed mean shape: no blend needed
+            return (np.broadcast_to(self.v_template, (len(betas), n, 3)),
+                    np.broadcast_to(self._J_template, (len(betas), N_JOINTS, 3)).copy())
+        v = self.v_template + (betas @ self.shapedirs.reshape(n * 3, N_BETAS).T).reshape(-1, n, 3)
+        J = self._J_template + (betas @ self._J_shapedirs.reshape(N_JOINTS * 3, N_BETAS).T).reshape(-1, N_JOINTS, 3)
         return v, J
 
     def forward(self, pose, betas=None, trans=None) -> BodyOutput:
@@ -292,8 +305,10 @@ class BodyModel:
         T[:, :, :3, 3] = Gt - np.einsum("bjik,bjk->bji", GR, J) + trans[:, None]
         T[:, :, 3, 3] = 1.0
         # legend: b batch, n vertex, j joint; M = per-vertex blended [R | t] (3 x 4)
-        M = (self.weights @ T[:, :, :3, :].reshape(B, N_JOINTS, 12)).reshape(B, n, 3, 4)
-        verts = np.einsum("bnik,bnk->bni", M[..., :3], v_shaped) + M[..., 3]
+        A = np.ascontiguousarray(T[:, :, :3, :].reshape(B, N_JOINTS, 12).transpose(1, 0, 2)).reshape(N_JOINTS, B * 12)
+        M = (self._weights_csr @ A).reshape(n, B, 3, 4).transpose(1, 0, 2, 3)  # sparse weights: ~2 per vertex
+        verts = (M[..., 0] * v_shaped[..., 0:1] + M[..., 1] * v_shaped[..., 1:2]
+                 + M[..., 2] * v_shaped[..., 2:3] + M[..., 3])
         return BodyOutput(vertices=verts, joints=Gt + trans[:, None], T_world_from_rest=T)
 
     # ------------------------------------------------------------------ derivatives
