@@ -43,18 +43,21 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--jobs", type=int, default=os.cpu_count())
     ap.add_argument("--dir", default=str(REPO / "bench" / "out" / "runner_noop"))
+    ap.add_argument("--keep", action="store_true", help="reuse the cache of a previous cold run")
     a = ap.parse_args()
     folder = Path(a.dir)
     import shutil
 
-    shutil.rmtree(folder, ignore_errors=True)
+    if not a.keep:
+        shutil.rmtree(folder, ignore_errors=True)
     write_pipeline(folder, a.seqs, a.frames, a.stages)
     n_steps = a.seqs * (1 + a.frames * a.stages)
     print(f"runner_noop: {a.seqs} sequences x {a.frames} frames x {a.stages} frame stages "
           f"= {n_steps} steps (incl. {a.seqs} source steps), jobs={a.jobs}")
     print(" ", machine_load())
     cold = run_cli(folder, a.jobs)
-    print(f"  cold run: {cold:.1f} s wall = {1e3 * cold / n_steps:.2f} ms/step (incl. interpreter start)")
+    print(f"  {'first' if a.keep else 'cold'} run: {cold:.1f} s wall = {1e3 * cold / n_steps:.2f} ms/step "
+          f"(incl. interpreter start)")
     walls = [run_cli(folder, a.jobs) for _ in range(a.repeats)]
     print(f"  no-op rerun: median {statistics.median(walls):.2f} s wall over {a.repeats} "
           f"(all: {', '.join(f'{w:.2f}' for w in walls)}); target < 3 s")

@@ -28,7 +28,7 @@ import numpy as np
 
 from runner.codec import file_digest
 
-KEY_SCHEME = "runner-key-1"  # bump when the key's layout changes
+KEY_SCHEME = "runner-key-2"  # bump when the key's layout changes
 
 
 def blake(data: bytes) -> str:
@@ -104,9 +104,12 @@ def canonical_params(params: Any) -> list:
     return [[f.name, canonical(getattr(params, f.name))] for f in fields(params)]
 
 
+_ENCODER = json.JSONEncoder(sort_keys=True, separators=(",", ":"), ensure_ascii=True)  # stateless, reused
+
+
 def dumps(obj: Any) -> bytes:
     """Compact, sorted, ASCII JSON bytes (the form that keys hash)."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
+    return _ENCODER.encode(obj).encode()
 
 
 STATIC_FIELDS = ("stage", "version", "code", "params", "libraries")
@@ -118,9 +121,22 @@ def static_prefix(components: Mapping[str, Any]) -> bytes:
     return KEY_SCHEME.encode() + b"|" + dumps({k: components[k] for k in STATIC_FIELDS}) + b"|"
 
 
+def _plain_repr(obj: Any) -> str:
+    """Canonical text of a digest structure (dicts with sorted str keys, lists, str,
+    int, None): unambiguous, and several times cheaper than JSON for tiny values."""
+    t = type(obj)
+    if t is dict:
+        return "{" + ",".join(f"{k!r}:{_plain_repr(obj[k])}" for k in sorted(obj)) + "}"
+    if t is list or t is tuple:
+        return "[" + ",".join([_plain_repr(v) for v in obj]) + "]"
+    if t is str or t is int or obj is None:
+        return repr(obj)
+    raise TypeError(f"not a digest structure: {type(obj).__name__} {obj!r}")
+
+
 def step_key_from(prefix: bytes, inputs: Any, context: Any) -> str:
     """The step key from a :func:`static_prefix` and the step's input digests and context."""
-    return blake(prefix + dumps({"inputs": inputs, "context": context}))
+    return blake(prefix + f"inputs={_plain_repr(inputs)};context={_plain_repr(context)}".encode())
 
 
 def step_key(components: Mapping[str, Any]) -> str:

@@ -166,15 +166,20 @@ class Plan:
                 missing = str(exc)
             for sel in step.inputs.values():
                 _deps_of(sel, step.deps)
+            bad, waiting = [], 0
             for d in step.deps:
-                self.steps[d].dependents.append(step.id)
-            bad = [self.steps[d] for d in step.deps if self.steps[d].status in RESOLVED_BAD]
+                dep = self.steps[d]
+                dep.dependents.append(step.id)
+                if dep.status in RESOLVED_BAD:
+                    bad.append(dep)
+                elif dep.status not in RESOLVED_OK:
+                    waiting += 1
             if missing is not None or bad:
                 step.status = SKIPPED if missing is not None or any(b.status != WOULD_RUN for b in bad) else WOULD_RUN
                 step.reason = missing or f"needs {bad[0].label()} ({bad[0].status})"
             else:
-                step.waiting = sum(1 for d in step.deps if self.steps[d].status not in RESOLVED_OK)
-                step.status = WAITING if step.waiting else READY
+                step.waiting = waiting
+                step.status = WAITING if waiting else READY
         return steps
 
     def _sid(self, node: str, seq: str | None, frame: int | None, group: str | None) -> int:

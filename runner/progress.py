@@ -31,6 +31,8 @@ class Progress:
         self.total: dict[tuple[str, str], int] = defaultdict(int)
         self.counts: dict[tuple[str, str], dict[str, int]] = defaultdict(lambda: defaultdict(int))
         self.nodes: list[str] = []
+        self.resolved: dict[tuple[str, str], int] = defaultdict(int)
+        self.finished = 0
         self.heartbeat_s = heartbeat_s
         self._last_beat = time.monotonic()
         self._live: Any = None
@@ -63,18 +65,20 @@ class Progress:
         k = (_row(step), step.node)
         c = self.counts[k]
         c[step.status] += 1
+        self.finished += 1
         if step.status == FAILED:
             log.error("FAILED %s: %s", step.label(), step.error)
         if self._live is not None:
             return
-        if sum(c.values()) == self.total[k]:
+        self.resolved[k] += 1
+        if self.resolved[k] == self.total[k]:
             parts = ", ".join(f"{v} {n}" for n, v in sorted(c.items()) if v)
             log.info("%s / %s: %s", k[0], k[1], parts)
-        now = time.monotonic()
-        if now - self._last_beat > self.heartbeat_s:
-            self._last_beat = now
-            finished = sum(sum(c.values()) for c in self.counts.values())
-            log.info("progress: %d of %d steps resolved so far", finished, sum(self.total.values()))
+        if self.finished % 256 == 0:
+            now = time.monotonic()
+            if now - self._last_beat > self.heartbeat_s:
+                self._last_beat = now
+                log.info("progress: %d of %d steps resolved so far", self.finished, sum(self.total.values()))
 
     def _table(self) -> Any:
         from rich.table import Table

@@ -67,6 +67,7 @@ class Scheduler:
         self.timing: dict[str, _StageTiming] = {}
         self.keys = StepKeys(plan, cfg)
         self.known: dict[str, dict] = store.read_index(plan.pipeline.path)
+        self.index_dirty = False
         self.group_errors: list[str] = []
         self.rewait: dict[int, list[int]] = {}
         self.expanded: set[str] = set()
@@ -159,6 +160,7 @@ class Scheduler:
                 if known is not None and self.store.complete_fast(step.key, known):
                     self._finish(step, CACHED, known)
                     continue
+                self.index_dirty = True
                 rec = self.store.complete(step.key)
                 if rec is not None:
                     self._finish(step, CACHED, rec["outputs"])
@@ -254,7 +256,8 @@ class Scheduler:
 
     def save_index(self) -> None:
         """Remember key -> outputs of every resolved step (a fast path for the next run)."""
-        if not self.cfg.dry_run:
+        if not self.cfg.dry_run and self.index_dirty:
+            self.index_dirty = False
             self.store.write_index(self.plan.pipeline.path, {s.key: s.outputs for s in self.plan.steps
                                                              if s.status in RESOLVED_OK and s.key})
 
@@ -302,7 +305,7 @@ def summary_steps(plan: Plan) -> list[dict]:
     steps = sorted(plan.steps, key=lambda s: (s.seq or "", order.get(s.node, -1), -1 if s.frame is None else s.frame,
                                               s.group or ""))
     return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
-             "seconds": round(s.seconds, 6), "error": s.error or (s.reason if s.status == SKIPPED else None),
+             "seconds": s.seconds, "error": s.error or (s.reason if s.status == SKIPPED else None),
              "key": s.key} for s in steps]
 
 

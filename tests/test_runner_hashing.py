@@ -16,7 +16,7 @@ COMPONENTS = {"stage": "s", "version": "1", "code": "c", "params": [["x", ["int"
 
 def test_golden_step_key():
     # pinned: a change to the key function must be deliberate (bump KEY_SCHEME and this value)
-    assert step_key(COMPONENTS) == "6e48e7a89157bae38313e70389726474"
+    assert step_key(COMPONENTS) == "8e5a7829aa20e60156ca24f70ad59a73"
     assert step_key(dict(reversed(list(COMPONENTS.items())))) == step_key(COMPONENTS)
 
 
