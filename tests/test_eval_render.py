@@ -85,3 +85,19 @@ def test_render_stage_contact_sheet_rows_columns_and_png():
 def test_render_rejects_missing_camera_keys():
     with pytest.raises(ValueError, match=r"\['fx'\]"):
         render.Camera.from_meta({"width": 1, "height": 1, "fy": 1, "cx": 0, "cy": 0})
+
+
+def test_smooth_normals_follow_the_sphere():
+    # On a sphere, the interpolated normal at a hit point is close to the radial direction,
+    # much closer than the facet normal on average.
+    sph = _sphere([0, 0, 2.0])
+    depth, smooth = render.raycast(sph, CAM, smooth=True)
+    _, flat = render.raycast(sph, CAM, smooth=False)
+    hit = np.isfinite(depth)
+    pts = CAM.rays()[..., 3:][hit] * depth[hit][:, None]
+    radial = (pts - [0, 0, 2.0]) / 0.3
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    err_s = 1 - np.abs((smooth[hit] * radial).sum(1))
+    err_f = 1 - np.abs((flat[hit] * radial).sum(1))
+    assert err_s.mean() < 0.5 * err_f.mean()
+    np.testing.assert_allclose(np.linalg.norm(smooth[hit], axis=1), 1.0, atol=1e-5)

@@ -3,7 +3,7 @@
 Offscreen, no display: open3d's ``RaycastingScene`` casts one ray per pixel of the input
 camera (pixel (u, v) looks along ((u - cx) / fx, (v - cy) / fy, 1), the back-projection
 of sequence-format.md, so ``t_hit`` is the depth z in metres). Meshes are shaded with a
-headlight (Lambert on the hit triangle's normal); the input is colour coded by depth
+headlight (Lambert on the vertex normals interpolated over the hit triangle); the input is colour coded by depth
 (blue = near, red = far, as the paper's Figure 5). An input without faces (a bare point
 set) is splatted with a z-buffer instead. Rows are key frames, columns input / body /
 consensus mesh; every tile is cropped to the union of what any tile shows.
@@ -16,6 +16,7 @@ from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
+import trimesh
 
 from runner.types import Mesh, Output, StageDef
 from stages.o3d import o3d
@@ -67,25 +68,46 @@ def key_frames(n_frames: int, n_key: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n_frames - 1, n_key)).astype(np.int64))
 
 
-def raycast(mesh: Mesh, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+def vertex_normals(mesh: Mesh) -> np.ndarray:
+    """(N, 3) float64 unit vertex normals: the mesh's own, else trimesh's (area-weighted face normals)."""
+    if mesh.vertex_normals is not None:
+        n = np.asarray(mesh.vertex_normals, np.float64)
+    else:
+        n = np.asarray(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).vertex_normals, np.float64)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Depth and normals of a triangle mesh seen from the input camera.
 
     Parameters
     ----------
     mesh : Mesh with (F, 3) faces, vertices in metres, camera frame
     cam : the input camera
+    smooth : interpolate vertex normals over the hit triangle (barycentric); else its face normal
 
     Returns
     -------
     depth : (H, W) float32, metres, inf where no surface
-    normals : (H, W, 3) float32, unit, camera frame (hit triangle's normal)
+    normals : (H, W, 3) float32, unit, camera frame (zero where no surface)
     """
     scene = o3d.t.geometry.RaycastingScene()
     if len(mesh.faces):
         scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                             o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
     hit = scene.cast_rays(o3d.core.Tensor(cam.rays()))
-    return hit["t_hit"].numpy(), hit["primitive_normals"].numpy()
+    depth = hit["t_hit"].numpy()
+    normals = hit["primitive_normals"].numpy()
+    ok = np.isfinite(depth)
+    if smooth and ok.any():
+        vn = vertex_normals(mesh)
+        tri = np.asarray(mesh.faces)[hit["primitive_ids"].numpy()[ok].astype(np.int64)]
+        uv = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+        w = np.column_stack([1.0 - uv.sum(1), uv[:, 0], uv[:, 1]])
+        n = np.einsum("pk,pki->pi", w, vn[tri])
+        normals = normals.copy()
+        normals[ok] = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    return depth, normals
 
 
 def shade(depth: np.ndarray, normals: np.ndarray, cam: Camera, bgr: np.ndarray) -> np.ndarray:
@@ -217,5 +239,5 @@ def run(params: RenderParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_pose
 
 STAGE = StageDef(name="render", fn=run, scope="sequence", inputs=("cloud", "body", "cmesh_posed", "meta"),
                  outputs={"sheet": Output("file", ext=".png")}, params=RenderParams,
-                 libraries=("numpy", "open3d", "opencv-python-headless"),
+                 libraries=("numpy", "open3d", "opencv-python-headless", "trimesh"),
                  doc="key-frame contact sheet: input / body / posed consensus mesh (offscreen raycasting)")
