@@ -169,7 +169,9 @@ def solve_ik(model: BodyModel, markers_target: np.ndarray, marker_ids: np.ndarra
             if lam2 > 1e6:
                 break
             continue
-        converged = np.sqrt(3 * err_new / e.size) < params.tol_m
+        rms_old, rms_new = np.sqrt(3 * err / e.size), np.sqrt(3 * err_new / e.size)
+        # done when the markers are reached, or when an undamped step gains under 1 % of tol_m
+        converged = rms_new < params.tol_m or (lam2 <= params.damping ** 2 and rms_old - rms_new < 0.01 * params.tol_m)
         x, e, Jm, err = cand, e_new, J_new, err_new
         lam2 = max(lam2 / 2.0, params.damping ** 2)
         if converged:
