@@ -174,7 +174,7 @@ def figures_table(metrics: Mapping[str, Any]) -> str:
             cells = [_mm(get("body"))] + ([_mm(get("cmesh")), _pct(metrics["reduction_pct"][rk])] if has_c else [])
             rows.append(f"<tr><td>{label}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     else:
-        if metrics["body"].get("fit_residual_m") is not None or "fit_residual_m" in metrics["body"]:
+        if "fit_residual_m" in metrics["body"]:
             rows.append(f"<tr><td>tracker fit residual</td><td>{_mm(metrics['body'].get('fit_residual_m'))}</td>"
                         + ("<td>–</td><td>–</td>" if has_c else "") + "</tr>")
         for k in KEYS:
