@@ -2,7 +2,9 @@
 
 Prints the median over repeats of each step and of their sum, for the body model given
 with --model (an SMPL-layout .npz, e.g. the default model's arrays) or, without it, the
-toy model at about 7k vertices. Figures depend on the machine's load (it is shared).
+toy model at about 7k vertices. Figures depend on the machine's load (it is shared);
+CPU (process time) is printed beside wall time. On a loaded machine OpenBLAS's threads
+make small matrix products 100x slower; compare with OPENBLAS_NUM_THREADS=1.
 
     .venv/bin/python bench/synth.py [--model MODEL.npz] [--repeats 30]
 """
@@ -50,31 +52,33 @@ def main() -> None:
 
     pose[:, :3] = Rotation.from_matrix(R_CAM_FROM_MODEL @ Rotation.from_rotvec(pose[:, :3]).as_matrix()).as_rotvec()
     trans = np.array([0.0, 0.1, 2.4]) - J[0]
-    steps = {"pose": [], "dress": [], "render+noise": [], "write": []}
-    cpu = []
+    names = ("pose", "dress", "render+noise", "write")
+    wall = {k: [] for k in names}
+    cpu = {k: [] for k in names}
+    clocks = (time.perf_counter, time.process_time)
     with tempfile.TemporaryDirectory() as tmp:
         for t in range(args.repeats):
-            c0 = time.process_time()
-            a = time.perf_counter()
+            marks = [tuple(c() for c in clocks)]
             out = bm.forward(pose[t], None, trans)
-            b = time.perf_counter()
-            surf = animate(garment, out.T_world_from_rest, clothing)[0]
-            c = time.perf_counter()
+            marks.append(tuple(c() for c in clocks))
+            surf = animate(garment, out.T_world_from_rest, clothing, out.vertices)[0]
+            marks.append(tuple(c() for c in clocks))
             depth = depth_to_mm(kinect_depth(surf, bm.faces, KINECT_V2, np.random.default_rng([0, t]), KinectNoise()))
-            d = time.perf_counter()
+            marks.append(tuple(c() for c in clocks))
             write_depth_png(Path(tmp) / f"{t:06d}.png", depth)
             write_ply(Path(tmp) / f"{t:06d}.ply", Mesh(surf.astype(np.float32), bm.faces))
-            e = time.perf_counter()
-            cpu.append(time.process_time() - c0)
-            for k, dt in zip(steps, (b - a, c - b, d - c, e - d)):
-                steps[k].append(dt)
-    total = np.sum([steps[k] for k in steps], axis=0)
+            marks.append(tuple(c() for c in clocks))
+            for i, k in enumerate(names):
+                wall[k].append(marks[i + 1][0] - marks[i][0])
+                cpu[k].append(marks[i + 1][1] - marks[i][1])
     print(f"synthesis of one {KINECT_V2.width}x{KINECT_V2.height} frame, {bm.n_verts} vertices, "
-          f"median of {args.repeats} (shared machine: load varies)")
-    for k, v in steps.items():
-        print(f"  {k:13s} {1e3 * np.median(v):7.1f} ms")
-    print(f"  {'total':13s} {1e3 * np.median(total):7.1f} ms wall   (target < 50 ms)")
-    print(f"  {'total CPU':13s} {1e3 * np.median(cpu):7.1f} ms process CPU time (all threads)")
+          f"median of {args.repeats} (shared machine: wall time varies with its load; CPU = process time, all threads)")
+    print(f"  {'step':13s} {'wall':>9s} {'CPU':>9s}")
+    for k in names:
+        print(f"  {k:13s} {1e3 * np.median(wall[k]):6.1f} ms {1e3 * np.median(cpu[k]):6.1f} ms")
+    tw = np.sum([wall[k] for k in names], axis=0)
+    tc = np.sum([cpu[k] for k in names], axis=0)
+    print(f"  {'total':13s} {1e3 * np.median(tw):6.1f} ms {1e3 * np.median(tc):6.1f} ms   (target < 50 ms)")
     print(f"  dress (once per sequence) {1e3 * t_dress_once:.1f} ms")
 
 

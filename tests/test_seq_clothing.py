@@ -35,7 +35,7 @@ def test_clothed_surface_is_off_the_body_but_close(body, garment):
     bm, J, out = body
     params = ClothingParams(garment=garment, seed=3)
     g = dress_rest(bm.forward(np.zeros(72)).vertices[0], bm.faces, bm.weights, J, params)
-    cloth = animate(g, out.T_world_from_rest, params, out.vertices, bm.faces)
+    cloth = animate(g, out.T_world_from_rest, params, out.vertices)
     torso = np.isin(bm.weights.argmax(1), TORSO)
     assert torso.sum() > 50
     for t in range(0, len(cloth), 3):
@@ -79,7 +79,7 @@ def test_garment_stays_outside_and_tethered_to_its_body_vertex(body):
     bm, J, out = body
     params = ClothingParams(garment="dress", max_offset_m=0.05, seed=2)
     g = dress_rest(bm.forward(np.zeros(72)).vertices[0], bm.faces, bm.weights, J, params)
-    cloth = animate(g, out.T_world_from_rest, params, out.vertices, bm.faces)
+    cloth = animate(g, out.T_world_from_rest, params, out.vertices)
     off = cloth - out.vertices
     assert np.linalg.norm(off, axis=-1).max() <= 0.05 + 1e-9
     along = (off * vertex_normals(out.vertices, bm.faces)).sum(-1)

@@ -113,3 +113,20 @@ def test_flying_pixels_only_at_silhouettes():
 def test_depth_to_mm_rounds_and_clears_invalid():
     d = np.array([[0.0, 1.2344, 1.2346], [np.nan, 70.0, -1.0]])
     np.testing.assert_array_equal(depth_to_mm(d), [[0, 1234, 1235], [0, 0, 0]])
+
+
+def test_coverage_mask_contains_every_pixel_the_mesh_covers():
+    from stages.body.model import BodyModel
+    from stages.body.toy import make_toy_model
+    from stages.seq.render import coverage
+
+    bm = BodyModel.from_arrays(make_toy_model(n_around=6, n_rings=3))  # long, thin triangles
+    pose = np.random.default_rng(0).normal(scale=0.3, size=72)
+    v = bm.forward(pose, None, [0.0, 0.1, 2.0]).vertices[0] * [1, -1, 1]
+    full = np.nonzero(np.ones((CAM.height, CAM.width), bool))
+    everywhere = render_depth(v, bm.faces, CAM, pixels=full)
+    mask = coverage(v, bm.faces, CAM)
+    assert (everywhere.depth_m > 0).sum() > 200
+    assert not np.any((everywhere.depth_m > 0) & ~mask)
+    assert mask.mean() < 0.6
+    np.testing.assert_array_equal(render_depth(v, bm.faces, CAM).depth_m, everywhere.depth_m)

@@ -37,44 +37,29 @@ class Camera:
         """The ``camera`` object of sequence.json and of the ``meta`` port."""
         return asdict(self)
 
-    def rays(self, du: np.ndarray | None = None, dv: np.ndarray | None = None,
-             window: tuple[int, int, int, int] | None = None) -> np.ndarray:
-        """Ray directions through pixels, (h, w, 3) float32, camera frame, z = 1.
+    def rays(self) -> np.ndarray:
+        """Ray directions through every pixel, (H, W, 3) float32, camera frame, z = 1
+        (so that a ray parameter t is the depth z)."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width]
+        return self.rays_at(v.ravel(), u.ravel()).reshape(self.height, self.width, 3)
 
-        ``window`` (v0, v1, u0, u1) restricts to rows v0:v1 and columns u0:u1 (default:
-        the whole image). ``du``, ``dv`` ((h, w) float, pixels) shift where each ray
-        crosses the image (lateral noise). With z = 1 a ray parameter t is the depth z.
+    def rays_at(self, rows: np.ndarray, cols: np.ndarray, du: np.ndarray | None = None,
+                dv: np.ndarray | None = None) -> np.ndarray:
+        """(K, 3) float32 ray directions (z = 1) through pixels (rows, cols), each (K,) int.
+
+        ``du``, ``dv`` ((K,) float, pixels) shift where each ray crosses the image.
         """
-        v0, v1, u0, u1 = window or (0, self.height, 0, self.width)
-        u = np.arange(u0, u1, dtype=np.float32)[None, :]
-        v = np.arange(v0, v1, dtype=np.float32)[:, None]
-        u = np.broadcast_to(u, (v1 - v0, u1 - u0))
-        v = np.broadcast_to(v, (v1 - v0, u1 - u0))
+        u = np.asarray(cols, np.float32)
+        v = np.asarray(rows, np.float32)
         if du is not None:
             u = u + du
         if dv is not None:
             v = v + dv
-        out = np.empty((v1 - v0, u1 - u0, 3), np.float32)
-        out[..., 0] = (u - np.float32(self.cx)) / np.float32(self.fx)
-        out[..., 1] = (v - np.float32(self.cy)) / np.float32(self.fy)
-        out[..., 2] = 1.0
+        out = np.empty((len(u), 3), np.float32)
+        out[:, 0] = (u - np.float32(self.cx)) / np.float32(self.fx)
+        out[:, 1] = (v - np.float32(self.cy)) / np.float32(self.fy)
+        out[:, 2] = 1.0
         return out
-
-    def window(self, points: np.ndarray, margin: int = 4) -> tuple[int, int, int, int]:
-        """(v0, v1, u0, u1): the image rows/columns that (N, 3) points in front of the camera
-        can cover, grown by ``margin`` pixels and clipped to the image (the whole image when a
-        point is at or behind z = 0.01 m)."""
-        p = np.asarray(points, np.float64)
-        if len(p) == 0:
-            return (0, 0, 0, 0)
-        if p[:, 2].min() <= 0.01:
-            return (0, self.height, 0, self.width)
-        uv = self.project(p)
-        u0 = int(np.clip(np.floor(uv[:, 0].min()) - margin, 0, self.width))
-        u1 = int(np.clip(np.ceil(uv[:, 0].max()) + margin + 1, 0, self.width))
-        v0 = int(np.clip(np.floor(uv[:, 1].min()) - margin, 0, self.height))
-        v1 = int(np.clip(np.ceil(uv[:, 1].max()) + margin + 1, 0, self.height))
-        return (v0, max(v0, v1), u0, max(u0, u1))
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) camera-frame points (metres) -> (N, 2) float64 pixel coordinates (u, v)."""

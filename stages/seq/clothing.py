@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import trimesh
 
 from stages.body.names import JOINT_INDEX
 
@@ -71,12 +70,18 @@ class Garment:
     weights : (N, 24) float64, garment skinning weights (rows sum to 1)
     normals : (N, 3) float64, unit rest normals of the body (wrinkle direction)
     covered : (N,) float64 in [0, 1], how much of each vertex is under cloth
+    faces : (F, 3) int, the body's (and garment's) faces
+    incidence : (N, F) sparse vertex-face incidence (vertex normals of the posed body)
+    wrinkle0 : (N,) float64, the wrinkle field over ``rest`` at frame 0 (animation adds its drift)
     """
 
     rest: np.ndarray
     weights: np.ndarray
     normals: np.ndarray
     covered: np.ndarray
+    faces: np.ndarray
+    incidence: sp.csr_matrix
+    wrinkle0: np.ndarray
 
 
 def _coverage(weights: np.ndarray, table: dict) -> np.ndarray:
@@ -123,9 +128,12 @@ def dress_rest(v_rest: np.ndarray, faces: np.ndarray, weights: np.ndarray, rest_
     """
     v = np.asarray(v_rest, np.float64)
     w = np.asarray(weights, np.float64)
-    normals = np.asarray(trimesh.Trimesh(v, faces, process=False).vertex_normals, np.float64)
+    f = np.asarray(faces)
+    inc = incidence(f, len(v))
+    normals = vertex_normals(v[None], f, inc)[0]
+    wr = _wrinkles(v, params, 0.0)
     if params.garment == "none":
-        return Garment(v.copy(), w.copy(), normals, np.zeros(len(v)))
+        return Garment(v.copy(), w.copy(), normals, np.zeros(len(v)), f, inc, wr)
     J = np.asarray(rest_joints, np.float64)
     shirt = _coverage(w, _SHIRT)
     legs = _coverage(w, _TROUSERS)
@@ -138,7 +146,7 @@ def dress_rest(v_rest: np.ndarray, faces: np.ndarray, weights: np.ndarray, rest_
     if params.garment == "shirt_trousers":
         ease = np.maximum(ease, legs * params.trousers_ease_m)
     rest = v + normals * ease[:, None]
-    rest += normals * (params.wrinkle_m * covered * _wrinkles(v, params, 0.0))[:, None]
+    rest += normals * (params.wrinkle_m * covered * wr)[:, None]
     S = _smoothing_operator(np.asarray(faces), len(v))
     gw = w.copy()
     for _ in range(params.smooth_iters):
@@ -147,7 +155,7 @@ def dress_rest(v_rest: np.ndarray, faces: np.ndarray, weights: np.ndarray, rest_
     if params.garment == "dress":
         rest, gw, covered = _skirt(rest, gw, covered, J, params)
     gw /= gw.sum(1, keepdims=True)
-    return Garment(rest, gw, normals, covered)
+    return Garment(rest, gw, normals, covered, f, inc, _wrinkles(rest, params, 0.0))
 
 
 def _skirt(rest: np.ndarray, gw: np.ndarray, covered: np.ndarray, J: np.ndarray, params: ClothingParams):
@@ -202,19 +210,25 @@ def skin_garment(garment: Garment, T_world_from_rest: np.ndarray) -> np.ndarray:
     return (M[..., :3] @ garment.rest[..., None])[..., 0] + M[..., 3]
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def incidence(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """(N, F) sparse vertex-face incidence (1 where the vertex is a corner of the face)."""
+    f = np.asarray(faces)
+    n_f = len(f)
+    return sp.csr_matrix((np.ones(3 * n_f), (f.T.ravel(), np.tile(np.arange(n_f), 3))), shape=(n_vertices, n_f))
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, inc: sp.csr_matrix | None = None) -> np.ndarray:
     """(T, N, 3) unit area-weighted vertex normals of (T, N, 3) vertices on one face list."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
+    inc = incidence(f, v.shape[1]) if inc is None else inc
     fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (T, F, 3)
-    n_v, n_f = v.shape[1], len(f)
-    inc = sp.csr_matrix((np.ones(3 * n_f), (f.T.ravel(), np.tile(np.arange(n_f), 3))), shape=(n_v, n_f))
-    vn = np.stack([inc @ fn_t for fn_t in fn])
+    vn = (inc @ fn.transpose(1, 0, 2).reshape(len(f), -1)).reshape(v.shape[1], len(v), 3).transpose(1, 0, 2)
     return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-12)
 
 
 def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingParams,
-            body_vertices: np.ndarray | None = None, faces: np.ndarray | None = None) -> np.ndarray:
+            body_vertices: np.ndarray | None = None) -> np.ndarray:
     """Garment surfaces over a sequence: skinned, with lag behind motion and drifting wrinkles.
 
     Parameters
@@ -222,7 +236,7 @@ def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingPar
     garment : from :func:`dress_rest`
     T_world_from_rest : (T, 24, 4, 4) float, per-frame skinning transforms, in frame order
     params : as used for :func:`dress_rest`
-    body_vertices, faces : optional (T, N, 3) posed body and its faces: then each garment
+    body_vertices : optional (T, N, 3) posed body (same frame): then each garment
         vertex is kept at least ``min_gap_m`` outside its body vertex (along the body's
         normal) and at most ``max_offset_m`` from it
 
@@ -235,11 +249,10 @@ def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingPar
     if params.garment == "none":
         return skinned
     normals = (M[..., :3] @ garment.normals[..., None])[..., 0]  # blended rotation: direction only
-    base = _wrinkles(garment.rest, params, 0.0)
     phases = params.wrinkle_drift * np.arange(len(skinned))
-    dw = np.stack([_wrinkles(garment.rest, params, ph) for ph in phases]) - base  # (T, N)
+    dw = np.stack([_wrinkles(garment.rest, params, ph) for ph in phases]) - garment.wrinkle0  # (T, N)
     cur_all = skinned + normals * (params.wrinkle_m * garment.covered * dw)[..., None]
-    body_n = None if body_vertices is None else vertex_normals(body_vertices, faces)
+    body_n = None if body_vertices is None else vertex_normals(body_vertices, garment.faces, garment.incidence)
     cov = garment.covered[:, None]
     out = np.empty_like(skinned)
     prev = None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.seq.camera import Camera
-from stages.seq.render import Render, render_depth
+from stages.seq.render import Render, coverage, render_depth
 
 
 @dataclass(frozen=True)
@@ -119,14 +119,6 @@ def add_kinect_noise(render: Render, rng: np.random.Generator, params: KinectNoi
     return out
 
 
-def lateral_offsets(shape: tuple[int, int], rng: np.random.Generator, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel ray shifts (du, dv), each ``shape`` float32 pixels, N(0, sigma_px) independent."""
-    if sigma_px == 0:
-        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
-    d = rng.standard_normal((2,) + tuple(shape), dtype=np.float32) * np.float32(sigma_px)
-    return d[0], d[1]
-
-
 def kinect_depth(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -135,6 +127,10 @@ def kinect_depth(
     params: KinectNoise = KinectNoise(),
 ) -> np.ndarray:
     """Render a mesh as a Kinect v2 would see it.
+
+    Lateral noise: each pixel's ray crosses the image at a shift drawn from
+    N(0, lateral_px) in u and v, independently per pixel (rays are cast from the mesh's
+    coverage grown by 2 lateral sigmas).
 
     Parameters
     ----------
@@ -146,6 +142,6 @@ def kinect_depth(
     -------
     (H, W) float32 noisy depth in metres, 0 = no measurement.
     """
-    win = camera.window(np.asarray(vertices), margin=4 + int(np.ceil(3 * params.lateral_px)))
-    du, dv = lateral_offsets((win[1] - win[0], win[3] - win[2]), rng, params.lateral_px)
-    return add_kinect_noise(render_depth(vertices, faces, camera, du, dv, win), rng, params)
+    rows, cols = np.nonzero(coverage(vertices, faces, camera, margin_px=2.0 * params.lateral_px))
+    shift = rng.standard_normal((2, len(rows)), dtype=np.float32) * np.float32(params.lateral_px)
+    return add_kinect_noise(render_depth(vertices, faces, camera, (rows, cols), shift[0], shift[1]), rng, params)

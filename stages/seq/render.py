@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from stages.o3d import o3d
@@ -32,13 +33,59 @@ class Render:
     triangle: np.ndarray
 
 
+def _surface_samples(uv: np.ndarray, faces: np.ndarray, spacing_px: float) -> np.ndarray:
+    """(M, 2) points on the projected triangles, no point of a triangle farther than
+    ``spacing_px`` from one of them: the vertices, plus a barycentric grid on each
+    triangle whose longest projected edge exceeds the spacing."""
+    tri = uv[faces]  # (F, 3, 2)
+    longest = np.sqrt(((tri - tri[:, [1, 2, 0]]) ** 2).sum(-1)).max(1)
+    k = np.ceil(longest / spacing_px).astype(np.int64)
+    out = [uv]
+    for n in np.unique(k[k > 1]):
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        keep = i + j <= n
+        b = np.stack([i[keep], j[keep], n - i[keep] - j[keep]], 1) / n  # (S, 3) barycentric
+        out.append((b @ tri[k == n]).reshape(-1, 2))  # (Fn, S, 2)
+    return np.concatenate(out)
+
+
+def coverage(vertices: np.ndarray, faces: np.ndarray, camera: Camera, margin_px: float = 1.0) -> np.ndarray:
+    """(H, W) bool: pixels a mesh can cover (a conservative mask, so that rays go only there).
+
+    Points on the projected triangles (vertices, plus a grid on long triangles) no more
+    than 3 px from any point of the mesh's image are marked and dilated by 3 px plus
+    ``margin_px``; clipping a point to the image brings it no farther from a pixel inside.
+    The whole image when a vertex is at or behind z = 0.01 m.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame
+    faces : (F, 3) int
+    camera : intrinsics
+    margin_px : extra dilation, pixels (lateral noise shifts rays by a few pixels)
+    """
+    h, w = camera.height, camera.width
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    if len(f) == 0:
+        return np.zeros((h, w), bool)
+    if v[:, 2].min() <= 0.01:
+        return np.ones((h, w), bool)
+    pts = _surface_samples(camera.project(v), f, 3.0)
+    px = np.rint(pts).astype(np.int64)
+    m = np.zeros((h, w), np.uint8)
+    m[np.clip(px[:, 1], 0, h - 1), np.clip(px[:, 0], 0, w - 1)] = 1
+    r = int(np.ceil(3.0 + 0.5 + margin_px))  # + rounding to the pixel grid
+    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+
+
 def render_depth(
     vertices: np.ndarray,
     faces: np.ndarray,
     camera: Camera,
+    pixels: tuple[np.ndarray, np.ndarray] | None = None,
     du: np.ndarray | None = None,
     dv: np.ndarray | None = None,
-    window: tuple[int, int, int, int] | None = None,
 ) -> Render:
     """Render the depth of a mesh seen by a pinhole camera at the origin.
 
@@ -47,10 +94,10 @@ def render_depth(
     vertices : (N, 3) float, metres, camera frame (OpenCV axes: x right, y down, z forward)
     faces : (F, 3) int, 0-based
     camera : intrinsics of the image to render
-    du, dv : (h, w) float, optional per-pixel shifts (pixels) of where each ray crosses
-        the image, over ``window``; lateral noise uses them
-    window : (v0, v1, u0, u1) pixels to cast rays through (default: where the mesh
-        projects, ``camera.window``); pixels outside it are empty
+    pixels : (rows, cols), each (K,) int: the pixels to cast rays through (default: the
+        mesh's :func:`coverage`); the others stay empty
+    du, dv : (K,) float, optional shifts (pixels) of where each of those rays crosses the
+        image; lateral noise uses them
 
     Returns
     -------
@@ -65,24 +112,24 @@ def render_depth(
     h, w = camera.height, camera.width
     depth, cos = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
     tri = np.full((h, w), -1, np.int64)
-    v0, v1, u0, u1 = win = window if window is not None else camera.window(v)
-    if len(f) == 0 or v1 <= v0 or u1 <= u0:
+    rows, cols = pixels if pixels is not None else np.nonzero(coverage(v, f, camera))
+    if len(f) == 0 or len(rows) == 0:
         return Render(depth, cos, tri)
-    if du is not None and du.shape != (v1 - v0, u1 - u0):
-        raise ValueError(f"du/dv must match the window {(v1 - v0, u1 - u0)}, got {du.shape}")
+    for name, d in (("du", du), ("dv", dv)):
+        if d is not None and np.shape(d) != np.shape(rows):
+            raise ValueError(f"{name} must have one shift per pixel, {np.shape(rows)}, got {np.shape(d)}")
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
-    rays = np.zeros((v1 - v0, u1 - u0, 6), np.float32)
-    rays[..., 3:] = camera.rays(du, dv, win)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
-    shape = rays.shape[:2]
-    t = hit["t_hit"].numpy().reshape(shape)
+    rays = np.zeros((len(rows), 6), np.float32)
+    rays[:, 3:] = camera.rays_at(rows, cols, du, dv)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
-    d = rays[ok][:, 3:]  # rays that hit, (K, 3)
-    n = hit["primitive_normals"].numpy().reshape(-1, 3)[ok.ravel()]
-    depth[v0:v1, u0:u1][ok] = t[ok]  # ray direction has z = 1: t is depth
-    cos[v0:v1, u0:u1][ok] = np.abs((n * d).sum(1)) / np.sqrt((d * d).sum(1))
-    tri[v0:v1, u0:u1][ok] = hit["primitive_ids"].numpy().reshape(shape)[ok]
+    r_ok, c_ok, d = rows[ok], cols[ok], rays[ok, 3:]
+    n = hit["primitive_normals"].numpy()[ok]
+    depth[r_ok, c_ok] = t[ok]  # ray direction has z = 1: t is depth
+    cos[r_ok, c_ok] = np.abs((n * d).sum(1)) / np.sqrt((d * d).sum(1))
+    tri[r_ok, c_ok] = hit["primitive_ids"].numpy()[ok]
     return Render(depth_m=depth, cos_incidence=cos, triangle=tri)
 
 

@@ -160,7 +160,7 @@ def synth_body(bm: BodyModel, params: SynthParams, clothing: ClothingParams | No
     out = bm.forward(pose, betas, trans)
     clothing = clothing or ClothingParams(garment=params.garment, seed=params.cloth_seed)
     garment = dress_rest(v_rest, bm.faces, bm.weights, J, clothing)
-    surfaces = animate(garment, out.T_world_from_rest, clothing, out.vertices, bm.faces)
+    surfaces = animate(garment, out.T_world_from_rest, clothing, out.vertices)
     rng = np.random.default_rng([params.seed, 1_000_003])
     noisy = out.joints[0] + rng.normal(scale=params.markers_noise_m, size=(24, 3))
     markers = {"frame": 0, "joints": {name: [round(float(x), 4) for x in p] for name, p in zip(SMPL_JOINTS, noisy)}}
