@@ -5,7 +5,7 @@ A known pose is posed 2.5 m in front of the camera. IK gets the model's markers 
 at that pose plus 5 mm noise, starting from the true pose perturbed by 0.15 rad per
 component (a frame-to-frame change) and from the zero pose. Refinement gets the visible
 vertices of the true body plus 3 mm noise (about 3,000 points), starting from the truth
-perturbed by 0.05 rad per component and the mean shape (the truth has betas ~ 0.5 sd);
+perturbed by 0.02 or 0.05 rad per component and the mean shape (the truth has betas ~ 0.5 sd);
 refinement uses ``n_points`` = 1500 of them and no previous pose. Prints medians over
 trials; BLAS single-threaded.
 """
@@ -57,17 +57,18 @@ def main() -> None:
             rows.setdefault(name, []).append((dt, err, r.n_iter))
         pairs = make_pairs(bm, np.r_[pose, betas, trans], v_true, np.arange(bm.n_verts), 1e-9)
         points = pairs.points + rng.normal(size=pairs.points.shape) * 0.003
-        start = lim.clamp(pose + rng.normal(size=72) * 0.05)
-        err0 = np.linalg.norm(bm.forward(start, np.zeros(10), trans + 0.02).vertices[0] - v_true, axis=1).mean()
-        rows.setdefault("refine start (perturbed truth)", []).append((0.0, err0, 1.0))
-        for method, it in (("gauss_newton", 15), ("lbfgsb", 30), ("least_squares", 8)):
-            params = RefineParams(method=method, max_iter=it, n_outer=3)
-            t = time.perf_counter()
-            r = refine(bm, points, start, np.zeros(10), trans + 0.02, params, limits=lim)
-            dt = time.perf_counter() - t
-            err = np.linalg.norm(bm.forward(r.pose, r.betas, r.trans).vertices[0] - v_true, axis=1).mean()
-            rows.setdefault(f"refine {method}", []).append(
-                (dt, err, r.energy_end / r.energy_start))
+        for scale in (0.02, 0.05):
+            start = lim.clamp(pose + rng.normal(size=72) * scale)
+            err0 = np.linalg.norm(bm.forward(start, np.zeros(10), trans + 0.02).vertices[0] - v_true, axis=1).mean()
+            rows.setdefault(f"refine start, {scale} rad", []).append((0.0, err0, 1.0))
+            for method, it in (("gauss_newton", 15), ("lbfgsb", 30), ("least_squares", 8)):
+                params = RefineParams(method=method, max_iter=it, n_outer=3)
+                t = time.perf_counter()
+                r = refine(bm, points, start, np.zeros(10), trans + 0.02, params, limits=lim)
+                dt = time.perf_counter() - t
+                err = np.linalg.norm(bm.forward(r.pose, r.betas, r.trans).vertices[0] - v_true, axis=1).mean()
+                rows.setdefault(f"refine {method}, {scale} rad", []).append(
+                    (dt, err, r.energy_end / r.energy_start))
     for name, vals in rows.items():
         a = np.array(vals)
         print(f"{name:34s} time median {1000 * np.median(a[:, 0]):7.1f} ms   mean vertex error median "
