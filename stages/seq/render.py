@@ -33,20 +33,26 @@ class Render:
     triangle: np.ndarray
 
 
-def _surface_samples(uv: np.ndarray, faces: np.ndarray, spacing_px: float) -> np.ndarray:
-    """(M, 2) points on the projected triangles, no point of a triangle farther than
-    ``spacing_px`` from one of them: the vertices, plus a barycentric grid on each
-    triangle whose longest projected edge exceeds the spacing."""
+def _surface_samples(uv: np.ndarray, faces: np.ndarray, spacing_px: float, max_grid: int = 16):
+    """Points on the projected triangles, no point of a triangle farther than ``spacing_px``
+    from one of them: the vertices, plus a barycentric grid on each triangle whose longest
+    projected edge exceeds the spacing. Triangles needing a grid finer than ``max_grid``
+    are returned apart, as (K, 3, 2) corners, for their bounding boxes to be marked whole.
+
+    Returns
+    -------
+    (M, 2) float sample points, (K, 3, 2) float corners of the large triangles
+    """
     tri = uv[faces]  # (F, 3, 2)
     longest = np.sqrt(((tri - tri[:, [1, 2, 0]]) ** 2).sum(-1)).max(1)
     k = np.ceil(longest / spacing_px).astype(np.int64)
     out = [uv]
-    for n in np.unique(k[k > 1]):
+    for n in np.unique(k[(k > 1) & (k <= max_grid)]):
         i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
         keep = i + j <= n
         b = np.stack([i[keep], j[keep], n - i[keep] - j[keep]], 1) / n  # (S, 3) barycentric
         out.append((b @ tri[k == n]).reshape(-1, 2))  # (Fn, S, 2)
-    return np.concatenate(out)
+    return np.concatenate(out), tri[k > max_grid]
 
 
 def coverage(vertices: np.ndarray, faces: np.ndarray, camera: Camera, margin_px: float = 1.0) -> np.ndarray:
@@ -55,6 +61,7 @@ def coverage(vertices: np.ndarray, faces: np.ndarray, camera: Camera, margin_px:
     Points on the projected triangles (vertices, plus a grid on long triangles) no more
     than 3 px from any point of the mesh's image are marked and dilated by 3 px plus
     ``margin_px``; clipping a point to the image brings it no farther from a pixel inside.
+    Triangles over 48 px across mark their whole bounding box.
     The whole image when a vertex is at or behind z = 0.01 m.
 
     Parameters
@@ -71,10 +78,14 @@ def coverage(vertices: np.ndarray, faces: np.ndarray, camera: Camera, margin_px:
         return np.zeros((h, w), bool)
     if v[:, 2].min() <= 0.01:
         return np.ones((h, w), bool)
-    pts = _surface_samples(camera.project(v), f, 3.0)
+    pts, large = _surface_samples(camera.project(v), f, 3.0)
     px = np.rint(pts).astype(np.int64)
     m = np.zeros((h, w), np.uint8)
     m[np.clip(px[:, 1], 0, h - 1), np.clip(px[:, 0], 0, w - 1)] = 1
+    lo = np.clip(np.floor(large.min(1)).astype(np.int64), 0, [w - 1, h - 1])
+    hi = np.clip(np.ceil(large.max(1)).astype(np.int64), 0, [w - 1, h - 1])
+    for (u0, v0), (u1, v1) in zip(lo, hi):  # few: triangles over 48 px across
+        m[v0 : v1 + 1, u0 : u1 + 1] = 1
     r = int(np.ceil(3.0 + 0.5 + margin_px))  # + rounding to the pixel grid
     return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
 
