@@ -6,7 +6,12 @@ surface near it, the posed consensus mesh a 10k-vertex one, with per-frame noise
 Prints medians over repeats; the machine is shared with other engineers, so figures
 are upper bounds of what an idle machine gives.
 
-    .venv/bin/python bench/evaluate.py [--frames 300] [--repeats 3]
+    .venv/bin/python bench/evaluate.py [--frames 300] [--repeats 3] [--meshseq ../shared/data/meshseq/pjump.npz]
+
+With ``--meshseq`` (a fixed-topology mesh sequence, ../shared/data/README.md) the ground
+truth is that real sequence instead (10k of its vertices, evenly chosen; frames played
+forward and back to reach --frames), the body 7k of its vertices with 5 mm noise and a
+slow drift, the consensus mesh all 10k with 2 mm noise.
 """
 
 from __future__ import annotations
@@ -43,19 +48,40 @@ def sequence(T: int, rng: np.random.Generator) -> dict:
     return dict(body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)
 
 
+def real_sequence(path: Path, T: int, rng: np.random.Generator) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        v = np.asarray(z["vertices"], np.float64)
+    idx = np.arange(T) % (2 * len(v) - 2)
+    idx = np.where(idx < len(v), idx, 2 * len(v) - 2 - idx)  # forward, then back
+    seq = v[idx][:, np.linspace(0, v.shape[1] - 1, min(10_000, v.shape[1])).astype(np.int64)]
+    seq = seq * [1.0, -1.0, -1.0] + [0.0, 0.0, 3.0]  # Y up -> camera frame (y down, z forward), 3 m away
+    empty = np.zeros((0, 3), np.int32)
+    sub = np.linspace(0, seq.shape[1] - 1, 7_000).astype(np.int64)
+    drift = np.linspace(0.0, 0.01, T)[:, None, None] * [1.0, 0.0, 0.0]
+    body = seq[:, sub] + drift + rng.normal(scale=0.005, size=(T, len(sub), 3))
+    cmesh = seq + rng.normal(scale=0.002, size=seq.shape)
+    return dict(body=[Mesh(b, empty) for b in body], cmesh_posed=[Mesh(c, empty) for c in cmesh],
+                gt=[Mesh(g, empty) for g in seq], state=[{"residual_m": np.array(0.0)} for _ in range(T)],
+                cloud=[Mesh(b, empty) for b in body])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--meshseq", type=Path, default=None, help="a meshseq .npz to use as ground truth")
     args = ap.parse_args()
-    inputs = sequence(args.frames, np.random.default_rng(0))
+    rng = np.random.default_rng(0)
+    inputs = sequence(args.frames, rng) if args.meshseq is None else real_sequence(args.meshseq, args.frames, rng)
+    what = "synthetic" if args.meshseq is None else args.meshseq.name
     times, cpu = [], []
     for _ in range(args.repeats):
         t, c = time.perf_counter(), time.process_time()
         m = evaluate.run(evaluate.EvaluateParams(), **inputs)["metrics"]
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-    print(f"evaluate: {args.frames} frames, gt 10000 / body 7000 / cmesh 10000 vertices, "
+    n = [len(inputs[k][0].vertices) for k in ("gt", "body", "cmesh_posed")]
+    print(f"evaluate ({what}): {args.frames} frames, gt {n[0]} / body {n[1]} / cmesh {n[2]} vertices, "
           f"body + cmesh vs gt: median {np.median(times):.2f} s over {args.repeats} "
           f"(min {min(times):.2f} s; target <= 5 s); CPU time median {np.median(cpu):.2f} s "
           f"(2 cores; load average {os.getloadavg()[0]:.2f})")

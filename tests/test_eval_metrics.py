@@ -1,6 +1,7 @@
 """Metrics (issue 7): brute-force references, known cases, the evaluate stage's layout."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,3 +181,27 @@ def test_sequence_hausdorff_does_not_depend_on_threads(rng):
     one = metrics.sequence_hausdorff({"a": a}, ref, workers=1)["a"]
     three = metrics.sequence_hausdorff({"a": a}, ref, workers=3)["a"]
     np.testing.assert_array_equal(one, three)
+
+
+SHARED_MESHSEQ = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshseq" / "pdance.npz"
+
+
+@pytest.mark.shared
+def test_metrics_on_a_real_mesh_sequence():
+    """pdance (fixed topology): zero against itself; noise orders the figures as it should."""
+    if not SHARED_MESHSEQ.is_file():
+        pytest.skip(f"{SHARED_MESHSEQ} is absent (../shared/data)")
+    with np.load(SHARED_MESHSEQ, allow_pickle=False) as z:
+        v = np.asarray(z["vertices"][:12], np.float64)
+    rng = np.random.default_rng(0)
+    gt = [Mesh(f, np.zeros((0, 3))) for f in v]
+    same = evaluate.evaluate_gt([m.vertices for m in gt], None, [m.vertices for m in gt])
+    assert same["body"]["drift_mean_abs_m"] == 0.0
+    assert all(x == 0.0 for x in same["body"]["hausdorff_m"].values())
+    body = [f + rng.normal(scale=0.006, size=f.shape) for f in v]
+    cmesh = [f + rng.normal(scale=0.002, size=f.shape) for f in v]
+    m = evaluate.evaluate_gt(body, cmesh, list(v))
+    for name in ("body", "cmesh"):
+        h = m[name]["hausdorff_m"]
+        assert 0 < h["50"] <= h["75"] <= h["95"]
+    assert all(m["reduction_pct"][k] > 0 for k in ("drift", "50", "75", "95"))
