@@ -30,11 +30,16 @@ v_i' is visible to the camera at the origin (paper): its normal faces the camera
 no face of the deformed source lies in front of it along the camera ray
 (``meshops.visible_vertex_mask``).
 
-Stiffness falls geometrically from ``alpha_start`` to ``alpha_end`` (10 to 0.1) over
-``n_steps``; beta falls linearly from ``beta_start`` to ``beta_end`` (1 to 0). As in
+Stiffness falls geometrically from ``alpha_start`` to ``alpha_end`` over ``n_steps``;
+beta falls linearly from ``beta_start`` to ``beta_end`` (1 to 0, as in the paper). As in
 trimesh's implementation, the problem is solved in coordinates centred on the source's
-centroid and scaled by its bounding-box diagonal, so that the weights do not depend on
-the subject's size; inputs are never modified.
+centroid and scaled by its bounding-box diagonal, with edges weighted by 1 / length, so
+that the weights do not depend on the subject's size or the mesh resolution. The
+paper's 10 -> 0.1 is a 100 : 1 range in its own (unstated) units; in these units the
+same range is 1 -> 0.01, which ends at trimesh's final stiffness (0.01) and, measured on
+pdance frames (bench/nricp.py), fits better than 10 -> 0.1 (1.4 against 6.1 mm mean
+residual) and than 10 -> 0.01 (13.0 against 14.1 mm vertex error). Inputs are never
+modified.
 """
 
 from __future__ import annotations
@@ -60,8 +65,8 @@ from stages.track.meshops import (
 class NricpParams:
     """Schedule and correspondence rules (distances in metres, angles in degrees)."""
 
-    alpha_start: float = 10.0
-    alpha_end: float = 0.1
+    alpha_start: float = 1.0
+    alpha_end: float = 0.01
     beta_start: float = 1.0
     beta_end: float = 0.0
     n_steps: int = 5
