@@ -152,3 +152,15 @@ def test_report_renders_in_headless_chromium_offline(tmp_path):
         assert near > 150, f"the Hausdorff plot shows almost no {hex_colour} line pixels ({near})"
     # outside the plots (page margin left of them) the page is background white
     assert (img[rects[0][1]:rects[0][1] + rects[0][3], :max(rects[0][0] - 4, 1)] > 240).all()
+
+
+def test_report_names_unreadable_exports_instead_of_failing(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "metrics.json").write_text("{not json")
+    (d / "params.npz").write_bytes(b"PK broken")
+    (d / "render.png").write_bytes(b"GIF89a")
+    summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
+               "steps": []}
+    page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
+    assert page.count("unreadable export") == 3 and "render.png: not a PNG file (6 bytes)" in page

@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import zipfile
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -55,15 +56,37 @@ def _ranges(idx: Sequence[int]) -> str:
 
 
 def load_export(seq_dir: Path) -> dict[str, Any]:
-    """What the run exported for one sequence: {"metrics": dict|None, "params": dict|None, "render": bytes|None}."""
-    out: dict[str, Any] = {"metrics": None, "params": None, "render": None}
-    if (seq_dir / "metrics.json").is_file():
-        out["metrics"] = json.loads((seq_dir / "metrics.json").read_text(encoding="utf-8"))
-    if (seq_dir / "params.npz").is_file():
-        with np.load(seq_dir / "params.npz", allow_pickle=False) as z:
-            out["params"] = {k: z[k] for k in z.files}
-    if (seq_dir / "render.png").is_file():
-        out["render"] = (seq_dir / "render.png").read_bytes()
+    """What the run exported for one sequence.
+
+    Returns
+    -------
+    {"metrics": dict | None, "params": {key: array} | None, "render": PNG bytes | None,
+     "problems": [str]}: a file that is present but unreadable is None and named in problems
+    (the page says so instead of failing the whole report)
+    """
+    out: dict[str, Any] = {"metrics": None, "params": None, "render": None, "problems": []}
+    m, p, r = seq_dir / "metrics.json", seq_dir / "params.npz", seq_dir / "render.png"
+    try:
+        if m.is_file():
+            metrics = json.loads(m.read_text(encoding="utf-8"))
+            if not isinstance(metrics, dict) or "per_frame" not in metrics or "body" not in metrics:
+                got = sorted(metrics) if isinstance(metrics, dict) else type(metrics).__name__
+                raise ValueError(f"not a metrics.json layout (got {got})")
+            out["metrics"] = metrics
+    except (OSError, ValueError) as exc:
+        out["problems"].append(f"{m.name}: {exc}")
+    try:
+        if p.is_file():
+            with np.load(p, allow_pickle=False) as z:
+                out["params"] = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        out["problems"].append(f"{p.name}: {exc}")
+    if r.is_file():
+        data = r.read_bytes()
+        if data.startswith(b"\x89PNG\r\n\x1a\n"):
+            out["render"] = data
+        else:
+            out["problems"].append(f"{r.name}: not a PNG file ({len(data)} bytes)")
     return out
 
 
@@ -205,6 +228,8 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
              + (" <span class='badge failed'>failed</span>" if failed else "") + "</h2>"]
     if failed:
         parts.append(error_list(steps) or "<p class='warn'>the sequence failed; no step recorded an error</p>")
+    for problem in export.get("problems", []):
+        parts.append(f"<p class='warn'>unreadable export {html.escape(problem)}</p>")
     if export.get("render") is not None:
         b64 = base64.b64encode(export["render"]).decode("ascii")
         parts.append(f"<h3>Key frames: input / body / CMesh</h3><img class='render' alt='key frames of "
@@ -247,7 +272,8 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
               "reduction of the reposed CMesh with respect to SMPL tracking (the paper's Table 1).</p>")
     run_steps = [s for s in steps if s.get("sequence") not in names]
     head = (f"<h1>Run report: {html.escape(str(summary.get('pipeline', '')))}</h1><p>started "
-            f"{html.escape(str(summary.get('started', '–')))}, finished {html.escape(str(summary.get('finished', '–')))}"
+            f"{html.escape(str(summary.get('started', '–')))}, finished "
+            f"{html.escape(str(summary.get('finished', '–')))}"
             f" ({_duration(summary)}); {len(names)} sequence(s), {len(failed)} failed"
             + (": " + html.escape(", ".join(failed)) if failed else "") + "</p>")
     secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed)
