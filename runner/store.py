@@ -4,7 +4,7 @@ Layout under the cache root::
 
     objects/<digest><ext>          artifacts, named by content (written by runner.codec)
     steps/<kk>/<key>.json          step records, written atomically (temp + rename) and LAST
-    locks/<kk>/<key>.lock          fcntl.flock per step (the kernel drops a dead holder's lock)
+    locks/<kk>/<key>.lock          fcntl.flock per step while it runs (the kernel drops a dead holder's lock)
     last/<node>/<partition>.json   the key last computed for (node, partition): status explains reruns
     index/<pipeline>.json          key -> outputs of the last run's steps (a stat-only fast path)
     failures/<key>.log             message and traceback of a failed step (never a result)
@@ -184,8 +184,9 @@ class Store:
     def lock(self, key: str) -> Iterator[None]:
         """Hold the step's exclusive lock (fcntl.flock; released by the kernel if we die).
 
-        After locking, the file is checked to still be the one at the lock path (gc may
-        have removed an unused lock file meanwhile); if not, locking is retried.
+        After locking, the file is checked to still be the one at the lock path (its
+        previous holder or gc may have removed it meanwhile); if not, locking is retried.
+        The holder removes the lock file when it is done, so locks do not accumulate.
         """
         path = self.lock_path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -206,6 +207,10 @@ class Store:
         try:
             yield
         finally:
+            # remove the file while still holding it: a waiter on this inode then finds the
+            # path gone (or new) and locks again, by which time the record is written
+            with contextlib.suppress(OSError):
+                path.unlink()
             os.close(fd)
 
     def try_remove_lock(self, path: Path) -> bool:

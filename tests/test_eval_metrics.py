@@ -130,6 +130,7 @@ def test_evaluate_stage_layout_with_gt(rng):
     assert m["reduction_pct"]["50"] == pytest.approx(50.0, abs=1e-6)
     b, c = m["body"]["drift_mean_abs_m"], m["cmesh"]["drift_mean_abs_m"]
     assert b < 1e-12 and c < 1e-12  # rigid offsets do not drift
+    assert m["reduction_pct"]["drift"] is None  # no reduction of a numerical zero
     zero = evaluate.reduction_pct({"drift_mean_abs_m": 0.0, "hausdorff_m": m["body"]["hausdorff_m"]}, m["cmesh"])
     assert zero["drift"] is None and zero["95"] == pytest.approx(50.0)
     assert len(m["per_frame"]["body"]["drift_m"]) == T - 1

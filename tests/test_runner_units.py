@@ -102,7 +102,11 @@ def test_lock_excludes_and_gc_removes_only_free_locks(tmp_path):
         events.append("second")
     t.join()
     assert events == ["held", "released", "second"]
-    assert store.try_remove_lock(store.lock_path("a" * 32)) and not store.lock_path("a" * 32).exists()
+    assert not store.lock_path("a" * 32).exists()  # the holder removes its lock file
+    stale = store.lock_path("b" * 32)
+    stale.parent.mkdir(parents=True, exist_ok=True)
+    stale.write_text("")  # as a killed holder leaves it
+    assert store.try_remove_lock(stale) and not stale.exists()
 
 
 def test_progress_counts_and_table(plan):

@@ -151,3 +151,11 @@ def test_cmu_bvh_retargets_to_a_standing_body(bm, rest, name):
     up = j[:, I["head"], 1] - j[:, 0, 1]
     assert np.all(up > 0.4)  # upright throughout
     assert np.all(j[:, 0, 1] - j[:, [I["left_ankle"], I["right_ankle"]], 1].min(1) > 0.5)
+
+
+@pytest.mark.parametrize("name", [n for n in PROCEDURAL if n not in ("still", "turntable")])
+def test_procedural_motions_are_smooth(bm, rest, name):
+    j = _joints(bm, procedural(name, 60, rest))
+    step = np.linalg.norm(np.diff(j, axis=0), axis=-1)  # (59, 24) metres per frame
+    accel = np.linalg.norm(np.diff(j, 2, axis=0), axis=-1)
+    assert step.max() < 0.08 and accel.max() < 0.02, (step.max(), accel.max())

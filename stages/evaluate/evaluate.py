@@ -26,6 +26,7 @@ from stages.evaluate.metrics import PERCENTILES, hausdorff_from_distances, mean_
 from stages.o3d import o3d
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
+ZERO_M = 1e-12  # figures below this (metres) are numerical zeros
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,8 @@ def mesh_figures(tracked: Sequence[np.ndarray], reference: Sequence[np.ndarray],
 
 
 def reduction_pct(body: dict, cmesh: dict) -> dict:
-    """``100 (body - cmesh) / body`` per figure (Table 1); None where the body figure is 0 or missing.
+    """``100 (body - cmesh) / body`` per figure (Table 1); None where the body figure is missing or
+    below 1e-12 m (numerical zero: a rigidly offset body has a drift of ~1e-17 m, not a real figure).
 
     Parameters
     ----------
@@ -93,7 +95,7 @@ def reduction_pct(body: dict, cmesh: dict) -> dict:
     {"drift", "50", "75", "95": float | None}, percent
     """
     def pct(b: float | None, c: float | None) -> float | None:
-        if b is None or c is None or b == 0.0:
+        if b is None or c is None or abs(b) < ZERO_M:
             return None
         return 100.0 * (b - c) / b
 

@@ -125,9 +125,8 @@ def procedural(name: str, n_frames: int, rest_joints: np.ndarray) -> Motion:
     abduct = np.full(n, 45.0)
     if name == "arm_raise":
         abduct = 45.0 + 115.0 * _ease(t)
-    elif name == "demo":  # arms up and down in the first half, a kick and a crouch in the second
-        first = np.clip(t / 0.5, 0, 1)
-        abduct = 45.0 + 110.0 * _ease(first)
+    elif name == "demo":  # arms up and down over the whole sequence, a right kick in its middle half
+        abduct = 45.0 + 105.0 * _ease(t)
     p.arms(abduct)
     if name == "squat":
         a = 55.0 * _ease(t)
@@ -138,10 +137,11 @@ def procedural(name: str, n_frames: int, rest_joints: np.ndarray) -> Motion:
         p.add("spine1", _rx(np.deg2rad(0.4 * a)))
         drop = _floor_drop(p, a, 2 * a)
     elif name in ("kick", "demo"):
-        u = np.clip((t - 0.5) / 0.5, 0, 1) if name == "demo" else t
-        lift = 75.0 * _ease(u) if name == "kick" else 60.0 * _ease(u)
+        u = np.clip((t - 0.25) / 0.5, 0, 1) if name == "demo" else t
+        lift = (70.0 if name == "kick" else 40.0) * _ease(u)
         p.add("right_hip", _rx(-np.deg2rad(lift)))
-        knee = 60.0 * _ease(np.clip(2 * u, 0, 1)) * (u < 0.5) + 20.0 * _ease(u) * (u >= 0.5)
+        # bent on the way up: fast for the kick, over the whole lift in the (smooth) demo
+        knee = 40.0 * _ease(np.clip(2 * u, 0, 1)) if name == "kick" else 30.0 * _ease(u)
         p.add("right_knee", _rx(np.deg2rad(knee)))
         p.add("spine1", _rx(-np.deg2rad(0.15 * lift)))
     elif name == "bend":

@@ -1,0 +1,93 @@
+# The whole method, stage by stage (docs/runner.md describes this format).
+#
+#   python -m runner run pipeline.yaml --input SEQ_DIR [--input SEQ_DIR ...] --out OUT_DIR
+#
+# With no --input, the sequences below run: the embedded synthetic demo (a clothed subject
+# "demo": a motion sequence and its turntable sequence, generated deterministically).
+# Every name on the right of an input is `stage.port` (or `stage.port@prev`: the previous
+# frame's value); `source.port` is the sequence itself (ingest or the generator).
+
+source:
+  stage: ingest          # an --input directory or .mcap recording
+  input: source
+  frames: depth          # one frame step per element of this fanout output
+
+sequences:               # default sequences when no --input is given
+  - name: demo_motion
+    generator: synth
+    inputs: {model: body_model.model}
+    params: {motion: demo, n_frames: 60, seed: 0, subject: demo, garment: shirt_trousers}
+  - name: demo_turntable
+    generator: synth
+    inputs: {model: body_model.model}
+    params: {motion: turntable, n_frames: 36, seed: 1, subject: demo, kind: turntable, garment: shirt_trousers}
+
+stages:
+  body_model: {}         # the free default body model (MakeHuman CC0 body, SMPL layout)
+
+  triangulate:           # depth -> point-cloud mesh (+ ~3k-vertex subsample)
+    inputs: {depth: source.depth, meta: source.meta}
+  sihks:                 # scale-invariant heat kernel signatures of the subsample
+    inputs: {mesh: triangulate.mesh_sub}
+  align:                 # NRICP of M_t-1 onto M_t with SIHKS landmarks
+    inputs:
+      mesh: triangulate.mesh
+      mesh_sub: triangulate.mesh_sub
+      sihks: sihks.sihks
+      mesh_sub_prev: triangulate.mesh_sub@prev
+      sihks_prev: sihks.sihks@prev
+  track:                 # coarse IK, fine NRICP, IK, refinement: one step per frame, chained
+    inputs:
+      model: body_model.model
+      markers: source.markers
+      cloud: triangulate.mesh_sub
+      cloud_prev: triangulate.mesh_sub@prev
+      aligned: align.aligned
+      state_prev: track.state@prev
+
+  retrieve:              # consensus mesh, one per subject: front/back canonical frames
+    group_by: source.meta.subject
+    inputs: {state: track.state, meta: source.meta}
+  fusion:
+    group_by: source.meta.subject
+    inputs:
+      cloud: triangulate.mesh
+      state: track.state
+      meta: source.meta
+      model: body_model.model
+      canon: retrieve.canon
+      selection: retrieve.selection
+  poisson:
+    group_by: source.meta.subject
+    inputs: {front: fusion.front, back: fusion.back, model: body_model.model, canon: retrieve.canon}
+  arap:                  # the consensus mesh reposed to every frame
+    inputs: {cmesh: poisson.cmesh, canon: retrieve.canon, state: track.state, model: body_model.model}
+
+  evaluate:
+    inputs:
+      body: track.body
+      cmesh_posed: arap.cmesh_posed
+      gt: source.gt
+      state: track.state
+      cloud: triangulate.mesh
+  export_params:
+    inputs: {state: track.state, meta: source.meta, model: body_model.model}
+  track_mcap:
+    inputs:
+      cloud: triangulate.mesh_sub
+      body: track.body
+      cmesh_posed: arap.cmesh_posed
+      state: track.state
+      meta: source.meta
+      model: body_model.model
+  render:
+    inputs: {cloud: triangulate.mesh, body: track.body, cmesh_posed: arap.cmesh_posed, meta: source.meta}
+
+exports:
+  "{sequence}/params.npz": export_params.params
+  "{sequence}/body/{frame:06d}.ply": track.body
+  "{sequence}/cmesh_posed/{frame:06d}.ply": arap.cmesh_posed
+  "{sequence}/metrics.json": evaluate.metrics
+  "{sequence}/track.mcap": track_mcap.mcap
+  "{sequence}/render.png": render.sheet
+  "{group}/cmesh.ply": poisson.cmesh

@@ -1,0 +1,215 @@
+"""The per-frame tracking chain of the paper's section 4, one cached step per frame.
+
+For frame t with the previous fit S_{t-1} (pose, betas, trans) and the point-cloud meshes
+M_{t-1}, M_t (triangulate's subsampled meshes) with their SIHKS descriptors:
+
+1. mesh alignment: non-rigid ICP of M_{t-1} onto M_t with SIHKS landmarks matched within
+   a small neighbourhood gives M'_{t-1}, the previous cloud moved to frame t (the
+   ``align`` stage in stages/track/nricp.py: it needs no body state, so it is its own
+   cached step and runs ahead of this chain);
+2. coarse IK: markers on every bone of S_{t-1} follow the motion of their nearest
+   (visible) points of M_{t-1} to M'_{t-1} -> rho_t;
+3. fine NRICP: a coarse sub-mesh of the posed body rho_t onto M_t without landmarks;
+4. IK again, from rho_t's markers to their NRICP positions -> rho''_t;
+5. refinement of pose and shape with the paper's energy (data, joint-limit, temporal
+   terms) against M_t -> S_t.
+
+Frame 0 (no previous state) is initialised by :mod:`stages.track.init`.
+
+Lost track: a frame with too few points, or whose fit residual is far above the
+sequence's typical residual, is flagged; its state is then the prediction (the previous
+pose, moved by the cloud's centroid shift), and tracking goes on from there.
+
+All geometry in the camera frame, metres, OpenCV axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runner.types import Mesh, Output, StageDef
+from stages.body.model import BodyModel
+from stages.body.names import SMPL_JOINTS
+from stages.track import init as track_init
+from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
+from stages.track.ik import IKParams, select_markers, solve_ik
+from stages.track.nricp import NricpParams, nricp
+from stages.track.refine import RefineParams, refine
+
+HISTORY = 15  # residuals kept in the state for the typical-residual estimate
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Knobs of the chain (distances in metres)."""
+
+    markers_per_bone: int = 8
+    sub_body_vertices: int = 1500
+    max_corr_m: float = 0.10
+    fine_steps: int = 3
+    fine_iters: int = 2
+    ik_iters: int = 50
+    ik_damping: float = 0.02
+    refine_iters: int = 12
+    refine_outer: int = 3
+    refine_gamma: float = 1.0
+    refine_shape: bool = True
+    refine_points: int = 1000
+    min_points: int = 300
+    flag_factor: float = 3.0
+    flag_floor_m: float = 0.02
+    init_screen_iters: int = 6
+    init_refine_iters: int = 30
+
+
+def _state(pose, betas, trans, joints, residual, history, flagged, n_points) -> dict:
+    return {
+        "pose": np.asarray(pose, np.float64).reshape(72),
+        "betas": np.asarray(betas, np.float64).reshape(10),
+        "trans": np.asarray(trans, np.float64).reshape(3),
+        "joints": np.asarray(joints, np.float64).reshape(24, 3),
+        "residual_m": np.asarray(residual, np.float64),
+        "residual_history": np.asarray(history, np.float64),
+        "flagged": np.asarray(bool(flagged)),
+        "n_points": np.asarray(int(n_points), np.int64),
+    }
+
+
+def _ik(model, targets, ids, pose, betas, trans, params: TrackParams):
+    if len(ids) < 8:
+        return pose, trans
+    res = solve_ik(model, targets, ids, pose, betas, trans,
+                   IKParams(n_iter=params.ik_iters, damping=params.ik_damping))
+    return res.pose, res.trans
+
+
+def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape):
+    pts = np.asarray(cloud_pts, np.float64)
+    if len(pts) > params.refine_points:  # an even, deterministic subset
+        pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
+    res = refine(model, pts, pose, betas, trans, pose_prev=prev_pose,
+                 params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
+                                     n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape))
+    return res.pose, res.betas, res.trans
+
+
+def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, aligned: dict | None,
+                params: TrackParams = TrackParams()) -> dict:
+    """One step of the chain: the fit of frame t from the state of frame t-1.
+
+    Parameters
+    ----------
+    model : BodyModel
+    prev : state dict of frame t-1 (see :func:`_state`)
+    cloud_prev, cloud : Mesh, subsampled point-cloud meshes M_{t-1} and M_t
+    aligned : the ``align`` stage's result for frame t: {"vertices": (N, 3)} M_{t-1}'s
+        vertices moved onto frame t by NRICP with SIHKS landmarks (step 1); None when the
+        alignment had nothing to work with (the markers then stay where they are)
+
+    Returns
+    -------
+    state dict of frame t: pose (72,), betas (10,), trans (3,), joints (24, 3), residual_m,
+    residual_history, flagged, n_points
+    """
+    pose0, betas, trans0 = prev["pose"], prev["betas"], prev["trans"]
+    history = np.asarray(prev["residual_history"], np.float64)
+    pts = np.asarray(cloud.vertices, np.float64)
+    if len(pts) < params.min_points or len(cloud.faces) == 0:
+        return _predicted(model, prev, cloud_prev, cloud, history)
+
+    # 1. mesh alignment M_{t-1} -> M'_{t-1}: the align stage's displacement field
+    prev_pts = np.asarray(cloud_prev.vertices, np.float64)
+    if aligned is not None and np.shape(aligned["vertices"]) == prev_pts.shape:
+        flow = np.asarray(aligned["vertices"], np.float64) - prev_pts
+    else:
+        flow = np.zeros_like(prev_pts)
+
+    # 2. coarse IK: markers of S_{t-1} follow their nearest visible cloud points
+    markers = select_markers(model, params.markers_per_bone)
+    body_prev, _ = posed_mesh(model, pose0, betas, trans0)
+    vis = np.zeros(model.n_verts, bool)
+    vis[visible_ids(body_prev)] = True
+    m_vis = markers[vis[markers]]
+    nn, ok = nearest_within(body_prev.vertices[m_vis], prev_pts, params.max_corr_m)
+    pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], pose0, betas, trans0, params)
+
+    # 3. fine NRICP of the posed sub-body onto M_t (no landmarks)
+    sub = make_sub_body(model, params.sub_body_vertices)
+    body1, _ = posed_mesh(model, pose1, betas, trans1)
+    sub_mesh = Mesh(body1.vertices[sub.ids], sub.faces, vertex_normals=body1.vertex_normals[sub.ids])
+    fitted, _ = nricp(sub_mesh, cloud, None,
+                      NricpParams(n_steps=params.fine_steps, iters_per_step=params.fine_iters,
+                                  beta_start=0.0, beta_end=0.0, max_distance_m=params.max_corr_m))
+
+    # 4. IK again: visible sub-body vertices to their NRICP positions
+    vis1 = np.zeros(model.n_verts, bool)
+    vis1[visible_ids(body1)] = True
+    keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
+    pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params)
+
+    # 5. refinement of pose (and shape) against M_t with the temporal term
+    pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
+                                    iters=params.refine_iters, shape=params.refine_shape)
+    body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
+    residual = fit_residual(pts, body3.vertices[visible_ids(body3)])
+    typical = float(np.median(history)) if len(history) else residual
+    if residual > max(params.flag_factor * typical, params.flag_floor_m):
+        return _predicted(model, prev, cloud_prev, cloud, history, residual)
+    history = np.r_[history, residual][-HISTORY:]
+    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts))
+
+
+def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, history: np.ndarray,
+               residual: float = float("nan")) -> dict:
+    """The flagged state: the previous pose, moved by the shift of the clouds' centroids."""
+    shift = np.zeros(3)
+    if len(cloud.vertices) and len(cloud_prev.vertices):
+        shift = np.mean(cloud.vertices, axis=0) - np.mean(cloud_prev.vertices, axis=0)
+    trans = np.asarray(prev["trans"], np.float64) + shift
+    out = model.forward(prev["pose"], prev["betas"], trans)
+    r = residual if np.isfinite(residual) else float(np.median(history)) if len(history) else 0.0
+    return _state(prev["pose"], prev["betas"], trans, out.joints[0], r, history, True, len(cloud.vertices))
+
+
+def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams) -> dict:
+    """State of the first frame: from markers.json when it is for this frame, else automatic."""
+    pts = np.asarray(cloud.vertices, np.float64)
+    if markers is not None and int(markers.get("frame", 0)) == frame:
+        pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
+    else:
+        pose, betas, trans = track_init.automatic(model, pts, refine_iters=params.init_screen_iters)
+    pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
+                                 iters=params.init_refine_iters, shape=True)
+    body, joints = posed_mesh(model, pose, betas, trans)
+    residual = fit_residual(pts, body.vertices[visible_ids(body)])
+    return _state(pose, betas, trans, joints, residual, [residual], False, len(pts))
+
+
+def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,
+        aligned: dict | None, state_prev: dict | None, frame: int) -> dict:
+    """Runner entry point (scope chain): the state and posed body of this frame.
+
+    ``cloud`` is this frame's subsampled point-cloud mesh, ``cloud_prev`` and ``state_prev``
+    the previous frame's (wired ``@prev``; None at the first frame of the run).
+    """
+    bm = BodyModel.from_arrays(model)
+    if state_prev is None or cloud_prev is None:
+        state = initial_frame(bm, cloud, markers, frame, params)
+    else:
+        state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params)
+    body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
+    return {"state": state, "body": Mesh(body.vertices, body.faces)}
+
+
+STAGE = StageDef(
+    name="track",
+    fn=run,
+    scope="chain",
+    inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev"),
+    outputs={"state": Output("arrays"), "body": Output("mesh")},
+    params=TrackParams,
+    libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "cholespy", "open3d"),
+    doc="per-frame chain: NRICP alignment, coarse IK, fine NRICP, IK, refinement (section 4)",
+)

@@ -1,0 +1,150 @@
+"""Initialisation of the first frame: from markers.json (the paper's manual step), or by itself.
+
+Frames: camera frame, metres, OpenCV axes (x right, y down, z forward). The body model's
+canonical frame has Y up, X towards the subject's left, Z towards the subject's front.
+``R_cam_from_model`` below is the root rotation that places the model in the camera frame.
+
+Automatic initialisation assumes what the product's users are told: the subject starts
+standing, in a T pose, an A pose or with the arms down, facing the camera or turned
+away, with the camera roughly upright (its -y axis is up within about 20 degrees). It
+tries each of these hypotheses, fits each briefly (pose, shape and translation, with the
+refinement energy against the frame's points) and keeps the one with the lowest
+two-sided residual.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stages.body.model import BodyModel
+from stages.track.bodyfit import fit_residual, posed_mesh, visible_ids
+from stages.track.ik import IKParams, solve_ik
+from stages.track.refine import RefineParams, refine
+
+# The model faces the camera: subject's left -> camera +x, up -> camera -y, front -> camera -z.
+R_CAM_FROM_MODEL_FACING = np.diag([1.0, -1.0, -1.0])
+# Turned away: subject's left -> camera -x, up -> camera -y, front -> camera +z.
+R_CAM_FROM_MODEL_AWAY = np.diag([-1.0, -1.0, 1.0])
+# Arm hypotheses: shoulder abduction lowered from the model's rest pose, degrees.
+ARM_DROPS_DEG = (0.0, 45.0, 80.0)
+BODY_HALF_DEPTH_M = 0.10  # the visible surface lies about this far in front of the body's axis
+
+
+def _joint(model: BodyModel, name: str) -> int:
+    return model.joint_names.index(name)
+
+
+def arms_pose(model: BodyModel, drop_deg: float) -> np.ndarray:
+    """(72,) pose with both arms lowered by ``drop_deg`` about the model's front (Z) axis."""
+    pose = np.zeros(72)
+    a = np.deg2rad(drop_deg)
+    pose[3 * _joint(model, "left_shoulder") + 2] = -a
+    pose[3 * _joint(model, "right_shoulder") + 2] = a
+    return pose
+
+
+def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray) -> tuple:
+    """Root rotation and translation putting the model's centre behind the points' centroid.
+
+    Returns pose (72,) with the root set, trans (3,), metres, camera frame.
+    """
+    pose = np.array(pose, np.float64)
+    pose[:3] = Rotation.from_matrix(R_cam_from_model).as_rotvec()
+    body = model.forward(pose, np.zeros(10), np.zeros(3)).vertices[0]
+    target = np.asarray(centroid, np.float64) + np.array([0.0, 0.0, BODY_HALF_DEPTH_M])
+    return pose, target - body.mean(axis=0)
+
+
+def _two_sided(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
+    body, _ = posed_mesh(model, pose, betas, trans)
+    vis = body.vertices[visible_ids(body)]
+    return fit_residual(pts, vis) + fit_residual(vis, pts)
+
+
+def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose, betas and translation of a standing subject from its points alone.
+
+    Parameters
+    ----------
+    model : BodyModel
+    points : (P, 3) float, the first frame's points, camera frame, metres
+    refine_iters : iterations of the brief fit of each hypothesis
+
+    Returns
+    -------
+    pose (72,), betas (10,), trans (3,)
+    """
+    pts = np.asarray(points, np.float64)
+    if len(pts) < 50:
+        raise ValueError(f"automatic initialisation needs at least 50 points, got {len(pts)}")
+    sample = pts[np.linspace(0, len(pts) - 1, min(len(pts), 1500)).astype(np.int64)]
+    centroid = pts.mean(axis=0)
+    best = None
+    for R in (R_CAM_FROM_MODEL_FACING, R_CAM_FROM_MODEL_AWAY):
+        for drop in ARM_DROPS_DEG:
+            pose, trans = place(model, arms_pose(model, drop), R, centroid)
+            res = refine(model, sample, pose, np.zeros(10), trans,
+                         RefineParams(max_iter=refine_iters, n_outer=2, optimise_shape=True, gamma=0.0))
+            score = _two_sided(model, sample, res.pose, res.betas, res.trans)
+            if best is None or score < best[0]:
+                best = (score, res.pose, res.betas, res.trans)
+    return best[1], best[2], best[3]
+
+
+def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose and translation from approximate 3D joint positions (markers.json), betas zero.
+
+    Parameters
+    ----------
+    joints : {SMPL joint name: [x, y, z]} camera frame, metres (any subset with at least
+        the pelvis or two hips, plus a few more joints)
+    names : the model's 24 joint names in order
+
+    Returns
+    -------
+    pose (72,), betas (10,) zeros, trans (3,)
+    """
+    unknown = sorted(set(joints) - set(names))
+    if unknown:
+        raise ValueError(f"markers name unknown joints {unknown}; expected SMPL joint names")
+    target = np.full((24, 3), np.nan)
+    for name, xyz in joints.items():
+        xyz = np.asarray(xyz, np.float64)
+        if xyz.shape != (3,):
+            raise ValueError(f"marker {name!r} must be [x, y, z], got {xyz.tolist()}")
+        target[names.index(name)] = xyz
+    known = ~np.isnan(target).any(axis=1)
+    if known.sum() < 3:
+        raise ValueError(f"markers need at least 3 joints, got {int(known.sum())}")
+    R = _orientation(target, names)
+    centre = np.nanmean(target, axis=0)
+    pose, trans = place(model, np.zeros(72), R, centre - np.array([0.0, 0.0, BODY_HALF_DEPTH_M]))
+    # translate so that the known joints' centroid matches, then solve IK on the joints
+    j0 = model.forward(pose, np.zeros(10), trans).joints[0]
+    trans = trans + (np.nanmean(target[known], axis=0) - j0[known].mean(axis=0))
+    res = solve_ik(model, np.zeros((0, 3)), np.zeros(0, np.int64), pose, np.zeros(10), trans,
+                   IKParams(n_iter=50), joints_target=target)
+    return res.pose, res.betas, res.trans
+
+
+def _orientation(target: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """R_cam_from_model from the left-right and up directions the markers show."""
+    idx = {n: i for i, n in enumerate(names)}
+    left = None
+    for a, b in (("left_hip", "right_hip"), ("left_shoulder", "right_shoulder"), ("left_collar", "right_collar")):
+        if not np.isnan(target[[idx[a], idx[b]]]).any():
+            left = target[idx[a]] - target[idx[b]]
+            break
+    up = np.array([0.0, -1.0, 0.0])
+    for top in ("head", "neck", "spine3"):
+        if not np.isnan(target[idx["pelvis"]]).any() and not np.isnan(target[idx[top]]).any():
+            up = target[idx[top]] - target[idx["pelvis"]]
+            break
+    up = up / np.linalg.norm(up)
+    if left is None:
+        return R_CAM_FROM_MODEL_FACING
+    left = left - up * (left @ up)
+    left = left / np.linalg.norm(left)
+    front = np.cross(left, up)
+    return np.stack([left, up, front], axis=1)

@@ -1,0 +1,73 @@
+"""The tracking chain (paper section 4) on short synthetic clothed sequences."""
+
+import numpy as np
+import pytest
+
+from runner.types import Mesh
+from stages.body.model import BodyModel
+from stages.seq.synth import SynthParams, run as synth_run
+from stages.track import chain
+from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING
+from stages.track.nricp import AlignParams, run_align
+from stages.track.sihks import SihksParams, run as sihks_run
+from stages.track.triangulate import TriangulateParams, run as tri_run
+from scipy.spatial.transform import Rotation
+
+
+def _track(model, seq, n, use_markers, params=chain.TrackParams()):
+    meta = seq["meta"]
+    states, prev, tri_prev, s_prev = [], None, None, None
+    for i in range(n):
+        tri = tri_run(TriangulateParams(), depth=seq["depth"][i], meta=meta)
+        s = sihks_run(SihksParams(), mesh=tri["mesh_sub"])["sihks"]
+        aligned = run_align(AlignParams(), mesh=tri["mesh"], mesh_sub=tri["mesh_sub"], sihks=s,
+                            mesh_sub_prev=None if tri_prev is None else tri_prev["mesh_sub"], sihks_prev=s_prev)["aligned"]
+        out = chain.run(params, model=model, markers=seq["markers"] if use_markers else None, cloud=tri["mesh_sub"],
+                        cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
+                        state_prev=prev, frame=i)
+        prev, tri_prev, s_prev = out["state"], tri, s
+        states.append(prev)
+    return states
+
+
+@pytest.mark.slow
+def test_chain_stays_on_track_with_and_without_markers(default_model_arrays):
+    seq = synth_run(SynthParams(motion="demo", n_frames=4, seed=0), model=default_model_arrays, sequence="t")
+    truth = seq["gt_params"]["joints"]
+    for use_markers in (True, False):
+        states = _track(default_model_arrays, seq, 4, use_markers)
+        assert not any(bool(s["flagged"]) for s in states)
+        err = np.mean([np.linalg.norm(s["joints"] - truth[i], axis=1).mean() for i, s in enumerate(states)])
+        assert err < 0.08, f"mean joint error {err * 1000:.0f} mm (markers={use_markers})"
+        assert max(float(s["residual_m"]) for s in states) < 0.03
+
+
+def test_automatic_init_tells_front_from_back(default_model_arrays):
+    bm = BodyModel.from_arrays(default_model_arrays)
+    for yaw, expected in ((0.0, R_CAM_FROM_MODEL_FACING), (180.0, R_CAM_FROM_MODEL_AWAY)):
+        seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, yaw_deg=yaw), model=default_model_arrays,
+                        sequence="t")
+        tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams())
+        front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]  # model Z (front) in the camera frame
+        assert front @ expected[:, 2] > 0.7, f"yaw {yaw}: front axis {front}"
+        err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
+        assert err < 0.08
+
+
+def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, noise=False), model=default_model_arrays,
+                    sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    params = chain.TrackParams()
+    s0 = chain.initial_frame(bm, tri["mesh_sub"], seq["markers"], 0, params)
+    # a frame with almost nothing in it: flagged, predicted from the previous state
+    few = Mesh(tri["mesh_sub"].vertices[:10], np.zeros((0, 3), np.int32))
+    s1 = chain.track_frame(bm, s0, tri["mesh_sub"], few, None, params)
+    assert bool(s1["flagged"])
+    np.testing.assert_allclose(s1["pose"], s0["pose"])
+    # the chain goes on from the prediction when the data come back
+    s2 = chain.track_frame(bm, s1, few, tri["mesh_sub"], None, params)
+    assert not bool(s2["flagged"])
+    assert np.linalg.norm(s2["joints"] - seq["gt_params"]["joints"][0], axis=1).mean() < 0.08
