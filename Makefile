@@ -1,5 +1,8 @@
 # Two commands from a fresh clone: `make run` and `make test` (README, quickstart).
 PY      ?= python3
+# one BLAS/OpenMP thread per process: the runner and pytest get their parallelism from processes
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
 VENV    := .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed

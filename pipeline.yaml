@@ -90,4 +90,4 @@ exports:
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
-  "{group}/cmesh.ply": poisson.cmesh
+  "{sequence}/cmesh.ply": poisson.cmesh   # the subject's consensus mesh, in each of its sequences

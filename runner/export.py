@@ -73,6 +73,9 @@ def _targets(plan: Plan, spec: ExportSpec):
             for f in r:
                 if f < len(value) and value[f] is not None:
                     yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f]
+        elif step.group is not None and "sequence" in spec.fields:  # a group result, once per member
+            for member in plan.members_of(step.node, step.group):
+                yield spec.pattern.format(sequence=member, group=step.group), step, value
         else:
             yield spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value
 

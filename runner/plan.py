@@ -238,6 +238,10 @@ class Plan:
                 out[port] = self._seq_value(w.node, w.port, seq, frame)
         return out
 
+    def members_of(self, node: str, group: str) -> list[str]:
+        """The sequences of ``group`` for a group-scope node, sorted by name."""
+        return self._members(self.nodes[node], group)
+
     def _members(self, spec: NodeSpec, group: str | None) -> list[str]:
         if spec.scope == "global":
             failed = [s.name for s in self.sequences if s.name not in self.frames]

@@ -141,9 +141,12 @@ def _check_edge(nodes: dict[str, NodeSpec], registry: Registry, consumer: NodeSp
         problems.append(f"{where}: no stage produces {w} (stage {prod.stage!r} outputs {sorted(outputs)})")
         return
     ps, cs = prod.scope, consumer.scope
-    if w.prev and (cs != "chain" or ps not in ("frame", "chain")):
-        problems.append(f"{where}: '@prev' needs a chain-scope consumer and a frame or chain producer, "
+    if w.prev and (cs not in ("frame", "chain") or ps not in ("frame", "chain")):
+        problems.append(f"{where}: '@prev' needs a frame or chain consumer and a frame or chain producer, "
                         f"got {ps} -> {cs}")
+    elif w.prev and w.node == consumer.name and cs != "chain":
+        problems.append(f"{where}: a stage that reads its own previous result must have scope chain, "
+                        f"{consumer.name!r} has scope {cs}")
     if ps == "group" and cs == "group" and prod.group_by != consumer.group_by:
         problems.append(f"{where}: group stages {prod.name!r} and {consumer.name!r} group by different keys "
                         f"({prod.group_by} vs {consumer.group_by})")
@@ -170,9 +173,12 @@ def _exports(raw: Any, nodes: dict[str, NodeSpec], registry: Registry, problems:
                 "frame": {"sequence", "frame"}, "chain": {"sequence", "frame"}}[node.scope]
         if fanout:
             need = need | {"frame"}
-        if set(names) != need:
+        # a group's result may also be exported into each member sequence's directory
+        allowed = [need, {"sequence"}, {"group", "sequence"}] if node.scope == "group" and not fanout else [need]
+        alt = " (or ['sequence'], to export it into each member sequence's directory)" if len(allowed) > 1 else ""
+        if set(names) not in allowed:
             problems.append(f"{where}: a {node.scope}{' fanout' if fanout else ''} output needs exactly the "
-                            f"fields {sorted(need)} in its pattern, got {sorted(set(names))}")
+                            f"fields {sorted(need)}{alt} in its pattern, got {sorted(set(names))}")
             continue
         if Path(str(pattern)).is_absolute() or ".." in Path(str(pattern)).parts:
             problems.append(f"{where}: export paths must be relative and stay inside --out")

@@ -164,10 +164,15 @@ def test_dask_executor_matches_local_pool(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT])
 def test_interrupt_cancels_cleanly(tmp_path, sig):
-    pipe = _pipeline(tmp_path, sleep_s=0.2)
+    pipe = _pipeline(tmp_path, sleep_s=0.5)
     proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(2.5)
+    steps = tmp_path / "cache" / "steps"
+    deadline = time.monotonic() + 60
+    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:  # interrupt mid-run, not before or after
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     os.killpg(proc.pid, sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

@@ -198,3 +198,21 @@ def test_finalizers_get_the_summary(tmp_path, capsys):
     code, _ = run(tmp_path, reg="tests.toy_stages:REGISTRY_BADFIN")
     assert code == 1 and "toy finalizer failure" in capsys.readouterr().err
     assert json.loads((tmp_path / "o" / "finalized.json").read_text()) == {"cached": 46}
+
+
+def test_frame_stage_reads_the_previous_frame_and_group_results_export_per_sequence(tmp_path):
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["frame_mesh"]["inputs"]["x"] = "double.x@prev"  # a frame (not chain) stage reading frame t-1
+    doc["exports"]["{sequence}/shape.ply"] = "subject_shape.mesh"  # the group's mesh in each member's directory
+    code, summary = run(tmp_path, yaml.safe_dump(doc))
+    # alpha's and beta's frame-0 meshes have equal inputs (no previous frame, one group): one key, computed once
+    assert code == 0 and statuses(summary) == {"done": 45, "cached": 1}
+    files = tree_bytes(tmp_path / "o")
+    for seq, group in (("alpha", "ann"), ("beta", "ann"), ("gamma", "bob")):
+        assert files[f"{seq}/shape.ply"] == files[f"{group}/shape.ply"]
+    assert files["alpha/shape.ply"] != files["gamma/shape.ply"]
+    # frame 0 saw no previous frame (None); frame 1 saw frame 0's x, not its own
+    base, _ = run(tmp_path, PIPELINE, out="o2", cache="c2")
+    ref = tree_bytes(tmp_path / "o2")
+    assert files["alpha/mesh/000000.ply"] != ref["alpha/mesh/000000.ply"]
+    assert files["alpha/mesh/000001.ply"] == ref["alpha/mesh/000000.ply"]

@@ -127,8 +127,8 @@ def overall(params: ShapeParams, *, summaries: dict, shapes: dict) -> dict:
     return {"report": {"sequences": sorted(summaries), "groups": sorted(shapes)}}
 
 
-def frame_mesh(params: ShapeParams, *, x: dict, shape: Mesh) -> dict:
-    v = shape.vertices + float(x["x"].mean()) * 1e-3
+def frame_mesh(params: ShapeParams, *, x: dict | None, shape: Mesh) -> dict:
+    v = shape.vertices + (0.0 if x is None else float(x["x"].mean()) * 1e-3)  # x is None when wired @prev at frame 0
     return {"mesh": Mesh(v, shape.faces)}
 
 

@@ -379,7 +379,7 @@ def run_align(params: AlignParams, *, mesh: Mesh, mesh_sub: Mesh, sihks: dict,
 
 
 STAGE = StageDef(
-    name="align", fn=run_align, scope="chain",
+    name="align", fn=run_align, scope="frame",
     inputs=("mesh", "mesh_sub", "sihks", "mesh_sub_prev", "sihks_prev"),
     outputs={"aligned": Output("arrays", optional=True)},
     params=AlignParams, libraries=("numpy", "scipy", "qdldl", "pykdtree", "open3d"),
