@@ -57,17 +57,42 @@ class BodyJacobian:
     joint_positions: np.ndarray
 
 
-def _cross_matrix(omega: np.ndarray) -> np.ndarray:
-    """(72, 216) block-diagonal matrix X with ``(r @ X)[(a, k, c)] = (omega[k, c] x r[k])_a``.
+_BLOCK = 6  # consecutive joints per block of pose columns in the Jacobian (24 joints = 4 blocks)
 
-    omega : (24, 3, 3) angular velocities (joint k, pose component c, xyz); a row vector r
-    (72,) holds one 3-vector per joint. The output order (a, k, c) reshapes to (3, 72).
+
+def _pose_block_matrices(omega: np.ndarray, Gt: np.ndarray) -> np.ndarray:
+    """(4, 3, 24, 18) matrices that turn subtree sums into the pose columns of a Jacobian.
+
+    omega : (24, 3, 3) world angular velocity of joint k's subtree per unit of its pose
+        component c (k, c, xyz), rad per rad; Gt : (24, 3) posed joints, metres (before trans).
+
+    A row of the Jacobian's left factor holds, per joint k, ``(s_k, W_k)``: s_k (3,) the
+    skinned point summed over the subtree of k with its skinning weights, W_k the summed
+    weight. Block i covers joints k = 6 i .. 6 i + 5; ``[s | W]`` (row (kk, q), q < 3 the
+    coordinate of s, q = 3 W) times ``M[i, a]`` (column (kk, c)) is
+    ``(omega[k, c] x (s_k - W_k Gt_k))_a``, the derivative of coordinate a along pose
+    component (k, c); the matrix is zero off its diagonal blocks kk = kk' (a joint's
+    columns read only that joint's sums). Blocks of 6 trade wasted multiplications by
+    zero against the count of matrix products.
     """
-    S = skew(omega)  # (k, c, a, b)
-    X = np.zeros((N_JOINTS, 3, 3, N_JOINTS, 3))  # (k, b, a, k', c)
-    k = np.arange(N_JOINTS)
-    X[k, :, :, k, :] = S.transpose(0, 3, 2, 1)  # (k, b, a, c)
-    return X.reshape(N_POSE, 3 * N_POSE)
+    S = skew(omega)  # (k, c, a, b): S[k, c] @ x = omega[k, c] x x
+    cg = np.cross(omega, Gt[:, None, :])  # (k, c, a): omega[k, c] x Gt[k]
+    Sq = np.concatenate([S.transpose(0, 2, 3, 1), -cg.transpose(0, 2, 1)[:, :, None, :]], axis=2)  # (k, a, q, c)
+    M = np.zeros(_POSE_BLOCK_SHAPE)
+    M.reshape(-1)[_POSE_BLOCK_INDEX] = Sq.reshape(-1)
+    return M
+
+
+def _pose_block_index() -> np.ndarray:
+    """(24 * 3 * 4 * 3,) int: flat position in ``_POSE_BLOCK_SHAPE`` of entry (k, a, q, c)."""
+    k, a, q, c = np.meshgrid(np.arange(N_JOINTS), np.arange(3), np.arange(4), np.arange(3), indexing="ij")
+    i, kk = np.divmod(k, _BLOCK)
+    return np.ravel_multi_index((i, a, kk * 4 + q, kk * 3 + c), _POSE_BLOCK_SHAPE).ravel()
+
+
+_POSE_BLOCK_SHAPE = (N_JOINTS // _BLOCK, 3, 4 * _BLOCK, 3 * _BLOCK)
+_POSE_BLOCK_INDEX = _pose_block_index()
+_POSE_BLOCK_INDEX.setflags(write=False)
 
 
 def _as_batch(a, width: int, name: str) -> np.ndarray:
@@ -107,7 +132,8 @@ class BodyModel:
     _J_template: np.ndarray = field(init=False, repr=False)
     _J_shapedirs: np.ndarray = field(init=False, repr=False)
     _subtree: np.ndarray = field(init=False, repr=False)
-    _subtree3: np.ndarray = field(init=False, repr=False)
+    _weights_T: np.ndarray = field(init=False, repr=False)
+    _W_closure_T: np.ndarray = field(init=False, repr=False)
     _weights_csr: object = field(init=False, repr=False)
     _levels: tuple = field(init=False, repr=False)
     _has_posedirs: bool = field(init=False, repr=False)
@@ -141,8 +167,10 @@ class BodyModel:
             "_J_template": self.J_regressor @ self.v_template,
             "_J_shapedirs": np.einsum("jn,nck->jck", self.J_regressor, self.shapedirs),
             "_subtree": subtree,
-            # (72, 72): (j, a) -> (k, a) sums over the subtree of k, per coordinate a
-            "_subtree3": np.kron(subtree.astype(np.float64), np.eye(3)),
+            # (24, N) joint-major copies for the Jacobian: the weights, and W[k, n] = the weight
+            # of vertex n summed over the subtree of joint k
+            "_weights_T": np.ascontiguousarray(self.weights.T),
+            "_W_closure_T": np.ascontiguousarray((self.weights @ subtree.astype(np.float64)).T),
         }
         for name, a in derived.items():
             a.setflags(write=False)
@@ -244,20 +272,21 @@ class BodyModel:
         return self._J_template + np.einsum("jck,bk->bjc", self._J_shapedirs, b)
 
     # ------------------------------------------------------------------ forward pass
-    def _chain(self, R: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Global joint rotations (B,24,3,3) and positions (B,24,3) from local R and rest joints J."""
+    def _chain(self, R: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """(B, 24, 4, 4) global joint frames [GR | Gt] from local rotations R (B,24,3,3) and rest joints J (B,24,3).
+
+        GR is each joint's world rotation, Gt its posed position (model frame, before trans);
+        one batched 4x4 product per level of the tree.
+        """
         p = self.parents
-        rel = J.copy()
-        rel[:, 1:] -= J[:, p[1:]]
-        GR = np.empty_like(R)
-        Gt = np.empty_like(J)
-        GR[:, 0] = R[:, 0]
-        Gt[:, 0] = J[:, 0]
+        G = np.zeros(R.shape[:2] + (4, 4))
+        G[:, :, :3, :3] = R
+        G[:, 0, :3, 3] = J[:, 0]
+        G[:, 1:, :3, 3] = J[:, 1:] - J[:, p[1:]]
+        G[:, :, 3, 3] = 1.0
         for js in self._levels:
-            pj = p[js]
-            GR[:, js] = GR[:, pj] @ R[:, js]
-            Gt[:, js] = (GR[:, pj] @ rel[:, js, :, None])[..., 0] + Gt[:, pj]
-        return GR, Gt
+            G[:, js] = G[:, p[js]] @ G[:, js]
+        return G
 
     def _shaped(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """v_shaped (B,N,3) and rest joints (B,24,3) for betas (B,10)."""
@@ -299,11 +328,9 @@ class BodyModel:
         if self._has_posedirs:
             feat = (R[:, 1:] - np.eye(3)).reshape(B, 207)
             v_shaped = v_shaped + (self.posedirs.reshape(n * 3, 207) @ feat.T).T.reshape(B, n, 3)
-        GR, Gt = self._chain(R, J)
-        T = np.zeros((B, N_JOINTS, 4, 4))
-        T[:, :, :3, :3] = GR
-        T[:, :, :3, 3] = Gt - np.einsum("bjik,bjk->bji", GR, J) + trans[:, None]
-        T[:, :, 3, 3] = 1.0
+        T = self._chain(R, J)
+        GR, Gt = T[:, :, :3, :3], T[:, :, :3, 3].copy()
+        T[:, :, :3, 3] -= np.einsum("bjik,bjk->bji", GR, J) - trans[:, None]
         # legend: b batch, n vertex, j joint; M = per-vertex blended [R | t] (3 x 4)
         A = np.ascontiguousarray(T[:, :, :3, :].reshape(B, N_JOINTS, 12).transpose(1, 0, 2)).reshape(N_JOINTS, B * 12)
         M = (self._weights_csr @ A).reshape(n, B, 3, 4).transpose(1, 0, 2, 3)  # sparse weights: ~2 per vertex
@@ -334,54 +361,71 @@ class BodyModel:
         if ids.ndim != 1 or (ids.size and (ids.min() < 0 or ids.max() >= self.n_verts)):
             raise ValueError(f"vertex_ids must be 1-D in [0, {self.n_verts}), got shape {ids.shape}")
         r = pose[0].reshape(N_JOINTS, 3)
-        b = betas[0]
+        b, t = betas[0], trans[0]
+        m = len(ids)
+        p = self.parents
         R, dR = axis_angle_to_matrix_with_jacobian(r)  # (24,3,3), (24,3,3,3)
         J = self._J_template + self._J_shapedirs @ b  # (24,3)
-        v = self.v_template[ids] + self.shapedirs[ids] @ b  # (M,3)
+        sd = np.take(self.shapedirs, ids, axis=0)  # (M,3,10)
+        v = np.take(self.v_template, ids, axis=0) + (sd.reshape(3 * m, N_BETAS) @ b).reshape(m, 3)  # shaped rest
         if self._has_posedirs:
-            pdir = self.posedirs[ids].reshape(len(ids), 3, N_JOINTS - 1, 9)
+            pdir = np.take(self.posedirs, ids, axis=0).reshape(m, 3, N_JOINTS - 1, 9)
             v = v + np.einsum("mcjk,jk->mc", pdir, (R[1:] - np.eye(3)).reshape(N_JOINTS - 1, 9))
-        GR, Gt = (a[0] for a in self._chain(R[None], J[None]))
-        At = Gt - np.einsum("jik,jk->ji", GR, J)
-        w = self.weights[ids]  # (M,24)
-        m = len(ids)
+        G = self._chain(R[None], J[None])[0]
+        GR, Gt = G[:, :3, :3], G[:, :3, 3]
+        At = Gt - np.einsum("jik,jk->ji", GR, J)  # (24,3) translations of the skinning transforms
+        wT = np.take(self._weights_T, ids, axis=1)  # (24,M)
 
         # Pose: a change of joint k's rotation rotates its subtree about the posed joint k with
         # world angular velocity omega[k, c] = GR[parent k] vee(dR[k, c] R[k]^T).
-        GRp = np.concatenate([np.eye(3)[None], GR[self.parents[1:]]])  # (24,3,3) parent rotations
+        GRp = np.concatenate([np.eye(3)[None], GR[p[1:]]])  # (24,3,3) parent rotations
         Wloc = dR @ np.swapaxes(R, -1, -2)[:, None]  # (24,3,3,3) skew matrices
         omega_local = np.stack([Wloc[..., 2, 1], Wloc[..., 0, 2], Wloc[..., 1, 0]], -1)  # (24,3c,3)
         omega = np.einsum("kab,kcb->kca", GRp, omega_local)
-        D = self._subtree.astype(np.float64)  # D[j, k]
-        # u[m, (j, a)]: joint j's skinning transform applied to vertex m, weighted by w[m, j]
-        w3 = np.repeat(w, 3, axis=1)  # (m, 72)
-        u = (v @ GR.reshape(N_JOINTS * 3, 3).T + At.ravel()) * w3
-        rel = u @ self._subtree3 - np.repeat(w @ D, 3, axis=1) * Gt.ravel()  # (m, (k, a)) subtree sums about joint k
-        Jv = np.empty((m, 3, N_PARAMS))
-        Jv[:, :, :N_POSE] = (rel @ _cross_matrix(omega)).reshape(m, 3, N_POSE)
-        Rb = (w @ GR.reshape(N_JOINTS, 9)).reshape(m, 3, 3)  # blended rotations
+        # Subtree sums, joint-major: sums[k, :3, row] = the skinned point w_j (GR_j v + At_j)
+        # summed over the joints j in the subtree of k, sums[k, 3, row] = the summed weight.
+        # Rows 0..M-1 are the vertices, rows M.. the joints (a joint: a point at its posed
+        # position with weight 1 on itself).
+        n_rows = m + N_JOINTS
+        sums = np.empty((N_JOINTS, 4, n_rows))
+        Gh = np.zeros((N_JOINTS, 4, 4))  # (j, q, c of [v, 1]): Gh[j, :3] @ [v, 1] = GR_j v + At_j
+        Gh[:, :3, :3] = GR
+        Gh[:, :3, 3] = At
+        vh = np.ones((4, m))
+        vh[:3] = v.T
+        np.matmul(Gh.reshape(4 * N_JOINTS, 4), vh, out=sums.reshape(4 * N_JOINTS, n_rows)[:, :m])
+        sums[:, :3, :m] *= wT[:, None, :]
+        sums[:, 3, :m] = np.take(self._W_closure_T, ids, axis=1)
+        sums[:, :, m:] = 0.0
+        k = np.arange(N_JOINTS)
+        sums[k, :3, m + k] = Gt
+        sums[:, 3, m:] = self._subtree.T
+        for j in range(N_JOINTS - 1, 0, -1):  # children after parents: leaves first
+            sums[p[j], :3] += sums[j, :3]
+        out = np.empty((n_rows, 3, N_PARAMS))
+        blocks = _pose_block_matrices(omega, Gt)  # (4, 3, 24, 18)
+        for i in range(N_JOINTS // _BLOCK):
+            src = sums[_BLOCK * i : _BLOCK * (i + 1)].reshape(4 * _BLOCK, n_rows).T  # (rows, (kk, q))
+            for a in range(3):
+                np.matmul(src, blocks[i, a], out=out[:, a, 3 * _BLOCK * i : 3 * _BLOCK * (i + 1)])
+        Jv, Jj = out[:m], out[m:]
+        Rb = (wT.T @ GR.reshape(N_JOINTS, 9)).reshape(m, 3, 3)  # blended rotations
         if self._has_posedirs:
             dfeat = dR[1:].reshape(N_JOINTS - 1, 3, 9)  # d feature of joint k / d r_kc
             dvp = np.einsum("mcjk,jdk->mcjd", pdir, dfeat)  # (M,3,23,3)
             Jv[:, :, 3:N_POSE] += np.einsum("mab,mbjd->majd", Rb, dvp).reshape(m, 3, N_POSE - 3)
 
-        # Shape: rest joints and vertices move; posed joints follow the chain.
+        # Shape: rest joints and vertices move; posed joint j follows the chain,
+        # dJp_j = sum over i in {j and its ancestors} of GR[parent i] (JS_i - JS_parent(i)).
         JS = self._J_shapedirs  # (24,3,10)
-        dJp = np.empty((N_JOINTS, 3, N_BETAS))
-        dJp[0] = JS[0]
-        p = self.parents
-        for j in range(1, N_JOINTS):
-            dJp[j] = GR[p[j]] @ (JS[j] - JS[p[j]]) + dJp[p[j]]
+        dJS = JS.copy()
+        dJS[1:] -= JS[p[1:]]
+        dJp = (self._subtree @ (GRp @ dJS).reshape(N_JOINTS, 3 * N_BETAS)).reshape(N_JOINTS, 3, N_BETAS)
         C = dJp - GR @ JS  # (24,3,10)
-        Jv[:, :, N_POSE:N_POSE + N_BETAS] = Rb @ self.shapedirs[ids] + (w @ C.reshape(N_JOINTS, -1)).reshape(m, 3, N_BETAS)
-        Jv[:, :, N_POSE + N_BETAS:] = np.eye(3)
-
-        Jj = np.zeros((N_JOINTS, 3, N_PARAMS))
-        relj = ((Gt[:, None] - Gt[None]) * D[..., None]).reshape(N_JOINTS, N_POSE)  # (j, (k, 3))
-        Jj[:, :, :N_POSE] = (relj @ _cross_matrix(omega)).reshape(N_JOINTS, 3, N_POSE)
+        shape = (wT.T @ C.reshape(N_JOINTS, 3 * N_BETAS)).reshape(m, 3, N_BETAS)
+        shape += Rb @ sd
+        Jv[:, :, N_POSE:N_POSE + N_BETAS] = shape
         Jj[:, :, N_POSE:N_POSE + N_BETAS] = dJp
-        Jj[:, :, N_POSE + N_BETAS:] = np.eye(3)
-
-        t = trans[0]
-        vpos = np.einsum("mab,mb->ma", Rb, v) + w @ At + t
+        out[:, :, N_POSE + N_BETAS:] = np.eye(3)
+        vpos = sums[0, :3, :m].T + t  # the root's subtree sum is the whole skinned vertex
         return BodyJacobian(vertices=Jv, joints=Jj, vertex_positions=vpos, joint_positions=Gt + t)
