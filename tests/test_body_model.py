@@ -144,3 +144,80 @@ def test_bad_inputs_raise():
     bad = dict(arrays, kintree_table=np.stack([np.r_[-1, np.arange(23) + 1], np.arange(24)]))
     with pytest.raises(ValueError, match="parent before"):
         BodyModel.from_arrays(bad)
+
+
+def _dense_normal_equations(bm, pose, betas, trans, ids, targets, h, nu, g, jt, ju):
+    """Reference: form the Jacobian and multiply out sum J^T H J, sum J^T H r, E."""
+    jac = bm.jacobian(pose, betas, trans, vertex_ids=ids)
+    r = jac.vertex_positions - targets
+    H = h[:, None, None] * np.eye(3) + g[:, None, None] * nu[:, :, None] * nu[:, None, :]
+    A = np.einsum("nap,nab,nbq->pq", jac.vertices, H, jac.vertices)
+    b = np.einsum("nap,nab,nb->p", jac.vertices, H, r)
+    e = np.einsum("na,nab,nb->", r, H, r)
+    used = ju > 0
+    rj = jac.joint_positions[used] - jt[used]
+    Jj = jac.joints[used]
+    A += np.einsum("jap,j,jaq->pq", Jj, ju[used], Jj)
+    b += np.einsum("jap,j,ja->p", Jj, ju[used], rj)
+    e += np.sum(ju[used] * np.sum(rj * rj, axis=1))
+    return A, b, e
+
+
+def test_normal_equations_equal_the_multiplied_out_jacobian(toy, rng):
+    """Issue 3: J^T H J and J^T H r without forming J, against forming it (with posedirs too)."""
+    pose, betas, trans = _random_theta(rng)
+    ids = rng.integers(0, toy.n_verts, 300)  # repeats allowed
+    targets = toy.forward(pose, betas, trans).vertices[0][ids] + rng.normal(scale=0.05, size=(300, 3))
+    h, g = rng.uniform(0.1, 2.0, 300), rng.uniform(0.0, 3.0, 300)
+    nu = rng.normal(size=(300, 3))
+    nu /= np.linalg.norm(nu, axis=1, keepdims=True)
+    jt = rng.normal(size=(24, 3))
+    ju = rng.uniform(0.5, 1.5, 24)
+    ju[[3, 7]] = 0.0
+    jt[3] = np.nan  # ignored: zero weight
+    copies = [a.copy() for a in (pose, ids, targets, h, nu)]
+    ne = toy.normal_equations(pose, betas, trans, ids, targets, h, normals=nu, normal_weights=g,
+                              joint_targets=jt, joint_weights=ju)
+    A, b, e = _dense_normal_equations(toy, pose, betas, trans, ids, targets, h, nu, g, jt, ju)
+    assert ne.JtHJ.shape == (85, 85) and ne.JtHr.shape == (85,)
+    np.testing.assert_allclose(ne.JtHJ, A, rtol=0, atol=1e-10 * np.abs(A).max())
+    np.testing.assert_allclose(ne.JtHr, b, rtol=0, atol=1e-10 * np.abs(b).max())
+    assert abs(ne.energy - e) < 1e-10 * e
+    assert np.array_equal(ne.JtHJ, ne.JtHJ.T)
+    np.testing.assert_allclose(ne.vertex_positions, toy.forward(pose, betas, trans).vertices[0][ids], atol=1e-12)
+    for a, c in zip((pose, ids, targets, h, nu), copies):
+        assert np.array_equal(a, c, equal_nan=True)
+    # isotropic weights only, default weights of one, no joints
+    ne1 = toy.normal_equations(pose, betas, trans, ids, targets)
+    A1, b1, _ = _dense_normal_equations(toy, pose, betas, trans, ids, targets, np.ones(300), nu, np.zeros(300),
+                                        jt, np.zeros(24))
+    np.testing.assert_allclose(ne1.JtHJ, A1, rtol=0, atol=1e-10 * np.abs(A1).max())
+    np.testing.assert_allclose(ne1.JtHr, b1, rtol=0, atol=1e-10 * np.abs(b1).max())
+
+
+def test_gauss_newton_steps_recover_known_parameters(rng):
+    """Targets made by the model itself at Theta*: a few Gauss-Newton steps from nearby return to Theta*."""
+    bm = BodyModel.from_arrays(make_toy_model())
+    pose_true, betas_true, trans_true = _random_theta(rng, scale=0.3)
+    targets = bm.forward(pose_true, betas_true, trans_true).vertices[0]
+    theta = np.concatenate([pose_true, betas_true, trans_true]) + rng.normal(scale=0.02, size=85)
+    for _ in range(4):
+        ne = bm.normal_equations(theta[:72], theta[72:82], theta[82:], None, targets)
+        theta = theta - np.linalg.solve(ne.JtHJ + 1e-12 * np.eye(85), ne.JtHr)
+    final = bm.normal_equations(theta[:72], theta[72:82], theta[82:], None, targets)
+    assert final.energy < 1e-20
+    np.testing.assert_allclose(theta, np.concatenate([pose_true, betas_true, trans_true]), atol=1e-8)
+
+
+def test_normal_equations_bad_inputs_raise(toy):
+    with pytest.raises(ValueError, match="targets must have shape"):
+        toy.normal_equations(np.zeros(72), None, None, [0, 1], np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=">= 0"):
+        toy.normal_equations(np.zeros(72), None, None, [0, 1], np.zeros((2, 3)), [1.0, -1.0])
+    with pytest.raises(ValueError, match="go together"):
+        toy.normal_equations(np.zeros(72), None, None, [0, 1], np.zeros((2, 3)), normals=np.ones((2, 3)))
+    jt = np.zeros((24, 3))
+    jt[5] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        toy.normal_equations(np.zeros(72), None, None, [0], np.zeros((1, 3)), joint_targets=jt,
+                             joint_weights=np.ones(24))

@@ -22,8 +22,9 @@ from typing import Mapping
 import numpy as np
 import scipy.sparse
 
-from stages.body.names import N_BETAS, N_JOINTS, N_PARAMS, N_POSE, SMPL_JOINTS
-from stages.rotation import axis_angle_to_matrix, axis_angle_to_matrix_with_jacobian, skew
+from stages.body.names import N_BETAS, N_JOINTS, N_POSE, SMPL_JOINTS
+from stages.body.derivatives import NormalEquations, jacobian_from_terms, normal_equations_from_terms, skinning_terms
+from stages.rotation import axis_angle_to_matrix
 
 
 @dataclass(frozen=True)
@@ -55,44 +56,6 @@ class BodyJacobian:
     joints: np.ndarray
     vertex_positions: np.ndarray
     joint_positions: np.ndarray
-
-
-_BLOCK = 6  # consecutive joints per block of pose columns in the Jacobian (24 joints = 4 blocks)
-
-
-def _pose_block_matrices(omega: np.ndarray, Gt: np.ndarray) -> np.ndarray:
-    """(4, 3, 24, 18) matrices that turn subtree sums into the pose columns of a Jacobian.
-
-    omega : (24, 3, 3) world angular velocity of joint k's subtree per unit of its pose
-        component c (k, c, xyz), rad per rad; Gt : (24, 3) posed joints, metres (before trans).
-
-    A row of the Jacobian's left factor holds, per joint k, ``(s_k, W_k)``: s_k (3,) the
-    skinned point summed over the subtree of k with its skinning weights, W_k the summed
-    weight. Block i covers joints k = 6 i .. 6 i + 5; ``[s | W]`` (row (kk, q), q < 3 the
-    coordinate of s, q = 3 W) times ``M[i, a]`` (column (kk, c)) is
-    ``(omega[k, c] x (s_k - W_k Gt_k))_a``, the derivative of coordinate a along pose
-    component (k, c); the matrix is zero off its diagonal blocks kk = kk' (a joint's
-    columns read only that joint's sums). Blocks of 6 trade wasted multiplications by
-    zero against the count of matrix products.
-    """
-    S = skew(omega)  # (k, c, a, b): S[k, c] @ x = omega[k, c] x x
-    cg = np.cross(omega, Gt[:, None, :])  # (k, c, a): omega[k, c] x Gt[k]
-    Sq = np.concatenate([S.transpose(0, 2, 3, 1), -cg.transpose(0, 2, 1)[:, :, None, :]], axis=2)  # (k, a, q, c)
-    M = np.zeros(_POSE_BLOCK_SHAPE)
-    M.reshape(-1)[_POSE_BLOCK_INDEX] = Sq.reshape(-1)
-    return M
-
-
-def _pose_block_index() -> np.ndarray:
-    """(24 * 3 * 4 * 3,) int: flat position in ``_POSE_BLOCK_SHAPE`` of entry (k, a, q, c)."""
-    k, a, q, c = np.meshgrid(np.arange(N_JOINTS), np.arange(3), np.arange(4), np.arange(3), indexing="ij")
-    i, kk = np.divmod(k, _BLOCK)
-    return np.ravel_multi_index((i, a, kk * 4 + q, kk * 3 + c), _POSE_BLOCK_SHAPE).ravel()
-
-
-_POSE_BLOCK_SHAPE = (N_JOINTS // _BLOCK, 3, 4 * _BLOCK, 3 * _BLOCK)
-_POSE_BLOCK_INDEX = _pose_block_index()
-_POSE_BLOCK_INDEX.setflags(write=False)
 
 
 def _as_batch(a, width: int, name: str) -> np.ndarray:
@@ -339,6 +302,18 @@ class BodyModel:
         return BodyOutput(vertices=verts, joints=Gt + trans[:, None], T_world_from_rest=T)
 
     # ------------------------------------------------------------------ derivatives
+    def _one_frame(self, pose, betas, trans, vertex_ids, what: str):
+        """Checked (72,), (10,), (3,) float64 parameters and (M,) int64 vertex ids of one frame."""
+        pose = _as_batch(pose, N_POSE, "pose")
+        betas = _as_batch(np.zeros(N_BETAS) if betas is None else betas, N_BETAS, "betas")
+        trans = _as_batch(np.zeros(3) if trans is None else trans, 3, "trans")
+        if len(pose) != 1 or len(betas) != 1 or len(trans) != 1:
+            raise ValueError(f"{what} takes one frame, got batches {len(pose)}, {len(betas)}, {len(trans)}")
+        ids = np.arange(self.n_verts) if vertex_ids is None else np.asarray(vertex_ids, dtype=np.int64)
+        if ids.ndim != 1 or (ids.size and (ids.min() < 0 or ids.max() >= self.n_verts)):
+            raise ValueError(f"vertex_ids must be 1-D in [0, {self.n_verts}), got shape {ids.shape}")
+        return pose[0], betas[0], trans[0], ids
+
     def jacobian(self, pose, betas=None, trans=None, vertex_ids=None) -> BodyJacobian:
         """Exact Jacobian of posed vertices and joints for one frame.
 
@@ -350,82 +325,65 @@ class BodyModel:
         Returns
         -------
         BodyJacobian: vertices (M, 3, 85), joints (24, 3, 85), plus the posed positions.
-        Columns: 72 pose (joint-major, x y z), 10 betas, 3 trans.
+        Columns: 72 pose (joint-major, x y z), 10 betas, 3 trans. ``vertices`` and ``joints``
+        are views of one buffer (disjoint rows). How it is computed: ``stages/body/derivatives.py``.
         """
-        pose = _as_batch(pose, N_POSE, "pose")
-        betas = _as_batch(np.zeros(N_BETAS) if betas is None else betas, N_BETAS, "betas")
-        trans = _as_batch(np.zeros(3) if trans is None else trans, 3, "trans")
-        if len(pose) != 1 or len(betas) != 1 or len(trans) != 1:
-            raise ValueError(f"jacobian takes one frame, got batches {len(pose)}, {len(betas)}, {len(trans)}")
-        ids = np.arange(self.n_verts) if vertex_ids is None else np.asarray(vertex_ids, dtype=np.int64)
-        if ids.ndim != 1 or (ids.size and (ids.min() < 0 or ids.max() >= self.n_verts)):
-            raise ValueError(f"vertex_ids must be 1-D in [0, {self.n_verts}), got shape {ids.shape}")
-        r = pose[0].reshape(N_JOINTS, 3)
-        b, t = betas[0], trans[0]
+        pose, betas, trans, ids = self._one_frame(pose, betas, trans, vertex_ids, "jacobian")
+        terms = skinning_terms(self, pose, betas, trans, ids)
+        Jv, Jj = jacobian_from_terms(terms)
+        return BodyJacobian(vertices=Jv, joints=Jj, vertex_positions=terms.vertex_positions,
+                            joint_positions=terms.joint_positions)
+
+    def normal_equations(self, pose, betas, trans, vertex_ids, targets, weights=None, *, normals=None,
+                         normal_weights=None, joint_targets=None, joint_weights=None) -> NormalEquations:
+        """Exact Gauss-Newton terms of a weighted point-to-target energy, without forming the Jacobian.
+
+        E = sum_i (v_i - t_i)^T (h_i I + g_i n_i n_i^T) (v_i - t_i) + sum_j u_j |q_j - p_j|^2
+        over the chosen vertices v_i (rows of ``vertex_ids``; repeats allowed) and the posed
+        joints q_j. Returns ``NormalEquations`` with ``JtHJ`` (85, 85) = sum J^T H J,
+        ``JtHr`` (85,) = sum J^T H r (half the gradient of E), ``energy``, and the positions:
+        the Gauss-Newton step is ``-solve(JtHJ + damping, JtHr)``. Equal to forming
+        ``jacobian(...)`` and multiplying out, several times cheaper for many vertices.
+
+        Parameters
+        ----------
+        pose : (72,) float radians; betas : (10,) float | None; trans : (3,) float metres | None
+        vertex_ids : (M,) int | None (all vertices)
+        targets : (M, 3) float, metres, world frame (t_i)
+        weights : (M,) float >= 0 (h_i), default ones
+        normals : (M, 3) float unit vectors (n_i), with normal_weights (M,) float >= 0 (g_i):
+            point-to-plane terms (e.g. h_i = w_t, g_i = 1 - w_t blends point-to-point and
+            point-to-plane)
+        joint_targets : (24, 3) float metres (p_j), with joint_weights (24,) float >= 0 (u_j);
+            rows of weight 0 are ignored (their targets may be NaN)
+        """
+        pose, betas, trans, ids = self._one_frame(pose, betas, trans, vertex_ids, "normal_equations")
         m = len(ids)
-        p = self.parents
-        R, dR = axis_angle_to_matrix_with_jacobian(r)  # (24,3,3), (24,3,3,3)
-        J = self._J_template + self._J_shapedirs @ b  # (24,3)
-        sd = np.take(self.shapedirs, ids, axis=0)  # (M,3,10)
-        v = np.take(self.v_template, ids, axis=0) + (sd.reshape(3 * m, N_BETAS) @ b).reshape(m, 3)  # shaped rest
-        if self._has_posedirs:
-            pdir = np.take(self.posedirs, ids, axis=0).reshape(m, 3, N_JOINTS - 1, 9)
-            v = v + np.einsum("mcjk,jk->mc", pdir, (R[1:] - np.eye(3)).reshape(N_JOINTS - 1, 9))
-        G = self._chain(R[None], J[None])[0]
-        GR, Gt = G[:, :3, :3], G[:, :3, 3]
-        At = Gt - np.einsum("jik,jk->ji", GR, J)  # (24,3) translations of the skinning transforms
-        wT = np.take(self._weights_T, ids, axis=1)  # (24,M)
 
-        # Pose: a change of joint k's rotation rotates its subtree about the posed joint k with
-        # world angular velocity omega[k, c] = GR[parent k] vee(dR[k, c] R[k]^T).
-        GRp = np.concatenate([np.eye(3)[None], GR[p[1:]]])  # (24,3,3) parent rotations
-        Wloc = dR @ np.swapaxes(R, -1, -2)[:, None]  # (24,3,3,3) skew matrices
-        omega_local = np.stack([Wloc[..., 2, 1], Wloc[..., 0, 2], Wloc[..., 1, 0]], -1)  # (24,3c,3)
-        omega = np.einsum("kab,kcb->kca", GRp, omega_local)
-        # Subtree sums, joint-major: sums[k, :3, row] = the skinned point w_j (GR_j v + At_j)
-        # summed over the joints j in the subtree of k, sums[k, 3, row] = the summed weight.
-        # Rows 0..M-1 are the vertices, rows M.. the joints (a joint: a point at its posed
-        # position with weight 1 on itself).
-        n_rows = m + N_JOINTS
-        sums = np.empty((N_JOINTS, 4, n_rows))
-        Gh = np.zeros((N_JOINTS, 4, 4))  # (j, q, c of [v, 1]): Gh[j, :3] @ [v, 1] = GR_j v + At_j
-        Gh[:, :3, :3] = GR
-        Gh[:, :3, 3] = At
-        vh = np.ones((4, m))
-        vh[:3] = v.T
-        np.matmul(Gh.reshape(4 * N_JOINTS, 4), vh, out=sums.reshape(4 * N_JOINTS, n_rows)[:, :m])
-        sums[:, :3, :m] *= wT[:, None, :]
-        sums[:, 3, :m] = np.take(self._W_closure_T, ids, axis=1)
-        sums[:, :, m:] = 0.0
-        k = np.arange(N_JOINTS)
-        sums[k, :3, m + k] = Gt
-        sums[:, 3, m:] = self._subtree.T
-        for j in range(N_JOINTS - 1, 0, -1):  # children after parents: leaves first
-            sums[p[j], :3] += sums[j, :3]
-        out = np.empty((n_rows, 3, N_PARAMS))
-        blocks = _pose_block_matrices(omega, Gt)  # (4, 3, 24, 18)
-        for i in range(N_JOINTS // _BLOCK):
-            src = sums[_BLOCK * i : _BLOCK * (i + 1)].reshape(4 * _BLOCK, n_rows).T  # (rows, (kk, q))
-            for a in range(3):
-                np.matmul(src, blocks[i, a], out=out[:, a, 3 * _BLOCK * i : 3 * _BLOCK * (i + 1)])
-        Jv, Jj = out[:m], out[m:]
-        Rb = (wT.T @ GR.reshape(N_JOINTS, 9)).reshape(m, 3, 3)  # blended rotations
-        if self._has_posedirs:
-            dfeat = dR[1:].reshape(N_JOINTS - 1, 3, 9)  # d feature of joint k / d r_kc
-            dvp = np.einsum("mcjk,jdk->mcjd", pdir, dfeat)  # (M,3,23,3)
-            Jv[:, :, 3:N_POSE] += np.einsum("mab,mbjd->majd", Rb, dvp).reshape(m, 3, N_POSE - 3)
+        def checked(a, shape, name, nonneg=False):
+            a = np.asarray(a, dtype=np.float64)
+            if a.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+            if nonneg and not np.all(a >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got min {np.min(a) if a.size else 0}")
+            return a
 
-        # Shape: rest joints and vertices move; posed joint j follows the chain,
-        # dJp_j = sum over i in {j and its ancestors} of GR[parent i] (JS_i - JS_parent(i)).
-        JS = self._J_shapedirs  # (24,3,10)
-        dJS = JS.copy()
-        dJS[1:] -= JS[p[1:]]
-        dJp = (self._subtree @ (GRp @ dJS).reshape(N_JOINTS, 3 * N_BETAS)).reshape(N_JOINTS, 3, N_BETAS)
-        C = dJp - GR @ JS  # (24,3,10)
-        shape = (wT.T @ C.reshape(N_JOINTS, 3 * N_BETAS)).reshape(m, 3, N_BETAS)
-        shape += Rb @ sd
-        Jv[:, :, N_POSE:N_POSE + N_BETAS] = shape
-        Jj[:, :, N_POSE:N_POSE + N_BETAS] = dJp
-        out[:, :, N_POSE + N_BETAS:] = np.eye(3)
-        vpos = sums[0, :3, :m].T + t  # the root's subtree sum is the whole skinned vertex
-        return BodyJacobian(vertices=Jv, joints=Jj, vertex_positions=vpos, joint_positions=Gt + t)
+        targets = checked(targets, (m, 3), "targets")
+        weights = np.ones(m) if weights is None else checked(weights, (m,), "weights", True)
+        if (normals is None) != (normal_weights is None):
+            raise ValueError("normals and normal_weights go together, got only one of them")
+        if normals is not None:
+            normals = checked(normals, (m, 3), "normals")
+            normal_weights = checked(normal_weights, (m,), "normal_weights", True)
+        if (joint_targets is None) != (joint_weights is None):
+            raise ValueError("joint_targets and joint_weights go together, got only one of them")
+        if joint_targets is not None:
+            joint_weights = checked(joint_weights, (N_JOINTS,), "joint_weights", True)
+            joint_targets = checked(joint_targets, (N_JOINTS, 3), "joint_targets")
+            bad = (joint_weights > 0) & ~np.all(np.isfinite(joint_targets), axis=1)
+            if bad.any():
+                raise ValueError(f"joint_targets of weighted joints must be finite, got NaN/inf at joints "
+                                 f"{np.flatnonzero(bad).tolist()}")
+        terms = skinning_terms(self, pose, betas, trans, ids)
+        return normal_equations_from_terms(terms, targets, weights, normals, normal_weights,
+                                           joint_targets, joint_weights)
