@@ -101,13 +101,23 @@ def _smoothing_operator(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return sp.diags(1.0 / np.asarray(a.sum(1)).ravel()) @ a
 
 
-def _wrinkles(points: np.ndarray, params: ClothingParams, phase: float) -> np.ndarray:
-    """(N,) smooth seeded scalar field in [-1, 1] over rest positions, drifting with ``phase``."""
+def _wrinkle_waves(points: np.ndarray, params: ClothingParams) -> np.ndarray:
+    """(N, 6) phases of the six seeded plane waves of the wrinkle field at ``points`` (N, 3), radians."""
     rng = np.random.default_rng(params.seed)
     k = rng.normal(size=(6, 3))
     k *= (2 * np.pi / params.wrinkle_wavelength_m) / np.linalg.norm(k, axis=1, keepdims=True)
     p0 = rng.uniform(0, 2 * np.pi, 6)
-    return np.sin(points @ k.T + p0 + phase * np.arange(1, 7)).mean(1) * np.sqrt(2.0)
+    return points @ k.T + p0
+
+
+def _wrinkle_field(waves: np.ndarray, phase: float) -> np.ndarray:
+    """(N,) wrinkle field in [-1, 1] from :func:`_wrinkle_waves`, drifted by ``phase``."""
+    return np.sin(waves + phase * np.arange(1, 7)).mean(1) * np.sqrt(2.0)
+
+
+def _wrinkles(points: np.ndarray, params: ClothingParams, phase: float) -> np.ndarray:
+    """(N,) smooth seeded scalar field in [-1, 1] over rest positions, drifting with ``phase``."""
+    return _wrinkle_field(_wrinkle_waves(points, params), phase)
 
 
 def dress_rest(v_rest: np.ndarray, faces: np.ndarray, weights: np.ndarray, rest_joints: np.ndarray,
@@ -222,8 +232,17 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, inc: sp.csr_matrix |
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
     inc = incidence(f, v.shape[1]) if inc is None else inc
-    fn = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (T, F, 3)
-    vn = (inc @ fn.transpose(1, 0, 2).reshape(len(f), -1)).reshape(v.shape[1], len(v), 3).transpose(1, 0, 2)
+    out = np.empty(v.shape)
+    for t in range(len(v)):  # frame by frame: the temporaries stay in cache
+        out[t] = _unit_vertex_normals(v[t], f, inc)
+    return out
+
+
+def _unit_vertex_normals(v: np.ndarray, f: np.ndarray, inc: sp.csr_matrix) -> np.ndarray:
+    """(N, 3) unit area-weighted vertex normals of one frame's vertices (N, 3)."""
+    p0 = v[f[:, 0]]
+    fn = np.cross(v[f[:, 1]] - p0, v[f[:, 2]] - p0)  # (F, 3), twice the area times the normal
+    vn = inc @ fn
     return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-12)
 
 
@@ -243,27 +262,36 @@ def animate(garment: Garment, T_world_from_rest: np.ndarray, params: ClothingPar
     Returns
     -------
     (T, N, 3) float64 clothed surface per frame, same frame as the transforms.
+    Frames are computed one after the other (each needs the previous one's lag), so the
+    per-frame temporaries stay small.
     """
-    M = _blend(garment, T_world_from_rest)
-    skinned = (M[..., :3] @ garment.rest[..., None])[..., 0] + M[..., 3]
+    M = _blend(garment, T_world_from_rest)  # (T, N, 3, 4)
+    rest = garment.rest[..., None]
+    out = np.empty(M.shape[:3])
     if params.garment == "none":
-        return skinned
-    normals = (M[..., :3] @ garment.normals[..., None])[..., 0]  # blended rotation: direction only
-    phases = params.wrinkle_drift * np.arange(len(skinned))
-    dw = np.stack([_wrinkles(garment.rest, params, ph) for ph in phases]) - garment.wrinkle0  # (T, N)
-    cur_all = skinned + normals * (params.wrinkle_m * garment.covered * dw)[..., None]
-    body_n = None if body_vertices is None else vertex_normals(body_vertices, garment.faces, garment.incidence)
+        for t in range(len(M)):
+            out[t] = (M[t, :, :, :3] @ rest)[..., 0] + M[t, :, :, 3]
+        return out
+    waves = _wrinkle_waves(garment.rest, params)
+    normals0 = garment.normals[..., None]
+    amplitude = params.wrinkle_m * garment.covered
+    body = None if body_vertices is None else np.asarray(body_vertices, np.float64)
+    f = np.asarray(garment.faces)
     cov = garment.covered[:, None]
-    out = np.empty_like(skinned)
     prev = None
-    for t in range(len(skinned)):
-        cur = cur_all[t]
+    for t in range(len(M)):
+        R, tr = M[t, :, :, :3], M[t, :, :, 3]
+        skinned = (R @ rest)[..., 0] + tr
+        normals = (R @ normals0)[..., 0]  # blended rotation: direction only
+        dw = _wrinkle_field(waves, params.wrinkle_drift * t) - garment.wrinkle0
+        cur = skinned + normals * (amplitude * dw)[..., None]
         if prev is not None and params.lag > 0:
             d = params.lag * (prev - cur) * cov
             norm = np.linalg.norm(d, axis=1, keepdims=True)
             cur = cur + d * np.minimum(1.0, params.max_lag_m / np.maximum(norm, 1e-12))
-        if body_n is not None:
-            b, n = body_vertices[t], body_n[t]
+        if body is not None:
+            b = body[t]
+            n = _unit_vertex_normals(b, f, garment.incidence)
             along = ((cur - b) * n).sum(1, keepdims=True)
             cur = cur + n * np.maximum(params.min_gap_m - along, 0.0) * cov
             off = cur - b
