@@ -6,7 +6,8 @@ import pytest
 from stages.body.limits import load_joint_limits
 from stages.body.model import BodyModel
 from stages.body.toy import make_toy_model
-from stages.track.refine import RefineParams, energy_and_gradient, make_pairs, refine, residuals_and_jacobian
+from stages.track.refine import (Pairs, RefineParams, energy_and_gradient, make_pairs, refine,
+                                 residuals_and_jacobian)
 
 
 @pytest.fixture(scope="module")
@@ -32,12 +33,13 @@ def _scene(toy, limits, seed):
     return pose, betas, trans, points, rng
 
 
-def test_gradient_matches_central_differences(toy, limits):
+@pytest.mark.parametrize("tangential,temporal", [(1.0, ()), (0.3, tuple(np.linspace(1.0, 30.0, 24)))])
+def test_gradient_matches_central_differences(toy, limits, tangential, temporal):
     pose, betas, trans, points, rng = _scene(toy, limits, 0)
     theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
     theta[5] += 1.0  # push a component outside its limits so that E2 is active
     prev = pose + rng.normal(size=72) * 0.1
-    params = RefineParams()
+    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal)
     pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
     assert len(pairs.points) > 50
     e, g = energy_and_gradient(theta, toy, pairs, limits, prev, params)
@@ -109,3 +111,26 @@ def test_vertex_normals_point_outwards():
 def test_bad_points_shape(toy):
     with pytest.raises(ValueError, match="points"):
         refine(toy, np.zeros((4, 2)), np.zeros(72), np.zeros(10), np.zeros(3))
+
+
+def test_point_to_plane_weight_discounts_only_the_tangential_error(toy, limits):
+    """E1 with tangential_weight w: a shift along each pair's normal costs as at w = 1, a
+    shift across it costs w times as much (known answer for fixed pairs)."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 4)
+    theta = np.r_[pose, betas, trans]
+    pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
+    n = pairs.normals
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    exact = Pairs(pairs.vertex_ids, pairs.slot, toy.forward(pose, betas, trans).vertices[0][pairs.vertex_ids[pairs.slot]],
+                  n)
+    t = np.cross(n, rng.normal(size=n.shape))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    base = dict(beta=0.0, gamma=0.0, shape_prior=0.0)
+    for w in (1.0, 0.3):
+        p = RefineParams(tangential_weight=w, **base)
+        e_n, _ = energy_and_gradient(theta, toy, Pairs(exact.vertex_ids, exact.slot, exact.points + 0.01 * n, n),
+                                     limits, None, p)
+        e_t, _ = energy_and_gradient(theta, toy, Pairs(exact.vertex_ids, exact.slot, exact.points + 0.01 * t, n),
+                                     limits, None, p)
+        np.testing.assert_allclose(e_n, p.alpha * 1e-4, rtol=1e-9)
+        np.testing.assert_allclose(e_t, w * p.alpha * 1e-4, rtol=1e-9)

@@ -160,7 +160,9 @@ def test_align_stage_moves_the_previous_cloud_onto_the_current(pair):
     sub = Mesh(gt, sf)  # the current frame's subsample: the true positions, same descriptors
     first = run_align(AlignParams(), mesh=Mesh(tv, tf), mesh_sub=sub, sihks=desc, mesh_sub_prev=None, sihks_prev=None)
     assert first == {"aligned": None} and set(STAGE.outputs) == {"aligned"}
-    out = run_align(AlignParams(), mesh=Mesh(tv, tf), mesh_sub=sub, sihks=desc, mesh_sub_prev=Mesh(sv, sf), sihks_prev=desc)
+    # exact descriptors: landmarks at full weight (the default, 0.1, suits real SIHKS matches)
+    out = run_align(AlignParams(landmark_weight=1.0), mesh=Mesh(tv, tf), mesh_sub=sub, sihks=desc,
+                    mesh_sub_prev=Mesh(sv, sf), sihks_prev=desc)
     a = out["aligned"]
     assert np.array_equal(a["landmark_src"], a["landmark_dst"]) and len(a["landmark_src"]) > 30
     err = np.linalg.norm(a["vertices"] - gt, axis=1).mean()

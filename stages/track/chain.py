@@ -55,16 +55,20 @@ class TrackParams:
     refine_iters: int = 12
     refine_outer: int = 3
     refine_gamma: float = 1.0
-    refine_shape: bool = True
+    refine_shape: bool = False  # shape is estimated at frame 0 (init), then held: per-frame shape jitters
     refine_points: int = 1000
+    refine_tangential: float = 0.3
+    refine_gamma_extremities: float = 1.0  # factor on refine_gamma for wrists, hands, ankles, feet
     min_points: int = 300
     flag_factor: float = 3.0
     flag_floor_m: float = 0.02
     init_screen_iters: int = 6
     init_refine_iters: int = 30
+    predict: bool = True  # also start from the constant-velocity prediction when it fits better
 
 
-def _state(pose, betas, trans, joints, residual, history, flagged, n_points) -> dict:
+def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None) -> dict:
+    """The chain's state port; ``velocity`` (75,) is pose (72) and trans (3) change per frame."""
     return {
         "pose": np.asarray(pose, np.float64).reshape(72),
         "betas": np.asarray(betas, np.float64).reshape(10),
@@ -74,7 +78,14 @@ def _state(pose, betas, trans, joints, residual, history, flagged, n_points) -> 
         "residual_history": np.asarray(history, np.float64),
         "flagged": np.asarray(bool(flagged)),
         "n_points": np.asarray(int(n_points), np.int64),
+        "velocity": np.zeros(75) if velocity is None else np.asarray(velocity, np.float64).reshape(75),
     }
+
+
+def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
+    """Data residual of a candidate: mean distance (m) of the points to the visible body."""
+    body, _ = posed_mesh(model, pose, betas, trans)
+    return fit_residual(pts, body.vertices[visible_ids(body)])
 
 
 def _ik(model, targets, ids, pose, betas, trans, params: TrackParams):
@@ -85,13 +96,24 @@ def _ik(model, targets, ids, pose, betas, trans, params: TrackParams):
     return res.pose, res.trans
 
 
+EXTREMITIES = ("left_wrist", "right_wrist", "left_hand", "right_hand", "left_ankle", "right_ankle",
+               "left_foot", "right_foot")
+
+
+def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
+    """(24,) per-joint factors of the temporal term: ``refine_gamma_extremities`` on EXTREMITIES."""
+    return tuple(params.refine_gamma_extremities if n in EXTREMITIES else 1.0 for n in SMPL_JOINTS)
+
+
 def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape):
     pts = np.asarray(cloud_pts, np.float64)
     if len(pts) > params.refine_points:  # an even, deterministic subset
         pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
     res = refine(model, pts, pose, betas, trans, pose_prev=prev_pose,
                  params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
-                                     n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape))
+                                     n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape,
+                                     tangential_weight=params.refine_tangential,
+                                     temporal_weights=_temporal_weights(params)))
     return res.pose, res.betas, res.trans
 
 
@@ -118,6 +140,21 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     pts = np.asarray(cloud.vertices, np.float64)
     if len(pts) < params.min_points or len(cloud.faces) == 0:
         return _predicted(model, prev, cloud_prev, cloud, history)
+    score_pts = pts[np.linspace(0, len(pts) - 1, min(len(pts), params.refine_points)).astype(np.int64)]
+    # candidates for the refinement's start, each scored by its data residual: steps 2-4 can
+    # only help (on fast limbs the frame-to-frame flow is poor; a bad IK never replaces a good start)
+    cands = [(pose0, trans0)]
+    vel = np.asarray(prev.get("velocity", np.zeros(75)), np.float64)
+    if params.predict and np.any(vel):  # constant-velocity prediction
+        cands.append((pose0 + vel[:72], trans0 + vel[72:]))
+    # the previous pose moved so that its visible surface's centroid meets the cloud's (recovers
+    # from a wrong translation, e.g. after a lost frame's prediction)
+    body_p, _ = posed_mesh(model, pose0, betas, trans0)
+    seen = body_p.vertices[visible_ids(body_p)]
+    if len(seen):
+        cands.append((pose0, trans0 + pts.mean(axis=0) - seen.mean(axis=0)))
+    scores = [_score(model, score_pts, p, betas, t) for p, t in cands]
+    start_pose, start_trans = cands[int(np.argmin(scores))]
 
     # 1. mesh alignment M_{t-1} -> M'_{t-1}: the align stage's displacement field
     prev_pts = np.asarray(cloud_prev.vertices, np.float64)
@@ -133,7 +170,12 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     vis[visible_ids(body_prev)] = True
     m_vis = markers[vis[markers]]
     nn, ok = nearest_within(body_prev.vertices[m_vis], prev_pts, params.max_corr_m)
-    pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], pose0, betas, trans0, params)
+    pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], start_pose, betas,
+                        start_trans, params)
+    cands.append((pose1, trans1))
+    scores.append(_score(model, score_pts, pose1, betas, trans1))
+    best = int(np.argmin(scores))
+    pose1, trans1 = cands[best]
 
     # 3. fine NRICP of the posed sub-body onto M_t (no landmarks)
     sub = make_sub_body(model, params.sub_body_vertices)
@@ -148,6 +190,9 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     vis1[visible_ids(body1)] = True
     keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
     pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params)
+    score2 = _score(model, score_pts, pose2, betas, trans2)
+    if score2 > scores[best]:
+        pose2, trans2 = pose1, trans1
 
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
@@ -158,7 +203,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     if residual > max(params.flag_factor * typical, params.flag_floor_m):
         return _predicted(model, prev, cloud_prev, cloud, history, residual)
     history = np.r_[history, residual][-HISTORY:]
-    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts))
+    velocity = np.r_[pose3 - pose0, trans3 - trans0]
+    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts), velocity)
 
 
 def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, history: np.ndarray,

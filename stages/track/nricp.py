@@ -350,6 +350,10 @@ class AlignParams:
     n_steps: int = 4
     iters_per_step: int = 2
     max_distance_m: float = 0.1
+    alpha_start: float = 1.0
+    alpha_end: float = 0.01
+    point_to_plane: bool = True
+    landmark_weight: float = 0.1  # beta at the first step (falls linearly to 0)
 
 
 def run_align(params: AlignParams, *, mesh: Mesh, mesh_sub: Mesh, sihks: dict,
@@ -369,7 +373,9 @@ def run_align(params: AlignParams, *, mesh: Mesh, mesh_sub: Mesh, sihks: dict,
                              sihks["sihks"], params.landmark_radius_m, dst_valid=sihks["valid"])
     src_idx, dst_idx = cand[si], di
     nparams = NricpParams(n_steps=params.n_steps, iters_per_step=params.iters_per_step,
-                          max_distance_m=params.max_distance_m)
+                          max_distance_m=params.max_distance_m, alpha_start=params.alpha_start,
+                          alpha_end=params.alpha_end, point_to_plane=params.point_to_plane,
+                          beta_start=params.landmark_weight)
     landmarks = (src_idx, np.asarray(mesh_sub.vertices, np.float64)[dst_idx]) if len(src_idx) else None
     moved, diag = nricp(mesh_sub_prev, mesh, landmarks, nparams)
     return {"aligned": {

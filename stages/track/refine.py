@@ -2,13 +2,23 @@
 
 E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
 
-- E1 = mean_i |V_f(i) - V_i|^2: each target point V_i (the depth point cloud, metres) and
-  its nearest neighbour V_f(i) among the *visible* body-model vertices (normal facing the
-  camera at the origin of the frame). The mean (rather than the paper's sum) keeps alpha
-  independent of the number of points. Pairs farther than ``max_pair_m`` are dropped.
+- E1 = mean_i d_i^T W_i d_i, d_i = V_f(i) - V_i: each target point V_i (the depth point
+  cloud, metres) and its nearest neighbour V_f(i) among the *visible* body-model vertices
+  (normal facing the camera at the origin of the frame). The mean (rather than the paper's
+  sum) keeps alpha independent of the number of points. Pairs farther than ``max_pair_m``
+  are dropped. W_i = n n^T + tangential_weight (I - n n^T), n the unit normal of V_f(i)
+  when the pair was made: tangential_weight = 1 is the paper's |V_f - V_i|^2; below 1
+  the error along the surface counts less. A vertex of the 7k-vertex body is about 15 mm
+  from its neighbours, so a point's nearest vertex is up to about 8 mm away along the
+  surface even when the body fits exactly: with the full point-to-point weight those
+  tangential offsets snap the body by a few millimetres from frame to frame (measured:
+  mean |drift| 4.3 mm against 3.x mm at 0.1, bench/track.py). The normals are fixed with
+  the pairs, so the gradient below is exact for the energy of fixed pairs.
 - E2 = sum_j |theta_j - clamp(theta_j)|^2 over the 72 pose components (joint limits).
-- E3 = sum_k |theta_k - theta_k^prev|^2 over the 72 pose components (temporal smoothness),
-  when the previous frame's pose is given.
+- E3 = sum_k g_k |theta_k - theta_k^prev|^2 over the 72 pose components (temporal
+  smoothness), when the previous frame's pose is given; g_k = 1 (the paper) unless
+  ``temporal_weights`` gives one weight per joint (24,), e.g. heavier for the hands and
+  feet, which a depth camera at 2-3 m barely resolves.
 - The shape prior (not in the paper) keeps betas near the population when the visible
   data say little about shape; set it to 0 to follow the paper exactly.
 
@@ -50,10 +60,12 @@ class RefineParams:
     alpha: float = 1e4  # per m^2 of mean squared distance: 1 cm RMS costs 1
     beta: float = 100.0  # per rad^2 outside the joint limits
     gamma: float = 1.0  # per rad^2 of change since the previous frame
+    temporal_weights: tuple[float, ...] = ()  # (24,) per-joint factors on gamma; () = all 1
     shape_prior: float = 1e-2  # per unit beta^2
     n_outer: int = 3  # lbfgsb / least_squares: correspondence and visibility updates
     max_iter: int = 15  # gauss_newton: steps in all; lbfgsb / least_squares: iterations per outer update
     max_pair_m: float = 0.1
+    tangential_weight: float = 1.0  # W_i above: 1 = the paper's point-to-point E1, -> 0 point-to-plane
     n_points: int = 1500  # target points used (evenly subsampled); each pairs with one model vertex
     optimise_shape: bool = True
     method: Literal["lbfgsb", "least_squares", "gauss_newton"] = "gauss_newton"
@@ -79,12 +91,31 @@ class Pairs:
     """Fixed correspondences: target point i pairs with model vertex vertex_ids[slot[i]].
 
     vertex_ids : (K,) int, unique model vertices used; slot : (P,) int into vertex_ids;
-    points : (P, 3) float64 target points, metres
+    points : (P, 3) float64 target points, metres; normals : (P, 3) float64, unit normal of
+    each point's model vertex when the pair was made (camera frame), or None (then W = I)
     """
 
     vertex_ids: np.ndarray
     slot: np.ndarray
     points: np.ndarray
+    normals: np.ndarray | None = None
+
+
+def _weighted(diff: np.ndarray, normals: np.ndarray | None, w_t: float) -> np.ndarray:
+    """(P, 3) W_i d_i with W_i = n n^T + w_t (I - n n^T) (diff itself when normals is None or w_t == 1)."""
+    if normals is None or w_t == 1.0:
+        return diff
+    return w_t * diff + (1.0 - w_t) * normals * np.einsum("pc,pc->p", normals, diff)[:, None]
+
+
+def _temporal_weights(params: RefineParams) -> np.ndarray:
+    """(72,) gamma * g_k per pose component."""
+    if not params.temporal_weights:
+        return np.full(N_POSE, params.gamma)
+    w = np.asarray(params.temporal_weights, np.float64)
+    if w.shape != (N_POSE // 3,):
+        raise ValueError(f"temporal_weights must hold 24 per-joint factors, got {w.shape}")
+    return params.gamma * np.repeat(w, 3)
 
 
 def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
@@ -107,18 +138,20 @@ def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limit
     if n:
         jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
         diff = jac.vertex_positions[pairs.slot] - pairs.points  # (P, 3)
-        e += params.alpha * float(np.sum(diff * diff)) / n
-        # sum of residuals per model vertex, then one contraction with its Jacobian
+        wd = _weighted(diff, pairs.normals, params.tangential_weight)
+        e += params.alpha * float(np.sum(diff * wd)) / n
+        # sum of weighted residuals per model vertex, then one contraction with its Jacobian
         r = np.zeros((len(pairs.vertex_ids), 3))
-        np.add.at(r, pairs.slot, diff)
+        np.add.at(r, pairs.slot, wd)
         grad += (2.0 * params.alpha / n) * np.einsum("kc,kcp->p", r, jac.vertices)
     viol = limits.violation(pose)
     e += params.beta * float(viol @ viol)
     grad[:N_POSE] += 2.0 * params.beta * viol
     if pose_prev is not None:
+        g = _temporal_weights(params)
         dp = pose - pose_prev
-        e += params.gamma * float(dp @ dp)
-        grad[:N_POSE] += 2.0 * params.gamma * dp
+        e += float(dp @ (g * dp))
+        grad[:N_POSE] += 2.0 * g * dp
     e += params.shape_prior * float(betas @ betas)
     grad[N_POSE:N_POSE + N_BETAS] += 2.0 * params.shape_prior * betas
     return e, grad
@@ -134,15 +167,23 @@ def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, li
     if n:
         jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
         s = np.sqrt(params.alpha / n)
-        r.append(s * (jac.vertex_positions[pairs.slot] - pairs.points).ravel())
-        rows.append(s * jac.vertices[pairs.slot].reshape(-1, N_THETA))
+        diff = jac.vertex_positions[pairs.slot] - pairs.points
+        Jv = jac.vertices[pairs.slot]  # (P, 3, 85)
+        if pairs.normals is not None and params.tangential_weight != 1.0:
+            # W^(1/2) = sqrt(w_t) I + (1 - sqrt(w_t)) n n^T
+            st, nrm = np.sqrt(params.tangential_weight), pairs.normals
+            diff = st * diff + (1.0 - st) * nrm * np.einsum("pc,pc->p", nrm, diff)[:, None]
+            Jv = st * Jv + (1.0 - st) * nrm[:, :, None] * np.einsum("pc,pcq->pq", nrm, Jv)[:, None, :]
+        r.append(s * diff.ravel())
+        rows.append(s * Jv.reshape(-1, N_THETA))
     eye = np.eye(N_THETA)
     viol = limits.violation(pose)
     r.append(np.sqrt(params.beta) * viol)
     rows.append(np.sqrt(params.beta) * eye[:N_POSE] * (viol != 0)[:, None])
     if pose_prev is not None:
-        r.append(np.sqrt(params.gamma) * (pose - pose_prev))
-        rows.append(np.sqrt(params.gamma) * eye[:N_POSE])
+        sg = np.sqrt(_temporal_weights(params))
+        r.append(sg * (pose - pose_prev))
+        rows.append(sg[:, None] * eye[:N_POSE])
     r.append(np.sqrt(params.shape_prior) * betas)
     rows.append(np.sqrt(params.shape_prior) * eye[N_POSE:N_POSE + N_BETAS])
     return np.concatenate(r), np.concatenate(rows)
@@ -174,11 +215,13 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
     e = 0.0
     if len(pairs.points):
         v = model.forward(pose, betas, theta[N_POSE + N_BETAS:]).vertices[0][pairs.vertex_ids[pairs.slot]]
-        e += params.alpha * float(np.sum((v - pairs.points) ** 2)) / len(pairs.points)
+        diff = v - pairs.points
+        e += params.alpha * float(np.sum(diff * _weighted(diff, pairs.normals, params.tangential_weight))) / len(pairs.points)
     viol = lim.violation(pose)
     e += params.beta * float(viol @ viol) + params.shape_prior * float(betas @ betas)
     if pose_prev is not None:
-        e += params.gamma * float(np.sum((pose - pose_prev) ** 2))
+        dp = pose - pose_prev
+        e += float(dp @ (_temporal_weights(params) * dp))
     return e
 
 
@@ -240,7 +283,9 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
     dist, idx = KDTree(v[cand]).query(points, k=1)
     keep = dist <= max_pair_m
     used, slot = np.unique(cand[idx[keep]], return_inverse=True)
-    return Pairs(used, slot.astype(np.int64), points[keep])
+    nrm = normals[used][slot]
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    return Pairs(used, slot.astype(np.int64), points[keep], nrm)
 
 
 def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,

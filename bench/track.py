@@ -1,0 +1,242 @@
+"""Benchmark: the per-frame tracking chain (issue 5), speed, accuracy and memory.
+
+Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, or the
+real mesh sequences of ../shared/data/meshseq rendered as Kinect v2 depth, 512x424),
+then run frame by frame through the chain exactly as the pipeline wires it: triangulate,
+sihks, align (M_t-1 -> M_t with SIHKS landmarks), track (frame 0: initialisation from
+markers.json or automatic; then coarse IK, fine NRICP, IK, refinement). One worker,
+single-threaded BLAS.
+
+Printed per sequence and per "markers" setting (with markers.json / without, i.e.
+automatic initialisation; mesh sequences have no markers):
+
+- time per frame, median wall and CPU seconds, for the whole chain and per stage, and
+  inside ``track`` per step (coarse IK, fine NRICP, second IK, refinement);
+- accuracy of the tracked body mesh against the ground-truth clothed surface, as
+  specs/outputs.md defines it (stages/evaluate/metrics.py): mean |drift|, mean 50 / 95
+  percentile Hausdorff distance, the worst frame's 95 percentile; on body-model
+  sequences the mean joint error against the true joints; flagged frames.
+
+``--rss`` instead prints the peak RSS of a chain run over 60 and over 300 frames (each
+in its own process; the input is a 60-frame sequence played forward and back, so that
+the input's own size is the same for both).
+
+    nice -n 5 .venv/bin/python bench/track.py [--frames 30] [--sequences demo kick turn pdance pjump]
+    nice -n 5 .venv/bin/python bench/track.py --rss
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import ast  # noqa: E402
+import contextlib  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from stages.body.build_default import load_or_build_default  # noqa: E402
+from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: E402
+from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
+from stages.track import chain  # noqa: E402
+from stages.track.nricp import AlignParams, run_align  # noqa: E402
+from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
+from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
+
+MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
+MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
+# Mesh sequences: every 2nd frame (their own frame rate is not recorded; at step 1 the
+# motion between frames is about that of a 15-30 fps capture) from a frame where the
+# subject stands.
+MESHSEQ_STEP = {"pdance": 1, "pjump": 1}
+
+
+class StageClock:
+    """Wall and CPU seconds per named step, one entry per call."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[tuple[float, float]]] = {}
+
+    @contextlib.contextmanager
+    def time(self, name: str):
+        w, c = time.perf_counter(), time.process_time()
+        yield
+        self.rows.setdefault(name, []).append((time.perf_counter() - w, time.process_time() - c))
+
+    def wrap(self, fn, name_of):
+        def timed(*a, **k):
+            with self.time(name_of()):
+                return fn(*a, **k)
+        return timed
+
+
+@contextlib.contextmanager
+def timed_chain_steps(clock: StageClock):
+    """Time the chain's inner steps by wrapping its module-level helpers (bench only)."""
+    saved = {k: getattr(chain, k) for k in ("_ik", "nricp", "_refine")}
+    ik_calls = {"n": 0}
+
+    def ik_name():
+        ik_calls["n"] += 1
+        return "  track: coarse IK" if ik_calls["n"] % 2 else "  track: IK again"
+
+    chain._ik = clock.wrap(saved["_ik"], ik_name)
+    chain.nricp = clock.wrap(saved["nricp"], lambda: "  track: fine NRICP")
+    chain._refine = clock.wrap(saved["_refine"], lambda: "  track: refine")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(chain, k, v)
+
+
+def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers") -> dict | None:
+    """A sequence by name: a procedural motion of the body model, or pdance / pjump."""
+    if name in MESHSEQ_STEP:
+        path = MESHSEQ / f"{name}.npz"
+        if not path.exists():
+            print(f"{name}: {path} absent, skipped")
+            return None
+        p = SynthParams(meshseq=path, n_frames=frames, meshseq_step=MESHSEQ_STEP[name], seed=0, subject=name)
+    else:
+        p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
+    return synth_run(p, model=model, sequence=name)
+
+
+def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
+                   keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams()) -> tuple[list, list]:
+    """Run triangulate, sihks, align and track over the frames (``order``: frame indices)."""
+    meta = seq["meta"]
+    markers = seq["markers"] if use_markers else None
+    order = range(len(seq["depth"])) if order is None else order
+    states, bodies = [], []
+    prev = tri_prev = s_prev = None
+    with timed_chain_steps(clock):
+        for i, t in enumerate(order):
+            w, c = time.perf_counter(), time.process_time()
+            with clock.time("triangulate"):
+                tri = tri_run(TriangulateParams(), depth=seq["depth"][t], meta=meta)
+            with clock.time("sihks"):
+                s = sihks_run(SihksParams(), mesh=tri["mesh_sub"])["sihks"]
+            with clock.time("align"):
+                aligned = run_align(AlignParams(), mesh=tri["mesh"], mesh_sub=tri["mesh_sub"], sihks=s,
+                                    mesh_sub_prev=None if tri_prev is None else tri_prev["mesh_sub"],
+                                    sihks_prev=s_prev)["aligned"]
+            with clock.time("track (frame 0: init)" if i == 0 else "track"):
+                out = chain.run(params, model=model, markers=markers, cloud=tri["mesh_sub"],
+                                cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
+                                state_prev=prev, frame=i)
+            if i:
+                clock.rows.setdefault("chain, frames >= 1", []).append(
+                    (time.perf_counter() - w, time.process_time() - c))
+            prev, tri_prev, s_prev = out["state"], tri, s
+            states.append({k: prev[k] for k in ("joints", "flagged", "residual_m")})
+            if keep_bodies:
+                bodies.append(np.asarray(out["body"].vertices, np.float64))
+    return states, bodies
+
+
+def accuracy(seq: dict, states: list, bodies: list) -> dict:
+    gt = [np.asarray(m.vertices, np.float64) for m in seq["gt"]]
+    drift, _ = mean_abs_drift(np.stack(bodies), np.stack(gt))
+    h = sequence_hausdorff({"body": bodies}, gt, percentiles=(50, 95))["body"]
+    out = {"drift": drift, "h50": float(h[:, 0].mean()), "h95": float(h[:, 1].mean()), "h95max": float(h[:, 1].max()),
+           "flagged": int(sum(bool(s["flagged"]) for s in states)), "joint": float("nan")}
+    if seq.get("gt_params") is not None:
+        truth = seq["gt_params"]["joints"]
+        out["joint"] = float(np.mean([np.linalg.norm(s["joints"] - truth[i], axis=1).mean() for i, s in enumerate(states)]))
+    return out
+
+
+def print_times(clock: StageClock) -> None:
+    for name, rows in clock.rows.items():
+        a = np.array(rows)
+        print(f"    {name:26s} wall {np.median(a[:, 0]):6.3f} s  cpu {np.median(a[:, 1]):6.3f} s  (median of {len(a)})")
+
+
+def rss_child(frames: int, model_path: Path) -> None:
+    """In a fresh process: track ``frames`` frames of a 60-frame sequence played forward and back."""
+    model = load_or_build_default(model_path)
+    seq = synth_run(SynthParams(motion="demo", n_frames=60, seed=0), model=model, sequence="rss")
+    idx = np.arange(frames) % 118
+    idx = np.where(idx < 60, idx, 118 - idx)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    track_sequence(model, seq, False, StageClock(), order=idx, keep_bodies=False)
+    print(f"RSS {frames} {rss_before} {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}")
+
+
+def rss_report(model_path: Path) -> None:
+    print("peak RSS (ru_maxrss) of one process tracking N frames (input: 60 frames, forward and back)")
+    for n in (60, 300):
+        r = subprocess.run([sys.executable, __file__, "--rss-child", str(n)], capture_output=True, text=True,
+                           env=dict(os.environ, PYTHONPATH=str(REPO)))
+        line = [x for x in r.stdout.splitlines() if x.startswith("RSS ")]
+        if r.returncode or not line:
+            print(r.stdout, r.stderr)
+            raise SystemExit(f"child for {n} frames failed")
+        _, _, before, after = line[0].split()
+        print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
+    ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
+    ap.add_argument("--markers", choices=["both", "yes", "no"], default="both")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override TrackParams fields, e.g. refine_iters=8 (values parsed as Python literals)")
+    ap.add_argument("--rss", action="store_true")
+    ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    MODEL_CACHE.parent.mkdir(parents=True, exist_ok=True)
+    if args.rss_child:
+        return rss_child(args.rss_child, MODEL_CACHE)
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared: wall times are upper bounds)")
+    if args.rss:
+        return rss_report(MODEL_CACHE)
+    model = load_or_build_default(MODEL_CACHE)
+    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    params = replace(chain.TrackParams(), **overrides)
+    if overrides:
+        print(f"TrackParams overrides: {overrides}")
+    summary = []
+    for name in args.sequences:
+        seq = synthesise(name, args.frames, model, args.garment)
+        if seq is None:
+            continue
+        settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
+        for use_markers in settings:
+            clock = StageClock()
+            states, bodies = track_sequence(model, seq, use_markers, clock, params=params)
+            acc = accuracy(seq, states, bodies)
+            label = f"{name} ({len(bodies)} frames, {'markers.json' if use_markers else 'automatic init'})"
+            print(f"{label}:")
+            print_times(clock)
+            print(f"    accuracy: drift {acc['drift'] * 1e3:5.2f} mm  H50 {acc['h50'] * 1e3:5.1f} mm  H95 "
+                  f"{acc['h95'] * 1e3:5.1f} mm  worst-frame H95 {acc['h95max'] * 1e3:5.1f} mm  joint error "
+                  f"{acc['joint'] * 1e3:5.1f} mm  flagged {acc['flagged']}", flush=True)
+            chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
+            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), acc))
+    print("\nsummary (time: median per frame, frames >= 1, whole chain)")
+    print(f"  {'sequence':44s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
+          f"{'joint':>6s} {'flag':>4s}   (mm)")
+    for label, w, c, a in summary:
+        print(f"  {label:44s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
+              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d}")
+
+
+if __name__ == "__main__":
+    main()
