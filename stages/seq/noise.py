@@ -63,14 +63,13 @@ def axial_sigma_m(depth_m: np.ndarray, theta_rad: np.ndarray, theta_cap_deg: flo
 
 def _neighbour_far_depth(depth: np.ndarray, tail_m: float) -> np.ndarray:
     """(H, W): the largest depth among the 4-neighbours; empty neighbours count as depth + tail."""
-    valid = depth > 0
     pad = np.pad(depth, 1, mode="constant")
-    out = np.zeros_like(depth)
-    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        n = pad[dy : dy + depth.shape[0], dx : dx + depth.shape[1]]
-        n = np.where(n > 0, n, depth + np.float32(tail_m))
-        out = np.maximum(out, n)
-    return np.where(valid, out, 0.0).astype(depth.dtype)
+    h, w = depth.shape
+    nb = [pad[dy : dy + h, dx : dx + w] for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2))]
+    far = np.maximum(np.maximum(nb[0], nb[1]), np.maximum(nb[2], nb[3]))
+    empty = (nb[0] == 0) | (nb[1] == 0) | (nb[2] == 0) | (nb[3] == 0)
+    far = np.where(empty, np.maximum(far, depth + np.float32(tail_m)), far)
+    return np.where(depth > 0, far, 0.0).astype(depth.dtype)
 
 
 def _valid_window(depth: np.ndarray) -> tuple[int, int, int, int]:

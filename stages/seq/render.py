@@ -44,14 +44,19 @@ def _surface_samples(uv: np.ndarray, faces: np.ndarray, spacing_px: float, max_g
     (M, 2) float sample points, (K, 3, 2) float corners of the large triangles
     """
     tri = uv[faces]  # (F, 3, 2)
-    longest = np.sqrt(((tri - tri[:, [1, 2, 0]]) ** 2).sum(-1)).max(1)
+    d = tri - tri[:, [1, 2, 0]]  # edges
+    sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]  # (F, 3) squared edge lengths
+    longest = np.sqrt(np.maximum(np.maximum(sq[:, 0], sq[:, 1]), sq[:, 2]))
     k = np.ceil(longest / spacing_px).astype(np.int64)
     out = [uv]
-    for n in np.unique(k[(k > 1) & (k <= max_grid)]):
+    gridded = np.flatnonzero((k > 1) & (k <= max_grid))
+    gridded = gridded[np.argsort(k[gridded], kind="stable")]  # grouped by grid size
+    sizes, starts = np.unique(k[gridded], return_index=True)
+    for n, lo, hi in zip(sizes, starts, np.r_[starts[1:], len(gridded)]):
         i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
         keep = i + j <= n
         b = np.stack([i[keep], j[keep], n - i[keep] - j[keep]], 1) / n  # (S, 3) barycentric
-        out.append((b @ tri[k == n]).reshape(-1, 2))  # (Fn, S, 2)
+        out.append((b @ tri[gridded[lo:hi]]).reshape(-1, 2))  # (Fn, S, 2)
     return np.concatenate(out), tri[k > max_grid]
 
 
@@ -136,10 +141,11 @@ def render_depth(
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
-    r_ok, c_ok, d = rows[ok], cols[ok], rays[ok, 3:]
-    n = hit["primitive_normals"].numpy()[ok]
+    r_ok, c_ok = rows[ok], cols[ok]
+    d = rays[ok, 3:].T  # (3, K') directions
+    n = hit["primitive_normals"].numpy()[ok].T
     depth[r_ok, c_ok] = t[ok]  # ray direction has z = 1: t is depth
-    cos[r_ok, c_ok] = np.abs((n * d).sum(1)) / np.sqrt((d * d).sum(1))
+    cos[r_ok, c_ok] = np.abs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     tri[r_ok, c_ok] = hit["primitive_ids"].numpy()[ok]
     return Render(depth_m=depth, cos_incidence=cos, triangle=tri)
 
