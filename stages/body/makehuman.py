@@ -15,6 +15,7 @@ targets come in linearly; anny's two-anchor blend makes the average body 1.84 m 
 from __future__ import annotations
 
 import gzip
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,7 +133,8 @@ def read_target(path: Path, n_vertices: int) -> np.ndarray:
     text = gzip.decompress(path.read_bytes()).decode()
     if "#" in text:
         text = "\n".join(ln for ln in text.splitlines() if not ln.startswith("#"))
-    a = np.fromstring(text, sep=" ")  # text mode (not deprecated): whitespace-separated numbers
+    # numpy's C text reader: faster than np.fromstring(sep=" "), the same correctly rounded values
+    a = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=1).ravel() if text.strip() else np.zeros(0)
     if a.size % 4:
         raise ValueError(f"{path.name}: {a.size} numbers, not lines of 'index dx dy dz'")
     a = a.reshape(-1, 4)
