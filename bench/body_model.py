@@ -1,8 +1,11 @@
-"""Body-model benchmark (issue 3): forward pass, Jacobian, cold build of the default model.
+"""Body-model benchmark (issue 3): forward pass, Jacobian, normal equations, cold build.
 
-Usage: .venv/bin/python bench/body_model.py [--repeats 50]
-Prints medians over repeats. BLAS runs single-threaded (as runner workers should): tiny
-matrices gain nothing from threads and lose a lot on a shared machine.
+Usage: nice -n 5 .venv/bin/python bench/body_model.py [--repeats 50]
+Prints medians over repeats, wall-clock and process CPU time. BLAS runs single-threaded
+(as runner workers should): tiny matrices gain nothing from threads and lose a lot on a
+shared machine. On a loaded machine quote CPU time (it excludes waiting for a core).
+The sizes beside the targets: 192 vertices (IK's markers on the default model) and 1000
+(about what refinement pairs with its 1500 subsampled points).
 """
 
 import os
@@ -58,7 +61,22 @@ def main() -> None:
     print(f"jacobian, 2000 vertices x 85 params: "
           f"{median_ms(lambda: bm.jacobian(pose, betas, trans, vertex_ids=ids), args.repeats)}  (target < 10 ms)")
     print(f"jacobian, all {bm.n_verts} vertices: {median_ms(lambda: bm.jacobian(pose, betas, trans), max(5, args.repeats // 5))}")
+    for m in (192, 1000, 2000):
+        sel = ids[:m]
+        targets = rng.normal(scale=0.01, size=(m, 3)) + bm.forward(pose, betas, trans).vertices[0][sel]
+        h = rng.uniform(0.5, 1.5, m)
+        nu = rng.normal(size=(m, 3))
+        nu /= np.linalg.norm(nu, axis=1, keepdims=True)
 
+        def formed():  # what a caller does without normal_equations: form J, then J^T H J and J^T H r
+            jac = bm.jacobian(pose, betas, trans, vertex_ids=sel)
+            Jw = (jac.vertices * np.sqrt(h)[:, None, None]).reshape(-1, 85)
+            return Jw.T @ Jw, Jw.T @ ((jac.vertex_positions - targets) * np.sqrt(h)[:, None]).ravel()
+
+        print(f"  {m:4d} vertices: jacobian {median_ms(lambda: bm.jacobian(pose, betas, trans, vertex_ids=sel), args.repeats)}"
+              f" | jacobian + J^T H J {median_ms(formed, args.repeats)}")
+        print(f"  {m:4d} vertices: normal_equations {median_ms(lambda: bm.normal_equations(pose, betas, trans, sel, targets, h), args.repeats)}"
+              f" | with point-to-plane {median_ms(lambda: bm.normal_equations(pose, betas, trans, sel, targets, h, normals=nu, normal_weights=h), args.repeats)}")
 
 if __name__ == "__main__":
     main()

@@ -1,12 +1,15 @@
 """Benchmark: synthesis of one 512x424 frame (pose, dress, render, noise, write).
 
 Prints the median over repeats of each step and of their sum, for the body model given
-with --model (an SMPL-layout .npz, e.g. the default model's arrays) or, without it, the
-toy model at about 7k vertices. Figures depend on the machine's load (it is shared);
-CPU (process time) is printed beside wall time. On a loaded machine OpenBLAS's threads
-make small matrix products 100x slower; compare with OPENBLAS_NUM_THREADS=1.
+with --model (an SMPL-layout .npz), --toy (the toy model at about 7k vertices) or, by
+default, the default model built from the anny data (a few seconds, cold). Then the
+pipeline's own path: the embedded demo's 60-frame motion sequence synthesised in one
+call (``synthesise``: batched pose, dressing, rendering with noise; no files), per frame.
+Figures depend on the machine's load (it is shared); CPU (process time, all threads) is
+printed beside wall time. On a loaded machine OpenBLAS's threads make small matrix
+products 100x slower; compare with OPENBLAS_NUM_THREADS=1.
 
-    .venv/bin/python bench/synth.py [--model MODEL.npz] [--repeats 30]
+    OPENBLAS_NUM_THREADS=1 nice -n 5 .venv/bin/python bench/synth.py [--model MODEL.npz | --toy] [--repeats 30]
 """
 
 from __future__ import annotations
@@ -22,23 +25,30 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere (make bench)
 
 from runner.types import Mesh  # noqa: E402
-from stages.body.model import BodyModel
-from stages.body.toy import make_toy_model
-from stages.seq.camera import KINECT_V2
-from stages.seq.clothing import ClothingParams, animate, dress_rest
-from stages.seq.motion import procedural
-from stages.seq.noise import KinectNoise, kinect_depth
-from stages.seq.render import depth_to_mm
-from stages.seq.synth import R_CAM_FROM_MODEL
-from stages.seq.writer import write_depth_png, write_ply
+from stages.body.build_default import BodyModelParams, build_default_model  # noqa: E402
+from stages.body.model import BodyModel  # noqa: E402
+from stages.body.toy import make_toy_model  # noqa: E402
+from stages.seq.camera import KINECT_V2  # noqa: E402
+from stages.seq.clothing import ClothingParams, animate, dress_rest  # noqa: E402
+from stages.seq.motion import procedural  # noqa: E402
+from stages.seq.noise import KinectNoise, kinect_depth  # noqa: E402
+from stages.seq.render import depth_to_mm  # noqa: E402
+from stages.seq.synth import R_CAM_FROM_MODEL, SynthParams, synthesise  # noqa: E402
+from stages.seq.writer import write_depth_png, write_ply  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", type=Path, help="SMPL-layout .npz (default: toy model, ~7k vertices)")
+    ap.add_argument("--model", type=Path, help="SMPL-layout .npz (default: build the default model)")
+    ap.add_argument("--toy", action="store_true", help="the toy model at about 7k vertices instead")
     ap.add_argument("--repeats", type=int, default=30)
     args = ap.parse_args()
-    arrays = dict(np.load(args.model, allow_pickle=False)) if args.model else make_toy_model(n_around=24, n_rings=10)
+    if args.model:
+        arrays = dict(np.load(args.model, allow_pickle=False))
+    elif args.toy:
+        arrays = make_toy_model(n_around=24, n_rings=10)
+    else:
+        arrays = build_default_model(BodyModelParams())
     bm = BodyModel.from_arrays(arrays)
     J = bm.rest_joints(np.zeros(10))[0]
     v_rest = bm.forward(np.zeros(72)).vertices[0]
@@ -80,6 +90,15 @@ def main() -> None:
     tc = np.sum([cpu[k] for k in names], axis=0)
     print(f"  {'total':13s} {1e3 * np.median(tw):6.1f} ms {1e3 * np.median(tc):6.1f} ms   (target < 50 ms)")
     print(f"  dress (once per sequence) {1e3 * t_dress_once:.1f} ms")
+    demo = SynthParams(motion="demo", n_frames=60, seed=0, subject="demo")
+    walls, cpus = [], []
+    for _ in range(3):
+        t, c = time.perf_counter(), time.process_time()
+        synthesise(demo, arrays)
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    print(f"demo motion sequence (60 frames, synthesise, median of 3): wall {np.median(walls):.2f} s, "
+          f"CPU {np.median(cpus):.2f} s = {1e3 * np.median(walls) / 60:.1f} / {1e3 * np.median(cpus) / 60:.1f} ms per frame")
 
 
 if __name__ == "__main__":
