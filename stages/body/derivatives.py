@@ -288,26 +288,21 @@ def normal_equations_from_terms(terms: SkinningTerms, targets: np.ndarray, weigh
         A, b, e = _dense_terms(Jv, r, h, nu, g)
     else:
         omega, S, Gt = terms.omega, terms.shape_cols, terms.Gt
-        n_rows = terms.sums.shape[2]
-        F = terms.sums.reshape(4 * N_JOINTS, n_rows)[:, :m]  # (96, M) rows (k, q): s_k (q < 3), W_k (q = 3)
-        Fh = F * h
+        rel = terms.sums[:, :3, :m] - terms.sums[:, 3:4, :m] * Gt[:, :, None]  # (24, 3, M) = s - W Gt
+        relF = rel.reshape(N_POSE, m)
+        hrel = relF * h
         S30 = S.reshape(m, 3 * N_BETAS)
         rho = r * h[:, None]
-        # Moments of [s | W] against everything, then rel = s - W Gt = L [s | W] by linearity.
-        L = np.zeros((N_JOINTS, 3, N_JOINTS, 4))  # (k, b) <- (k', q)
-        k = np.arange(N_JOINTS)
-        L[k, :, k, :3] = np.eye(3)
-        L[k, :, k, 3] = -Gt
-        L = L.reshape(N_POSE, 4 * N_JOINTS)
-        G = (L @ (Fh @ F.T) @ L.T).reshape(N_JOINTS, 3, N_JOINTS, 3)  # (k, b, k', b') Gram of rel
+        G = (hrel @ relF.T).reshape(N_JOINTS, 3, N_JOINTS, 3)  # (k, b, k', b'): sum h rel_kb rel_k'b'
         tr = G[:, 0, :, 0] + G[:, 1, :, 1] + G[:, 2, :, 2]
         Q = np.kron(tr, np.eye(3)) - G.transpose(0, 3, 2, 1).reshape(N_POSE, N_POSE)
         Om = np.zeros((N_JOINTS, 3, N_JOINTS, 3))  # block diagonal, Om[(k, c), (k, b)] = omega[k, c, b]
+        k = np.arange(N_JOINTS)
         Om[k, :, k, :] = omega
         Om = Om.reshape(N_POSE, N_POSE)
-        X = _cross_moments((L @ (Fh @ S30)).reshape(N_JOINTS, 3, 3, N_BETAS).transpose(0, 3, 1, 2))  # (k, l, 3)
-        Y = _cross_moments((L @ (F @ rho)).reshape(N_JOINTS, 3, 3))  # (k, 3): sum h rel_k x r
-        Rs = (L @ Fh.sum(axis=1)).reshape(N_JOINTS, 3)  # (k, 3): sum h rel_k
+        X = _cross_moments((hrel @ S30).reshape(N_JOINTS, 3, 3, N_BETAS).transpose(0, 3, 1, 2))  # (k, l, 3)
+        Y = _cross_moments((relF @ rho).reshape(N_JOINTS, 3, 3))  # (k, 3): sum h rel_k x r
+        Rs = hrel.sum(axis=1).reshape(N_JOINTS, 3)  # (k, 3): sum h rel_k
         A = np.empty((N_PARAMS, N_PARAMS))
         P, Sh, T = slice(0, N_POSE), slice(N_POSE, N_POSE + N_BETAS), slice(N_POSE + N_BETAS, N_PARAMS)
         A[P, P] = Om @ Q @ Om.T
@@ -323,13 +318,17 @@ def normal_equations_from_terms(terms: SkinningTerms, targets: np.ndarray, weigh
                             rho.reshape(-1) @ S.reshape(3 * m, N_BETAS), rho.sum(0)])
         e = float(np.sum(rho * r))
         if nu is not None:
-            # rows q_n = nu_n^T J_n: pose part omega_kc . (rel_nk x nu_n), joint-major (k, ., M)
-            rel = F.reshape(N_JOINTS, 4, m)
-            rel = rel[:, :3] - rel[:, 3:4] * Gt[:, :, None]  # (24, 3, M)
-            nT = nu.T  # (3, M)
-            Xn = np.stack([rel[:, 1] * nT[2] - rel[:, 2] * nT[1], rel[:, 2] * nT[0] - rel[:, 0] * nT[2],
-                           rel[:, 0] * nT[1] - rel[:, 1] * nT[0]], axis=1)  # (24, 3, M)
-            qT = np.concatenate([np.matmul(omega, Xn).reshape(N_POSE, m), np.einsum("na,nal->ln", nu, S), nT])
+            # rows q_n = nu_n^T J_n, joint-major: pose part nu_n . (omega_kc x rel_nk)
+            Sk = skew(omega).reshape(N_JOINTS, 9, 3)  # (k, (c, a), b)
+            Prot = np.matmul(Sk, rel).reshape(N_JOINTS, 3, 3, m)  # (k, c, a, M): (omega_kc x rel_k)_a
+            nT = nu.T
+            qT = np.empty((N_PARAMS, m))
+            qp = qT[:N_POSE].reshape(N_JOINTS, 3, m)
+            np.multiply(Prot[:, :, 0], nT[0], out=qp)
+            qp += Prot[:, :, 1] * nT[1]
+            qp += Prot[:, :, 2] * nT[2]
+            qT[N_POSE:N_POSE + N_BETAS] = np.einsum("na,nal->ln", nu, S)
+            qT[N_POSE + N_BETAS:] = nT
             d = np.sum(nu * r, axis=1)
             A += (qT * g) @ qT.T
             b += qT @ (g * d)
