@@ -77,6 +77,48 @@ def main() -> None:
               f" | jacobian + J^T H J {median_ms(formed, args.repeats)}")
         print(f"  {m:4d} vertices: normal_equations {median_ms(lambda: bm.normal_equations(pose, betas, trans, sel, targets, h), args.repeats)}"
               f" | with point-to-plane {median_ms(lambda: bm.normal_equations(pose, betas, trans, sel, targets, h, normals=nu, normal_weights=h), args.repeats)}")
+    refine_like(bm, pose, betas, trans, rng, args.repeats)
+
+
+def refine_like(bm: BodyModel, pose, betas, trans, rng, repeats: int) -> None:
+    """The data term of one Gauss-Newton step of refinement: 1500 points paired with 1000 vertices,
+    E1 weight W = w_t I + (1 - w_t) n n^T with w_t = 0.3. Formed as stages/track/refine.py forms it
+    (Jacobian rows per pair, W^(1/2) applied, then J^T J) against normal_equations with the pairs
+    grouped per vertex (counts, mean target, the vertex's normal). Both give the same A and g."""
+    k, n_pts, wt = 1000, 1500, 0.3
+    used = np.sort(rng.choice(bm.n_verts, k, replace=False))
+    slot = np.r_[np.arange(k), rng.integers(0, k, n_pts - k)]
+    v = bm.forward(pose, betas, trans).vertices[0][used]
+    points = v[slot] + rng.normal(scale=0.01, size=(n_pts, 3))
+    nrm_v = rng.normal(size=(k, 3))
+    nrm_v /= np.linalg.norm(nrm_v, axis=1, keepdims=True)
+    nrm = nrm_v[slot]
+    s = 1e4 / n_pts
+
+    def formed():
+        jac = bm.jacobian(pose, betas, trans, vertex_ids=used)
+        diff = jac.vertex_positions[slot] - points
+        Jv = jac.vertices[slot]
+        st = np.sqrt(wt)
+        diff = st * diff + (1.0 - st) * nrm * np.einsum("pc,pc->p", nrm, diff)[:, None]
+        Jv = st * Jv + (1.0 - st) * nrm[:, :, None] * np.einsum("pc,pcq->pq", nrm, Jv)[:, None, :]
+        J = np.sqrt(s) * Jv.reshape(-1, 85)
+        r = np.sqrt(s) * diff.ravel()
+        return J.T @ J, J.T @ r
+
+    def grouped():
+        cnt = np.bincount(slot, minlength=k).astype(np.float64)
+        mean = np.stack([np.bincount(slot, points[:, c], minlength=k) for c in range(3)], 1) / cnt[:, None]
+        ne = bm.normal_equations(pose, betas, trans, used, mean, s * wt * cnt, normals=nrm_v,
+                                 normal_weights=s * (1.0 - wt) * cnt)
+        return ne.JtHJ, ne.JtHr
+
+    (A0, g0), (A1, g1) = formed(), grouped()
+    agree = max(np.abs(A0 - A1).max() / np.abs(A0).max(), np.abs(g0 - g1).max() / np.abs(g0).max())
+    print(f"refinement data term, {n_pts} pairs on {k} vertices, tangential weight {wt} "
+          f"(A and g agree to {agree:.1e} relative):")
+    print(f"  formed as refine.py does: {median_ms(formed, repeats)} | normal_equations: {median_ms(grouped, repeats)}")
+
 
 if __name__ == "__main__":
     main()
