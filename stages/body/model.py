@@ -94,6 +94,7 @@ class BodyModel:
     # Derived at construction (read-only):
     _J_template: np.ndarray = field(init=False, repr=False)
     _J_shapedirs: np.ndarray = field(init=False, repr=False)
+    _shapedirs_rows: np.ndarray = field(init=False, repr=False)
     _subtree: np.ndarray = field(init=False, repr=False)
     _weights_T: np.ndarray = field(init=False, repr=False)
     _W_closure_T: np.ndarray = field(init=False, repr=False)
@@ -129,6 +130,8 @@ class BodyModel:
         derived = {
             "_J_template": self.J_regressor @ self.v_template,
             "_J_shapedirs": np.einsum("jn,nck->jck", self.J_regressor, self.shapedirs),
+            # (10, N*3) contiguous: the shape blend reads it row by row (twice as fast as the transpose)
+            "_shapedirs_rows": np.ascontiguousarray(self.shapedirs.reshape(n * 3, N_BETAS).T),
             "_subtree": subtree,
             # (24, N) joint-major copies for the Jacobian: the weights, and W[k, n] = the weight
             # of vertex n summed over the subtree of joint k
@@ -257,7 +260,7 @@ class BodyModel:
         if not betas.any():  # the common case of a fixed mean shape: no blend needed
             return (np.broadcast_to(self.v_template, (len(betas), n, 3)),
                     np.broadcast_to(self._J_template, (len(betas), N_JOINTS, 3)).copy())
-        v = self.v_template + (betas @ self.shapedirs.reshape(n * 3, N_BETAS).T).reshape(-1, n, 3)
+        v = self.v_template + (betas @ self._shapedirs_rows).reshape(-1, n, 3)
         J = self._J_template + (betas @ self._J_shapedirs.reshape(N_JOINTS * 3, N_BETAS).T).reshape(-1, N_JOINTS, 3)
         return v, J
 
