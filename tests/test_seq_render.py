@@ -130,3 +130,21 @@ def test_coverage_mask_contains_every_pixel_the_mesh_covers():
     assert not np.any((everywhere.depth_m > 0) & ~mask)
     assert mask.mean() < 0.6
     np.testing.assert_array_equal(render_depth(v, bm.faces, CAM).depth_m, everywhere.depth_m)
+
+
+def test_neighbour_far_depth_matches_its_definition(rng):
+    """The largest 4-neighbour depth, an empty neighbour counting as depth + tail (issue 4: rewritten for speed)."""
+    from stages.seq.noise import _neighbour_far_depth
+
+    z = rng.uniform(1.0, 3.0, (40, 50)).astype(np.float32)
+    z[rng.random(z.shape) < 0.3] = 0.0
+    tail = 0.4
+    pad = np.pad(z, 1)
+    ref = np.zeros_like(z)
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            if z[i, j] > 0:
+                nb = [pad[i, j + 1], pad[i + 2, j + 1], pad[i + 1, j], pad[i + 1, j + 2]]
+                ref[i, j] = max(n if n > 0 else z[i, j] + np.float32(tail) for n in nb)
+    out = _neighbour_far_depth(z, tail)
+    assert out.dtype == np.float32 and np.array_equal(out, ref)
