@@ -61,6 +61,9 @@ MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 # motion between frames is about that of a 15-30 fps capture) from a frame where the
 # subject stands.
 MESHSEQ_STEP = {"pdance": 1, "pjump": 1}
+# Their own frames have the subject side-on to +Z; turned by this yaw (degrees, about the
+# vertical) the subject faces the camera, as the automatic initialisation expects.
+MESHSEQ_YAW = {"pdance": 90.0, "pjump": 90.0}
 
 
 class StageClock:
@@ -102,14 +105,15 @@ def timed_chain_steps(clock: StageClock):
             setattr(chain, k, v)
 
 
-def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers") -> dict | None:
+def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None) -> dict | None:
     """A sequence by name: a procedural motion of the body model, or pdance / pjump."""
     if name in MESHSEQ_STEP:
         path = MESHSEQ / f"{name}.npz"
         if not path.exists():
             print(f"{name}: {path} absent, skipped")
             return None
-        p = SynthParams(meshseq=path, n_frames=frames, meshseq_step=MESHSEQ_STEP[name], seed=0, subject=name)
+        p = SynthParams(meshseq=path, n_frames=frames, meshseq_step=MESHSEQ_STEP[name], seed=0, subject=name,
+                        yaw_deg=yaw if yaw is not None else MESHSEQ_YAW[name])
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
     return synth_run(p, model=model, sequence=name)
@@ -195,6 +199,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
     ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
+    ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
     ap.add_argument("--markers", choices=["both", "yes", "no"], default="both")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. refine_iters=8 (values parsed as Python literals)")
@@ -214,7 +219,7 @@ def main() -> None:
         print(f"TrackParams overrides: {overrides}")
     summary = []
     for name in args.sequences:
-        seq = synthesise(name, args.frames, model, args.garment)
+        seq = synthesise(name, args.frames, model, args.garment, args.yaw)
         if seq is None:
             continue
         settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]

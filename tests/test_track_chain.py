@@ -71,3 +71,24 @@ def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
     s2 = chain.track_frame(bm, s1, few, tri["mesh_sub"], None, params)
     assert not bool(s2["flagged"])
     assert np.linalg.norm(s2["joints"] - seq["gt_params"]["joints"][0], axis=1).mean() < 0.08
+
+
+def test_a_wrong_flow_cannot_pull_the_fit_off(default_model_arrays):
+    """A coherently wrong align flow (issue 5: on fast limbs the frame-to-frame NRICP flow is
+    poor) ends, after NRICP, IK and refinement, within 5 mm of the fit without any flow."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="kick", n_frames=12, seed=2), model=default_model_arrays, sequence="t")
+    tris = [tri_run(TriangulateParams(), depth=seq["depth"][i], meta=seq["meta"]) for i in (5, 6)]
+    truth = seq["gt_params"]
+    j0 = bm.forward(truth["pose"][5], truth["betas"], truth["trans"][5]).joints[0]
+    s0 = chain._state(truth["pose"][5], truth["betas"], truth["trans"][5], j0, 0.012, [0.012], False, 2000)
+    prev_v = np.asarray(tris[0]["mesh_sub"].vertices, np.float64)
+    # a coherent wrong flow: everything 12 cm to the side, the top half 8 cm forward as well
+    garbage = {"vertices": prev_v + [0.12, 0.0, 0.0] + (prev_v[:, 1:2] < np.median(prev_v[:, 1])) * [0.0, 0.0, -0.08]}
+    errs = []
+    for aligned in (None, garbage):
+        s1 = chain.track_frame(bm, s0, tris[0]["mesh_sub"], tris[1]["mesh_sub"], aligned, chain.TrackParams())
+        assert not bool(s1["flagged"])
+        errs.append(np.linalg.norm(s1["joints"] - truth["joints"][6], axis=1).mean())
+    assert errs[1] < errs[0] + 0.005, f"joint error {errs[0] * 1e3:.1f} mm without flow, {errs[1] * 1e3:.1f} with garbage"
+    assert errs[0] < 0.03

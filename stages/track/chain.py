@@ -56,7 +56,7 @@ class TrackParams:
     refine_outer: int = 3
     refine_gamma: float = 1.0
     refine_shape: bool = False  # shape is estimated at frame 0 (init), then held: per-frame shape jitters
-    refine_points: int = 1000
+    refine_points: int = 2000
     refine_tangential: float = 0.3
     refine_gamma_extremities: float = 1.0  # factor on refine_gamma for wrists, hands, ankles, feet
     min_points: int = 300
@@ -64,6 +64,7 @@ class TrackParams:
     flag_floor_m: float = 0.02
     init_screen_iters: int = 6
     init_refine_iters: int = 30
+    init_max_pair_m: float = 0.1
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
 
 
@@ -105,7 +106,8 @@ def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
     return tuple(params.refine_gamma_extremities if n in EXTREMITIES else 1.0 for n in SMPL_JOINTS)
 
 
-def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape):
+def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape,
+            max_pair_m: float = 0.1):
     pts = np.asarray(cloud_pts, np.float64)
     if len(pts) > params.refine_points:  # an even, deterministic subset
         pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
@@ -113,7 +115,7 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                  params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
                                      n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape,
                                      tangential_weight=params.refine_tangential,
-                                     temporal_weights=_temporal_weights(params)))
+                                     temporal_weights=_temporal_weights(params), max_pair_m=max_pair_m))
     return res.pose, res.betas, res.trans
 
 
@@ -225,9 +227,10 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     if markers is not None and int(markers.get("frame", 0)) == frame:
         pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
     else:
-        pose, betas, trans = track_init.automatic(model, pts, refine_iters=params.init_screen_iters)
+        pose, betas, trans = track_init.automatic(model, pts, refine_iters=params.init_screen_iters,
+                                                  max_pair_m=params.init_max_pair_m)
     pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
-                                 iters=params.init_refine_iters, shape=True)
+                                 iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts))

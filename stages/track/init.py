@@ -62,7 +62,8 @@ def _two_sided(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
     return fit_residual(pts, vis) + fit_residual(vis, pts)
 
 
-def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
+              max_pair_m: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose, betas and translation of a standing subject from its points alone.
 
     Parameters
@@ -70,6 +71,8 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30) -> t
     model : BodyModel
     points : (P, 3) float, the first frame's points, camera frame, metres
     refine_iters : iterations of the brief fit of each hypothesis
+    max_pair_m : metres, farthest point-to-body pair the brief fits use (limbs held away from
+        the hypothesis' limbs are pulled only by points within this distance)
 
     Returns
     -------
@@ -85,7 +88,8 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30) -> t
         for drop in ARM_DROPS_DEG:
             pose, trans = place(model, arms_pose(model, drop), R, centroid)
             res = refine(model, sample, pose, np.zeros(10), trans,
-                         RefineParams(max_iter=refine_iters, n_outer=2, optimise_shape=True, gamma=0.0))
+                         RefineParams(max_iter=refine_iters, n_outer=2, optimise_shape=True, gamma=0.0,
+                                      max_pair_m=max_pair_m))
             score = _two_sided(model, sample, res.pose, res.betas, res.trans)
             if best is None or score < best[0]:
                 best = (score, res.pose, res.betas, res.trans)
