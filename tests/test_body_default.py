@@ -111,6 +111,26 @@ def test_jacobian_matches_central_differences(bm):
     assert np.abs(jac.joints - fdj).max() / np.abs(fdj).max() < 1e-5
 
 
+def test_normal_equations_equal_the_multiplied_out_jacobian(bm):
+    """Issue 3: the J^T H J path on the default model (refinement's sizes: 1000 vertices, point-to-plane)."""
+    rng = np.random.default_rng(1)
+    pose, betas, trans = rng.normal(size=72) * 0.3, rng.normal(size=10), rng.normal(size=3)
+    ids = rng.choice(bm.n_verts, 1000, replace=False)
+    jac = bm.jacobian(pose, betas, trans, vertex_ids=ids)
+    targets = jac.vertex_positions + rng.normal(scale=0.01, size=(1000, 3))
+    h, g = rng.uniform(0.5, 1.5, 1000), rng.uniform(0.0, 1.0, 1000)
+    nu = rng.normal(size=(1000, 3))
+    nu /= np.linalg.norm(nu, axis=1, keepdims=True)
+    ne = bm.normal_equations(pose, betas, trans, ids, targets, h, normals=nu, normal_weights=g)
+    H = h[:, None, None] * np.eye(3) + g[:, None, None] * nu[:, :, None] * nu[:, None, :]
+    r = jac.vertex_positions - targets
+    A = np.einsum("nap,nab,nbq->pq", jac.vertices, H, jac.vertices)
+    b = np.einsum("nap,nab,nb->p", jac.vertices, H, r)
+    np.testing.assert_allclose(ne.JtHJ, A, rtol=0, atol=1e-10 * np.abs(A).max())
+    np.testing.assert_allclose(ne.JtHr, b, rtol=0, atol=1e-10 * np.abs(b).max())
+    assert abs(ne.energy - np.einsum("na,nab,nb->", r, H, r)) < 1e-10 * ne.energy
+
+
 def test_cached_copy_is_identical(arrays, tmp_path_factory):
     again = load_or_build_default(tmp_path_factory.getbasetemp() / "default_body.npz")
     assert sorted(again) == sorted(arrays) and all(np.array_equal(again[k], arrays[k]) for k in arrays)
