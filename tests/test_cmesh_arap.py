@@ -63,16 +63,37 @@ def test_repose_of_a_clothed_body_follows_the_skinning(model_arrays):
     canon, target = posed_bodies(model, np.stack([pose, frame]), np.zeros(10), trans)
     # a "consensus mesh": the body inflated by 1 cm (all vertices are handles)
     v = canon.vertices + 0.01 * vertex_normals(canon.vertices, canon.faces)
-    v_posed, h = repose(v, canon.faces, canon, target, ArapParams())
+    keep = ArapParams(snap_m=0.0)
+    v_posed, h = repose(v, canon.faces, canon, target, keep)
     assert len(h) == len(v)
     expected = target.vertices + 0.01 * vertex_normals(target.vertices, target.faces)
     assert np.median(np.linalg.norm(v_posed - expected, axis=1)) < 3e-3
     # the runner entry point gives the same
     from runner.types import Mesh
-    out = run(ArapParams(), cmesh=Mesh(v, canon.faces),
+    out = run(keep, cmesh=Mesh(v, canon.faces),
               canon={"front_pose": pose, "betas": np.zeros(10), "trans": trans[0]},
               state={"pose": frame, "betas": np.zeros(10), "trans": trans[1]}, model=model_arrays)
     np.testing.assert_allclose(out["cmesh_posed"].vertices, v_posed, atol=1e-9)
+
+
+def test_handles_nearer_the_body_than_snap_m_land_on_it(model_arrays):
+    """Body topology: offsets under snap_m are the tracked body's; longer ones are kept."""
+    rng = np.random.default_rng(3)
+    model = BodyModel.from_arrays(model_arrays)
+    pose, frame, trans = canonical_and_frame(model, rng)
+    canon, target = posed_bodies(model, np.stack([pose, frame]), np.zeros(10), trans)
+    n = vertex_normals(canon.vertices, canon.faces)
+    loose = canon.vertices[:, 1] > np.median(canon.vertices[:, 1])     # the lower half (camera y down)
+    off = np.where(loose, 0.015, 0.005)
+    v = canon.vertices + off[:, None] * n
+    v_posed, h = repose(v, canon.faces, canon, target, ArapParams(handle_dist_m=0.02, snap_m=0.01))
+    assert len(h) == len(v)                                              # all within 2 cm: all handles
+    np.testing.assert_allclose(v_posed[~loose], target.vertices[~loose], atol=1e-6)
+    n_t = vertex_normals(target.vertices, target.faces)
+    expected = target.vertices[loose] + 0.015 * n_t[loose]
+    assert np.median(np.linalg.norm(v_posed[loose] - expected, axis=1)) < 3e-3
+    with pytest.raises(ValueError, match="snap_m"):
+        ArapParams(snap_m=-1.0)
 
 
 def test_select_handles_by_distance_and_budget():

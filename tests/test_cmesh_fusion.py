@@ -60,10 +60,11 @@ def test_fuse_clouds_in_a_static_pose_keeps_the_surface():
     cam_json = CAMERA.to_json()
     cv, cf, _, _ = triangulate_depth(np.rint(depth * 1000).astype(np.uint16), cam_json)
     body = identity_body(*sphere(0.28, 20))
-    V, F, _ = fuse_clouds([(cv, cf)] * 2, [body] * 2, body, CAMERA, FusionParams())
-    assert len(F) > 100
-    err = np.abs(np.linalg.norm(V - CENTRE, axis=1) - 0.3)
-    assert np.percentile(err, 95) < 0.005 and err.max() < 0.02
+    for n_frames in (2, 1):  # one frame alone fuses too (open3d's weight threshold, issue 6)
+        V, F, _ = fuse_clouds([(cv, cf)] * n_frames, [body] * n_frames, body, CAMERA, FusionParams())
+        assert len(F) > 100
+        err = np.abs(np.linalg.norm(V - CENTRE, axis=1) - 0.3)
+        assert np.percentile(err, 95) < 0.005 and err.max() < 0.02
     assert camera_from_meta({"camera": cam_json}) == CAMERA
     with pytest.raises(ValueError, match="camera must hold"):
         camera_from_meta({"camera": {"fx": 1.0}})

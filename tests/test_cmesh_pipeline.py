@@ -20,12 +20,14 @@ CLOTH_M = 0.015  # the "clothes": the body surface pushed out by 1.5 cm
 TRANS = np.array([0.0, 0.1, 2.5])
 
 
-def clothed(model, pose, betas, trans):
+def clothed(model, pose, betas, trans, bare=None):
+    """The body pushed out by CLOTH_M, except at the ``bare`` (N,) bool vertices."""
     v = model.forward(pose, betas, trans).vertices[0]
-    return v + CLOTH_M * vertex_normals(v, model.faces)
+    off = CLOTH_M if bare is None else np.where(bare, 0.0, CLOTH_M)[:, None]
+    return v + off * vertex_normals(v, model.faces)
 
 
-def sequence(model, betas, turns_rad, rng):
+def sequence(model, betas, turns_rad, rng, bare=None):
     """Ground-truth states (used as the 'tracked' body) and depth point-cloud meshes."""
     states, clouds = [], []
     for ang in turns_rad:
@@ -34,7 +36,7 @@ def sequence(model, betas, turns_rad, rng):
         pose[16 * 3 + 2], pose[17 * 3 + 2] = -1.1, 1.1   # arms down, an A pose
         pose[:3] = (Rotation.from_rotvec([0.0, ang, 0.0]) * R_CAM_FROM_MODEL).as_rotvec()
         out = model.forward(pose, betas, TRANS)
-        depth = render_depth(clothed(model, pose, betas, TRANS), model.faces, KINECT_V2).depth_m
+        depth = render_depth(clothed(model, pose, betas, TRANS, bare), model.faces, KINECT_V2).depth_m
         v, f, n, _ = triangulate_depth(depth_to_mm(depth), KINECT_V2.to_json())
         states.append({"pose": pose, "betas": betas, "trans": TRANS, "joints": out.joints[0],
                        "flagged": np.array(False)})
@@ -97,3 +99,35 @@ def test_motion_only_subject_still_gets_a_consensus_mesh(toy):
     gt = clothed(model, c["front_pose"], c["betas"], c["trans"])
     front = cm.vertices[:, 2] < TRANS[2] - 0.05   # the side the camera saw
     assert np.median(distances_to(cm.vertices[front], gt, model.faces)) < 0.5 * CLOTH_M
+
+
+def test_consensus_mesh_in_the_body_topology_beats_the_body_on_the_figures(default_model_arrays):
+    """Issue 6 on the default body model (closed): the consensus mesh takes the body's topology,
+    is one closed 2-manifold, and is nearer a clothed turntable's surface than the body, also
+    reposed to another pose (outputs.md figures, ground-truth states)."""
+    from stages.evaluate.evaluate import evaluate_gt
+
+    arrays = default_model_arrays
+    model = BodyModel.from_arrays(arrays)
+    rng = np.random.default_rng(3)
+    betas = np.zeros(10)
+    bare = poisson.extremity_mask(model.weights, [model.joint_names.index(j) for j in poisson.EXTREMITY_JOINTS],
+                                  0.5)                                  # hands and feet: no clothes
+    states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng, bare)
+    r, fu, cm = build(arrays, states, clouds, "turntable")
+    assert fu["back"] is not None
+    np.testing.assert_array_equal(cm.faces, model.faces)
+    assert is_closed_manifold(cm.vertices, cm.faces)
+    c = r["canon"]
+    gt = clothed(model, c["front_pose"], c["betas"], c["trans"], bare)
+    err = np.linalg.norm(cm.vertices - gt, axis=1)   # vertex i over body vertex i: a direct comparison
+    assert np.median(err[~bare]) < 0.25 * CLOTH_M and np.median(err[bare]) == 0.0
+    # reposed to two other frames (snap_m=0: keep every offset; these clothes are 1.5 cm everywhere)
+    frames = [2, 7]
+    posed = [arap.run(arap.ArapParams(snap_m=0.0), cmesh=cm, canon=c, state=states[t], model=arrays)
+             ["cmesh_posed"].vertices for t in frames]
+    body = [model.forward(states[t]["pose"], betas, TRANS).vertices[0] for t in frames]
+    truth = [clothed(model, states[t]["pose"], betas, TRANS, bare) for t in frames]
+    m = evaluate_gt(body, posed, truth)
+    red = m["reduction_pct"]
+    assert red["50"] > 50 and red["75"] > 50 and red["95"] > 15, red

@@ -6,7 +6,7 @@ from stages.body.model import BodyModel
 from stages.body.names import JOINT_INDEX
 from stages.body.toy import make_toy_model
 from stages.cmesh.retrieve import (RetrieveParams, nearest_frames, retrieve, run, source_sequences,
-                                   turn_root, up_axis)
+                                   turn_root, up_axis, well_fitted)
 
 # The body model's frame is Y up, the camera's y down: turning 180 degrees about x stands
 # the body upright in the camera frame, facing the camera.
@@ -100,3 +100,21 @@ def test_nearest_frames_validation():
     with pytest.raises(ValueError, match="k must be"):
         nearest_frames(c, c[0], 0, 0)
     assert nearest_frames(c, c[0], 9, 0).tolist() == [0, 1, 2, 3]
+
+
+def test_badly_fitted_frames_are_not_retrieved(model):
+    """A frame the tracker fits several times worse than the sequence's good frames is left out."""
+    rng = np.random.default_rng(5)
+    states = turntable_states(model, 36, rng)
+    for t, s in enumerate(states):
+        s["residual_m"] = np.asarray(0.012 + 0.001 * (t % 3))
+    states[1]["residual_m"] = np.asarray(0.04)
+    states[17]["residual_m"] = np.asarray(0.05)
+    _, sel = retrieve({"tt": states}, {"tt": {"kind": "turntable"}}, RetrieveParams())
+    front, back = [f for _, f in sel["front"]], [f for _, f in sel["back"]]
+    assert 1 not in front and 17 not in back and len(front) == len(back) == 5
+    _, sel = retrieve({"tt": states}, {"tt": {"kind": "turntable"}}, RetrieveParams(max_residual_factor=0))
+    assert 1 in [f for _, f in sel["front"]]
+    assert well_fitted([None, 0.01, 0.05], np.ones(3, bool), 1.5).tolist() == [True, True, False]
+    with pytest.raises(ValueError, match="max_residual_factor"):
+        RetrieveParams(max_residual_factor=-1)

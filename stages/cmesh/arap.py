@@ -2,9 +2,12 @@
 (paper section 5, "Repositioning of Consensus Mesh").
 
 Consensus-mesh vertices that lie close to the body model in the canonical pose are
-handles; each handle follows the body's skinning to the frame's pose (through its
-nearest body vertex, ``skinning.transfer_points``); open3d's
-``deform_as_rigid_as_possible`` moves the rest. Camera frame, metres, OpenCV axes.
+handles; each handle follows the body's skinning to the frame's pose
+(``skinning.transfer_points``); open3d's ``deform_as_rigid_as_possible`` moves the rest.
+A consensus mesh in the body model's topology (``poisson.PoissonParams.topology="body"``,
+recognised by its vertex count) has vertex i follow body vertex i, and its handles nearer
+their body vertex than ``snap_m`` land on it; any other mesh follows the nearest body
+vertices. Camera frame, metres, OpenCV axes.
 """
 
 from __future__ import annotations
@@ -22,13 +25,19 @@ from stages.o3d import o3d
 
 @dataclass(frozen=True)
 class ArapParams:
-    handle_dist_m: float = 0.02   # a consensus vertex within this of the body surface is a handle
+    handle_dist_m: float = 0.02   # a consensus vertex within this of the body surface (body topology:
+                                  # of its own body vertex) is a handle
     max_handles: int = 0          # keep at most this many handles, evenly spread (0: all)
     iterations: int = 10          # ARAP local/global iterations
+    snap_m: float = 0.02          # consensus mesh in the body's topology: a handle whose offset from its
+                                  # body vertex is shorter than this goes to that body vertex (the paper's
+                                  # "highly aligned" vertices); a longer offset is kept (0: all kept)
 
     def __post_init__(self) -> None:
         if not self.handle_dist_m > 0:
             raise ValueError(f"ArapParams.handle_dist_m must be > 0, got {self.handle_dist_m}")
+        if self.snap_m < 0:
+            raise ValueError(f"ArapParams.snap_m must be >= 0, got {self.snap_m}")
         if self.max_handles < 0 or self.iterations < 1:
             raise ValueError(f"ArapParams needs max_handles >= 0 and iterations >= 1, got "
                              f"{self.max_handles}, {self.iterations}")
@@ -58,10 +67,14 @@ def select_handles(vertices: np.ndarray, body: PosedBody, params: ArapParams) ->
     v = np.asarray(vertices, np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices must be (V, 3), got {v.shape}")
-    idx = np.flatnonzero(surface_distance(v, body) <= params.handle_dist_m)
-    if params.max_handles and len(idx) > params.max_handles:
-        idx = idx[np.linspace(0, len(idx) - 1, params.max_handles).round().astype(np.int64)]
-    return idx.astype(np.int64)
+    return _spread(np.flatnonzero(surface_distance(v, body) <= params.handle_dist_m), params.max_handles)
+
+
+def _spread(idx: np.ndarray, budget: int) -> np.ndarray:
+    """(H,) int64: ``idx``, or an evenly strided ``budget`` of them when budget > 0 and exceeded."""
+    if budget and len(idx) > budget:
+        idx = idx[np.linspace(0, len(idx) - 1, budget).round().astype(np.int64)]
+    return np.asarray(idx, np.int64)
 
 
 def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -127,11 +140,28 @@ def repose(vertices: np.ndarray, faces: np.ndarray, canonical: PosedBody, target
         and the mesh then follows the skinning vertex by vertex)
     """
     v = np.asarray(vertices, np.float64)
-    handles = select_handles(v, canonical, params)
+    # a consensus mesh in the body's topology (poisson.PoissonParams.topology="body"): vertex i
+    # follows body vertex i's skinning; any other mesh: each vertex follows its nearest body vertex
+    own = len(v) == len(canonical.vertices)
+    if own:
+        near = np.flatnonzero(np.linalg.norm(v - canonical.vertices, axis=1) <= params.handle_dist_m)
+        handles = _spread(near, params.max_handles)
+    else:
+        handles = select_handles(v, canonical, params)
     if len(handles) == 0:
-        moved, _, _ = transfer_points(v, canonical, target)
+        moved, _, _ = transfer_points(v, canonical, target, index=np.arange(len(v)) if own else None)
         return moved, handles
-    targets, _, _ = transfer_points(v[handles], canonical, target)
+    if own:
+        # where the consensus mesh lies within snap_m of the body, the tracked body (fitted to
+        # this very frame's points) is taken as right: a tracker that refits the shape every
+        # frame absorbs tight clothes, and adding the canonical frame's offset again there
+        # counts them twice (measured: docs/cmesh.md)
+        offset = v[handles] - canonical.vertices[handles]
+        keep = (np.linalg.norm(offset, axis=1) >= params.snap_m)[:, None]
+        targets, _, _ = transfer_points(canonical.vertices[handles] + keep * offset, canonical, target,
+                                        index=handles)
+    else:
+        targets, _, _ = transfer_points(v[handles], canonical, target)
     # open3d's ARAP starts from the rest shape: move it rigidly onto the handles' targets
     # first (ARAP's energy is rigid-invariant), so the iterations spend themselves on the
     # articulation, not on a global turn of the subject

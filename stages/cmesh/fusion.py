@@ -93,6 +93,7 @@ def integrate_depths(depths: list[np.ndarray], camera: Camera, params: FusionPar
     # it a sphere's fused surface is offset by half a pixel towards -x, -y)
     K = core.Tensor(np.array([[camera.fx, 0, camera.cx + 0.5], [0, camera.fy, camera.cy + 0.5], [0, 0, 1]]))
     T_cam_from_world = core.Tensor(np.eye(4))
+    n_integrated = 0
     for d in depths:
         d = np.ascontiguousarray(d, np.float32)
         if d.shape != (camera.height, camera.width):
@@ -103,10 +104,12 @@ def integrate_depths(depths: list[np.ndarray], camera: Camera, params: FusionPar
         blocks = vbg.compute_unique_block_coordinates(
             img, K, T_cam_from_world, 1.0, params.depth_max_m, params.trunc_voxels)
         vbg.integrate(blocks, img, K, T_cam_from_world, 1.0, params.depth_max_m, params.trunc_voxels)
-    if vbg.hashmap().size() == 0:
+        n_integrated += 1
+    if n_integrated == 0 or vbg.hashmap().size() == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3))
     # weight_threshold: open3d's default (3) drops surfaces seen in fewer than 3 frames
-    mesh = vbg.extract_triangle_mesh(weight_threshold=params.min_weight).to_legacy()
+    # (a voxel of one map has weight 1: never ask for more views than there were)
+    mesh = vbg.extract_triangle_mesh(weight_threshold=min(params.min_weight, n_integrated - 0.5)).to_legacy()
     v = np.asarray(mesh.vertices, np.float64).copy()
     f = np.asarray(mesh.triangles, np.int32).copy()
     if len(f) == 0:

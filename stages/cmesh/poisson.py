@@ -11,7 +11,7 @@ Camera frame, metres, OpenCV axes throughout.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import numpy as np
@@ -23,6 +23,7 @@ from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
+from stages.cmesh.displace import displaced, harmonic_fill, ray_offsets
 from stages.cmesh.skinning import posed_bodies, transfer_points
 from stages.o3d import o3d
 
@@ -34,6 +35,11 @@ class PoissonParams:
     extremity_weight: float = 0.5   # a body vertex whose weight on hand/foot joints exceeds this is taken from the body
     target_vertices: int = 8000     # decimate the result to about this many vertices (0: keep)
     backend: str = "open3d"         # screened Poisson implementation: "open3d" or "pymeshlab"
+    topology: str = "body"          # "body": the Poisson surface sampled at the body model's vertices
+                                    # (displace.py); "poisson": the Poisson surface's own vertices
+    inside_m: float = 0.03          # offsets along the body normal are sought from this far inside ...
+    outside_m: float = 0.10         # ... to this far outside the body surface
+    min_cos: float = 0.5            # a surface counts only where it faces like the body (cosine of normals)
 
     def __post_init__(self) -> None:
         if not 4 <= self.depth <= 12:
@@ -42,6 +48,10 @@ class PoissonParams:
             raise ValueError(f"PoissonParams.cover_radius_m must be > 0, got {self.cover_radius_m}")
         if self.backend not in ("open3d", "pymeshlab"):
             raise ValueError(f"PoissonParams.backend must be 'open3d' or 'pymeshlab', got {self.backend!r}")
+        if self.topology not in ("body", "poisson"):
+            raise ValueError(f"PoissonParams.topology must be 'body' or 'poisson', got {self.topology!r}")
+        if not (self.inside_m > 0 and self.outside_m > 0):
+            raise ValueError(f"PoissonParams.inside_m and outside_m must be > 0, got {self.inside_m}, {self.outside_m}")
         if self.target_vertices < 0:
             raise ValueError(f"PoissonParams.target_vertices must be >= 0, got {self.target_vertices}")
 
@@ -99,6 +109,9 @@ def assemble_points(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices
     N = np.concatenate(nrm) if nrm else np.zeros((0, 3))
     if P.shape != N.shape:
         raise ValueError(f"surface points {P.shape} and normals {N.shape} disagree")
+    # a fused vertex of no triangle (or of degenerate ones only) has no normal: Poisson calls it bad data
+    good = np.isfinite(P).all(axis=1) & (np.linalg.norm(N, axis=1) > 1e-6)
+    P, N = P[good], N[good]
     if len(P):
         _, nearest_body = KDTree(bv).query(P, k=1)
         keep = ~ext[nearest_body]
@@ -193,14 +206,16 @@ def is_closed_manifold(vertices: np.ndarray, faces: np.ndarray) -> bool:
     return bool(om.is_vertex_manifold())
 
 
-def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Clean a Poisson surface to one closed 2-manifold component.
 
     Keeps the largest component; while it is not closed and manifold (a few edges of
     marching cubes' ambiguous cells are shared by four faces), repairs non-manifold edges
     and vertices, closes the holes that leaves and re-winds the faces coherently
     (pymeshlab; measured here: a closed hole was sometimes wound backwards), then keeps the largest
-    component again; at most ``rounds`` times.
+    component again; from the second round on, the faces within two rings of any edge still
+    defective are cut out first (a hole pinched at a vertex, which hole closing refuses);
+    at most ``rounds`` times.
 
     Raises
     ------
@@ -208,9 +223,11 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 3) -> tu
         when the repaired surface still is not a closed 2-manifold.
     """
     v, f = largest_component(vertices, faces)
-    for _ in range(rounds):
+    for r in range(rounds):
         if is_closed_manifold(v, f):
             return v, f
+        if r:  # a previous round left a defect it cannot mend: cut it out (two rings) and close again
+            v, f = largest_component(v, _drop_around(f, _defect_vertices(f), rings=2))
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
         ms.set_selection_none(allfaces=True, allverts=True)  # hole closing must not see stray flags
@@ -225,6 +242,27 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 3) -> tu
         raise ValueError(f"Poisson surface ({len(v)} vertices, {len(f)} faces) is not a closed "
                          f"2-manifold after {rounds} rounds of repair")
     return v, f
+
+
+def _defect_vertices(faces: np.ndarray) -> np.ndarray:
+    """(K,) int64: vertices of edges that are not shared by exactly two faces wound oppositely."""
+    f = np.asarray(faces, np.int64)
+    n = int(f.max()) + 1
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    _, inv, cnt = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_inverse=True, return_counts=True)
+    _, dinv, dcnt = np.unique(a * n + b, return_inverse=True, return_counts=True)
+    bad = (cnt[inv] != 2) | (dcnt[dinv] > 1)
+    return np.unique(np.concatenate([a[bad], b[bad]]))
+
+
+def _drop_around(faces: np.ndarray, vertices: np.ndarray, rings: int) -> np.ndarray:
+    """The faces that do not touch ``vertices`` or their ``rings``-ring neighbourhood."""
+    f = np.asarray(faces, np.int64)
+    mark = np.zeros(int(f.max()) + 1, bool)
+    mark[np.asarray(vertices, np.int64)] = True
+    for _ in range(rings):
+        mark[f[mark[f].any(axis=1)].ravel()] = True
+    return f[~mark[f].any(axis=1)]
 
 
 def decimate_closed(vertices: np.ndarray, faces: np.ndarray, target_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -299,6 +337,18 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
                    canon: Mapping[str, np.ndarray]) -> Mesh:
     """The subject's consensus mesh from its fused front and back surfaces.
 
+    1. The back surface is carried to the front pose; both are wound outwards.
+    2. Offsets along the body normals to them (``displace.ray_offsets``); where neither
+       answers (the profiles), offsets interpolated over the body (``harmonic_fill``);
+       hands and feet get offset 0 (from the body model).
+    3. Screened Poisson of the fused points (not on hands and feet) plus the displaced body
+       where no fused point is near (the filled profiles, hands and feet), cleaned to one
+       closed 2-manifold component.
+    4. ``topology="body"``: the body model's vertices moved along their normals onto that
+       surface (offsets of step 2 where a ray misses it; 0 on hands and feet): the body's
+       closed topology, vertex i over body vertex i. ``topology="poisson"``: the Poisson
+       surface itself, decimated to ``target_vertices``.
+
     Parameters
     ----------
     front : Mesh in the front canonical pose (vertex normals out of the body)
@@ -311,7 +361,11 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
     """
     body_front, body_back = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
                                          canon["betas"], canon["trans"])
-    surfaces = []
+    bv, faces = body_front.vertices, body_front.faces
+    bn = vertex_normals(bv, faces)
+    ext = extremity_mask(model.weights, [model.joint_names.index(j) for j in EXTREMITY_JOINTS],
+                         params.extremity_weight)
+    surfaces, meshes = [], []
     for mesh, body in ((front, body_front), (back, body_back)):
         if mesh is None:
             continue
@@ -320,9 +374,15 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
             n = vertex_normals(mesh.vertices, mesh.faces)
         p, n, _ = transfer_points(mesh.vertices, body, body_front, normals=n)
         surfaces.append((p, n))
-    ext = extremity_mask(model.weights, [model.joint_names.index(j) for j in EXTREMITY_JOINTS],
-                         params.extremity_weight)
-    v, f = consensus_surface(surfaces, body_front.vertices, body_front.faces, ext, params)
+        meshes.append((p, mesh.faces))
+    d, hit = ray_offsets(bv, bn, meshes, params.inside_m, params.outside_m, params.min_cos)
+    d = harmonic_fill(np.where(ext, 0.0, d), hit | ext, faces)
+    filled = displaced(bv, bn, d)
+    keep_v = params.target_vertices if params.topology == "poisson" else 0
+    v, f = consensus_surface(surfaces, filled, faces, ext, replace(params, target_vertices=keep_v))
+    if params.topology == "body" and is_closed_manifold(bv, faces):
+        d_s, hit_s = ray_offsets(bv, bn, [(v, f)], params.inside_m, params.outside_m, params.min_cos)
+        v, f = displaced(bv, bn, np.where(ext, 0.0, np.where(hit_s, d_s, d))), np.asarray(faces, np.int32)
     return Mesh(v, f, vertex_normals=vertex_normals(v, f).astype(np.float32))
 
 

@@ -123,6 +123,26 @@ def nearest_frames(candidates: np.ndarray, target: np.ndarray, k: int, pivot: in
     return order[: min(k, int(ok.sum()))].astype(np.int64)
 
 
+def well_fitted(residuals: list, valid: np.ndarray, factor: float) -> np.ndarray:
+    """(T,) bool: frames whose tracking residual is within ``factor`` times the 25th percentile
+    of the valid frames' residuals (a tracker that lost the subject in the turn fits it
+    several times worse; un-posing such a frame's cloud would fuse it in the wrong place).
+
+    Parameters
+    ----------
+    residuals : T floats (metres) or None (unknown: the frame passes)
+    valid : (T,) bool, the frames the percentile is taken over
+    factor : 0 disables the gate
+    """
+    r = np.array([np.nan if x is None else float(np.asarray(x)) for x in residuals], np.float64)
+    ok = np.ones(len(r), bool)
+    known = np.isfinite(r) & np.asarray(valid, bool)
+    if factor <= 0 or not known.any():
+        return ok
+    limit = factor * np.percentile(r[known], 25)
+    return ~(np.isfinite(r) & (r > limit))
+
+
 def _joints(joints: np.ndarray) -> np.ndarray:
     J = np.asarray(joints, np.float64)
     if J.ndim != 2 or J.shape[1] != 3:
@@ -136,10 +156,14 @@ class RetrieveParams:
     n_frames: int = 5              # frames retrieved per canonical pose (paper: 5)
     back_angle_deg: float = 180.0  # the back canonical pose: root turned by this about the vertical
     max_facing_deg: float = 60.0   # a retrieved frame faces within this of its canonical pose
+    max_residual_factor: float = 1.5  # a retrieved frame's tracking residual is at most this times the
+                                      # 25th percentile of the source frames' (0: no such gate)
 
     def __post_init__(self) -> None:
         if self.n_frames < 1:
             raise ValueError(f"RetrieveParams.n_frames must be >= 1, got {self.n_frames}")
+        if self.max_residual_factor < 0:
+            raise ValueError(f"RetrieveParams.max_residual_factor must be >= 0, got {self.max_residual_factor}")
         if not 0 < self.max_facing_deg <= 180:
             raise ValueError(f"RetrieveParams.max_facing_deg must be in (0, 180], got {self.max_facing_deg}")
 
@@ -178,9 +202,10 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
         back pose shares the front's betas and trans), front_joints (24, 3), back_joints (24, 3)
     selection : json dict: {"source": "turntable" | "motion", "sequences": [...],
         "front": [[sequence, frame], ...], "back": [[sequence, frame], ...]}, nearest first.
-        Only frames facing within ``max_facing_deg`` of a canonical pose are retrieved for
-        it, so "back" is empty for a subject that never turned away from the camera (a
-        front-facing cloud fused as a back would put a second, inside-out front in the mesh).
+        Only frames facing within ``max_facing_deg`` of a canonical pose, and tracked about as
+        well as the sequence's better frames (``well_fitted``), are retrieved for it, so
+        "back" is empty for a subject that never turned away from the camera (a front-facing
+        cloud fused as a back would put a second, inside-out front in the mesh).
     """
     kind, names = source_sequences(meta)
     missing = [n for n in names if not states.get(n)]
@@ -190,6 +215,7 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     frames = [states[n][i] for n, i in refs]
     joints = np.stack([np.asarray(s["joints"], np.float64) for s in frames])
     valid = np.array([not bool(np.asarray(s.get("flagged", False))) for s in frames])
+    valid &= well_fitted([s.get("residual_m") for s in frames], valid, params.max_residual_factor)
     first = frames[0]
     pelvis, neck = JOINT_INDEX["pelvis"], JOINT_INDEX["neck"]
     front_pose = np.asarray(first["pose"], np.float64)
