@@ -55,15 +55,21 @@ from stages.track.nricp import AlignParams, run_align  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
-MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
+MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
-# Mesh sequences: every 2nd frame (their own frame rate is not recorded; at step 1 the
-# motion between frames is about that of a 15-30 fps capture) from a frame where the
-# subject stands.
-MESHSEQ_STEP = {"pdance": 1, "pjump": 1}
-# Their own frames have the subject side-on to +Z; turned by this yaw (degrees, about the
-# vertical) the subject faces the camera, as the automatic initialisation expects.
-MESHSEQ_YAW = {"pdance": 90.0, "pjump": 90.0}
+# Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
+# frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to face the camera;
+# they start at a frame where the subject stands (the automatic initialisation's premise:
+# standing, arms down to T pose, facing the camera or away; pdance's frame 0 is a wide
+# dance pose, pjump's a crouch), and pjump (which jumps toward the camera) 3 m away so that
+# it stays in view. pjump's ground truth has no head: the tracked body's head counts in the
+# body -> ground-truth direction of the percentile Hausdorff distance.
+# Their scale is not a person's (pdance is 1.98 m tall, headless pjump 1.95 m): they are
+# scaled about their first frame's feet to 1.75 m (pdance) and 1.52 m (pjump, a 1.75 m
+# person without the head), inside the default body model's shape space.
+MESHSEQ = {"pdance": {"meshseq_start": 24, "yaw_deg": 90.0, "distance_m": 2.4},
+           "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0}}
+MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 
 
 class StageClock:
@@ -105,15 +111,28 @@ def timed_chain_steps(clock: StageClock):
             setattr(chain, k, v)
 
 
+def scaled_meshseq(path: Path, height_m: float) -> Path:
+    """A copy of a meshseq npz (Y up) scaled so that its first frame is ``height_m`` tall
+    (bench/out, written once)."""
+    out = MODEL_CACHE.parent / f"{path.stem}_{height_m:.2f}m.npz"
+    if not out.exists():
+        with np.load(path, allow_pickle=False) as z:
+            v, f = np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int32)
+        s = height_m / np.ptp(v[0, :, 1])
+        np.savez(out, vertices=(v * s).astype(np.float32), faces=f)
+    return out
+
+
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None) -> dict | None:
     """A sequence by name: a procedural motion of the body model, or pdance / pjump."""
-    if name in MESHSEQ_STEP:
-        path = MESHSEQ / f"{name}.npz"
+    if name in MESHSEQ:
+        path = MESHSEQ_DIR / f"{name}.npz"
         if not path.exists():
             print(f"{name}: {path} absent, skipped")
             return None
-        p = SynthParams(meshseq=path, n_frames=frames, meshseq_step=MESHSEQ_STEP[name], seed=0, subject=name,
-                        yaw_deg=yaw if yaw is not None else MESHSEQ_YAW[name])
+        opts = dict(MESHSEQ[name], **({} if yaw is None else {"yaw_deg": yaw}))
+        p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[name]), n_frames=frames, seed=0, subject=name,
+                        **opts)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
     return synth_run(p, model=model, sequence=name)
