@@ -1,35 +1,79 @@
-"""Benchmark of the consensus mesh (issue 6): build time, ARAP time, and quality.
+"""Benchmark of the consensus mesh (issue 6): quality against ground truth, build and ARAP times.
 
-Synthetic clothed subjects from ``stages.seq.synth`` (the default MakeHuman body model,
-Kinect v2 noise). The "tracked" body of every frame is the ground-truth body parameters
-(``gt_params``): this measures the consensus mesh itself, not tracking. Subject "tt" has
-a turntable and a motion sequence (the mesh comes from the turntable); subject "mo" has
-only a motion sequence. Quality is on the motion sequences: the figures of
-specs/outputs.md (stages.evaluate.evaluate.evaluate_gt) for the body model versus the
-consensus mesh reposed by ARAP, against the clothed ground truth.
+Subjects, each a turntable sequence (the consensus mesh is built from it) plus a motion
+sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.py):
 
-Usage: .venv/bin/python bench/cmesh.py [--repeats 3] [--frames 30]
-Times are wall-clock medians over repeats, with CPU time of this process beside them
-(the machine is shared with other engineers: wall time includes their load).
+- ``demo``: the default body model in shirt and trousers, the pipeline's demo subject
+  (turntable 36 frames, the ``demo`` motion);
+- ``dress``: the default body model in a dress (turntable 36 frames, the ``demo`` motion);
+- ``pdance``: ../shared/data/meshseq/pdance.npz (a real clothed mesh sequence, its own
+  topology), the turntable made from its first frame as the paper did with its ground truth,
+  the motion every 2nd frame.
+
+The body states that drive retrieve/fusion/poisson/arap are either the true parameters
+(``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
+(``tracked``: stages/track/chain.py frame by frame, initialised from markers.json when the
+sequence has one, without the SIHKS ``align`` step the pipeline runs before each frame).
+Quality is the figures of specs/outputs.md as the evaluate stage computes them
+(stages.evaluate.evaluate.evaluate_gt) for the tracked body versus the reposed consensus
+mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
+process's CPU time beside them (the machine is shared: wall time includes others' load).
+
+Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance] [--states true tracked]
+       [--frames 60] [--repeats 3]
 """
 
 from __future__ import annotations
 
-import argparse
-import time
+import os
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from runner.types import Mesh
-from stages.body.build_default import build_default_model
-from stages.cmesh import arap, fusion, poisson, retrieve
-from stages.cmesh.poisson import is_closed_manifold
-from stages.evaluate.evaluate import evaluate_gt
-from stages.seq.synth import SynthParams, meta_for, synthesise
-from stages.track.triangulate import triangulate_depth
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from stages.body.build_default import load_or_build_default  # noqa: E402
+from stages.body.model import BodyModel  # noqa: E402
+from stages.cmesh import arap, fusion, poisson, retrieve  # noqa: E402
+from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
+from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
+from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
+from stages.track import chain  # noqa: E402
+from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
+
+MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
+MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 
 
-def timed(fn, repeats):
+def subjects(n_frames: int) -> dict[str, dict[str, SynthParams]]:
+    """{subject: {sequence name: SynthParams}}: the turntable first, then the motion."""
+    out = {}
+    for subject, garment in (("demo", "shirt_trousers"), ("dress", "dress")):
+        out[subject] = {
+            f"{subject}_turntable": SynthParams(motion="turntable", n_frames=36, seed=1, subject=subject,
+                                                kind="turntable", garment=garment),
+            f"{subject}_motion": SynthParams(motion="demo", n_frames=n_frames, seed=0, subject=subject,
+                                             garment=garment)}
+    pdance = MESHSEQ / "pdance.npz"
+    if pdance.is_file():
+        out["pdance"] = {
+            "pdance_turntable": SynthParams(meshseq=pdance, motion="turntable", n_frames=36, seed=1,
+                                            subject="pdance", kind="turntable"),
+            "pdance_motion": SynthParams(meshseq=pdance, motion="demo", meshseq_step=2, n_frames=n_frames, seed=0,
+                                         subject="pdance")}
+    return out
+
+
+def timed(fn, repeats: int):
+    """(result of the last call, median wall s, median CPU s)."""
     walls, cpus, out = [], [], None
     for _ in range(repeats):
         w, c = time.perf_counter(), time.process_time()
@@ -39,87 +83,122 @@ def timed(fn, repeats):
     return out, float(np.median(walls)), float(np.median(cpus))
 
 
-def sequence(model, name, params):
-    s = synthesise(params, model)
-    meta = meta_for(params, name, len(s.depth_mm))
-    clouds = []
-    for d in s.depth_mm:
-        v, f, n, _ = triangulate_depth(d, meta["camera"])
-        clouds.append(Mesh(v, f, vertex_normals=n))
-    p = s.params
-    states = [{"pose": p["pose"][t], "betas": p["betas"], "trans": p["trans"][t], "joints": p["joints"][t],
-               "flagged": np.array(False)} for t in range(len(clouds))]
-    return {"meta": meta, "cloud": clouds, "state": states, "gt": s.gt}
+def sequence(model: dict, name: str, params: SynthParams) -> dict:
+    s = synth_run(params, model=model, sequence=name)
+    tri = [tri_run(TriangulateParams(), depth=d, meta=s["meta"]) for d in s["depth"]]
+    return {"meta": s["meta"], "markers": s["markers"], "gt": s["gt"], "gt_params": s["gt_params"],
+            "cloud": [t["mesh"] for t in tri], "cloud_sub": [t["mesh_sub"] for t in tri]}
 
 
-def build(model, seqs, repeats):
-    state = {k: s["state"] for k, s in seqs.items()}
+def true_states(seq: dict) -> list[dict]:
+    p = seq["gt_params"]
+    return [{"pose": p["pose"][t], "betas": p["betas"], "trans": p["trans"][t], "joints": p["joints"][t],
+             "flagged": np.array(False)} for t in range(len(seq["cloud"]))]
+
+
+def tracked_states(bm: BodyModel, seq: dict) -> tuple[list[dict], float]:
+    """The tracking chain frame by frame (no SIHKS align step); (states, median s per frame)."""
+    params, states, secs = chain.TrackParams(), [], []
+    for t, cloud in enumerate(seq["cloud_sub"]):
+        w = time.perf_counter()
+        if t == 0:
+            states.append(chain.initial_frame(bm, cloud, seq["markers"], 0, params))
+        else:
+            states.append(chain.track_frame(bm, states[-1], seq["cloud_sub"][t - 1], cloud, None, params))
+        secs.append(time.perf_counter() - w)
+    return states, float(np.median(secs))
+
+
+def build(model: dict, seqs: dict, states: dict, repeats: int) -> tuple[dict, dict, object, dict]:
+    """retrieve, fusion, poisson for one subject; (retrieve out, fusion out, cmesh, times)."""
     meta = {k: s["meta"] for k, s in seqs.items()}
     cloud = {k: s["cloud"] for k, s in seqs.items()}
-    times = {}
-    r, times["retrieve"], _ = timed(lambda: retrieve.run(retrieve.RetrieveParams(), state=state, meta=meta), repeats)
-    fu, times["fusion"], c_f = timed(lambda: fusion.run(fusion.FusionParams(), cloud=cloud, state=state, meta=meta,
-                                                         model=model, canon=r["canon"], selection=r["selection"]),
-                                     repeats)
-    cm, times["poisson"], c_p = timed(lambda: poisson.run(poisson.PoissonParams(), front=fu["front"], back=fu["back"],
-                                                          model=model, canon=r["canon"])["cmesh"], repeats)
-    times["cpu"] = c_f + c_p
-    return r, fu, cm, times
+
+    def once():
+        r = retrieve.run(retrieve.RetrieveParams(), state=states, meta=meta)
+        fu = fusion.run(fusion.FusionParams(), cloud=cloud, state=states, meta=meta, model=model,
+                        canon=r["canon"], selection=r["selection"])
+        cm = poisson.run(poisson.PoissonParams(), front=fu["front"], back=fu["back"], model=model,
+                         canon=r["canon"])["cmesh"]
+        return r, fu, cm
+
+    (r, fu, cm), wall, cpu = timed(once, repeats)
+    return r, fu, cm, {"wall": wall, "cpu": cpu}
 
 
-def evaluate(model, canon, cmesh, seq, repeats):
-    from stages.body.model import BodyModel
-    bm = BodyModel.from_arrays(model)
+def evaluate(model: dict, bm: BodyModel, r: dict, cmesh, seq: dict, states: list[dict],
+             params: arap.ArapParams) -> tuple[dict, float, float]:
+    """outputs.md figures of body vs reposed consensus mesh; (metrics, ARAP median wall, CPU s/frame)."""
     posed, walls, cpus = [], [], []
-    for st in seq["state"]:
-        out, w, c = timed(lambda: arap.run(arap.ArapParams(), cmesh=cmesh, canon=canon, state=st, model=model),
-                          repeats)
+    for st in states:
+        out, w, c = timed(lambda: arap.run(params, cmesh=cmesh, canon=r["canon"], state=st, model=model), 1)
         posed.append(out["cmesh_posed"].vertices)
         walls.append(w)
         cpus.append(c)
-    body = [bm.forward(s["pose"], s["betas"], s["trans"]).vertices[0] for s in seq["state"]]
+    body = [bm.forward(s["pose"], s["betas"], s["trans"]).vertices[0] for s in states]
     gt = [np.asarray(g.vertices, np.float64) for g in seq["gt"]]
     return evaluate_gt(body, posed, gt), float(np.median(walls)), float(np.median(cpus))
 
 
+def fmt(x, spec):
+    return "   n/a" if x is None else format(x, spec)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--frames", type=int, default=30, help="frames of each motion sequence")
+    ap.add_argument("--subjects", nargs="+", default=["demo", "dress", "pdance"])
+    ap.add_argument("--states", nargs="+", default=["true", "tracked"], choices=["true", "tracked"])
+    ap.add_argument("--frames", type=int, default=60, help="frames of each motion sequence")
+    ap.add_argument("--repeats", type=int, default=3, help="repeats of the build (median)")
+    ap.add_argument("--snap", type=float, nargs="+", default=[arap.ArapParams().snap_m],
+                    help="ArapParams.snap_m values to evaluate (metres)")
     args = ap.parse_args()
-    t0 = time.perf_counter()
-    model = build_default_model()
-    print(f"body model: {len(model['v_template'])} vertices (built in {time.perf_counter() - t0:.1f} s)")
-    betas = (0.5, -0.3, 0.2, 0, 0, 0, 0, 0, 0, 0)
-    subjects = {
-        "tt": {"tt_turntable": SynthParams(motion="turntable", n_frames=60, subject="tt", betas=betas, seed=1),
-               "tt_motion": SynthParams(motion="demo", n_frames=args.frames, subject="tt", betas=betas, seed=2)},
-        "mo": {"mo_motion": SynthParams(motion="arm_raise", n_frames=args.frames, subject="mo", garment="dress",
-                                        seed=3)},
-    }
-    print("tracked body = ground-truth parameters (tracking not in the loop)")
-    print(f"{'subject':8} {'source':9} {'cmesh V':>8} {'closed':>6} {'retrieve s':>10} {'fusion s':>9} "
-          f"{'poisson s':>9} {'build s':>8} {'cpu s':>6} {'arap s/frame':>12} {'arap cpu':>8}")
+    MODEL_CACHE.parent.mkdir(parents=True, exist_ok=True)
+    model = load_or_build_default(MODEL_CACHE)
+    bm = BodyModel.from_arrays(model)
+    specs = subjects(args.frames)
     rows = []
-    for subject, specs in subjects.items():
-        seqs = {name: sequence(model, name, p) for name, p in specs.items()}
-        r, fu, cm, times = build(model, seqs, args.repeats)
-        motion = next(n for n in seqs if "motion" in n)
-        figs, arap_wall, arap_cpu = evaluate(model, r["canon"], cm, seqs[motion], 1)
-        total = times["retrieve"] + times["fusion"] + times["poisson"]
-        print(f"{subject:8} {r['selection']['source']:9} {len(cm.vertices):8d} "
-              f"{str(is_closed_manifold(cm.vertices, cm.faces)):>6} {times['retrieve']:10.3f} {times['fusion']:9.2f} "
-              f"{times['poisson']:9.2f} {total:8.2f} {times['cpu']:6.2f} {arap_wall:12.3f} {arap_cpu:8.3f}")
-        rows.append((subject, motion, figs))
-    print("\nquality on the motion sequences (metres; reduction_pct = 100 (body - cmesh) / body)")
-    print(f"{'sequence':10} {'mesh':6} {'drift':>8} {'H50':>8} {'H75':>8} {'H95':>8}")
-    for subject, motion, figs in rows:
+    for subject in args.subjects:
+        if subject not in specs:
+            print(f"{subject}: skipped (no data)")
+            continue
+        seqs = {name: sequence(model, name, p) for name, p in specs[subject].items()}
+        turntable, motion = list(seqs)
+        for kind in args.states:
+            if kind == "true" and seqs[motion]["gt_params"] is None:
+                continue
+            if kind == "true":
+                states = {n: true_states(s) for n, s in seqs.items()}
+                track_s = None
+            else:
+                tracked = {n: tracked_states(bm, s) for n, s in seqs.items()}
+                states = {n: st for n, (st, _) in tracked.items()}
+                track_s = float(np.median([s for _, s in tracked.values()]))
+            r, fu, cm, times = build(model, seqs, states, args.repeats)
+            closed = is_closed_manifold(cm.vertices, cm.faces)
+            sel = r["selection"]
+            for snap in args.snap:
+                figs, aw, ac = evaluate(model, bm, r, cm, seqs[motion], states[motion], arap.ArapParams(snap_m=snap))
+                rows.append((subject, kind, snap, figs, times, aw, ac, closed, len(sel["front"]), len(sel["back"]),
+                             track_s))
+                print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
+    print("figures on the motion sequence (mm; red % = 100 (body - cmesh) / body, outputs.md reduction_pct)")
+    print(f"{'subject':7} {'states':7} {'snap':>4} {'mesh':5} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
+    for subject, kind, snap, figs, *_ in rows:
         for name in ("body", "cmesh"):
             f = figs[name]
             h = f["hausdorff_m"]
-            print(f"{motion:10} {name:6} {f['drift_mean_abs_m']:8.4f} {h['50']:8.4f} {h['75']:8.4f} {h['95']:8.4f}")
+            print(f"{subject:7} {kind:7} {snap * 100:4.1f} {name:5} {fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
+                  f"{h['50'] * 1000:6.2f} {h['75'] * 1000:6.2f} {h['95'] * 1000:6.2f}")
         red = figs["reduction_pct"]
-        print(f"{motion:10} {'red %':6} {red['drift']:8.1f} {red['50']:8.1f} {red['75']:8.1f} {red['95']:8.1f}")
+        print(f"{subject:7} {kind:7} {snap * 100:4.1f} {'red %':5} " + " ".join(fmt(red[k], "6.1f")
+                                                                           for k in ("drift", "50", "75", "95")))
+    print("\ntimes (s; medians; wall / CPU of this process)")
+    print(f"{'subject':7} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
+          f"{'arap/frame':>10} {'arap cpu':>8} {'track/frame':>11}")
+    for subject, kind, snap, figs, times, aw, ac, closed, nf, nb, track_s in rows:
+        print(f"{subject:7} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
+              f"{aw:10.3f} {ac:8.3f} {fmt(track_s, '11.2f')}")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.cmesh.displace import displaced, edge_graph, harmonic_fill, ray_offsets
+from stages.cmesh.displace import displaced, edge_graph, free_length, harmonic_fill, ray_offsets
 from stages.o3d import o3d
 
 
@@ -63,3 +63,16 @@ def test_ray_offsets_find_a_concentric_shell_and_skip_inward_facing_surfaces():
     assert not hit3.any()
     with pytest.raises(ValueError, match="matching"):
         ray_offsets(v, n[:5], [(shell, f)], 0.03, 0.1, 0.5)
+
+
+def test_free_length_is_the_gap_to_the_mesh_itself():
+    """Two parallel facing plates 4 cm apart: a plate's normal rays meet the other (larger) one at 4 cm."""
+    v, f = grid(5)
+    centre = v.mean(axis=0)
+    top = (v - centre) * 1.5 + centre + [0.0, 0.0, 0.04]
+    verts = np.concatenate([v, top])
+    faces = np.concatenate([f[:, ::-1], f + len(v)])        # lower plate faces +z, upper faces -z
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(v), 1)), np.tile([0.0, 0.0, -1.0], (len(v), 1))])
+    gap = free_length(verts, normals, faces)
+    np.testing.assert_allclose(gap[: len(v)], 0.04, atol=1e-6)
+    assert np.isinf(free_length(v, np.tile([0.0, 0.0, -1.0], (len(v), 1)), f)).all()  # nothing below

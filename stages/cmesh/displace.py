@@ -125,6 +125,26 @@ def ray_offsets(vertices: np.ndarray, normals: np.ndarray, surfaces: list[tuple[
     return np.where(ok, offset, 0.0), ok
 
 
+def free_length(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray, start_m: float = 1e-3) -> np.ndarray:
+    """(N,) float64 metres: how far each vertex's normal ray runs before it meets the mesh itself.
+
+    Rays start ``start_m`` out along the normal (off the vertex's own triangles); inf where the
+    ray leaves the mesh. Small for vertices inside a cavity (a mouth, an ear, an armpit),
+    which a clothed surface cannot be pushed out from by more than (half) this.
+
+    Parameters
+    ----------
+    vertices, normals : (N, 3) float, metres, unit outward normals; faces : (F, 3) int
+    """
+    v = np.asarray(vertices, np.float64)
+    n = np.asarray(normals, np.float64)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    rays = np.concatenate([v + start_m * n, n], axis=1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    return np.where(np.isfinite(t), t + start_m, np.inf)
+
+
 def displaced(vertices: np.ndarray, normals: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """(N, 3) float64: ``vertices + offset[:, None] * normals`` (metres, the vertices' frame)."""
     return np.asarray(vertices, np.float64) + np.asarray(offset, np.float64)[:, None] * np.asarray(normals, np.float64)

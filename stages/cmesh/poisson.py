@@ -2,10 +2,12 @@
 one closed surface (paper section 5, "Stitching everything together").
 
 The back surface (already re-posed to the front pose) joins the front surface; the body
-model in the front pose fills what neither covers (the left and right profiles) and
-replaces the hands and feet (which the sensor resolves poorly); screened Poisson
-reconstruction (pymeshlab) closes the surface, which is then cleaned to one closed
-2-manifold component and decimated to a vertex budget (the ARAP repose costs per vertex).
+model in the front pose, pushed out by offsets interpolated from the fused surfaces, fills
+what neither covers (the left and right profiles) and replaces the hands and feet (which
+the sensor resolves poorly); screened Poisson reconstruction closes the surface, which is
+cleaned to one closed 2-manifold component. By default (``topology="body"``) the consensus
+mesh is that surface sampled at the body model's vertices (``displace.py`` says why);
+``topology="poisson"`` keeps the Poisson surface's own vertices, decimated to a budget.
 Camera frame, metres, OpenCV axes throughout.
 """
 
@@ -23,7 +25,7 @@ from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
-from stages.cmesh.displace import displaced, harmonic_fill, ray_offsets
+from stages.cmesh.displace import displaced, free_length, harmonic_fill, ray_offsets
 from stages.cmesh.skinning import posed_bodies, transfer_points
 from stages.o3d import o3d
 
@@ -375,14 +377,20 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
         p, n, _ = transfer_points(mesh.vertices, body, body_front, normals=n)
         surfaces.append((p, n))
         meshes.append((p, mesh.faces))
+    # a vertex whose normal ray meets the body itself (a cavity such as the mouth, an armpit, between
+    # touching thighs) is pushed out by at most half that gap: its ray would otherwise reach the
+    # clothes of the other side
+    room = 0.5 * free_length(bv, bn, faces)
     d, hit = ray_offsets(bv, bn, meshes, params.inside_m, params.outside_m, params.min_cos)
-    d = harmonic_fill(np.where(ext, 0.0, d), hit | ext, faces)
+    hit &= d <= room
+    d = np.minimum(harmonic_fill(np.where(ext, 0.0, d), hit | ext, faces), room)
     filled = displaced(bv, bn, d)
     keep_v = params.target_vertices if params.topology == "poisson" else 0
     v, f = consensus_surface(surfaces, filled, faces, ext, replace(params, target_vertices=keep_v))
     if params.topology == "body" and is_closed_manifold(bv, faces):
         d_s, hit_s = ray_offsets(bv, bn, [(v, f)], params.inside_m, params.outside_m, params.min_cos)
-        v, f = displaced(bv, bn, np.where(ext, 0.0, np.where(hit_s, d_s, d))), np.asarray(faces, np.int32)
+        d = np.where(ext, 0.0, np.minimum(np.where(hit_s, d_s, d), room))
+        v, f = displaced(bv, bn, d), np.asarray(faces, np.int32)
     return Mesh(v, f, vertex_normals=vertex_normals(v, f).astype(np.float32))
 
 
