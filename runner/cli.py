@@ -76,7 +76,8 @@ def _context(args: argparse.Namespace):
     root = project_root(pipeline_path)
     spec = registry_spec(root, args.registry)
     registry = load_registry(spec, root)
-    pipeline = load_pipeline(pipeline_path, registry, [Path(p) for p in (getattr(args, "input", None) or [])])
+    pipeline = load_pipeline(pipeline_path, registry, [Path(p) for p in (getattr(args, "input", None) or [])],
+                             getattr(args, "set", None) or [])
     return root, spec, registry, pipeline
 
 
@@ -230,6 +231,9 @@ def _parser() -> argparse.ArgumentParser:
             sp.add_argument("--frames", metavar="START:STOP", help="a slice of every sequence's frames")
             sp.add_argument("--cache", default=".cache", help="cache folder (default .cache)")
             sp.add_argument("--jobs", type=int, default=None, help="workers (default: the number of cores)")
+            sp.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE",
+                            help="override a stage parameter of pipeline.yaml (repeatable), "
+                                 "e.g. --set source.subject=alice for an MCAP recording")
 
     r = sub.add_parser("run", help="run the pipeline and export its results")
     common(r)

@@ -187,8 +187,47 @@ def _exports(raw: Any, nodes: dict[str, NodeSpec], registry: Registry, problems:
     return out
 
 
-def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = None) -> Pipeline:
+def apply_overrides(raw: dict, overrides: list[str], problems: list[str]) -> dict:
+    """A copy of the parsed pipeline.yaml with ``--set NODE.PARAM=VALUE`` applied.
+
+    NODE is ``source`` or a name under ``stages:``; VALUE is read as a YAML scalar (so
+    ``2``, ``0.5``, ``true`` and ``alice`` get their natural types) and is then checked
+    like any parameter in the file.
+    """
+    out = dict(raw)
+    for item in overrides:
+        target, eq, text = str(item).partition("=")
+        node, dot, param = target.strip().partition(".")
+        if not eq or not dot or not node or not param or not _NAME.match(param):
+            problems.append(f"--set {item!r}: expected NODE.PARAM=VALUE (e.g. source.subject=alice)")
+            continue
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError:
+            value = text
+        if isinstance(value, (dict, list)):
+            problems.append(f"--set {item!r}: VALUE must be a single value, not a YAML {type(value).__name__}")
+            continue
+        stages = out.get("stages") if isinstance(out.get("stages"), dict) else {}
+        if node != SOURCE and node not in stages:
+            problems.append(f"--set {item!r}: no stage named {node!r} in pipeline.yaml")
+            continue
+        entry = out.get("source") if node == SOURCE else stages[node]
+        entry = dict(entry) if isinstance(entry, dict) else {}
+        params = entry.get("params") if isinstance(entry.get("params"), dict) else {}
+        entry["params"] = {**params, param: value}
+        if node == SOURCE:
+            out["source"] = entry
+        else:
+            out["stages"] = {**stages, node: entry}
+    return out
+
+
+def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = None,
+                  overrides: list[str] | None = None) -> Pipeline:
     """Read and validate pipeline.yaml (and the --input paths) against ``registry``.
+
+    ``overrides``: ``NODE.PARAM=VALUE`` strings (the CLI's ``--set``), applied before checking.
 
     Raises
     ------
@@ -204,6 +243,8 @@ def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = No
         raise SpecError([f"{path}: not valid YAML ({exc})"]) from None
     base = path.resolve().parent
     raw = _mapping(raw, str(path), problems)
+    if overrides:
+        raw = apply_overrides(raw, list(overrides), problems)
     _unknown_keys(raw, _TOP_KEYS, "pipeline.yaml", problems)
 
     nodes: dict[str, NodeSpec] = {}

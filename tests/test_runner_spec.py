@@ -134,3 +134,31 @@ def test_duplicate_input_names(tmp_path, capsys):
     b.mkdir(parents=True)
     code, err = _run_cli(tmp_path, capsys, textwrap.dedent(PIPELINE), "--input", str(a), "--input", str(b))
     assert code == 2 and "sequence name 'seq' appears more than once" in err
+
+
+@pytest.mark.parametrize("item,message", [
+    ("double.scale", "expected NODE.PARAM=VALUE"),
+    ("ghost.scale=2", "no stage named 'ghost'"),
+    ("double.scael=2", "stages.double.params: unknown parameter 'scael'"),
+    ("double.scale=fast", "stages.double.params.scale: expected float, got 'fast' (str)"),
+    ("double.scale=[1, 2]", "VALUE must be a single value"),
+])
+def test_bad_set_overrides_exit_2(tmp_path, capsys, item, message):
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--set", item)
+    assert code == 2 and message in err, err
+    assert not (tmp_path / "c").exists()
+
+
+def test_set_overrides_equal_an_edited_file(tmp_path):
+    reg = REGISTRY
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    over = load_pipeline(path, reg, overrides=["double.scale=3", "subject_shape.offset=0.5"])
+    edited = tmp_path / "edited.yaml"
+    edited.write_text(_edit(lambda d: (d["stages"]["double"]["params"].update(scale=3.0),
+                                       d["stages"]["subject_shape"].update(params={"offset": 0.5}))))
+    ref = load_pipeline(edited, reg)
+    assert over.nodes["double"].params == ref.nodes["double"].params
+    assert over.nodes["subject_shape"].params == ref.nodes["subject_shape"].params
+    assert over.nodes["double"].params != load_pipeline(path, reg).nodes["double"].params
+    assert yaml.safe_load(path.read_text()) == yaml.safe_load(PIPELINE)  # the file itself is untouched

@@ -232,7 +232,8 @@ def read_source(source: str | Path, params: IngestParams = IngestParams()) -> Se
     if path.suffix.lower() != ".mcap":
         return read_sequence_dir(path)
     if not params.subject:
-        raise SequenceError(path, "an MCAP recording needs the 'subject' parameter (command line or pipeline.yaml)")
+        raise SequenceError(path, "an MCAP recording needs the 'subject' parameter: add --set source.subject=NAME "
+                            "(and --set source.kind=turntable for a turntable) or set source.params in pipeline.yaml")
     if params.kind not in KINDS:
         raise SequenceError(path, f"parameter 'kind' must be one of {KINDS}, got {params.kind!r}")
     rec = read_mcap(path, params.topic, params.camera_topic)
