@@ -357,7 +357,9 @@ def _sequences(raw: dict, inputs: list[Path] | None, nodes: dict[str, NodeSpec],
             if not p.exists():
                 problems.append(f"--input {p}: file not found")
             elif src is not None:
-                seqs.append(SequenceSpec(p.resolve().name, src.stage, src.params, src.inputs, p.resolve()))
+                # a directory is named by its base name, a recording file by its stem (rec.mcap -> rec)
+                name = p.resolve().name if p.is_dir() else p.resolve().stem
+                seqs.append(SequenceSpec(name, src.stage, src.params, src.inputs, p.resolve()))
     else:
         entries = raw.get("sequences") or []
         if not isinstance(entries, list):

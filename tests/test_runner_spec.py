@@ -162,3 +162,17 @@ def test_set_overrides_equal_an_edited_file(tmp_path):
     assert over.nodes["subject_shape"].params == ref.nodes["subject_shape"].params
     assert over.nodes["double"].params != load_pipeline(path, reg).nodes["double"].params
     assert yaml.safe_load(path.read_text()) == yaml.safe_load(PIPELINE)  # the file itself is untouched
+
+
+def test_input_names_directories_by_name_files_by_stem(tmp_path, capsys):
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    (tmp_path / "walk").mkdir()
+    (tmp_path / "rec.mcap").write_bytes(b"")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "walk.mcap").write_bytes(b"")
+    p = load_pipeline(path, REGISTRY, [tmp_path / "walk", tmp_path / "rec.mcap"])
+    assert [s.name for s in p.sequences] == ["walk", "rec"]
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--input", str(tmp_path / "walk"),
+                         "--input", str(tmp_path / "other" / "walk.mcap"))
+    assert code == 2 and "sequence name 'walk' appears more than once" in err, err
