@@ -16,19 +16,25 @@ Pairs (need ../shared/data/meshseq/pdance.npz):
 
 from __future__ import annotations
 
-import argparse
-import time
-from dataclasses import replace
-from pathlib import Path
+import os
 
-import numpy as np
-import trimesh
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from runner.types import Mesh
-from stages.o3d import o3d
-from stages.track.meshops import vertex_normals
-from stages.track.nricp import NricpParams, nricp
-from stages.track.triangulate import subsample_mesh, triangulate_depth
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from runner.types import Mesh  # noqa: E402
+from stages.o3d import o3d  # noqa: E402
+from stages.track.meshops import vertex_normals  # noqa: E402
+from stages.track.nricp import NricpParams, nricp  # noqa: E402
+from stages.track.triangulate import subsample_mesh, triangulate_depth  # noqa: E402
 
 PDANCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshseq" / "pdance.npz"
 CAMERA = {"width": 512, "height": 424, "fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0}
@@ -87,6 +93,11 @@ def run_pair(label, sv, sf, tv, tf, repeats, params, gt=None):
     ow, oc, ores = report(f"ours ({len(diag['n_valid'])} solves)", ours, w, c, tv, tf, gt)
     ours2, w2, c2 = timed(lambda: nricp(src, dst, None, replace(params, n_steps=4, iters_per_step=2))[0], repeats)
     report("ours, 4 steps x 2 (chain's setting)", ours2, w2, c2, tv, tf, gt)
+    c2f = None
+    if len(sv) > 3000:
+        ours3, w3, c3 = timed(lambda: nricp(src, dst, None, replace(params, coarse_vertices=2000, fine_steps=1,
+                                                                    fine_iters=2))[0], repeats)
+        c2f = report("ours, coarse to fine (2000 + 2 full)", ours3, w3, c3, tv, tf, gt)
     s_mesh = trimesh.Trimesh(sv, sf, process=False)
     t_mesh = trimesh.Trimesh(tv, tf, process=False)
     # use_faces=False: closest points on faces need the rtree package, which is not installed;
@@ -94,6 +105,9 @@ def run_pair(label, sv, sf, tv, tf, repeats, params, gt=None):
     ref, w, c = timed(lambda: trimesh.registration.nricp_amberg(s_mesh, t_mesh, use_faces=False), max(1, repeats // 2))
     tw, tc, tres = report("trimesh nricp_amberg", ref, w, c, tv, tf, gt)
     print(f"  speed-up wall {tw / ow:5.1f}x, cpu {tc / oc:5.1f}x; residual ours/trimesh {ores / tres:4.2f}")
+    if c2f is not None:
+        print(f"  coarse to fine: speed-up wall {tw / c2f[0]:5.1f}x, cpu {tc / c2f[1]:5.1f}x; residual ours/trimesh "
+              f"{c2f[2] / tres:4.2f}")
 
 
 def main() -> None:

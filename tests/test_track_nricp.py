@@ -60,6 +60,18 @@ def test_recovers_a_known_smooth_deformation(pair):
     assert len(res) == len(diag["n_valid"]) == len(diag["alpha"]) <= 5 * 3
 
 
+def test_coarse_to_fine_recovers_the_deformation_as_well(pair):
+    """coarse_vertices: the schedule on a decimated source, then full-resolution solves at
+    the final stiffness (issue 5: 10x faster than trimesh on a 7k-vertex body)."""
+    sv, sf, tv, tf, gt = pair
+    out, diag = nricp(Mesh(sv, sf), Mesh(tv, tf), params=NricpParams(coarse_vertices=250, fine_iters=2))
+    initial = np.linalg.norm(gt - sv, axis=1).mean()
+    assert np.median(surface_distance(out, tv, tf)) < 0.001
+    assert np.linalg.norm(out - gt, axis=1).mean() < 0.35 * initial
+    assert 2 < len(diag["residual_m"]) <= 5 * 3 + 2  # the coarse schedule, then at most 2 full solves
+    assert diag["alpha"][-1] == NricpParams().alpha_end
+
+
 def test_flipped_target_normals_give_no_correspondence(pair):
     sv, sf, tv, tf, _ = pair
     out, diag = nricp(Mesh(sv, sf), Mesh(tv, tf[:, ::-1]))  # normals face away from the source's

@@ -11,8 +11,15 @@ M_{t-1}, M_t (triangulate's subsampled meshes) with their SIHKS descriptors:
    (visible) points of M_{t-1} to M'_{t-1} -> rho_t;
 3. fine NRICP: a coarse sub-mesh of the posed body rho_t onto M_t without landmarks;
 4. IK again, from rho_t's markers to their NRICP positions -> rho''_t;
-5. refinement of pose and shape with the paper's energy (data, joint-limit, temporal
-   terms) against M_t -> S_t.
+5. refinement of pose with the paper's energy (data, joint-limit, temporal terms)
+   against M_t -> S_t; the shape estimated at frame 0 is held (``refine_shape``).
+
+Every proposal is scored by its data residual (mean distance of M_t's points to the
+visible body), together with the previous fit, the previous fit moved by the clouds'
+centroid shift and the constant-velocity prediction; IK and NRICP start from the best so
+far, and the refinement from the best of all. Measured on synthetic sequences, the flow
+of step 1 is poor on fast limbs (docs/tracking.md), and an unguarded coarse IK moved the
+well-fitted torso by 5-20 mm per frame; the prediction is where fast hands are.
 
 Frame 0 (no previous state) is initialised by :mod:`stages.track.init`.
 
@@ -43,7 +50,14 @@ HISTORY = 15  # residuals kept in the state for the typical-residual estimate
 
 @dataclass(frozen=True)
 class TrackParams:
-    """Knobs of the chain (distances in metres)."""
+    """Knobs of the chain (distances in metres).
+
+    refine_tangential : RefineParams.tangential_weight (1 = the paper's point-to-point E1)
+    refine_gamma_extremities : factor on the temporal weight of wrists, hands, ankles, feet
+    refine_points : cloud points (even subset of mesh_sub) for scoring and refinement
+    init_max_pair_m : farthest point-to-body pair in the frame-0 fits
+    predict : also propose the constant-velocity prediction
+    """
 
     markers_per_bone: int = 8
     sub_body_vertices: int = 1500

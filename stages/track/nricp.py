@@ -44,8 +44,9 @@ modified.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import fast_simplification
 import numpy as np
 import qdldl
 import scipy.sparse as sp
@@ -80,6 +81,9 @@ class NricpParams:
     damping: float = 1e-4
     point_to_plane: bool = True
     tol: float = 1e-4
+    coarse_vertices: int = 0  # > 0: run the schedule on a decimation of this size first
+    fine_steps: int = 1  # coarse-to-fine: steps at alpha_end on the full source afterwards
+    fine_iters: int = 2
 
     def __post_init__(self) -> None:
         if not (self.alpha_start > 0 and self.alpha_end > 0):
@@ -218,8 +222,28 @@ def nricp(
     n = len(sv)
     centroid, scale = _normalise(sv)
     vh = np.concatenate([(sv - centroid) / scale, np.ones((n, 1))], axis=1)  # (N, 4)
-    system = _NormalEquations(vh, unique_edges(sf), params.gamma)
     X = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (n, 1))  # (4N, 3)
+    alphas, betas = params.schedule()
+    steps = [(a, b, params.iters_per_step) for a, b in zip(alphas, betas)]
+    record = {"residual_m": [], "n_valid": [], "alpha": [], "beta": []}
+    if params.coarse_vertices and n > 1.5 * params.coarse_vertices:
+        # coarse to fine: the whole schedule on a decimated source, its displacement
+        # interpolated onto every source vertex, then a few solves at the final stiffness
+        cv, cf = _decimate(sv, sf, params.coarse_vertices)
+        c_lm = None
+        if len(lm_idx):
+            _, near = KDTree(cv).query(sv[lm_idx], k=1)
+            c_lm = (near.astype(np.int64), lm_pos)
+        moved, diag = nricp(Mesh(cv, cf), Mesh(dv, df, dn), c_lm, replace(params, coarse_vertices=0))
+        for k in record:
+            record[k].extend(np.asarray(diag[k]).tolist())
+        d, idx = KDTree(cv).query(sv, k=4)
+        w = 1.0 / np.maximum(d, 1e-9)
+        w /= w.sum(axis=1, keepdims=True)
+        disp = np.einsum("nk,nkc->nc", w, (moved - cv)[idx.astype(np.int64)])
+        X.reshape(n, 4, 3)[:, 3, :] = disp / scale
+        steps = [(params.alpha_end, params.beta_end, params.fine_iters)] * params.fine_steps
+    system = _NormalEquations(vh, unique_edges(sf), params.gamma)
     tree = KDTree(dv)
     dst_ok = ~boundary_vertex_mask(df, len(dv)) if (params.drop_target_border and len(df)) else np.ones(len(dv), bool)
     cos_max = np.cos(np.deg2rad(params.max_normal_angle_deg))
@@ -236,10 +260,8 @@ def nricp(
             ok &= visible_vertex_mask(cur, sf, nrm, occlusion_tol_m=params.occlusion_tol_m)
         return ok, j, dist, cur
 
-    record = {"residual_m": [], "n_valid": [], "alpha": [], "beta": []}
-    alphas, betas = params.schedule()
-    for alpha, beta in zip(alphas, betas):
-        for _ in range(params.iters_per_step):
+    for alpha, beta, iters in steps:
+        for _ in range(iters):
             ok, j, dist, cur = correspondences(X)
             record["residual_m"].append(float(dist[ok].mean()) if ok.any() else np.nan)
             record["n_valid"].append(int(ok.sum()))
@@ -269,6 +291,14 @@ def nricp(
     diagnostics = {k: np.asarray(v) for k, v in record.items()}
     diagnostics["final_residual_m"] = np.asarray(float(dist[ok].mean()) if ok.any() else np.nan)
     return vertices, diagnostics
+
+
+def _decimate(v: np.ndarray, f: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """About ``n_vertices`` vertices by quadric decimation (vertices in no face dropped)."""
+    dv, df = fast_simplification.simplify(np.asarray(v, np.float32), np.asarray(f, np.int32),
+                                          target_reduction=1.0 - n_vertices / len(v))
+    used, inverse = np.unique(np.asarray(df, np.int64), return_inverse=True)
+    return np.asarray(dv, np.float64)[used], inverse.reshape(-1, 3)
 
 
 def _check_landmarks(landmarks, n: int) -> tuple[np.ndarray, np.ndarray]:
