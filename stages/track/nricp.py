@@ -40,6 +40,14 @@ same range is 1 -> 0.01, which ends at trimesh's final stiffness (0.01) and, mea
 pdance frames (bench/nricp.py), fits better than 10 -> 0.1 (1.4 against 6.1 mm mean
 residual) and than 10 -> 0.01 (13.0 against 14.1 mm vertex error). Inputs are never
 modified.
+
+Coarse to fine (``coarse_vertices`` > 0, for large sources): the whole schedule runs on a
+quadric decimation of the source, its displacement is interpolated onto every source
+vertex (inverse-distance weights of the 4 nearest decimated vertices) as the initial
+translation of each X_i, then ``fine_steps`` x ``fine_iters`` solves at the final
+stiffness refine the full source. On pdance's 7061-vertex mesh pair (bench/nricp.py)
+2000 + 2 full solves took 1.3 s CPU against trimesh's 16 s, at a lower residual (1.2
+against 1.8 mm mean). The chain's sources (1500-2000 vertices) do not need it.
 """
 
 from __future__ import annotations
@@ -373,7 +381,13 @@ def sihks_landmarks(
 class AlignParams:
     """Frame-to-frame alignment M_t-1 -> M'_t-1 (paper, section 4): NRICP of the previous
     subsampled cloud onto the current full cloud, with SIHKS landmarks from
-    ``n_landmarks`` evenly spaced source vertices matched within ``landmark_radius_m``."""
+    ``n_landmarks`` evenly spaced source vertices matched within ``landmark_radius_m``.
+
+    ``landmark_weight`` is beta at the first step (falling linearly to 0): 1 gives the
+    landmarks the weight of all data rows together. Measured on synthetic clothed depth
+    sequences with known motion (docs/tracking.md), SIHKS matches of noisy depth clouds
+    are too often wrong for that: the flow was 11.7 mm off at beta 1, 6.6 mm at 0.1 and
+    without landmarks (true motion 7.8 mm per frame)."""
 
     n_landmarks: int = 64
     landmark_radius_m: float = 0.08
@@ -383,7 +397,7 @@ class AlignParams:
     alpha_start: float = 1.0
     alpha_end: float = 0.01
     point_to_plane: bool = True
-    landmark_weight: float = 0.1  # beta at the first step (falls linearly to 0)
+    landmark_weight: float = 0.1
 
 
 def run_align(params: AlignParams, *, mesh: Mesh, mesh_sub: Mesh, sihks: dict,
