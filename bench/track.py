@@ -183,8 +183,14 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     return out
 
 
+ORDER = ("triangulate", "sihks", "align", "track (frame 0: init)", "track", "  track: coarse IK", "  track: fine NRICP",
+         "  track: IK again", "  track: refine", "chain, frames >= 1")
+
+
 def print_times(clock: StageClock) -> None:
-    for name, rows in clock.rows.items():
+    """Medians per step; ``track: refine`` includes frame 0's refinement."""
+    for name in sorted(clock.rows, key=lambda k: ORDER.index(k) if k in ORDER else len(ORDER)):
+        rows = clock.rows[name]
         a = np.array(rows)
         print(f"    {name:26s} wall {np.median(a[:, 0]):6.3f} s  cpu {np.median(a[:, 1]):6.3f} s  (median of {len(a)})")
 
