@@ -11,9 +11,10 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
   the error along the surface counts less. A vertex of the 7k-vertex body is about 15 mm
   from its neighbours, so a point's nearest vertex is up to about 8 mm away along the
   surface even when the body fits exactly: with the full point-to-point weight those
-  tangential offsets snap the body by a few millimetres from frame to frame (measured:
-  mean |drift| 4.3 mm against 3.x mm at 0.1, bench/track.py). The normals are fixed with
-  the pairs, so the gradient below is exact for the energy of fixed pairs.
+  tangential offsets snap the body by a few millimetres from frame to frame (measured
+  over 15 fast frames of bench/track.py's `demo`: mean |drift| 4.3 mm at 1, 3.9 mm at 0.3,
+  4.1 mm at 0.1). The normals are fixed with the pairs, so the gradient below is exact
+  for the energy of fixed pairs.
 - E2 = sum_j |theta_j - clamp(theta_j)|^2 over the 72 pose components (joint limits).
 - E3 = sum_k g_k |theta_k - theta_k^prev|^2 over the 72 pose components (temporal
   smoothness), when the previous frame's pose is given; g_k = 1 (the paper) unless
