@@ -20,7 +20,7 @@ mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with 
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
 Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance] [--states true tracked]
-       [--frames 60] [--repeats 3]
+       [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03]
 """
 
 from __future__ import annotations
@@ -109,14 +109,15 @@ def tracked_states(bm: BodyModel, seq: dict) -> tuple[list[dict], float]:
     return states, float(np.median(secs))
 
 
-def build(model: dict, seqs: dict, states: dict, repeats: int) -> tuple[dict, dict, object, dict]:
+def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fusion.FusionParams
+          ) -> tuple[dict, dict, object, dict]:
     """retrieve, fusion, poisson for one subject; (retrieve out, fusion out, cmesh, times)."""
     meta = {k: s["meta"] for k, s in seqs.items()}
     cloud = {k: s["cloud"] for k, s in seqs.items()}
 
     def once():
         r = retrieve.run(retrieve.RetrieveParams(), state=states, meta=meta)
-        fu = fusion.run(fusion.FusionParams(), cloud=cloud, state=states, meta=meta, model=model,
+        fu = fusion.run(fusion_params, cloud=cloud, state=states, meta=meta, model=model,
                         canon=r["canon"], selection=r["selection"])
         cm = poisson.run(poisson.PoissonParams(), front=fu["front"], back=fu["back"], model=model,
                          canon=r["canon"])["cmesh"]
@@ -152,6 +153,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="repeats of the build (median)")
     ap.add_argument("--snap", type=float, nargs="+", default=[arap.ArapParams().snap_m],
                     help="ArapParams.snap_m values to evaluate (metres)")
+    ap.add_argument("--icp", type=float, default=fusion.FusionParams().icp_max_m,
+                    help="FusionParams.icp_max_m (metres; 0: off)")
     args = ap.parse_args()
     MODEL_CACHE.parent.mkdir(parents=True, exist_ok=True)
     model = load_or_build_default(MODEL_CACHE)
@@ -174,7 +177,7 @@ def main() -> None:
                 tracked = {n: tracked_states(bm, s) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
-            r, fu, cm, times = build(model, seqs, states, args.repeats)
+            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp))
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
             for snap in args.snap:

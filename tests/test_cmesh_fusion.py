@@ -68,3 +68,21 @@ def test_fuse_clouds_in_a_static_pose_keeps_the_surface():
     assert camera_from_meta({"camera": cam_json}) == CAMERA
     with pytest.raises(ValueError, match="camera must hold"):
         camera_from_meta({"camera": {"fx": 1.0}})
+
+
+def test_icp_align_recovers_a_small_rigid_misalignment():
+    """The tracker's residual misalignment of a pose-aligned cloud, undone by ICP onto the first."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.cmesh.fusion import icp_align
+    s = o3d.geometry.TriangleMesh.create_sphere(1.0, 40)
+    ref = np.asarray(s.vertices) * [0.25, 0.5, 0.15] + CENTRE       # an ellipsoid: no symmetry to slide along
+    ref = ref[ref[:, 2] < CENTRE[2]]                                  # the half a camera sees
+    R = Rotation.from_rotvec([0.0, 0.05, 0.02]).as_matrix()
+    t = np.array([0.01, -0.005, 0.004])
+    moved = (ref - CENTRE) @ R.T + CENTRE + t
+    T = icp_align(moved, ref, 0.03)
+    back = moved @ T[:3, :3].T + T[:3, 3]
+    assert np.abs(back - ref).max() < 1e-3
+    with pytest.raises(ValueError, match="icp"):
+        FusionParams(icp_max_m=-0.01)

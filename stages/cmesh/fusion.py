@@ -33,8 +33,12 @@ class FusionParams:
     max_edge_m: float = 0.05       # a reposed triangle with a longer edge is dropped (torn)
     block_count: int = 4000        # VoxelBlockGrid hash capacity (16^3-voxel blocks)
     min_weight: float = 1.0        # a voxel must be seen this many times to be on the surface
+    icp_max_m: float = 0.0         # > 0: each pose-aligned cloud is ICP-aligned onto its set's first
+                                   # (correspondences within this distance); 0: off
 
     def __post_init__(self) -> None:
+        if self.icp_max_m < 0:
+            raise ValueError(f"FusionParams.icp_max_m must be >= 0, got {self.icp_max_m}")
         for name in ("voxel_m", "trunc_voxels", "depth_max_m", "max_edge_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusionParams.{name} must be > 0, got {getattr(self, name)}")
@@ -141,11 +145,35 @@ def fuse_clouds(clouds: list[tuple[np.ndarray, np.ndarray]], bodies: list[PosedB
     """
     if len(clouds) != len(bodies):
         raise ValueError(f"{len(clouds)} clouds but {len(bodies)} bodies")
-    depths = []
+    depths, ref = [], None
     for (v, f), body in zip(clouds, bodies):
         v_c, f_c = transfer_mesh(v, f, body, canonical, params.max_edge_m)
+        if ref is None:
+            ref = v_c
+        elif params.icp_max_m > 0:
+            T_ref_from_c = icp_align(v_c, ref, params.icp_max_m)
+            v_c = v_c @ T_ref_from_c[:3, :3].T + T_ref_from_c[:3, 3]
         depths.append(render_depth(v_c, f_c, camera).depth_m)
     return integrate_depths(depths, camera, params)
+
+
+def icp_align(points: np.ndarray, reference: np.ndarray, max_dist_m: float) -> np.ndarray:
+    """(4, 4) float64 T_ref_from_points: point-to-plane ICP (open3d) of a pose-aligned cloud
+    onto the set's first one, from the identity (the tracked poses' residual misalignment:
+    Kinect fusion's camera tracking, here correcting the tracker).
+
+    Parameters
+    ----------
+    points, reference : (P, 3), (R, 3) float, metres, camera frame
+    max_dist_m : correspondences farther apart than this are ignored
+    """
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(reference, np.float64)))
+    dst.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * max_dist_m, max_nn=20))
+    reg = o3d.pipelines.registration.registration_icp(
+        src, dst, max_dist_m, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30))
+    return np.asarray(reg.transformation, np.float64).copy()
 
 
 # ---------------------------------------------------------------------- runner entry point
