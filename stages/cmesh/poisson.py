@@ -385,9 +385,15 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
     hit &= d <= room
     d = np.minimum(harmonic_fill(np.where(ext, 0.0, d), hit | ext, faces), room)
     filled = displaced(bv, bn, d)
-    keep_v = params.target_vertices if params.topology == "poisson" else 0
-    v, f = consensus_surface(surfaces, filled, faces, ext, replace(params, target_vertices=keep_v))
-    if params.topology == "body" and is_closed_manifold(bv, faces):
+    body_topology = params.topology == "body" and is_closed_manifold(bv, faces)
+    try:
+        v, f = consensus_surface(surfaces, filled, faces, ext,
+                                 replace(params, target_vertices=0 if body_topology else params.target_vertices))
+    except ValueError:
+        if not body_topology:
+            raise
+        v, f = filled, np.zeros((0, 3), np.int32)  # Poisson surface beyond repair: the step-2 offsets stand
+    if body_topology:
         d_s, hit_s = ray_offsets(bv, bn, [(v, f)], params.inside_m, params.outside_m, params.min_cos)
         d = np.where(ext, 0.0, np.minimum(np.where(hit_s, d_s, d), room))
         v, f = displaced(bv, bn, d), np.asarray(faces, np.int32)
