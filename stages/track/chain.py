@@ -55,6 +55,9 @@ class TrackParams:
     refine_tangential : RefineParams.tangential_weight (1 = the paper's point-to-point E1)
     refine_gamma_extremities : factor on the temporal weight of wrists, hands, ankles, feet
     refine_points : cloud points (even subset of mesh_sub) for scoring and refinement
+    refine_max_pair_m : farthest point-to-body pair in the per-frame refinement: a limb that
+        moved farther than this between frames is not pulled back (pdance: 0.1 left its arms
+        behind for good, H95 185 mm; 0.2 caught them within ~15 frames, H95 99 mm)
     init_max_pair_m : farthest point-to-body pair in the frame-0 fits
     predict : also propose the constant-velocity prediction
     """
@@ -72,6 +75,7 @@ class TrackParams:
     refine_shape: bool = False  # shape is estimated at frame 0 (init), then held: per-frame shape jitters
     refine_points: int = 2000
     refine_tangential: float = 0.3
+    refine_max_pair_m: float = 0.2
     refine_gamma_extremities: float = 1.0  # factor on refine_gamma for wrists, hands, ankles, feet
     min_points: int = 300
     flag_factor: float = 3.0
@@ -212,7 +216,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
 
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
-                                    iters=params.refine_iters, shape=params.refine_shape)
+                                    iters=params.refine_iters, shape=params.refine_shape,
+                                    max_pair_m=params.refine_max_pair_m)
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
     residual = fit_residual(pts, body3.vertices[visible_ids(body3)])
     typical = float(np.median(history)) if len(history) else residual
