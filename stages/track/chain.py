@@ -278,6 +278,6 @@ STAGE = StageDef(
     inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev"),
     outputs={"state": Output("arrays"), "body": Output("mesh")},
     params=TrackParams,
-    libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "cholespy", "open3d"),
+    libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
     doc="per-frame chain: NRICP alignment, coarse IK, fine NRICP, IK, refinement (section 4)",
 )
