@@ -5,11 +5,12 @@ canonical frame has Y up, X towards the subject's left, Z towards the subject's 
 ``R_cam_from_model`` below is the root rotation that places the model in the camera frame.
 
 Automatic initialisation assumes what the product's users are told: the subject starts
-standing, in a T pose, an A pose or with the arms down, facing the camera or turned
-away, with the camera roughly upright (its -y axis is up within about 20 degrees). It
-tries each of these hypotheses, fits each briefly (pose, shape and translation, with the
-refinement energy against the frame's points) and keeps the one with the lowest
-two-sided residual.
+standing, in a T pose, an A pose or with the arms down, with the camera roughly upright
+(its -y axis is up within about 20 degrees). The subject may face any way about the
+vertical: it tries every heading in 45-degree steps with each arm hypothesis, fits each
+very briefly (pose, shape and translation, with the refinement energy against the
+frame's points), fits the few best-scoring ones further, and keeps the one with the
+lowest two-sided residual.
 """
 
 from __future__ import annotations
@@ -28,7 +29,23 @@ R_CAM_FROM_MODEL_FACING = np.diag([1.0, -1.0, -1.0])
 R_CAM_FROM_MODEL_AWAY = np.diag([-1.0, -1.0, 1.0])
 # Arm hypotheses: shoulder abduction lowered from the model's rest pose, degrees.
 ARM_DROPS_DEG = (0.0, 45.0, 80.0)
+# Heading hypotheses: the subject turned about its vertical axis from facing the camera, degrees.
+# 0 is R_CAM_FROM_MODEL_FACING and 180 is R_CAM_FROM_MODEL_AWAY; the brief fits correct the
+# rest (within about 30 degrees, measured: the 45-degree grid leaves at most 22.5).
+HEADINGS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
+SCREEN_ITERS = 3  # iterations of the first, very brief fit of every hypothesis
+SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
+FINAL_KEEP = 2  # of those, fitted to convergence (``final_iters``) before the choice
+FINAL_ITERS = 30
+OBLIQUE_MARGIN = 0.8  # another heading wins only with a two-sided residual below this x the told one's
 BODY_HALF_DEPTH_M = 0.10  # the visible surface lies about this far in front of the body's axis
+
+
+def r_cam_from_model(heading_deg: float) -> np.ndarray:
+    """(3, 3) root rotation of a subject standing upright, turned ``heading_deg`` about its
+    own vertical (model Y) from facing the camera (0: R_CAM_FROM_MODEL_FACING, 180:
+    R_CAM_FROM_MODEL_AWAY)."""
+    return R_CAM_FROM_MODEL_FACING @ Rotation.from_euler("y", heading_deg, degrees=True).as_matrix()
 
 
 def _joint(model: BodyModel, name: str) -> int:
@@ -83,16 +100,35 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
         raise ValueError(f"automatic initialisation needs at least 50 points, got {len(pts)}")
     sample = pts[np.linspace(0, len(pts) - 1, min(len(pts), 1500)).astype(np.int64)]
     centroid = pts.mean(axis=0)
-    best = None
-    for R in (R_CAM_FROM_MODEL_FACING, R_CAM_FROM_MODEL_AWAY):
+
+    def fit(pose, betas, trans, iters):
+        res = refine(model, sample, pose, betas, trans,
+                     RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m))
+        return _two_sided(model, sample, res.pose, res.betas, res.trans), res.pose, res.betas, res.trans
+
+    # 1. what users are told: facing the camera or turned away, each arm hypothesis
+    told = []
+    for heading in (0.0, 180.0):
         for drop in ARM_DROPS_DEG:
-            pose, trans = place(model, arms_pose(model, drop), R, centroid)
-            res = refine(model, sample, pose, np.zeros(10), trans,
-                         RefineParams(max_iter=refine_iters, n_outer=2, optimise_shape=True, gamma=0.0,
-                                      max_pair_m=max_pair_m))
-            score = _two_sided(model, sample, res.pose, res.betas, res.trans)
-            if best is None or score < best[0]:
-                best = (score, res.pose, res.betas, res.trans)
+            pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
+            told.append(fit(pose, np.zeros(10), trans, refine_iters))
+    best_told = min(told, key=lambda c: c[0])
+    # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
+    screened = []
+    for heading in HEADINGS_DEG:
+        if heading in (0.0, 180.0):
+            continue
+        for drop in ARM_DROPS_DEG:
+            pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
+            screened.append(fit(pose, np.zeros(10), trans, min(SCREEN_ITERS, refine_iters)))
+    order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
+    kept = sorted((fit(*screened[i][1:], refine_iters) for i in order), key=lambda c: c[0])[:FINAL_KEEP]
+    best_other = min((fit(*c[1:], FINAL_ITERS) for c in kept), key=lambda c: c[0])
+    # 3. another heading only when it fits clearly better than the told ones, both converged
+    # (a mirror image seen from the other side can fit nearly as well: the told poses get
+    # the benefit of the doubt)
+    told_converged = fit(*best_told[1:], FINAL_ITERS)
+    best = best_other if best_other[0] < OBLIQUE_MARGIN * told_converged[0] else best_told
     return best[1], best[2], best[3]
 
 
