@@ -32,10 +32,11 @@ ARM_DROPS_DEG = (0.0, 45.0, 80.0)
 # Heading hypotheses: the subject turned about its vertical axis from facing the camera, degrees.
 # 0 is R_CAM_FROM_MODEL_FACING and 180 is R_CAM_FROM_MODEL_AWAY; the brief fits correct the
 # rest (within about 30 degrees, measured: the 45-degree grid leaves at most 22.5).
-HEADINGS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0)
-SCREEN_ITERS = 3  # iterations of the first, very brief fit of every hypothesis
+TOLD_HEADINGS_DEG = (0.0, 180.0)  # facing the camera or turned away: what users are told
+OTHER_HEADINGS_DEG = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+SCREEN_ITERS = 3  # iterations of the first, very brief fit of every other heading
 SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
-FINAL_KEEP = 2  # of those, fitted to convergence (``final_iters``) before the choice
+FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choice
 FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.8  # another heading wins only with a two-sided residual below this x the told one's
 BODY_HALF_DEPTH_M = 0.10  # the visible surface lies about this far in front of the body's axis
@@ -106,21 +107,18 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
                      RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m))
         return _two_sided(model, sample, res.pose, res.betas, res.trans), res.pose, res.betas, res.trans
 
+    def fit_all(headings, iters):
+        out = []
+        for heading in headings:
+            for drop in ARM_DROPS_DEG:
+                pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
+                out.append(fit(pose, np.zeros(10), trans, iters))
+        return out
+
     # 1. what users are told: facing the camera or turned away, each arm hypothesis
-    told = []
-    for heading in (0.0, 180.0):
-        for drop in ARM_DROPS_DEG:
-            pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
-            told.append(fit(pose, np.zeros(10), trans, refine_iters))
-    best_told = min(told, key=lambda c: c[0])
+    best_told = min(fit_all(TOLD_HEADINGS_DEG, refine_iters), key=lambda c: c[0])
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
-    screened = []
-    for heading in HEADINGS_DEG:
-        if heading in (0.0, 180.0):
-            continue
-        for drop in ARM_DROPS_DEG:
-            pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
-            screened.append(fit(pose, np.zeros(10), trans, min(SCREEN_ITERS, refine_iters)))
+    screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
     order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
     kept = sorted((fit(*screened[i][1:], refine_iters) for i in order), key=lambda c: c[0])[:FINAL_KEEP]
     best_other = min((fit(*c[1:], FINAL_ITERS) for c in kept), key=lambda c: c[0])
