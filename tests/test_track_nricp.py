@@ -72,6 +72,45 @@ def test_coarse_to_fine_recovers_the_deformation_as_well(pair):
     assert diag["alpha"][-1] == NricpParams().alpha_end
 
 
+def test_target_border_matches_pull_an_overhang_onto_the_border(pair):
+    """A target cropped at x < 0.15 m (a silhouette): the source overhangs it. target_border
+    "point" pulls the overhang onto the border vertices, "drop" (Amberg) leaves it to the
+    stiffness, "plane" pulls it only along the border's normal."""
+    sv, sf, tv, tf, _ = pair
+    keep = tv[tf].mean(axis=1)[:, 0] < 0.15
+    used, inv = np.unique(tf[keep], return_inverse=True)
+    cv, cf = tv[used], inv.reshape(-1, 3)
+    overhang = sv[:, 0] > 0.2  # (the crop is 5 cm inside: no target near these)
+    over = {}
+    for rule in ("point", "plane", "drop"):
+        out, diag = nricp(Mesh(sv, sf), Mesh(cv, cf), params=NricpParams(target_border=rule))
+        d, _ = KDTree(cv).query(out)
+        over[rule] = d[overhang].mean()  # distance of the overhang to the target
+        if rule == "drop":
+            n_drop = diag["n_valid"][0]
+        else:
+            n_kept = diag["n_valid"][0]
+    assert n_kept > n_drop
+    assert over["point"] < 0.7 * over["drop"] and over["point"] < 0.7 * over["plane"], over
+
+
+def test_weights_per_step_and_relaxed_resolves_converge_as_per_solve(pair):
+    """reweight="step" (rules evaluated and the matrix factorised once per stiffness step)
+    reaches the per-solve answer; over-relaxing the re-solves (relax 2) gets closer to the
+    true deformation in the same number of solves than plain re-solves."""
+    sv, sf, tv, tf, gt = pair
+    err = {}
+    for key, kw in {"iteration": dict(reweight="iteration", relax=1.0), "step": dict(relax=1.0),
+                    "relaxed": dict()}.items():
+        out, diag = nricp(Mesh(sv, sf), Mesh(tv, tf), params=NricpParams(**kw))
+        err[key] = np.linalg.norm(out - gt, axis=1).mean()
+        if key != "iteration":  # the weights change only at a step's first solve
+            n_valid = diag["n_valid"].reshape(-1, NricpParams().iters_per_step)
+            assert (n_valid == n_valid[:, :1]).all()
+    assert abs(err["step"] - err["iteration"]) < 0.1 * err["iteration"], err
+    assert err["relaxed"] < err["step"], err
+
+
 def test_flipped_target_normals_give_no_correspondence(pair):
     sv, sf, tv, tf, _ = pair
     out, diag = nricp(Mesh(sv, sf), Mesh(tv, tf[:, ::-1]))  # normals face away from the source's
@@ -157,6 +196,12 @@ def test_validation():
     sv, sf = surface(5, 5)
     with pytest.raises(ValueError, match="-1"):
         NricpParams(alpha_start=-1)
+    with pytest.raises(ValueError, match="target_border"):
+        NricpParams(target_border="keep")
+    with pytest.raises(ValueError, match="reweight"):
+        NricpParams(reweight="never")
+    with pytest.raises(ValueError, match="relax"):
+        NricpParams(relax=3.0)
     with pytest.raises(ValueError, match="25"):
         nricp(Mesh(sv, sf), Mesh(sv, sf), landmarks=(np.array([25]), np.zeros((1, 3))))
     with pytest.raises(ValueError, match="faces"):

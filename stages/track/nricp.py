@@ -24,13 +24,28 @@ and symbolic factorisation of the first solve (cholespy, which cannot reuse them
 the target vertices.
 
 A correspondence (v_i', u_i) counts (w_i = 1) only when u_i is closer than
-``max_distance_m``, not on the target's border (Amberg), the normals at v_i' (of the
-deformed source) and u_i are within ``max_normal_angle_deg`` (45 in the paper), and
-v_i' is visible to the camera at the origin (paper): its normal faces the camera and
-no face of the deformed source lies in front of it along the camera ray
-(``meshops.visible_vertex_mask``).
+``max_distance_m``, the normals at v_i' (of the deformed source) and u_i are within
+``max_normal_angle_deg`` (45 in the paper), and v_i' is visible to the camera at the
+origin (paper): its normal faces the camera and no face of the deformed source lies in
+front of it along the camera ray (``meshops.visible_vertex_mask``). u_i is the foot of
+v_i' on the tangent plane at its nearest target vertex (``point_to_plane``), except on
+the target's border (``target_border``): Amberg drops those matches ("drop"), but on a
+depth frame the border is the silhouette, and a source vertex past it then stays where
+the stiffness leaves it (on pdance's depth pair 105 of the 109 vertices ending > 1 cm
+off); the border vertex's tangent plane runs on past the silhouette ("plane" pulls only
+along its normal), so the default "point" pulls such a vertex onto the border vertex
+itself (depth pair: mean residual 2.76 -> 1.40 mm, true-motion error 19.7 -> 17.7 mm).
 
-Stiffness falls geometrically from ``alpha_start`` to ``alpha_end`` over ``n_steps``;
+The rules (normals, visibility, border) and so the weights W are evaluated at the first
+solve of each stiffness step and held for its re-solves (``reweight="step"``; "iteration"
+re-evaluates them at every solve): the step's matrix is then factorised once, and each
+re-solve with new closest points costs only the triangular solves and a k-d tree query
+(depth pair: 0.13 against 0.25 s CPU for 15 solves, same residual). With the matrix
+fixed, the re-solves are a fixed-point iteration that slides the source tangentially
+only slowly; ``relax`` = 2 doubles each re-solve's increment (over-relaxation), which
+reached in 15 solves (true-motion error 14.1 mm) what 25 plain ones reach (14.4 mm).
+
+Stiffness falls geometrically from ``alpha_start`` to ``alpha_end`` over ``n_steps`` (4 x 3 solves);
 beta falls linearly from ``beta_start`` to ``beta_end`` (1 to 0, as in the paper). As in
 trimesh's implementation, the problem is solved in coordinates centred on the source's
 centroid and scaled by its bounding-box diagonal, with edges weighted by 1 / length, so
@@ -78,17 +93,19 @@ class NricpParams:
     alpha_end: float = 0.01
     beta_start: float = 1.0
     beta_end: float = 0.0
-    n_steps: int = 5
+    n_steps: int = 4
     iters_per_step: int = 3
     gamma: float = 1.0
     max_distance_m: float = 0.1
     max_normal_angle_deg: float = 45.0
     use_visibility: bool = True
     occlusion_tol_m: float = 0.01
-    drop_target_border: bool = True
+    target_border: str = "point"  # matches on the target's border: "point", "plane" or "drop" (Amberg)
     damping: float = 1e-4
     point_to_plane: bool = True
     tol: float = 1e-4
+    reweight: str = "step"  # correspondence weights once per stiffness step ("step") or per solve
+    relax: float = 2.0  # over-relaxation of the re-solves within a step (reweight="step")
     coarse_vertices: int = 0  # > 0: run the schedule on a decimation of this size first
     fine_steps: int = 1  # coarse-to-fine: steps at alpha_end on the full source afterwards
     fine_iters: int = 2
@@ -102,6 +119,12 @@ class NricpParams:
             raise ValueError(f"need n_steps, iters_per_step >= 1, got {self.n_steps}, {self.iters_per_step}")
         if not 0 < self.max_normal_angle_deg <= 180:
             raise ValueError(f"max_normal_angle_deg must be in (0, 180], got {self.max_normal_angle_deg}")
+        if self.target_border not in ("point", "plane", "drop"):
+            raise ValueError(f"target_border must be 'point', 'plane' or 'drop', got {self.target_border!r}")
+        if self.reweight not in ("step", "iteration"):
+            raise ValueError(f"reweight must be 'step' or 'iteration', got {self.reweight!r}")
+        if not 0 < self.relax < 2.5:
+            raise ValueError(f"relax must be in (0, 2.5), got {self.relax}")
         if not (self.max_distance_m > 0 and self.damping > 0 and self.gamma > 0):
             raise ValueError(
                 f"max_distance_m, damping, gamma must be > 0, got {self.max_distance_m}, {self.damping}, {self.gamma}"
@@ -161,17 +184,18 @@ class _NormalEquations:
         data[self.block_pos] += blocks.ravel()[self.block_entry]
         return sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
 
-    def solve(self, A_upper: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, A_upper: sp.csc_matrix, rhs: np.ndarray, refactor: bool = True) -> np.ndarray:
         """X (4N, 3) with A X = rhs, refactorising A on the kept symbolic factorisation."""
         if self._solver is None:
             self._solver = qdldl.Solver(A_upper, upper=True)
-        else:
+        elif refactor:
             self._solver.update(A_upper, upper=True)
         return np.stack([self._solver.solve(np.ascontiguousarray(rhs[:, k])) for k in range(rhs.shape[1])], axis=1)
 
-    def full_matvec(self, A_upper: sp.csc_matrix, X: np.ndarray) -> np.ndarray:
-        """A X for the symmetric A whose upper triangle is given."""
-        return A_upper @ X + A_upper.T @ X - A_upper.diagonal()[:, None] * X
+    @staticmethod
+    def symmetric(A_upper: sp.csc_matrix) -> sp.csr_matrix:
+        """The full symmetric matrix whose upper triangle is given (for products A X)."""
+        return (A_upper + sp.triu(A_upper, 1, format="csc").T).tocsr()
 
 
 def _closest_on_tangent_plane(p: np.ndarray, q: np.ndarray, nq: np.ndarray) -> np.ndarray:
@@ -253,30 +277,39 @@ def nricp(
         steps = [(params.alpha_end, params.beta_end, params.fine_iters)] * params.fine_steps
     system = _NormalEquations(vh, unique_edges(sf), params.gamma)
     tree = KDTree(dv)
-    dst_ok = ~boundary_vertex_mask(df, len(dv)) if (params.drop_target_border and len(df)) else np.ones(len(dv), bool)
+    border = boundary_vertex_mask(df, len(dv)) if len(df) else np.zeros(len(dv), bool)
     cos_max = np.cos(np.deg2rad(params.max_normal_angle_deg))
     lm_target = (lm_pos - centroid) / scale
 
-    def correspondences(X):
+    def correspondences(X, w=None):
+        """(ok (N,) bool, w (N,) float, j (N,) target vertex, dist (N,) metres, cur (N, 3)):
+        the rules are evaluated unless the weights ``w`` are given (then only j, dist)."""
         cur = np.einsum("ni,nij->nj", vh, X.reshape(n, 4, 3)) * scale + centroid
         dist, j = tree.query(cur, k=1)
         j = j.astype(np.int64)
-        nrm = vertex_normals(cur, sf)
-        ok = (dist < params.max_distance_m) & dst_ok[j]
-        ok &= np.einsum("ij,ij->i", nrm, dn[j]) >= cos_max
-        if params.use_visibility:
-            ok &= visible_vertex_mask(cur, sf, nrm, occlusion_tol_m=params.occlusion_tol_m)
-        return ok, j, dist, cur
+        if w is None:
+            nrm = vertex_normals(cur, sf)
+            ok = dist < params.max_distance_m
+            ok &= np.einsum("ij,ij->i", nrm, dn[j]) >= cos_max
+            if params.use_visibility:
+                ok &= visible_vertex_mask(cur, sf, nrm, occlusion_tol_m=params.occlusion_tol_m)
+            if params.target_border == "drop":
+                ok &= ~border[j]
+            w = ok.astype(np.float64)
+        return w > 0, w, j, dist, cur
 
     for alpha, beta, iters in steps:
-        for _ in range(iters):
-            ok, j, dist, cur = correspondences(X)
+        for it in range(iters):
+            reweigh = it == 0 or params.reweight == "iteration"
+            ok, w, j, dist, cur = correspondences(X, None if reweigh else w)
             record["residual_m"].append(float(dist[ok].mean()) if ok.any() else np.nan)
             record["n_valid"].append(int(ok.sum()))
             record["alpha"].append(alpha)
             record["beta"].append(beta)
-            w = ok.astype(np.float64)
             foot = _closest_on_tangent_plane(cur, dv[j], dn[j]) if params.point_to_plane else dv[j]
+            if params.target_border == "point":
+                # a border vertex's tangent plane runs on past the border: pull to the vertex
+                foot = np.where(border[j, None], dv[j], foot)
             target = (foot - centroid) / scale
             rhs = (w[:, None, None] * vh[:, :, None] * target[:, None, :]).copy()  # (N, 4, 3)
             diag_w = w.copy()
@@ -287,14 +320,17 @@ def nricp(
             if not diag_w.any():
                 break  # nothing pulls: X stays (the damping term alone would keep it)
             rhs += params.damping * X.reshape(n, 4, 3)
-            A = system.matrix(alpha, diag_w, params.damping)
+            if reweigh:  # same weights, same matrix: the factorisation is reused
+                A = system.matrix(alpha, diag_w, params.damping)
+                A_full = system.symmetric(A)
             # solve for the increment, A dX = B - A X: better conditioned than A X = B
-            X_new = X + system.solve(A, rhs.reshape(4 * n, 3) - system.full_matvec(A, X))
+            dX = system.solve(A, rhs.reshape(4 * n, 3) - A_full @ X, refactor=reweigh)
+            X_new = X + (1.0 if reweigh else params.relax) * dX
             change = np.linalg.norm(X_new - X) / np.sqrt(n)
             X = X_new
             if change < params.tol:
                 break
-    ok, _, dist, _ = correspondences(X)
+    ok, _, _, dist, _ = correspondences(X)
     vertices = np.einsum("ni,nij->nj", vh, X.reshape(n, 4, 3)) * scale + centroid
     diagnostics = {k: np.asarray(v) for k, v in record.items()}
     diagnostics["final_residual_m"] = np.asarray(float(dist[ok].mean()) if ok.any() else np.nan)
