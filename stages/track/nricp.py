@@ -61,8 +61,8 @@ quadric decimation of the source, its displacement is interpolated onto every so
 vertex (inverse-distance weights of the 4 nearest decimated vertices) as the initial
 translation of each X_i, then ``fine_steps`` x ``fine_iters`` solves at the final
 stiffness refine the full source. On pdance's 7061-vertex mesh pair (bench/nricp.py)
-2000 + 2 full solves took 1.3 s CPU against trimesh's 16 s, at a lower residual (1.2
-against 1.8 mm mean). The chain's sources (1500-2000 vertices) do not need it.
+2000 + 2 full solves took 0.80 s CPU against trimesh's 15.6 s, at a lower residual (1.07
+against 1.78 mm mean). The chain's sources (1500-2000 vertices) do not need it.
 """
 
 from __future__ import annotations
