@@ -7,7 +7,19 @@ from scipy.spatial.transform import Rotation
 from stages.body.model import BodyModel
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
-from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING, r_cam_from_model
+from stages.body.limits import load_joint_limits
+from stages.track.bodyfit import posed_mesh, visible_ids
+from stages.track.init import (
+    LIMBS,
+    R_CAM_FROM_MODEL_AWAY,
+    R_CAM_FROM_MODEL_FACING,
+    arms_pose,
+    limb_candidates,
+    limb_search,
+    place,
+    r_cam_from_model,
+    two_sided_residual,
+)
 from stages.track.triangulate import TriangulateParams, run as tri_run
 
 
@@ -33,3 +45,71 @@ def test_automatic_init_finds_a_subject_turned_obliquely(default_model_arrays, y
     true_front = Rotation.from_rotvec(seq["gt_params"]["pose"][0][:3]).as_matrix()[:, 2]
     front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]
     assert front @ true_front > np.cos(np.deg2rad(30.0)), f"yaw {yaw}: heading off by more than 30 degrees"
+
+
+def _bone_direction(model: BodyModel, pose, root: str, mid: str) -> np.ndarray:
+    j = model.forward(pose, np.zeros(10), np.zeros(3)).joints[0]
+    d = j[model.joint_names.index(mid)] - j[model.joint_names.index(root)]
+    return d / np.linalg.norm(d)
+
+
+def test_limb_candidates_stay_in_limits_and_reach_up_and_forward(default_model_arrays):
+    bm = BodyModel.from_arrays(default_model_arrays)
+    limits = load_joint_limits()
+    start = arms_pose(bm, 80.0)
+    for limb in LIMBS:
+        cand = limb_candidates(bm, start, np.zeros(10), limb, limits)
+        assert limits.contains(cand).all(), f"{limb[0]}: a candidate outside the joint limits"
+        changed = np.flatnonzero(np.any(cand != start, axis=0))
+        allowed = {3 * bm.joint_names.index(limb[0]) + k for k in range(3)} | {
+            3 * bm.joint_names.index(limb[1]) + k for k in range(3)}
+        assert set(changed.tolist()) <= allowed, f"{limb[0]}: other joints changed"
+    # the model frame: Y up, Z front; the left arm can be aimed up and forward, the right leg forward
+    left_arm = limb_candidates(bm, start, np.zeros(10), LIMBS[0], limits)
+    dirs = np.array([_bone_direction(bm, p, "left_shoulder", "left_elbow") for p in left_arm])
+    assert (dirs @ [0.0, 1.0, 0.0]).max() > np.cos(np.deg2rad(25.0))
+    assert (dirs @ [0.0, 0.0, 1.0]).max() > np.cos(np.deg2rad(25.0))
+    right_leg = limb_candidates(bm, start, np.zeros(10), LIMBS[3], limits)
+    dirs = np.array([_bone_direction(bm, p, "right_hip", "right_knee") for p in right_leg])
+    assert (dirs @ [0.0, 0.0, 1.0]).max() > np.cos(np.deg2rad(30.0))
+
+
+def test_limb_search_finds_a_raised_arm_and_a_lifted_leg(default_model_arrays):
+    """Points of the visible body with the right arm raised and the left thigh lifted; the
+    search starts from arms and legs down and must re-aim those two limbs, not the others."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    true = arms_pose(bm, 80.0)
+    true[3 * bm.joint_names.index("right_shoulder"):][:3] = [0.0, 0.0, np.deg2rad(-70.0)]  # raised 70 above level
+    true[3 * bm.joint_names.index("left_hip")] = np.deg2rad(-70.0)  # thigh forward
+    true[3 * bm.joint_names.index("left_knee")] = np.deg2rad(60.0)
+    start = arms_pose(bm, 80.0)
+    true_pose, trans = place(bm, true, R_CAM_FROM_MODEL_FACING, np.array([0.0, 0.0, 2.4]))
+    start_pose, _ = place(bm, start, R_CAM_FROM_MODEL_FACING, np.array([0.0, 0.0, 2.4]))
+    body, true_joints = posed_mesh(bm, true_pose, np.zeros(10), trans)
+    pts = body.vertices[visible_ids(body)]
+    found = limb_search(bm, pts, start_pose, np.zeros(10), trans)
+    joints = bm.forward(found, np.zeros(10), trans).joints[0]
+    err = np.linalg.norm(joints - true_joints, axis=1)
+    err_start = np.linalg.norm(bm.forward(start_pose, np.zeros(10), trans).joints[0] - true_joints, axis=1)
+    names = bm.joint_names
+    for name in ("right_wrist", "left_ankle"):  # the grid is coarse (about 40 degrees): refinement follows
+        assert err_start[names.index(name)] > 0.3
+        assert err[names.index(name)] < 0.2, f"{name}: {err[names.index(name)] * 1000:.0f} mm off"
+    for name in ("left_wrist", "right_ankle"):  # already right: left alone
+        assert err[names.index(name)] < 0.03, f"{name} moved: {err[names.index(name)] * 1000:.0f} mm off"
+    assert load_joint_limits().contains(found)
+    before = two_sided_residual(bm, pts, start_pose, np.zeros(10), trans)
+    assert two_sided_residual(bm, pts, found, np.zeros(10), trans) < 0.5 * before
+
+
+@pytest.mark.slow
+def test_automatic_init_finds_a_kick_start(default_model_arrays):
+    """A subject who starts mid-kick (right thigh 70 degrees up, knee bent 40): before the
+    limb search the right foot ended about 1 m off (the leg left standing)."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="kick", n_frames=3, seed=3), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][1], meta=seq["meta"])  # frame 1: the kick's peak
+    state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams())
+    err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][1], axis=1)
+    for name in ("right_knee", "right_ankle", "left_ankle"):
+        assert err[bm.joint_names.index(name)] < 0.15, f"{name}: {err[bm.joint_names.index(name)] * 1000:.0f} mm off"

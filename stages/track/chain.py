@@ -59,6 +59,10 @@ class TrackParams:
         moved farther than this between frames is not pulled back (pdance: 0.1 left its arms
         behind for good, H95 185 mm; 0.2 caught them within ~15 frames, H95 99 mm)
     init_max_pair_m : farthest point-to-body pair in the frame-0 fits
+    init_limb_rounds : automatic initialisation: rounds of limb search (init.limb_search) and
+        refinement after the first fit, each kept only when it lowers the two-sided residual
+        below ``init_limb_gain`` x the current one's (a standing start gains 1-2 %, and more
+        shape iterations there fit the body further into the clothes: demo H95 24 -> 28 mm)
     predict : also propose the constant-velocity prediction
     """
 
@@ -83,6 +87,8 @@ class TrackParams:
     init_screen_iters: int = 6
     init_refine_iters: int = 30
     init_max_pair_m: float = 0.1
+    init_limb_rounds: int = 2
+    init_limb_gain: float = 0.9
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
 
 
@@ -243,13 +249,29 @@ def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, hist
 def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams) -> dict:
     """State of the first frame: from markers.json when it is for this frame, else automatic."""
     pts = np.asarray(cloud.vertices, np.float64)
-    if markers is not None and int(markers.get("frame", 0)) == frame:
+    from_markers = markers is not None and int(markers.get("frame", 0)) == frame
+    if from_markers:
         pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
     else:
         pose, betas, trans = track_init.automatic(model, pts, refine_iters=params.init_screen_iters,
                                                   max_pair_m=params.init_max_pair_m)
     pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
                                  iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
+    if not from_markers:
+        # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
+        # limb where that fits better, refine again, keep it when the two-sided residual falls
+        # clearly
+        score = track_init.two_sided_residual(model, pts, pose, betas, trans)
+        for _ in range(params.init_limb_rounds):
+            aimed = track_init.limb_search(model, pts, pose, betas, trans)
+            if np.array_equal(aimed, pose):
+                break
+            cand = _refine(model, pts, aimed, betas, trans, None, params, iters=params.init_refine_iters, shape=True,
+                           max_pair_m=params.init_max_pair_m)
+            cand_score = track_init.two_sided_residual(model, pts, *cand)
+            if not cand_score < params.init_limb_gain * score:
+                break
+            (pose, betas, trans), score = cand, cand_score
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts))

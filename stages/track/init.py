@@ -18,9 +18,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pykdtree.kdtree import KDTree
+
+from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
-from stages.track.bodyfit import fit_residual, posed_mesh, visible_ids
+from stages.track.bodyfit import SubBody, fit_residual, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
+from stages.track.meshops import vertex_normals, visible_vertex_mask
 from stages.track.refine import RefineParams, refine
 
 # The model faces the camera: subject's left -> camera +x, up -> camera -y, front -> camera -z.
@@ -40,6 +44,15 @@ FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choic
 FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.8  # another heading wins only with a two-sided residual below this x the told one's
 BODY_HALF_DEPTH_M = 0.10  # the visible surface lies about this far in front of the body's axis
+# Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
+# Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
+# right), +x bends either knee backwards.
+LIMBS = (("left_shoulder", "left_elbow", 1, -1.0), ("right_shoulder", "right_elbow", 1, 1.0),
+         ("left_hip", "left_knee", 0, 1.0), ("right_hip", "right_knee", 0, 1.0))
+LIMB_DIRECTIONS = 26  # upper-limb directions tried per limb (a Fibonacci sphere, minus those across the body)
+ARM_BENDS_DEG = (0.0, 60.0, 110.0)
+LEG_BENDS_DEG = (0.0, 45.0, 90.0)
+SCORE_VERTICES = 1500  # the limb search scores a sub-body of about this many vertices
 
 
 def r_cam_from_model(heading_deg: float) -> np.ndarray:
@@ -74,10 +87,104 @@ def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, cent
     return pose, target - body.mean(axis=0)
 
 
-def _two_sided(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
+def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
+    """Metres: mean distance of the points (P, 3) to the visible body plus that of the
+    visible body vertices to the points (each capped at 0.5 m); camera frame."""
     body, _ = posed_mesh(model, pose, betas, trans)
     vis = body.vertices[visible_ids(body)]
     return fit_residual(pts, vis) + fit_residual(vis, pts)
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere."""
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    azimuth = np.pi * (1.0 + 5.0**0.5) * i
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 3) axis-angle vectors of the smallest rotations turning unit ``a`` (3,) onto each
+    unit row of ``b`` (K, 3) (no twist about the bone)."""
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=1)
+    angle = np.arctan2(s, b @ a)
+    # b = -a: any axis perpendicular to a
+    fallback = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    axis = np.where(s[:, None] > 1e-9, axis / np.maximum(s, 1e-12)[:, None], fallback / np.linalg.norm(fallback))
+    return axis * angle[:, None]
+
+
+def limb_candidates(model: BodyModel, pose: np.ndarray, betas: np.ndarray, limb: tuple,
+                    limits: JointLimits) -> np.ndarray:
+    """(K, 72) poses: ``pose`` with one limb re-aimed.
+
+    The limb's root joint (shoulder or hip) turns its bone from the rest direction onto
+    each of LIMB_DIRECTIONS directions of its parent's frame (those pointing across the
+    body left out), and its middle joint (elbow or knee) takes each bend of
+    ARM_BENDS_DEG / LEG_BENDS_DEG; every pose is clamped into the joint limits.
+    """
+    root, mid, bend_axis, sign = limb
+    r, m = model.joint_names.index(root), model.joint_names.index(mid)
+    J = np.asarray(model.rest_joints(betas)).reshape(-1, 24, 3)[0]
+    rest = (J[m] - J[r]) / np.linalg.norm(J[m] - J[r])
+    dirs = _fibonacci_sphere(LIMB_DIRECTIONS)
+    dirs = dirs[dirs @ rest > -0.35]
+    bends = np.deg2rad(ARM_BENDS_DEG if "shoulder" in root else LEG_BENDS_DEG)
+    cand = np.repeat(np.asarray(pose, np.float64)[None], len(dirs) * len(bends), axis=0)
+    cand[:, 3 * r:3 * r + 3] = np.repeat(_rotation_onto(rest, dirs), len(bends), axis=0)
+    cand[:, 3 * m:3 * m + 3] = 0.0
+    cand[:, 3 * m + bend_axis] = sign * np.tile(bends, len(dirs))
+    return limits.clamp(cand)
+
+
+class _SubBodyScore:
+    """Two-sided residual of many poses against one frame's points, on a sub-body (fast)."""
+
+    def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody) -> None:
+        self.model, self.points, self.sub = model, points, sub
+        self.tree = KDTree(points)
+
+    def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """(K,) metres: mean distance of the points to the visible sub-body plus that of the
+        visible sub-body to the points (each capped at 0.5 m), for (K, 72) poses."""
+        verts = self.model.forward(poses, betas, trans).vertices[:, self.sub.ids]
+        out = np.full(len(verts), np.inf)
+        for k, v in enumerate(verts):
+            vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
+            if len(vis):
+                out[k] = fit_residual(self.points, vis) + float(np.minimum(self.tree.query(vis, k=1)[0], 0.5).mean())
+        return out
+
+
+def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
+                limits: JointLimits | None = None) -> np.ndarray:
+    """Re-aim each arm and leg in turn where that fits the points better: (72,) pose.
+
+    For a start stance outside the hypotheses (a raised arm, a step, a kick), the brief
+    fits pair points with the nearest body part only, so a limb far from where the
+    hypothesis put it is never pulled there. Here each limb in turn
+    takes the candidate of :func:`limb_candidates` with the lowest two-sided residual on
+    a sub-body, when that is below the current pose's; the limbs go in the order of what
+    each alone would gain from the start pose. ``points`` (P, 3), camera frame,
+    metres. The result lies within the joint limits.
+    """
+    lim = limits if limits is not None else load_joint_limits()
+    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
+    best = lim.clamp(pose)
+    current = score(best[None], betas, trans)[0]
+    # the limb that gains most first: a limb re-aimed first takes the points it can reach,
+    # so a left leg tried first would cross over to a kicking right leg's points
+    gains = [current - score(limb_candidates(model, best, betas, limb, lim), betas, trans).min() for limb in LIMBS]
+    for i in np.argsort(gains)[::-1]:
+        if gains[i] <= 0:
+            break
+        cand = limb_candidates(model, best, betas, LIMBS[i], lim)
+        s = score(cand, betas, trans)
+        k = int(np.argmin(s))
+        if s[k] < current:
+            best, current = cand[k], s[k]
+    return best
 
 
 def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
@@ -105,7 +212,7 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     def fit(pose, betas, trans, iters):
         res = refine(model, sample, pose, betas, trans,
                      RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m))
-        return _two_sided(model, sample, res.pose, res.betas, res.trans), res.pose, res.betas, res.trans
+        return two_sided_residual(model, sample, res.pose, res.betas, res.trans), res.pose, res.betas, res.trans
 
     def fit_all(headings, iters):
         out = []
