@@ -33,13 +33,14 @@ def _scene(toy, limits, seed):
     return pose, betas, trans, points, rng
 
 
-@pytest.mark.parametrize("tangential,temporal", [(1.0, ()), (0.3, tuple(np.linspace(1.0, 30.0, 24)))])
-def test_gradient_matches_central_differences(toy, limits, tangential, temporal):
+@pytest.mark.parametrize("tangential,temporal,prior", [(1.0, (), ()),
+                                                       (0.3, tuple(np.linspace(1.0, 30.0, 24)), tuple(np.linspace(0.0, 5.0, 24)))])
+def test_gradient_matches_central_differences(toy, limits, tangential, temporal, prior):
     pose, betas, trans, points, rng = _scene(toy, limits, 0)
     theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
     theta[5] += 1.0  # push a component outside its limits so that E2 is active
     prev = pose + rng.normal(size=72) * 0.1
-    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal)
+    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior)
     pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
     assert len(pairs.points) > 50
     e, g = energy_and_gradient(theta, toy, pairs, limits, prev, params)
@@ -134,3 +135,19 @@ def test_point_to_plane_weight_discounts_only_the_tangential_error(toy, limits):
                                      limits, None, p)
         np.testing.assert_allclose(e_n, p.alpha * 1e-4, rtol=1e-9)
         np.testing.assert_allclose(e_t, w * p.alpha * 1e-4, rtol=1e-9)
+
+
+def test_pose_prior_holds_its_joints_at_rest(toy, limits):
+    """Points of a pose with rotated ankles: a strong prior on the ankles keeps them near
+    rest, the fit without it follows the points."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 3)
+    start = pose + rng.normal(size=72) * 0.05
+    start[:3] = pose[:3]
+    prior = np.zeros(24)
+    prior[[7, 8]] = 1e4  # the ankles
+    res = refine(toy, points, start, betas, trans, RefineParams(method="gauss_newton", max_iter=15,
+                                                                pose_prior=tuple(prior)), limits=limits)
+    free = refine(toy, points, start, betas, trans, RefineParams(method="gauss_newton", max_iter=15), limits=limits)
+    held = np.linalg.norm(res.pose.reshape(24, 3)[[7, 8]], axis=1)
+    assert held.max() < 0.02  # radians: at rest
+    assert np.linalg.norm(free.pose.reshape(24, 3)[[7, 8]], axis=1).max() > 5 * held.max()

@@ -81,6 +81,7 @@ class TrackParams:
     refine_tangential: float = 0.3
     refine_max_pair_m: float = 0.2
     refine_gamma_extremities: float = 1.0  # factor on refine_gamma for wrists, hands, ankles, feet
+    refine_hand_prior: float = 0.0  # pose prior (per rad^2 from rest) on the wrists and hands (off: see docs)
     min_points: int = 300
     flag_factor: float = 3.0
     flag_floor_m: float = 0.02
@@ -125,6 +126,16 @@ EXTREMITIES = ("left_wrist", "right_wrist", "left_hand", "right_hand", "left_ank
                "left_foot", "right_foot")
 
 
+HANDS = ("left_wrist", "right_wrist", "left_hand", "right_hand")
+
+
+def _pose_prior(params: TrackParams) -> tuple[float, ...]:
+    """(24,) pose-prior weights: ``refine_hand_prior`` on HANDS, or () when it is 0."""
+    if not params.refine_hand_prior:
+        return ()
+    return tuple(params.refine_hand_prior if n in HANDS else 0.0 for n in SMPL_JOINTS)
+
+
 def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
     """(24,) per-joint factors of the temporal term: ``refine_gamma_extremities`` on EXTREMITIES."""
     return tuple(params.refine_gamma_extremities if n in EXTREMITIES else 1.0 for n in SMPL_JOINTS)
@@ -139,7 +150,8 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                  params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
                                      n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape,
                                      tangential_weight=params.refine_tangential,
-                                     temporal_weights=_temporal_weights(params), max_pair_m=max_pair_m))
+                                     temporal_weights=_temporal_weights(params), pose_prior=_pose_prior(params),
+                                     max_pair_m=max_pair_m))
     return res.pose, res.betas, res.trans
 
 

@@ -22,6 +22,9 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
   feet, which a depth camera at 2-3 m barely resolves.
 - The shape prior (not in the paper) keeps betas near the population when the visible
   data say little about shape; set it to 0 to follow the paper exactly.
+- The pose prior (not in the paper, off by default) sum_k p_k |theta_k|^2 keeps chosen
+  joints near their rest rotation (``pose_prior``, per joint): for the wrists and hands,
+  which a depth camera at 2-3 m barely resolves.
 
 Theta = pose (72), betas (10), trans (3). E is a sum of squares, minimised (never with
 finite differences) by one of:
@@ -63,6 +66,7 @@ class RefineParams:
     gamma: float = 1.0  # per rad^2 of change since the previous frame
     temporal_weights: tuple[float, ...] = ()  # (24,) per-joint factors on gamma; () = all 1
     shape_prior: float = 1e-2  # per unit beta^2
+    pose_prior: tuple[float, ...] = ()  # (24,) per-joint weights per rad^2 of rotation from rest; () = none
     n_outer: int = 3  # lbfgsb / least_squares: correspondence and visibility updates
     max_iter: int = 15  # gauss_newton: steps in all; lbfgsb / least_squares: iterations per outer update
     max_pair_m: float = 0.1
@@ -119,6 +123,16 @@ def _temporal_weights(params: RefineParams) -> np.ndarray:
     return params.gamma * np.repeat(w, 3)
 
 
+def _pose_prior_weights(params: RefineParams) -> np.ndarray | None:
+    """(72,) weight per pose component of the pose prior, or None when there is none."""
+    if not params.pose_prior:
+        return None
+    w = np.asarray(params.pose_prior, np.float64)
+    if w.shape != (N_POSE // 3,) or (w < 0).any():
+        raise ValueError(f"pose_prior must hold 24 per-joint weights >= 0, got {w.shape}")
+    return np.repeat(w, 3)
+
+
 def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
                         pose_prev: np.ndarray | None, params: RefineParams) -> tuple[float, np.ndarray]:
     """E(Theta) for fixed pairs, and its exact gradient.
@@ -155,6 +169,10 @@ def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limit
         grad[:N_POSE] += 2.0 * g * dp
     e += params.shape_prior * float(betas @ betas)
     grad[N_POSE:N_POSE + N_BETAS] += 2.0 * params.shape_prior * betas
+    wp = _pose_prior_weights(params)
+    if wp is not None:
+        e += float(pose @ (wp * pose))
+        grad[:N_POSE] += 2.0 * wp * pose
     return e, grad
 
 
@@ -187,6 +205,10 @@ def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, li
         rows.append(sg[:, None] * eye[:N_POSE])
     r.append(np.sqrt(params.shape_prior) * betas)
     rows.append(np.sqrt(params.shape_prior) * eye[N_POSE:N_POSE + N_BETAS])
+    wp = _pose_prior_weights(params)
+    if wp is not None:
+        r.append(np.sqrt(wp) * pose)
+        rows.append(np.sqrt(wp)[:, None] * eye[:N_POSE])
     return np.concatenate(r), np.concatenate(rows)
 
 
