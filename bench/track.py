@@ -1,6 +1,7 @@
 """Benchmark: the per-frame tracking chain (issue 5), speed, accuracy and memory.
 
-Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, or the
+Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, procedural
+or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk), or the
 real mesh sequences of ../shared/data/meshseq rendered as Kinect v2 depth, 512x424),
 then run frame by frame through the chain exactly as the pipeline wires it: triangulate,
 sihks, align (M_t-1 -> M_t with SIHKS landmarks), track (frame 0: initialisation from
@@ -70,6 +71,13 @@ MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 MESHSEQ = {"pdance": {"meshseq_start": 24, "yaw_deg": 90.0, "distance_m": 2.4},
            "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0}}
 MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
+# Motion capture (CMU, ../shared/data/motion) on the clothed body model: real human motion
+# with known joints; (file, first frame, frame stride to 30 fps)
+BVH_DIR = REPO.parent / "shared" / "data" / "motion"
+# with the synthesis options; the walk heads away from the camera, every 3rd frame (0.75 x real
+# speed) so that 60 frames end inside the Kinect v2's 4.5 m range
+BVH = {"cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
+       "cmu_walk": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7})}
 
 
 class StageClock:
@@ -124,7 +132,7 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
 
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None) -> dict | None:
-    """A sequence by name: a procedural motion of the body model, or pdance / pjump."""
+    """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance / pjump."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{name}.npz"
         if not path.exists():
@@ -133,6 +141,13 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         opts = dict(MESHSEQ[name], **({} if yaw is None else {"yaw_deg": yaw}))
         p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[name]), n_frames=frames, seed=0, subject=name,
                         **opts)
+    elif name in BVH:
+        path = BVH_DIR / BVH[name][0]
+        if not path.exists():
+            print(f"{name}: {path} absent, skipped")
+            return None
+        p = SynthParams(motion="bvh", bvh=path, bvh_start=BVH[name][1], bvh_step=BVH[name][2], n_frames=frames,
+                        seed=0, garment=garment, **BVH[name][3])
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
     return synth_run(p, model=model, sequence=name)

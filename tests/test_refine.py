@@ -151,3 +151,16 @@ def test_pose_prior_holds_its_joints_at_rest(toy, limits):
     held = np.linalg.norm(res.pose.reshape(24, 3)[[7, 8]], axis=1)
     assert held.max() < 0.02  # radians: at rest
     assert np.linalg.norm(free.pose.reshape(24, 3)[[7, 8]], axis=1).max() > 5 * held.max()
+
+
+def test_gauss_newton_max_iter_counts_accepted_steps(toy, limits):
+    """A far start with almost no damping: the first full Gauss-Newton steps overshoot and
+    are rejected. Those cost one model evaluation each and must not use up max_iter (when
+    they did, a 6-step fit of a T pose from a fair start was spent on rejections)."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 4)
+    start = limits.clamp(pose + rng.normal(size=72) * 0.4)
+    params = RefineParams(max_iter=6, damping=1e-9, optimise_shape=False, max_pair_m=0.3)
+    res = refine(toy, points, start, betas, trans + [0.05, -0.08, 0.06], params, limits=limits)
+    assert res.n_rejected > 0, "the scenario should provoke rejected steps"
+    assert res.n_accepted == 6
+    assert res.energy_end < 0.5 * res.energy_start

@@ -8,8 +8,11 @@ from stages.body.model import BodyModel
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.body.limits import load_joint_limits
+from stages.seq.camera import Camera
+from stages.seq.render import depth_to_mm, render_depth
 from stages.track.bodyfit import posed_mesh, visible_ids
 from stages.track.init import (
+    BODY_HALF_DEPTH_M,
     LIMBS,
     R_CAM_FROM_MODEL_AWAY,
     R_CAM_FROM_MODEL_FACING,
@@ -113,3 +116,25 @@ def test_automatic_init_finds_a_kick_start(default_model_arrays):
     err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][1], axis=1)
     for name in ("right_knee", "right_ankle", "left_ankle"):
         assert err[bm.joint_names.index(name)] < 0.15, f"{name}: {err[bm.joint_names.index(name)] * 1000:.0f} mm off"
+
+
+@pytest.mark.parametrize("drop", [0.0, 45.0])
+def test_place_puts_the_body_where_its_depth_points_are(default_model_arrays, drop):
+    """The depth points of a standing body (T pose, A pose) and the hypothesis placed on
+    them: across and up within 3 cm of the truth. The default model's vertices crowd the
+    head and hands, so their plain mean put the T pose about 10 cm too low."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    true_trans = np.array([0.1, -0.05, 2.5])
+    pose = arms_pose(bm, drop)
+    pose[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
+    body = bm.forward(pose, np.zeros(10), true_trans).vertices[0]
+    depth = render_depth(body, bm.faces, Camera()).depth_m
+    meta = {"camera": Camera().to_json(), "depth_scale": 1000.0}
+    pts = np.asarray(tri_run(TriangulateParams(), depth={"depth_mm": depth_to_mm(depth)}, meta=meta)["mesh"].vertices)
+    placed_pose, trans = place(bm, arms_pose(bm, drop), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0))
+    np.testing.assert_allclose(placed_pose, pose, atol=1e-9)
+    err = trans - true_trans
+    assert np.abs(err[:2]).max() < 0.03, f"placed {err * 1000} mm off"
+    # depth: the hypotheses start BODY_HALF_DEPTH_M behind the points (4 cm deeper than the
+    # visible surface's offset: measured to fit better), and the fits close it
+    assert abs(err[2] - (BODY_HALF_DEPTH_M - 0.06)) < 0.015, f"placed {err * 1000} mm off"

@@ -5,12 +5,13 @@ canonical frame has Y up, X towards the subject's left, Z towards the subject's 
 ``R_cam_from_model`` below is the root rotation that places the model in the camera frame.
 
 Automatic initialisation assumes what the product's users are told: the subject starts
-standing, in a T pose, an A pose or with the arms down, with the camera roughly upright
+standing, in a T pose, an A pose, with the arms down or raised, with the camera roughly upright
 (its -y axis is up within about 20 degrees). The subject may face any way about the
 vertical: it tries every heading in 45-degree steps with each arm hypothesis, fits each
 very briefly (pose, shape and translation, with the refinement energy against the
 frame's points), fits the few best-scoring ones further, and keeps the one with the
-lowest two-sided residual.
+lowest two-sided residual. A limb search (``limb_search``, run by the chain after the
+fit) then re-aims arms and legs that start outside these hypotheses.
 """
 
 from __future__ import annotations
@@ -24,15 +25,17 @@ from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
 from stages.track.bodyfit import SubBody, fit_residual, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
-from stages.track.meshops import vertex_normals, visible_vertex_mask
+from stages.track.meshops import face_normals, vertex_normals, visible_vertex_mask
 from stages.track.refine import RefineParams, refine
 
 # The model faces the camera: subject's left -> camera +x, up -> camera -y, front -> camera -z.
 R_CAM_FROM_MODEL_FACING = np.diag([1.0, -1.0, -1.0])
 # Turned away: subject's left -> camera -x, up -> camera -y, front -> camera +z.
 R_CAM_FROM_MODEL_AWAY = np.diag([-1.0, -1.0, 1.0])
-# Arm hypotheses: shoulder abduction lowered from the model's rest pose, degrees.
-ARM_DROPS_DEG = (0.0, 45.0, 80.0)
+# Arm hypotheses: shoulder abduction lowered from the model's rest pose (the T pose), degrees;
+# -60: both arms raised 60 degrees above level (without it a start with the arms up was fitted
+# with them folded in front of the body, 243 mm mean joint error)
+ARM_DROPS_DEG = (-60.0, 0.0, 45.0, 80.0)
 # Heading hypotheses: the subject turned about its vertical axis from facing the camera, degrees.
 # 0 is R_CAM_FROM_MODEL_FACING and 180 is R_CAM_FROM_MODEL_AWAY; the brief fits correct the
 # rest (within about 30 degrees, measured: the 45-degree grid leaves at most 22.5).
@@ -43,7 +46,7 @@ SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
 FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choice
 FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.8  # another heading wins only with a two-sided residual below this x the told one's
-BODY_HALF_DEPTH_M = 0.10  # the visible surface lies about this far in front of the body's axis
+BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
 # Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
 # Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
 # right), +x bends either knee backwards.
@@ -76,7 +79,14 @@ def arms_pose(model: BodyModel, drop_deg: float) -> np.ndarray:
 
 
 def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray) -> tuple:
-    """Root rotation and translation putting the model's centre behind the points' centroid.
+    """Root rotation and translation putting the model's surface centre behind the points' centroid.
+
+    The centre is the area-weighted centroid of the body's surface (``surface_centroid``):
+    the points of a depth frame sample the surface evenly, the default model's vertices do
+    not (its head and hands hold about half of them), and their plain mean put a standing
+    body about 10 cm too low. (Aligning the centroid of the visible surface as the camera
+    samples it instead, each visible vertex weighted by its solid angle, was tried: worse
+    on 3 of 13 synthetic starts, better on 2.)
 
     Returns pose (72,) with the root set, trans (3,), metres, camera frame.
     """
@@ -84,7 +94,15 @@ def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, cent
     pose[:3] = Rotation.from_matrix(R_cam_from_model).as_rotvec()
     body = model.forward(pose, np.zeros(10), np.zeros(3)).vertices[0]
     target = np.asarray(centroid, np.float64) + np.array([0.0, 0.0, BODY_HALF_DEPTH_M])
-    return pose, target - body.mean(axis=0)
+    return pose, target - surface_centroid(body, model.faces)
+
+
+def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(3,) area-weighted centroid of a mesh's surface, in the vertices' frame."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    _, area = face_normals(v, f)
+    return (area[:, None] * v[f].mean(axis=1)).sum(axis=0) / area.sum()
 
 
 def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
@@ -222,8 +240,13 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
                 out.append(fit(pose, np.zeros(10), trans, iters))
         return out
 
-    # 1. what users are told: facing the camera or turned away, each arm hypothesis
-    best_told = min(fit_all(TOLD_HEADINGS_DEG, refine_iters), key=lambda c: c[0])
+    # 1. what users are told: facing the camera or turned away, each arm hypothesis; the
+    # best of each heading is fitted to convergence before the two are compared (after the
+    # brief fits a mirror image can still score better than the right heading)
+    told = fit_all(TOLD_HEADINGS_DEG, refine_iters)
+    per = len(ARM_DROPS_DEG)
+    heads = [min(told[i * per:(i + 1) * per], key=lambda c: c[0]) for i in range(len(TOLD_HEADINGS_DEG))]
+    best_told = min((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
     screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
     order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
@@ -232,8 +255,7 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     # 3. another heading only when it fits clearly better than the told ones, both converged
     # (a mirror image seen from the other side can fit nearly as well: the told poses get
     # the benefit of the doubt)
-    told_converged = fit(*best_told[1:], FINAL_ITERS)
-    best = best_other if best_other[0] < OBLIQUE_MARGIN * told_converged[0] else best_told
+    best = best_other if best_other[0] < OBLIQUE_MARGIN * best_told[0] else best_told
     return best[1], best[2], best[3]
 
 

@@ -35,7 +35,7 @@ finite differences) by one of:
 - ``least_squares``: scipy's trust-region least squares with the exact residual Jacobian,
   same outer loop.
 - ``gauss_newton``: Levenberg-Marquardt on the exact residual Jacobian with the pairs
-  recomputed at every accepted step (ICP style), ``max_iter`` steps in all. No library
+  recomputed at every accepted step (ICP style), ``max_iter`` accepted steps. No library
   optimiser can re-pair inside its loop, and re-pairing is what makes the data term
   converge in a few steps; the 85 x 85 normal equations cost nothing next to the Jacobian.
 
@@ -57,6 +57,10 @@ from stages.body.model import BodyModel
 from stages.body.names import N_BETAS, N_POSE
 
 N_THETA = N_POSE + N_BETAS + 3
+# gauss_newton: a rejected step (energy not lowered) costs one model evaluation, an accepted
+# one a re-pairing and a Jacobian; max_iter counts accepted steps, and this many rejections
+# in all end the run (the damping grows 4x per rejection: 1e-3 -> 1e8 takes 19)
+MAX_REJECTED = 24
 
 
 @dataclass(frozen=True)
@@ -68,7 +72,7 @@ class RefineParams:
     shape_prior: float = 1e-2  # per unit beta^2
     pose_prior: tuple[float, ...] = ()  # (24,) per-joint weights per rad^2 of rotation from rest; () = none
     n_outer: int = 3  # lbfgsb / least_squares: correspondence and visibility updates
-    max_iter: int = 15  # gauss_newton: steps in all; lbfgsb / least_squares: iterations per outer update
+    max_iter: int = 15  # gauss_newton: accepted steps; lbfgsb / least_squares: iterations per outer update
     max_pair_m: float = 0.1
     tangential_weight: float = 1.0  # W_i above: 1 = the paper's point-to-point E1, -> 0 point-to-plane
     n_points: int = 1500  # target points used (evenly subsampled); each pairs with one model vertex
@@ -80,7 +84,8 @@ class RefineParams:
 
 @dataclass(frozen=True)
 class RefineResult:
-    """pose (72,), betas (10,), trans (3,); energy before/after; rms_m of the final pairs."""
+    """pose (72,), betas (10,), trans (3,); energy before/after; rms_m of the final pairs;
+    gauss_newton: accepted and rejected Levenberg-Marquardt steps (0 for the other methods)."""
 
     pose: np.ndarray
     betas: np.ndarray
@@ -89,6 +94,8 @@ class RefineResult:
     energy_end: float
     rms_m: float
     n_pairs: int
+    n_accepted: int = 0
+    n_rejected: int = 0
 
 
 @dataclass(frozen=True)
@@ -249,12 +256,14 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
 
 
 def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params):
-    """Levenberg-Marquardt with re-pairing after each accepted step; returns (theta, energy, pairs)."""
+    """Levenberg-Marquardt with re-pairing after each accepted step; returns (theta, energy,
+    pairs, (accepted, rejected) step counts)."""
     lam = params.damping
     pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
     r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
     e = float(r @ r)
-    for _ in range(params.max_iter):
+    accepted = rejected = 0
+    while accepted < params.max_iter and rejected < MAX_REJECTED:
         Jf = J[:, free]
         A = Jf.T @ Jf
         g = Jf.T @ r
@@ -263,16 +272,18 @@ def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, 
         cand = theta + step
         e_new = _energy(cand, model, pairs, lim, pose_prev, params)
         if e_new >= e:
+            rejected += 1
             lam *= 4.0
             if lam > 1e8:
                 break
             continue
+        accepted += 1
         lam = max(lam / 3.0, 1e-9)
         theta = cand
         pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
         r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
         e = float(r @ r)
-    return theta, e, pairs
+    return theta, e, pairs, (accepted, rejected)
 
 
 def _subsample(n: int, k: int) -> np.ndarray:
@@ -349,8 +360,10 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
     pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
     e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
     e_end = e_start
+    steps = (0, 0)
     if params.method == "gauss_newton":
-        theta, e_end, pairs = _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params)
+        theta, e_end, pairs, steps = _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev,
+                                                         params)
     for outer in range(params.n_outer if params.method != "gauss_newton" else 0):
         if outer:
             pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
@@ -365,4 +378,4 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
     rms = float(np.sqrt(np.mean(np.sum(diff ** 2, axis=1)))) if len(diff) else float("nan")
     return RefineResult(pose=theta[:N_POSE].copy(), betas=theta[N_POSE:N_POSE + N_BETAS].copy(),
                         trans=theta[N_POSE + N_BETAS:].copy(), energy_start=e_start, energy_end=e_end,
-                        rms_m=rms, n_pairs=len(pairs.points))
+                        rms_m=rms, n_pairs=len(pairs.points), n_accepted=steps[0], n_rejected=steps[1])
