@@ -1,0 +1,114 @@
+"""Benchmark: automatic initialisation of frame 0 (stages/track/init.py, issue 5) over many starts.
+
+Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
+512x424) of the default body model: standing stances of the procedural motions (the
+peak of a kick, of an arm raise; A pose; turned away; at 20 and 120 degrees), the first
+frames of CMU motion capture clips from ../shared/data/motion (skipped when absent), and
+the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
+uses. For each: the chain's frame-0 state without markers.json (``chain.initial_frame``:
+the hypotheses, the heading search, the limb search and the final refinement), its mean
+joint error against the true joints (body-model starts), the angle between the fitted and
+the true facing direction, the 50 / 95 percentile Hausdorff distance of the body against
+the clothed ground truth (specs/outputs.md), and the CPU time. A start counts as failed
+when its mean joint error is over 60 mm.
+
+    nice -n 5 .venv/bin/python bench/init.py [--starts kick arm_raise ...]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+import track as bench_track  # noqa: E402
+from stages.body.model import BodyModel  # noqa: E402
+from stages.evaluate.metrics import sequence_hausdorff  # noqa: E402
+from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
+from stages.track import chain  # noqa: E402
+from stages.track.bodyfit import posed_mesh  # noqa: E402
+from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
+
+MOTION = REPO.parent / "shared" / "data" / "motion"
+FAIL_M = 0.06
+
+
+def starts() -> dict[str, tuple[SynthParams | None, int]]:
+    """{name: (SynthParams or None for a bench/track.py mesh sequence, frame index)}."""
+    bvh = {"cmu_kick": ("cmu_10_01_daz.bvh", 1, {}), "cmu_walk": ("cmu_02_02_daz.bvh", 4, {}),
+           "cmu_hop": ("cmu_131_03.bvh", 4, {}), "cmu_walk_away": ("cmu_02_02_daz.bvh", 3,
+                                                                 {"yaw_deg": 180.0, "distance_m": 1.7}),
+           "cmu_12_03": ("cmu_12_03_daz.bvh", 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 4, {})}
+    out: dict[str, tuple[SynthParams | None, int]] = {
+        # procedural motions of 3 frames: frame 1 is the motion's peak (kick, arms up)
+        "kick_peak": (SynthParams(motion="kick", n_frames=3, seed=3), 1),
+        "arms_up_peak": (SynthParams(motion="arm_raise", n_frames=3, seed=3), 1),
+        "a_pose": (SynthParams(motion="still", n_frames=3, seed=3), 0),
+        "away": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=180.0), 0),
+        "yaw_20": (SynthParams(motion="demo", n_frames=3, seed=5, yaw_deg=20.0), 0),
+        "away_dress": (SynthParams(motion="demo", n_frames=3, seed=6, yaw_deg=190.0, garment="dress"), 0),
+        "yaw_120": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=120.0), 0),
+    }
+    for name, (f, step, opts) in bvh.items():
+        if (MOTION / f).is_file():
+            out[name] = (SynthParams(motion="bvh", bvh=MOTION / f, bvh_step=step, n_frames=3, seed=0, **opts), 0)
+    for name in ("pdance", "pjump"):
+        out[name] = (None, 0)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--starts", nargs="+", default=None, help="names (default: all)")
+    args = ap.parse_args()
+    model = bench_track.load_or_build_default(bench_track.MODEL_CACHE)
+    bm = BodyModel.from_arrays(model)
+    table = starts()
+    names = args.starts or list(table)
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s}")
+    errors, cpus = [], []
+    for name in names:
+        params, k = table[name]
+        seq = synth_run(params, model=model, sequence=name) if params is not None else \
+            bench_track.synthesise(name, 1, model)
+        if seq is None:
+            continue
+        tri = tri_run(TriangulateParams(), depth=seq["depth"][k], meta=seq["meta"])
+        c0 = time.process_time()
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams())
+        cpu = time.process_time() - c0
+        body, joints = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
+        h = sequence_hausdorff({"b": [body.vertices]}, [np.asarray(seq["gt"][k].vertices, np.float64)],
+                               percentiles=(50, 95))["b"][0]
+        joint = heading = float("nan")
+        if seq.get("gt_params") is not None:
+            joint = float(np.linalg.norm(joints - seq["gt_params"]["joints"][k], axis=1).mean())
+            true_front = Rotation.from_rotvec(seq["gt_params"]["pose"][k][:3]).as_matrix()[:, 2]
+            front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]
+            heading = float(np.degrees(np.arccos(np.clip(true_front @ front, -1.0, 1.0))))
+            errors.append(joint)
+        cpus.append(cpu)
+        print(f"{name:14s} {joint * 1e3:8.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f}", flush=True)
+    if errors:
+        e = np.array(errors)
+        print(f"\nbody-model starts: median joint error {np.median(e) * 1e3:.0f} mm, "
+              f"failed (> {FAIL_M * 1e3:.0f} mm) {int((e > FAIL_M).sum())} of {len(e)}; "
+              f"median CPU {np.median(cpus):.1f} s per start")
+
+
+if __name__ == "__main__":
+    main()
