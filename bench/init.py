@@ -3,7 +3,8 @@
 Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
 512x424) of the default body model: standing stances of the procedural motions (the
 peak of a kick, of an arm raise; A pose; turned away; at 20 and 120 degrees), the first
-frames of CMU motion capture clips from ../shared/data/motion (skipped when absent), and
+frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
+them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
 uses. For each: the chain's frame-0 state without markers.json (``chain.initial_frame``:
 the hypotheses, the heading search, the limb search and the final refinement), its mean
@@ -48,10 +49,12 @@ FAIL_M = 0.06
 
 def starts() -> dict[str, tuple[SynthParams | None, int]]:
     """{name: (SynthParams or None for a bench/track.py mesh sequence, frame index)}."""
-    bvh = {"cmu_kick": ("cmu_10_01_daz.bvh", 1, {}), "cmu_walk": ("cmu_02_02_daz.bvh", 4, {}),
-           "cmu_hop": ("cmu_131_03.bvh", 4, {}), "cmu_walk_away": ("cmu_02_02_daz.bvh", 3,
-                                                                 {"yaw_deg": 180.0, "distance_m": 1.7}),
-           "cmu_12_03": ("cmu_12_03_daz.bvh", 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 4, {})}
+    # (file, first frame, stride, options); the "daz" clips open with T-pose reference frames:
+    # their first frame is a T pose with the wrists bent up (cmu_t_pose), then the motion
+    bvh = {"cmu_t_pose": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_kick": ("cmu_10_01_daz.bvh", 1, 1, {}),
+           "cmu_walk": ("cmu_02_02_daz.bvh", 4, 4, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
+           "cmu_walk_away": ("cmu_02_02_daz.bvh", 4, 3, {"yaw_deg": 180.0, "distance_m": 1.7}),
+           "cmu_12_03": ("cmu_12_03_daz.bvh", 4, 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 0, 4, {})}
     out: dict[str, tuple[SynthParams | None, int]] = {
         # procedural motions of 3 frames: frame 1 is the motion's peak (kick, arms up)
         "kick_peak": (SynthParams(motion="kick", n_frames=3, seed=3), 1),
@@ -62,9 +65,10 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         "away_dress": (SynthParams(motion="demo", n_frames=3, seed=6, yaw_deg=190.0, garment="dress"), 0),
         "yaw_120": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=120.0), 0),
     }
-    for name, (f, step, opts) in bvh.items():
+    for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():
-            out[name] = (SynthParams(motion="bvh", bvh=MOTION / f, bvh_step=step, n_frames=3, seed=0, **opts), 0)
+            out[name] = (SynthParams(motion="bvh", bvh=MOTION / f, bvh_start=first, bvh_step=step, n_frames=3, seed=0,
+                                     **opts), 0)
     for name in ("pdance", "pjump"):
         out[name] = (None, 0)
     return out
