@@ -19,6 +19,16 @@ class ParamError(ValueError):
     """A parameter value does not fit its declared type."""
 
 
+@dataclasses.dataclass(frozen=True)
+class CommandLineValue:
+    """A value given on the command line (``--set NODE.PARAM=VALUE``): its YAML reading and
+    its text. A text parameter takes the text (``--set source.subject=007`` names subject
+    "007", not the number 7); any other takes the YAML reading (``2``, ``0.5``, ``true``)."""
+
+    parsed: Any
+    text: str
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
@@ -33,6 +43,14 @@ def convert(value: Any, tp: Any, where: str, base: Path) -> Any:
     """
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
+    if isinstance(value, CommandLineValue):
+        if origin in (Union, types.UnionType):
+            if value.parsed is None and type(None) in args:
+                return None
+        elif tp is str or (origin is Literal and all(isinstance(a, str) for a in args)):
+            value = value.text
+        else:
+            value = value.parsed
     if tp is Any:
         return value
     if origin in (Union, types.UnionType):

@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from runner.paramtypes import build_params
+from runner.paramtypes import CommandLineValue, build_params
 from runner.spec_model import (CONTEXT_KEYWORDS, SOURCE, ExportSpec, GroupBy, NodeSpec, Pipeline, SequenceSpec,
                                SpecError, Wire)
 from runner.types import Registry, StageDef
@@ -191,8 +191,9 @@ def apply_overrides(raw: dict, overrides: list[str], problems: list[str]) -> dic
     """A copy of the parsed pipeline.yaml with ``--set NODE.PARAM=VALUE`` applied.
 
     NODE is ``source`` or a name under ``stages:``; VALUE is read as a YAML scalar (so
-    ``2``, ``0.5``, ``true`` and ``alice`` get their natural types) and is then checked
-    like any parameter in the file.
+    ``2``, ``0.5``, ``true`` get their natural types), except that a text parameter takes
+    VALUE's text as it is (``007`` stays "007": ``paramtypes.CommandLineValue``), and is
+    then checked like any parameter in the file.
     """
     out = dict(raw)
     for item in overrides:
@@ -202,12 +203,13 @@ def apply_overrides(raw: dict, overrides: list[str], problems: list[str]) -> dic
             problems.append(f"--set {item!r}: expected NODE.PARAM=VALUE (e.g. source.subject=alice)")
             continue
         try:
-            value = yaml.safe_load(text) if text.strip() else ""
+            parsed = yaml.safe_load(text) if text.strip() else ""
         except yaml.YAMLError:
-            value = text
-        if isinstance(value, (dict, list)):
-            problems.append(f"--set {item!r}: VALUE must be a single value, not a YAML {type(value).__name__}")
+            parsed = text
+        if isinstance(parsed, (dict, list)):
+            problems.append(f"--set {item!r}: VALUE must be a single value, not a YAML {type(parsed).__name__}")
             continue
+        value = CommandLineValue(parsed, text.strip())
         stages = out.get("stages") if isinstance(out.get("stages"), dict) else {}
         if node != SOURCE and node not in stages:
             problems.append(f"--set {item!r}: no stage named {node!r} in pipeline.yaml")

@@ -176,3 +176,14 @@ def test_input_names_directories_by_name_files_by_stem(tmp_path, capsys):
     code, err = _run_cli(tmp_path, capsys, PIPELINE, "--input", str(tmp_path / "walk"),
                          "--input", str(tmp_path / "other" / "walk.mcap"))
     assert code == 2 and "sequence name 'walk' appears more than once" in err, err
+
+
+def test_set_gives_a_text_parameter_its_text(tmp_path):
+    """``--set`` reads VALUE as YAML, but a str parameter takes the text as typed: a name
+    that looks like a number (``007``) or a boolean (``yes``) stays a name."""
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(PIPELINE)
+    for text in ("007", "yes", "1e3", "alice"):
+        p = load_pipeline(path, REGISTRY, overrides=[f"double.only_sequence={text}", "double.scale=3"])
+        assert p.nodes["double"].params.only_sequence == text
+        assert p.nodes["double"].params.scale == 3.0
