@@ -17,9 +17,8 @@ fit) then re-aims arms and legs that start outside these hypotheses.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from pykdtree.kdtree import KDTree
+from scipy.spatial.transform import Rotation
 
 from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
@@ -181,11 +180,11 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
 
     For a start stance outside the hypotheses (a raised arm, a step, a kick), the brief
     fits pair points with the nearest body part only, so a limb far from where the
-    hypothesis put it is never pulled there. Here each limb in turn
-    takes the candidate of :func:`limb_candidates` with the lowest two-sided residual on
-    a sub-body, when that is below the current pose's; the limbs go in the order of what
-    each alone would gain from the start pose. ``points`` (P, 3), camera frame,
-    metres. The result lies within the joint limits.
+    hypothesis put it is never pulled there. Here each limb in turn takes the candidate of
+    :func:`limb_candidates` with the lowest two-sided residual on a sub-body, when that is
+    below the current pose's; the limbs go in the order of what each alone would gain
+    from the start pose. ``points`` (P, 3), camera frame, metres. The result lies within
+    the joint limits.
     """
     lim = limits if limits is not None else load_joint_limits()
     score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
@@ -193,12 +192,14 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
     current = score(best[None], betas, trans)[0]
     # the limb that gains most first: a limb re-aimed first takes the points it can reach,
     # so a left leg tried first would cross over to a kicking right leg's points
-    gains = [current - score(limb_candidates(model, best, betas, limb, lim), betas, trans).min() for limb in LIMBS]
-    for i in np.argsort(gains)[::-1]:
+    first = [(c, score(c, betas, trans)) for c in (limb_candidates(model, best, betas, limb, lim) for limb in LIMBS)]
+    gains = [current - s.min() for _, s in first]
+    for n, i in enumerate(np.argsort(gains)[::-1]):
         if gains[i] <= 0:
             break
-        cand = limb_candidates(model, best, betas, LIMBS[i], lim)
-        s = score(cand, betas, trans)
+        # the first limb's candidates were scored from this very pose; the others are re-scored
+        cand, s = first[i] if n == 0 else (c := limb_candidates(model, best, betas, LIMBS[i], lim),
+                                            score(c, betas, trans))
         k = int(np.argmin(s))
         if s[k] < current:
             best, current = cand[k], s[k]
