@@ -192,14 +192,16 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
     current = score(best[None], betas, trans)[0]
     # the limb that gains most first: a limb re-aimed first takes the points it can reach,
     # so a left leg tried first would cross over to a kicking right leg's points
-    first = [(c, score(c, betas, trans)) for c in (limb_candidates(model, best, betas, limb, lim) for limb in LIMBS)]
+    start = best
+    first = [(c, score(c, betas, trans)) for c in (limb_candidates(model, start, betas, limb, lim) for limb in LIMBS)]
     gains = [current - s.min() for _, s in first]
-    for n, i in enumerate(np.argsort(gains)[::-1]):
+    for i in np.argsort(gains)[::-1]:
         if gains[i] <= 0:
             break
-        # the first limb's candidates were scored from this very pose; the others are re-scored
-        cand, s = first[i] if n == 0 else (c := limb_candidates(model, best, betas, LIMBS[i], lim),
-                                            score(c, betas, trans))
+        cand, s = first[i]
+        if best is not start:  # another limb moved since: score this one's candidates again
+            cand = limb_candidates(model, best, betas, LIMBS[i], lim)
+            s = score(cand, betas, trans)
         k = int(np.argmin(s))
         if s[k] < current:
             best, current = cand[k], s[k]
@@ -244,9 +246,7 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     # 1. what users are told: facing the camera or turned away, each arm hypothesis; the
     # best of each heading is fitted to convergence before the two are compared (after the
     # brief fits a mirror image can still score better than the right heading)
-    told = fit_all(TOLD_HEADINGS_DEG, refine_iters)
-    per = len(ARM_DROPS_DEG)
-    heads = [min(told[i * per:(i + 1) * per], key=lambda c: c[0]) for i in range(len(TOLD_HEADINGS_DEG))]
+    heads = [min(fit_all((heading,), refine_iters), key=lambda c: c[0]) for heading in TOLD_HEADINGS_DEG]
     best_told = min((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
     screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
