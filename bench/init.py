@@ -49,12 +49,14 @@ FAIL_M = 0.06
 
 def starts() -> dict[str, tuple[SynthParams | None, int]]:
     """{name: (SynthParams or None for a bench/track.py mesh sequence, frame index)}."""
-    # (file, first frame, stride, options); the "daz" clips open with T-pose reference frames:
-    # their first frame is a T pose with the wrists bent up (cmu_t_pose), then the motion
-    bvh = {"cmu_t_pose": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_kick": ("cmu_10_01_daz.bvh", 1, 1, {}),
-           "cmu_walk": ("cmu_02_02_daz.bvh", 4, 4, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
-           "cmu_walk_away": ("cmu_02_02_daz.bvh", 4, 3, {"yaw_deg": 180.0, "distance_m": 1.7}),
-           "cmu_12_03": ("cmu_12_03_daz.bvh", 4, 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 0, 4, {})}
+    # (file, first frame, stride, options); the first frame counts from the motion's start
+    # (the "daz" clips' leading reference frames skipped), except for cmu_t_pose: the T pose
+    # with the wrists bent up that cmu_10_01 opens with
+    bvh = {"cmu_t_pose": ("cmu_10_01_daz.bvh", 0, 1, {"bvh_skip_reference": False}),
+           "cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}),
+           "cmu_walk": ("cmu_02_02_daz.bvh", 0, 4, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
+           "cmu_walk_away": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7}),
+           "cmu_12_03": ("cmu_12_03_daz.bvh", 3, 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 0, 4, {})}
     out: dict[str, tuple[SynthParams | None, int]] = {
         # procedural motions of 3 frames: frame 1 is the motion's peak (kick, arms up)
         "kick_peak": (SynthParams(motion="kick", n_frames=3, seed=3), 1),

@@ -76,9 +76,10 @@ MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 BVH_DIR = REPO.parent / "shared" / "data" / "motion"
 # with the synthesis options; the walk heads away from the camera, every 3rd frame (0.75 x real
 # speed) so that 60 frames end inside the Kinect v2's 4.5 m range
-# (the MakeHuman "daz" clips open with T-pose reference frames: a 0.85 m jump into the motion)
-BVH = {"cmu_kick": ("cmu_10_01_daz.bvh", 1, 1, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
-       "cmu_walk": ("cmu_02_02_daz.bvh", 4, 3, {"yaw_deg": 180.0, "distance_m": 1.7})}
+# (file, first frame, stride, options); the first frame counts from the motion's start: the
+# "daz" clips' leading T-pose reference frames are skipped (stages/seq/bvh.py)
+BVH = {"cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
+       "cmu_walk": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7})}
 
 
 class StageClock:

@@ -10,7 +10,7 @@ import pytest
 from stages.body.model import BodyModel
 from stages.body.names import JOINT_INDEX as I
 from stages.body.toy import make_toy_model
-from stages.seq.bvh import load_bvh_motion, parse_bvh, retarget, smpl_mapping
+from stages.seq.bvh import leading_reference_frames, load_bvh_motion, parse_bvh, retarget, smpl_mapping
 from stages.seq.motion import PROCEDURAL, procedural
 
 SHARED_MOTION = Path(__file__).resolve().parents[2] / "shared" / "data" / "motion"
@@ -71,8 +71,10 @@ def test_turn_and_turntable_rotate_about_the_vertical(bm, rest):
         np.testing.assert_allclose(j[:, 0], j[:1, 0].repeat(12, 0), atol=1e-9)
 
 
-def _bvh_text(arm_z_deg: float, n: int = 3) -> str:
-    """A small CMU-named skeleton in a T pose (Y up, facing +Z, centimetres)."""
+def _bvh_text(arm_z_deg, n: int = 3) -> str:
+    """A small CMU-named skeleton in a T pose (Y up, facing +Z, centimetres); the left arm
+    at ``arm_z_deg`` (one value, or one per frame)."""
+    arm = np.broadcast_to(np.asarray(arm_z_deg, np.float64), (n,))
     joints = [("Hips", None, (0, 100, 0)), ("LeftUpLeg", 0, (10, -5, 0)), ("LeftLeg", 1, (0, -45, 0)),
               ("LeftFoot", 2, (0, -45, 0)), ("RightUpLeg", 0, (-10, -5, 0)), ("RightLeg", 4, (0, -45, 0)),
               ("RightFoot", 5, (0, -45, 0)), ("Spine", 0, (0, 20, 0)), ("Neck", 7, (0, 30, 0)),
@@ -105,7 +107,7 @@ def _bvh_text(arm_z_deg: float, n: int = 3) -> str:
             if i == 0:
                 row += [0.0, 100.0, 10.0 * t, 0.0, 0.0, 0.0]
             elif joints[i][0] == "LeftArm":
-                row += [arm_z_deg, 0.0, 0.0]
+                row += [arm[t], 0.0, 0.0]
             else:
                 row += [0.0, 0.0, 0.0]
         lines.append(" ".join(f"{x:.4f}" for x in row))
@@ -140,6 +142,39 @@ def test_bvh_errors_name_the_file(tmp_path, rest):
         load_bvh_motion(bad, rest, 5)
     with pytest.raises(ValueError, match="missing.bvh: cannot read BVH file"):
         load_bvh_motion(tmp_path / "missing.bvh", rest, 5)
+
+
+def test_leading_reference_frames_are_found_and_skipped(tmp_path, bm, rest):
+    """A clip opening with a T-pose frame, then a 90-degree jump in one frame (2700 deg/s at
+    30 fps) into a motion whose arm moves 2 degrees a frame."""
+    arm = np.r_[0.0, -90.0 + 2.0 * np.arange(9)]
+    bvh = parse_bvh(_bvh_text(arm, n=10))
+    assert leading_reference_frames(bvh) == 1
+    assert leading_reference_frames(parse_bvh(_bvh_text(-90.0 + 2.0 * np.arange(10), n=10))) == 0
+    path = tmp_path / "ref.bvh"
+    path.write_text(_bvh_text(arm, n=10))
+
+    def arm_drop_deg(motion):
+        j = _joints(bm, motion)[0]
+        a = j[I["left_elbow"]] - j[I["left_shoulder"]]
+        return np.degrees(np.arcsin(-a[1] / np.linalg.norm(a)))
+
+    skipped = load_bvh_motion(path, rest, 3)
+    assert skipped.pose.shape[0] == 3
+    assert arm_drop_deg(skipped) == pytest.approx(90.0, abs=3.0)  # frame 0 is the motion's first
+    kept = load_bvh_motion(path, rest, 3, skip_reference=False)
+    assert arm_drop_deg(kept) == pytest.approx(0.0, abs=3.0)  # the T pose
+    with pytest.raises(ValueError, match="ref.bvh: no frames from 10"):
+        load_bvh_motion(path, rest, 3, start=9)
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not SHARED_MOTION.is_dir(), reason="../shared/data/motion is absent")
+def test_cmu_reference_frames():
+    """The "daz" clips open with a T pose (and cmu_02_02 with a blend into the walk); the others do not."""
+    found = {n: leading_reference_frames(parse_bvh((SHARED_MOTION / n).read_text()))
+             for n in ("cmu_10_01_daz.bvh", "cmu_02_02_daz.bvh", "cmu_12_03_daz.bvh", "cmu_131_03.bvh")}
+    assert found == {"cmu_10_01_daz.bvh": 1, "cmu_02_02_daz.bvh": 4, "cmu_12_03_daz.bvh": 1, "cmu_131_03.bvh": 0}
 
 
 @pytest.mark.shared

@@ -10,6 +10,12 @@ Retargeting copies each mapped bone's global rotation change from the BVH rest p
 the model's rest bone direction onto the BVH's rest bone direction; SMPL local rotations
 then follow from the tree. The root's initial heading is removed (the subject starts
 facing the model's +Z) and its translation is scaled by the ratio of leg lengths.
+
+Many exported clips (the CMU "daz" conversions among them) open with reference frames, a
+T pose and a blend into the motion, that no person performs: a joint turns 90-110 degrees
+in one frame. ``leading_reference_frames`` finds them by a joint speed no person reaches,
+and ``load_bvh_motion`` skips them by default, so that frame 0 of a retargeted motion is
+the motion's first frame (its heading and root origin are taken there).
 """
 
 from __future__ import annotations
@@ -216,14 +222,48 @@ def retarget(bvh: Bvh, rest_joints: np.ndarray, frames: np.ndarray) -> Motion:
     return Motion(pose=pose, root_offset=offset)
 
 
-def load_bvh_motion(path: Path, rest_joints: np.ndarray, n_frames: int, start: int = 0, step: int = 1) -> Motion:
-    """Read a BVH file and retarget ``n_frames`` frames from ``start`` every ``step``."""
+# A joint turning faster than this is not a person moving (fast kicks and throws peak near
+# 1000-2000 deg/s at the knee or elbow); leading frames that do it are reference frames.
+MAX_JOINT_SPEED_DEG_S = 2500.0
+REFERENCE_SEARCH_S = 1.0  # reference frames are looked for in the file's first second only
+
+
+def leading_reference_frames(bvh: Bvh) -> int:
+    """Number of frames at the start of ``bvh`` that are reference frames, not motion.
+
+    A frame is a reference frame when, within the file's first REFERENCE_SEARCH_S seconds,
+    some later step from one frame to the next turns a joint (global rotation) faster
+    than MAX_JOINT_SPEED_DEG_S: the motion starts after the last such step. 0 for a clip
+    that is motion from its first frame.
+    """
+    n = bvh.motion.shape[0]
+    dt = bvh.frame_time if bvh.frame_time > 0 else 1.0 / 30.0
+    m = int(min(n, np.ceil(REFERENCE_SEARCH_S / dt) + 1))
+    if m < 2:
+        return 0
+    R, _ = forward_kinematics(bvh, np.arange(m))
+    rel = np.einsum("fjba,fjbc->fjac", R[:-1], R[1:])  # (m-1, J, 3, 3) change per step
+    cos = np.clip((np.trace(rel, axis1=2, axis2=3) - 1.0) / 2.0, -1.0, 1.0)
+    speed = np.degrees(np.arccos(cos)).max(axis=1) / dt  # (m-1,) deg/s, fastest joint
+    jumps = np.flatnonzero(speed > MAX_JOINT_SPEED_DEG_S)
+    return int(jumps[-1]) + 1 if len(jumps) else 0
+
+
+def load_bvh_motion(path: Path, rest_joints: np.ndarray, n_frames: int, start: int = 0, step: int = 1,
+                    skip_reference: bool = True) -> Motion:
+    """Read a BVH file and retarget ``n_frames`` frames from ``start`` every ``step``.
+
+    With ``skip_reference`` (default) ``start`` counts from the first frame after the
+    file's leading reference frames (:func:`leading_reference_frames`); without, from the
+    file's first frame.
+    """
     try:
         text = Path(path).read_text()
     except OSError as e:
         raise ValueError(f"{path}: cannot read BVH file ({e.strerror or e})") from None
     bvh = parse_bvh(text, str(path))
-    frames = np.arange(start, bvh.motion.shape[0], max(step, 1))[:n_frames]
+    first = start + (leading_reference_frames(bvh) if skip_reference else 0)
+    frames = np.arange(first, bvh.motion.shape[0], max(step, 1))[:n_frames]
     if len(frames) == 0:
-        raise ValueError(f"{path}: no frames from {start} (the file has {bvh.motion.shape[0]})")
+        raise ValueError(f"{path}: no frames from {first} (the file has {bvh.motion.shape[0]})")
     return retarget(bvh, rest_joints, frames)

@@ -76,6 +76,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--bvh", type=Path, help="BVH file (with --motion bvh)")
     ap.add_argument("--bvh-start", type=int, default=0)
     ap.add_argument("--bvh-step", type=int, default=d.bvh_step)
+    ap.add_argument("--bvh-keep-reference", action="store_true",
+                    help="keep the BVH file's leading reference frames (T pose, blend); --bvh-start then counts from frame 0")
     ap.add_argument("--model", type=Path, help="SMPL-layout body model .npz/.pkl")
     ap.add_argument("--toy-model", action="store_true", help="use the tiny test model")
     ap.add_argument("--overwrite", action="store_true")
@@ -92,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         kind=args.kind, garment=args.garment, cloth_seed=args.cloth_seed, distance_m=args.distance,
         yaw_deg=args.yaw, noise=not args.no_noise, betas=tuple(args.betas or ()), meshseq=args.meshseq,
         meshseq_start=args.meshseq_start, meshseq_step=args.meshseq_step, bvh=args.bvh,
-        bvh_start=args.bvh_start, bvh_step=args.bvh_step)
+        bvh_start=args.bvh_start, bvh_step=args.bvh_step, bvh_skip_reference=not args.bvh_keep_reference)
     path = write_synthesised(args.out, params, model, args.overwrite)
     print(f"wrote {path} ({len(list((path / 'depth').iterdir()))} frames, {params.meshseq or params.motion})")
 

@@ -45,6 +45,9 @@ class SynthParams:
     kind : "motion" | "turntable" | "" (turntable when motion is "turntable")
     meshseq : path of a meshseq npz; when set, the body model is not used
     bvh, bvh_start, bvh_step : BVH file, first frame, frame stride (120 fps -> 30: 4)
+    bvh_skip_reference : skip the BVH file's leading reference frames (a T pose and a blend
+        into the motion, as the CMU "daz" clips open with); ``bvh_start`` then counts from
+        the motion's first frame
     betas : body shape (empty = zeros)
     garment, cloth_seed : "none" | "shirt_trousers" | "dress", and the seed of its wrinkles
         (keep it, with betas, the same for every sequence of one subject)
@@ -70,6 +73,7 @@ class SynthParams:
     bvh: Path | None = None
     bvh_start: int = 0
     bvh_step: int = 4
+    bvh_skip_reference: bool = True
     width: int = 512
     height: int = 424
     fx: float = 365.0
@@ -139,7 +143,8 @@ def render_frames(surfaces: np.ndarray, faces: np.ndarray, params: SynthParams) 
 def body_motion(params: SynthParams, rest_joints: np.ndarray) -> Motion:
     """The motion the parameters name, for a body with these rest joints (model frame)."""
     if params.motion == "bvh":
-        return load_bvh_motion(Path(params.bvh), rest_joints, params.n_frames, params.bvh_start, params.bvh_step)
+        return load_bvh_motion(Path(params.bvh), rest_joints, params.n_frames, params.bvh_start, params.bvh_step,
+                               params.bvh_skip_reference)
     return procedural(params.motion, params.n_frames, rest_joints)
 
 
