@@ -2,11 +2,11 @@
 
 Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
 512x424) of the default body model: standing stances of the procedural motions (the
-peak of a kick, of an arm raise; A pose; turned away; at 20 and 120 degrees), the first
+peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
-uses. For each: the chain's frame-0 state without markers.json (``chain.initial_frame``:
+uses, and pdance's first frame side-on to the camera, as its own frames have it. For each: the chain's frame-0 state without markers.json (``chain.initial_frame``:
 the hypotheses, the heading search, the limb search and the final refinement), its mean
 joint error against the true joints (body-model starts), the angle between the fitted and
 the true facing direction, the 50 / 95 percentile Hausdorff distance of the body against
@@ -66,6 +66,8 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         "yaw_20": (SynthParams(motion="demo", n_frames=3, seed=5, yaw_deg=20.0), 0),
         "away_dress": (SynthParams(motion="demo", n_frames=3, seed=6, yaw_deg=190.0, garment="dress"), 0),
         "yaw_120": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=120.0), 0),
+        "yaw_60": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=60.0), 0),
+        "yaw_90": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=90.0), 0),
     }
     for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():
@@ -73,6 +75,12 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
                                      **opts), 0)
     for name in ("pdance", "pjump"):
         out[name] = (None, 0)
+    # pdance's first frame as its own frames have it: side-on to the camera (the first frame
+    # of bench/cmesh.py's pdance turntable and motion)
+    pdance = bench_track.MESHSEQ_DIR / "pdance.npz"
+    if pdance.is_file():
+        out["pdance_side"] = (SynthParams(meshseq=bench_track.scaled_meshseq(pdance, bench_track.MESHSEQ_HEIGHT_M["pdance"]),
+                                          n_frames=1, seed=1, subject="pdance"), 0)
     return out
 
 

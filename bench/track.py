@@ -1,7 +1,8 @@
 """Benchmark: the per-frame tracking chain (issue 5), speed, accuracy and memory.
 
 Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, procedural
-or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk), or the
+or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk); a name
+ending in ``_side`` (``demo_side``) is that procedural motion seen side-on; or the
 real mesh sequences of ../shared/data/meshseq rendered as Kinect v2 depth, 512x424),
 then run frame by frame through the chain exactly as the pipeline wires it: triangulate,
 sihks, align (M_t-1 -> M_t with SIHKS landmarks), track (frame 0: initialisation from
@@ -150,6 +151,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
             return None
         p = SynthParams(motion="bvh", bvh=path, bvh_start=BVH[name][1], bvh_step=BVH[name][2], n_frames=frames,
                         seed=0, garment=garment, **BVH[name][3])
+    elif name.endswith("_side"):  # a procedural motion seen side-on (the subject's left away from the camera)
+        p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=0, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
     return synth_run(p, model=model, sequence=name)

@@ -19,6 +19,8 @@ from stages.track.init import (
     arms_pose,
     limb_candidates,
     limb_search,
+    mirror_hidden_limbs,
+    mirrored,
     place,
     r_cam_from_model,
     two_sided_residual,
@@ -138,3 +140,48 @@ def test_place_puts_the_body_where_its_depth_points_are(default_model_arrays, dr
     # depth: the hypotheses start BODY_HALF_DEPTH_M behind the points (4 cm deeper than the
     # visible surface's offset: measured to fit better), and the fits close it
     assert abs(err[2] - (BODY_HALF_DEPTH_M - 0.06)) < 0.015, f"placed {err * 1000} mm off"
+
+
+def _side_on_a_pose(bm: BodyModel, far_arm_down: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A pose turned 90 degrees (the subject's left side away from the camera), 2.5 m off;
+    optionally the far (left) arm hanging at the side instead: (pose, trans)."""
+    pose = arms_pose(bm, 45.0)
+    if far_arm_down:
+        pose[3 * bm.joint_names.index("left_shoulder") + 2] = -np.deg2rad(80.0)
+    pose[:3] = Rotation.from_matrix(r_cam_from_model(90.0)).as_rotvec()
+    return pose, np.array([0.0, 0.0, 2.5])
+
+
+def test_mirrored_reflects_a_limb_through_the_sagittal_plane(default_model_arrays):
+    """The right arm given the left arm's mirrored rotations lands at the left arm's mirror
+    image (x -> -x in the model frame; the default model is symmetric within 1 cm)."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    pose = np.zeros(72)
+    left = [bm.joint_names.index(n) for n in ("left_shoulder", "left_elbow")]
+    right = [bm.joint_names.index(n) for n in ("right_shoulder", "right_elbow")]
+    pose.reshape(24, 3)[left] = [[0.3, -0.8, -0.6], [0.1, -1.2, 0.2]]
+    pose.reshape(24, 3)[right] = mirrored(pose, left).reshape(-1, 3)
+    j = bm.forward(pose, np.zeros(10), np.zeros(3)).joints[0]
+    for name in ("wrist", "elbow"):
+        a, b = j[bm.joint_names.index(f"left_{name}")], j[bm.joint_names.index(f"right_{name}")]
+        np.testing.assert_allclose(b, a * [-1.0, 1.0, 1.0], atol=0.01)
+
+
+def test_mirror_hidden_limbs_sets_the_far_arm_side_on(default_model_arrays):
+    """Side-on, a far arm left hanging (hidden behind the body) takes the near arm's mirror
+    image and the near arm stays as it was; facing the camera, nothing changes."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    pose, trans = _side_on_a_pose(bm, far_arm_down=True)
+    truth, _ = _side_on_a_pose(bm, far_arm_down=False)
+    out = mirror_hidden_limbs(bm, pose, np.zeros(10), trans)
+    j_out = bm.forward(out, np.zeros(10), trans).joints[0]
+    j_true = bm.forward(truth, np.zeros(10), trans).joints[0]
+    j_start = bm.forward(pose, np.zeros(10), trans).joints[0]
+    w = bm.joint_names.index("left_wrist")
+    assert np.linalg.norm(j_start[w] - j_true[w]) > 0.2  # the start is clearly off
+    assert np.linalg.norm(j_out[w] - j_true[w]) < 0.02
+    near = [bm.joint_names.index(n) for n in ("right_shoulder", "right_elbow", "right_wrist")]
+    np.testing.assert_array_equal(out.reshape(24, 3)[near], pose.reshape(24, 3)[near])
+    facing = pose.copy()
+    facing[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
+    np.testing.assert_array_equal(mirror_hidden_limbs(bm, facing, np.zeros(10), trans), facing)

@@ -63,6 +63,9 @@ class TrackParams:
         refinement after the first fit, each kept only when it lowers the two-sided residual
         below ``init_limb_gain`` x the current one's (a standing start gains 1-2 %, and more
         shape iterations there fit the body further into the clothes: demo H95 24 -> 28 mm)
+    init_mirror_tolerance : automatic initialisation: a limb hidden behind the body
+        (init.mirror_hidden_limbs: side-on, the far arm or leg) set to its twin's mirror image
+        and refined is kept unless its two-sided residual exceeds this x the current one's
     predict : also propose the constant-velocity prediction
     """
 
@@ -90,6 +93,7 @@ class TrackParams:
     init_max_pair_m: float = 0.1
     init_limb_rounds: int = 2
     init_limb_gain: float = 0.9
+    init_mirror_tolerance: float = 1.02
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
 
 
@@ -284,6 +288,15 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
             if not cand_score < params.init_limb_gain * score:
                 break
             (pose, betas, trans), score = cand, cand_score
+        # a limb hidden behind the body (side-on) takes its seen twin's mirror image, kept
+        # when the points do not say otherwise (the refined two-sided residual rises by at
+        # most init_mirror_tolerance)
+        mirror = track_init.mirror_hidden_limbs(model, pose, betas, trans)
+        if not np.array_equal(mirror, pose):
+            cand = _refine(model, pts, mirror, betas, trans, None, params, iters=params.init_refine_iters, shape=True,
+                           max_pair_m=params.init_max_pair_m)
+            if track_init.two_sided_residual(model, pts, *cand) <= params.init_mirror_tolerance * score:
+                pose, betas, trans = cand
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts))

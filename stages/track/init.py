@@ -11,7 +11,8 @@ vertical: it tries every heading in 45-degree steps with each arm hypothesis, fi
 very briefly (pose, shape and translation, with the refinement energy against the
 frame's points), fits the few best-scoring ones further, and keeps the one with the
 lowest two-sided residual. A limb search (``limb_search``, run by the chain after the
-fit) then re-aims arms and legs that start outside these hypotheses.
+fit) then re-aims arms and legs that start outside these hypotheses, and a limb hidden
+behind the body (side-on) takes its seen twin's mirror image (``mirror_hidden_limbs``).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ SCREEN_ITERS = 3  # iterations of the first, very brief fit of every other headi
 SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
 FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choice
 FINAL_ITERS = 30
-OBLIQUE_MARGIN = 0.8  # another heading wins only with a two-sided residual below this x the told one's
+OBLIQUE_MARGIN = 0.9  # another heading wins only with a two-sided residual below this x the told one's (0.8 kept side-on starts facing the camera)
 BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
 # Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
 # Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
@@ -55,6 +56,16 @@ LIMB_DIRECTIONS = 26  # upper-limb directions tried per limb (a Fibonacci sphere
 ARM_BENDS_DEG = (0.0, 60.0, 110.0)
 LEG_BENDS_DEG = (0.0, 45.0, 90.0)
 SCORE_VERTICES = 1500  # the limb search scores a sub-body of about this many vertices
+# Hidden limbs: (left chain, right chain) of joints mirrored as a whole
+LIMB_CHAINS = ((("left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_hand"),
+                ("right_collar", "right_shoulder", "right_elbow", "right_wrist", "right_hand")),
+               (("left_hip", "left_knee", "left_ankle", "left_foot"),
+                ("right_hip", "right_knee", "right_ankle", "right_foot")))
+# a limb whose upper and middle segment (the vertices moved most by its first two joints)
+# have at most HIDDEN_FRACTION in view is hidden (side-on: 1-2 %, against 35-55 % when seen),
+# when its twin's have at least SEEN_FRACTION
+HIDDEN_FRACTION = 0.15
+SEEN_FRACTION = 0.3
 
 
 def r_cam_from_model(heading_deg: float) -> np.ndarray:
@@ -206,6 +217,43 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
         if s[k] < current:
             best, current = cand[k], s[k]
     return best
+
+
+def mirrored(pose: np.ndarray, joints: list[int]) -> np.ndarray:
+    """(72,) axis-angle components of ``joints`` reflected through the model's sagittal
+    (YZ) plane: (x, y, z) -> (x, -y, -z), as the joint-limits table mirrors sides."""
+    p = np.asarray(pose, np.float64).reshape(24, 3)[joints]
+    return (p * np.array([1.0, -1.0, -1.0])).reshape(-1)
+
+
+def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(72,) pose with each hidden arm or leg set to the mirror image of its seen twin.
+
+    Seen side-on, the far arm (or leg) is behind the body: no point says where it is, and
+    the fits leave it wherever a hypothesis or a stray pair put it (a side-on A pose ended
+    with the far hand 0.75 m off, at the thigh). The subject starts standing (T pose, A
+    pose, arms down: symmetric stances), so a limb whose upper and middle segment have at
+    most HIDDEN_FRACTION in view, while its twin's have at least SEEN_FRACTION, takes the
+    twin's mirrored rotations (:func:`mirrored`; the chain from the collar or hip down, so
+    relative to the torso). The caller refines the result and keeps it only if the points
+    agree (``chain.initial_frame``): with the torso fitted slightly turned, the exact mirror
+    image would show beside the body. Returns the input values when no limb is hidden.
+    """
+    out = np.array(pose, np.float64)
+    owner = np.argmax(np.asarray(model.weights), axis=1)  # (V,) the joint that moves each vertex most
+    body, _ = posed_mesh(model, out, betas, trans)
+    seen = np.zeros(model.n_verts, bool)
+    seen[visible_ids(body)] = True
+    for left, right in LIMB_CHAINS:
+        ids = {side: [_joint(model, n) for n in chain] for side, chain in (("l", left), ("r", right))}
+        upper = {side: [j for j in js if model.joint_names[j].split("_")[1] in ("shoulder", "elbow", "hip", "knee")]
+                 for side, js in ids.items()}
+        frac = {side: float(seen[np.isin(owner, upper[side])].mean()) for side in ids}
+        for hidden, shown in (("l", "r"), ("r", "l")):
+            if frac[hidden] <= HIDDEN_FRACTION and frac[shown] >= SEEN_FRACTION:
+                out.reshape(24, 3)[ids[hidden]] = mirrored(out, ids[shown]).reshape(-1, 3)
+                break
+    return out
 
 
 def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
