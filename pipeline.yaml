@@ -44,15 +44,17 @@ stages:
       cloud_prev: triangulate.mesh_sub@prev
       aligned: align.aligned
       state_prev: track.state@prev
+  smooth:                # zero-phase smoothing of the tracked pose and translation over time
+    inputs: {state: track.state, model: body_model.model}
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames
     group_by: source.meta.subject
-    inputs: {state: track.state, meta: source.meta}
+    inputs: {state: smooth.state, meta: source.meta}
   fusion:
     group_by: source.meta.subject
     inputs:
       cloud: triangulate.mesh
-      state: track.state
+      state: smooth.state
       meta: source.meta
       model: body_model.model
       canon: retrieve.canon
@@ -61,31 +63,31 @@ stages:
     group_by: source.meta.subject
     inputs: {front: fusion.front, back: fusion.back, model: body_model.model, canon: retrieve.canon}
   arap:                  # the consensus mesh reposed to every frame
-    inputs: {cmesh: poisson.cmesh, canon: retrieve.canon, state: track.state, model: body_model.model}
+    inputs: {cmesh: poisson.cmesh, canon: retrieve.canon, state: smooth.state, model: body_model.model}
 
   evaluate:
     inputs:
-      body: track.body
+      body: smooth.body
       cmesh_posed: arap.cmesh_posed
       gt: source.gt
-      state: track.state
+      state: smooth.state
       cloud: triangulate.mesh
   export_params:
-    inputs: {state: track.state, meta: source.meta, model: body_model.model}
+    inputs: {state: smooth.state, meta: source.meta, model: body_model.model}
   track_mcap:
     inputs:
       cloud: triangulate.mesh_sub
-      body: track.body
+      body: smooth.body
       cmesh_posed: arap.cmesh_posed
-      state: track.state
+      state: smooth.state
       meta: source.meta
       model: body_model.model
   render:
-    inputs: {cloud: triangulate.mesh, body: track.body, cmesh_posed: arap.cmesh_posed, meta: source.meta}
+    inputs: {cloud: triangulate.mesh, body: smooth.body, cmesh_posed: arap.cmesh_posed, meta: source.meta}
 
 exports:
   "{sequence}/params.npz": export_params.params
-  "{sequence}/body/{frame:06d}.ply": track.body
+  "{sequence}/body/{frame:06d}.ply": smooth.body
   "{sequence}/cmesh_posed/{frame:06d}.ply": arap.cmesh_posed
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/track.mcap": track_mcap.mcap

@@ -55,6 +55,7 @@ from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
+from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
@@ -151,6 +152,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
             return None
         p = SynthParams(motion="bvh", bvh=path, bvh_start=BVH[name][1], bvh_step=BVH[name][2], n_frames=frames,
                         seed=0, garment=garment, **BVH[name][3])
+    elif name.endswith("_near"):  # a procedural motion 1.4 m away: the head and feet leave the image
+        p = SynthParams(motion=name.removesuffix("_near"), n_frames=frames, seed=0, garment=garment, distance_m=1.4)
     elif name.endswith("_side"):  # a procedural motion seen side-on (the subject's left away from the camera)
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=0, garment=garment, yaw_deg=90.0)
     else:
@@ -185,10 +188,18 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                 clock.rows.setdefault("chain, frames >= 1", []).append(
                     (time.perf_counter() - w, time.process_time() - c))
             prev, tri_prev, s_prev = out["state"], tri, s
-            states.append({k: prev[k] for k in ("joints", "flagged", "residual_m")})
+            states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))
     return states, bodies
+
+
+def smoothed(model: dict, states: list, params: SmoothParams = SmoothParams()) -> tuple[list, list, float]:
+    """The ``smooth`` stage over the chain's states, as the pipeline runs it after ``track``:
+    (states, body vertex arrays, CPU seconds for the whole sequence)."""
+    c = time.process_time()
+    out = smooth_run(params, state=states, model=model)
+    return out["state"], [np.asarray(b.vertices, np.float64) for b in out["body"]], time.process_time() - c
 
 
 def accuracy(seq: dict, states: list, bodies: list) -> dict:
@@ -271,21 +282,26 @@ def main() -> None:
         for use_markers in settings:
             clock = StageClock()
             states, bodies = track_sequence(model, seq, use_markers, clock, params=params)
-            acc = accuracy(seq, states, bodies)
+            raw = accuracy(seq, states, bodies)
+            s_states, s_bodies, s_cpu = smoothed(model, states)
+            acc = accuracy(seq, s_states, s_bodies)
             label = f"{name} ({len(bodies)} frames, {'markers.json' if use_markers else 'automatic init'})"
             print(f"{label}:")
             print_times(clock)
-            print(f"    accuracy: drift {acc['drift'] * 1e3:5.2f} mm  H50 {acc['h50'] * 1e3:5.1f} mm  H95 "
-                  f"{acc['h95'] * 1e3:5.1f} mm  worst-frame H95 {acc['h95max'] * 1e3:5.1f} mm  joint error "
-                  f"{acc['joint'] * 1e3:5.1f} mm  flagged {acc['flagged']}", flush=True)
+            print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
+            for what, a in (("chain", raw), ("smoothed", acc)):
+                print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
+                      f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
+                      f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
             chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
-            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), acc))
-    print("\nsummary (time: median per frame, frames >= 1, whole chain)")
+            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc))
+    print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
+          "smoothed trajectory, with the chain's own drift beside it)")
     print(f"  {'sequence':44s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
-          f"{'joint':>6s} {'flag':>4s}   (mm)")
-    for label, w, c, a in summary:
+          f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s}   (mm)")
+    for label, w, c, r, a in summary:
         print(f"  {label:44s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
-              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d}")
+              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,131 @@
+"""Zero-phase smoothing of a tracked sequence: the ``smooth`` stage (beyond the paper).
+
+The chain (:mod:`stages.track.chain`) fits each frame from the previous one alone, so its
+trajectory carries frame-to-frame jitter: each fit moves by a few millimetres within the
+sensor noise. The recording is processed whole, so the trajectory can be smoothed
+afterwards, looking both ways in time: a Savitzky-Golay filter (a local polynomial fit;
+order 2 keeps constant accelerations exactly, so a limb's swing keeps its peak better
+than a moving average would) over ``window`` frames,
+
+- of every joint's rotation as a unit quaternion (signs made continuous along time,
+  filtered component-wise, renormalised; for rotations that change by less than about 30
+  degrees within a window this is the filter of the rotation itself),
+- of the root translation (metres, camera frame).
+
+The shape (betas) is left as the tracker held it. Frames the chain flagged as lost are
+left as they are (their state is a prediction), and they cut the trajectory: each run of
+unflagged frames is filtered on its own (a run shorter than the window with a shorter odd
+window, a run too short for the polynomial not at all), so a lost frame never pulls its
+neighbours. Joints and the posed body are recomputed from the filtered parameters.
+
+Measured with bench/track.py (docs/tracking.md): mean |drift| about halves on the
+synthetic sequences; the Hausdorff figures and joint errors stay within a few percent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+from runner.types import Mesh, Output, StageDef
+from stages.body.model import BodyModel
+from stages.track.bodyfit import posed_mesh
+
+
+@dataclass(frozen=True)
+class SmoothParams:
+    """window : frames (odd; 1 or less: off); order : polynomial order (< window)."""
+
+    window: int = 7
+    order: int = 2
+
+    def __post_init__(self) -> None:
+        if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
+            raise ValueError(f"smooth: window must be odd and greater than order, got window {self.window}, "
+                             f"order {self.order}")
+
+
+def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
+    """[(start, stop), ...] of the maximal runs of unflagged frames."""
+    out, start = [], None
+    for t, f in enumerate(np.r_[flagged, True]):
+        if not f and start is None:
+            start = t
+        elif f and start is not None:
+            out.append((start, t))
+            start = None
+    return out
+
+
+def smooth_rotations(rotvecs: np.ndarray, window: int, order: int) -> np.ndarray:
+    """(T, J, 3) axis-angle rotations filtered along T (see the module docstring); a new array."""
+    r = np.asarray(rotvecs, np.float64)
+    T, J = r.shape[:2]
+    q = Rotation.from_rotvec(r.reshape(-1, 3)).as_quat().reshape(T, J, 4)
+    # q and -q are the same rotation: flip each frame's sign to agree with the previous one
+    flip = np.einsum("tjk,tjk->tj", q[1:], q[:-1]) < 0
+    sign = np.cumprod(np.r_[np.ones((1, J)), np.where(flip, -1.0, 1.0)], axis=0)
+    q = q * sign[:, :, None]
+    qs = savgol_filter(q, window, order, axis=0, mode="interp")
+    qs /= np.linalg.norm(qs, axis=2, keepdims=True)
+    return Rotation.from_quat(qs.reshape(-1, 4)).as_rotvec().reshape(T, J, 3)
+
+
+def smooth_states(states: list[dict], params: SmoothParams = SmoothParams()) -> list[dict]:
+    """The states with pose and trans filtered over time; the inputs are not modified.
+
+    Parameters
+    ----------
+    states : T chain states (stages/track/chain.py ``_state``): "pose" (72,) rad axis-angle,
+        "trans" (3,) m camera frame, "betas" (10,), "flagged" 0-d bool, and others, kept
+    params : SmoothParams
+
+    Returns
+    -------
+    T new state dicts (same keys; "pose" and "trans" filtered; "joints" is left for the
+    caller to recompute)
+    """
+    out = [dict(s) for s in states]
+    if params.window <= 1 or len(states) < 2:
+        return out
+    flagged = np.array([bool(np.asarray(s.get("flagged", False))) for s in states])
+    pose = np.stack([np.asarray(s["pose"], np.float64).reshape(24, 3) for s in states])
+    trans = np.stack([np.asarray(s["trans"], np.float64).reshape(3) for s in states])
+    for a, b in _runs(flagged):
+        n = b - a
+        w = min(params.window, n if n % 2 else n - 1)
+        if w <= params.order:
+            continue
+        p = smooth_rotations(pose[a:b], w, params.order)
+        tr = savgol_filter(trans[a:b], w, params.order, axis=0, mode="interp")
+        for k in range(n):
+            out[a + k]["pose"] = p[k].reshape(72)
+            out[a + k]["trans"] = tr[k]
+    return out
+
+
+def run(params: SmoothParams, *, state: list[dict], model: dict) -> dict:
+    """Runner entry point (sequence scope): per frame, the smoothed state and posed body."""
+    bm = BodyModel.from_arrays(model)
+    states = smooth_states(state, params)
+    bodies = []
+    for s in states:
+        body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
+        s["joints"] = joints
+        bodies.append(Mesh(body.vertices, body.faces))
+    return {"state": states, "body": bodies}
+
+
+STAGE = StageDef(
+    name="smooth",
+    fn=run,
+    scope="sequence",
+    inputs=("state", "model"),
+    outputs={"state": Output("arrays", fanout=True), "body": Output("mesh", fanout=True)},
+    params=SmoothParams,
+    libraries=("numpy", "scipy"),
+    doc="zero-phase Savitzky-Golay smoothing of the tracked pose and translation over time",
+)

@@ -1,0 +1,105 @@
+"""Zero-phase smoothing of the tracked trajectory (stages/track/smooth.py)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stages.track.smooth import SmoothParams, run, smooth_rotations, smooth_states
+
+
+def _states(pose: np.ndarray, trans: np.ndarray, flagged=None) -> list[dict]:
+    T = len(pose)
+    flagged = np.zeros(T, bool) if flagged is None else np.asarray(flagged, bool)
+    return [{"pose": pose[t].reshape(72).copy(), "trans": trans[t].copy(), "betas": np.zeros(10),
+             "joints": np.zeros((24, 3)), "flagged": np.asarray(bool(flagged[t])), "residual_m": np.asarray(0.01)}
+            for t in range(T)]
+
+
+def _trajectory(T: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth motion: every joint turning at a constant rate about its own axis (at most
+    1.5 degrees a frame), the root moving on a parabola (metres)."""
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(24, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rate = np.deg2rad(rng.uniform(-1.5, 1.5, 24))
+    t = np.arange(T, dtype=np.float64)
+    pose = axes[None] * (rate[None, :] * t[:, None])[:, :, None]  # (T, 24, 3)
+    trans = np.stack([0.01 * t, -0.002 * t**2 / 10, 2.5 + 0.0005 * t**2], axis=1)
+    return pose, trans
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees((Rotation.from_rotvec(a.reshape(-1, 3)).inv() * Rotation.from_rotvec(b.reshape(-1, 3))).magnitude())
+
+
+def test_smoothing_keeps_a_smooth_motion_and_removes_jitter():
+    pose, trans = _trajectory()
+    # a smooth trajectory comes back (order 2 keeps the parabola exactly)
+    out = smooth_states(_states(pose, trans))
+    np.testing.assert_allclose(np.stack([s["trans"] for s in out]), trans, atol=1e-9)
+    assert _angle_deg(np.stack([s["pose"] for s in out]), pose).max() < 0.05
+    # jitter (1 degree per joint, 3 mm per axis) falls to about 0.58 of itself: the noise gain
+    # of a 7-frame order-2 Savitzky-Golay filter at its centre, sqrt(1/3)
+    rng = np.random.default_rng(1)
+    noisy_pose = np.stack([(Rotation.from_rotvec(rng.normal(size=(24, 3)) * np.deg2rad(1.0) / np.sqrt(3))
+                            * Rotation.from_rotvec(p)).as_rotvec() for p in pose])
+    noisy_trans = trans + rng.normal(scale=0.003, size=trans.shape)
+    out = smooth_states(_states(noisy_pose, noisy_trans))
+    err_in = _angle_deg(noisy_pose, pose).mean()
+    err_out = _angle_deg(np.stack([s["pose"] for s in out]), pose).mean()
+    assert err_out < 0.65 * err_in, f"rotation error {err_in:.2f} -> {err_out:.2f} deg"
+    t_out = np.stack([s["trans"] for s in out])
+    assert np.abs(t_out - trans).mean() < 0.65 * np.abs(noisy_trans - trans).mean()
+
+
+def test_rotations_across_the_quaternion_sign_flip():
+    """A joint turning through 180 degrees (where scipy's quaternion changes sign) stays smooth."""
+    angle = np.deg2rad(np.linspace(150.0, 210.0, 21))
+    rotvec = Rotation.from_euler("z", angle[:, None]).as_rotvec()[:, None, :]  # (21, 1, 3)
+    out = smooth_rotations(rotvec, 7, 2)
+    assert _angle_deg(out, rotvec).max() < 0.05
+
+
+def test_flagged_frames_are_kept_and_cut_the_trajectory():
+    """A lost frame (flagged) with a wild state: kept as it is, and its neighbours are not
+    pulled towards it (each run of unflagged frames is filtered on its own)."""
+    pose, trans = _trajectory(30)
+    wild_pose, wild_trans = pose.copy(), trans.copy()
+    wild_pose[15] += 1.0
+    wild_trans[15] += 0.5
+    flags = np.zeros(30, bool)
+    flags[15] = True
+    states = _states(wild_pose, wild_trans, flags)
+    out = smooth_states(states)
+    np.testing.assert_array_equal(out[15]["pose"], states[15]["pose"])
+    np.testing.assert_array_equal(out[15]["trans"], states[15]["trans"])
+    t_out = np.stack([s["trans"] for s in out])
+    keep = np.arange(30) != 15
+    np.testing.assert_allclose(t_out[keep], trans[keep], atol=1e-9)
+    # the inputs are not modified
+    np.testing.assert_array_equal(states[14]["trans"], wild_trans[14])
+
+
+def test_short_runs_and_off():
+    pose, trans = _trajectory(4)
+    states = _states(pose + 0.01, trans)
+    out = smooth_states(states, SmoothParams(window=1))
+    for a, b in zip(out, states):
+        np.testing.assert_array_equal(a["pose"], b["pose"])
+    # 4 frames: filtered with a 3-frame window (order 2 on 3 points returns them as they are)
+    out = smooth_states(states, SmoothParams(window=7, order=2))
+    np.testing.assert_allclose(np.stack([s["trans"] for s in out]), trans, atol=1e-12)
+    with pytest.raises(ValueError, match="window must be odd"):
+        SmoothParams(window=6)
+
+
+def test_run_recomputes_joints_and_bodies(default_model_arrays):
+    pose, trans = _trajectory(9)
+    out = run(SmoothParams(), state=_states(pose * 0.2, trans), model=default_model_arrays)
+    assert len(out["state"]) == len(out["body"]) == 9
+    from stages.body.model import BodyModel
+
+    bm = BodyModel.from_arrays(default_model_arrays)
+    fk = bm.forward(out["state"][4]["pose"], np.zeros(10), out["state"][4]["trans"])
+    np.testing.assert_allclose(out["state"][4]["joints"], fk.joints[0], atol=1e-12)
+    np.testing.assert_allclose(out["body"][4].vertices, fk.vertices[0], atol=1e-9)
