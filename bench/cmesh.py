@@ -13,7 +13,8 @@ sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.
 The body states that drive retrieve/fusion/poisson/arap are either the true parameters
 (``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
 (``tracked``: stages/track/chain.py frame by frame, initialised from markers.json when the
-sequence has one, without the SIHKS ``align`` step the pipeline runs before each frame).
+sequence has one, without the SIHKS ``align`` step the pipeline runs before each frame,
+then smoothed over time by the ``smooth`` stage, as the pipeline does).
 Quality is the figures of specs/outputs.md as the evaluate stage computes them
 (stages.evaluate.evaluate.evaluate_gt) for the tracked body versus the reposed consensus
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
@@ -46,7 +47,7 @@ from stages.cmesh import arap, fusion, poisson, retrieve  # noqa: E402
 from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
-from stages.track import chain  # noqa: E402
+from stages.track import chain, smooth  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
@@ -96,8 +97,9 @@ def true_states(seq: dict) -> list[dict]:
              "flagged": np.array(False)} for t in range(len(seq["cloud"]))]
 
 
-def tracked_states(bm: BodyModel, seq: dict) -> tuple[list[dict], float]:
-    """The tracking chain frame by frame (no SIHKS align step); (states, median s per frame)."""
+def tracked_states(bm: BodyModel, seq: dict, model: dict) -> tuple[list[dict], float]:
+    """The tracking chain frame by frame (no SIHKS align step), then the ``smooth`` stage,
+    as the pipeline runs them; (states, median s per frame of the chain)."""
     params, states, secs = chain.TrackParams(), [], []
     for t, cloud in enumerate(seq["cloud_sub"]):
         w = time.perf_counter()
@@ -106,7 +108,7 @@ def tracked_states(bm: BodyModel, seq: dict) -> tuple[list[dict], float]:
         else:
             states.append(chain.track_frame(bm, states[-1], seq["cloud_sub"][t - 1], cloud, None, params))
         secs.append(time.perf_counter() - w)
-    return states, float(np.median(secs))
+    return smooth.run(smooth.SmoothParams(), state=states, model=model)["state"], float(np.median(secs))
 
 
 def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fusion.FusionParams
@@ -174,7 +176,7 @@ def main() -> None:
                 states = {n: true_states(s) for n, s in seqs.items()}
                 track_s = None
             else:
-                tracked = {n: tracked_states(bm, s) for n, s in seqs.items()}
+                tracked = {n: tracked_states(bm, s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
             r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp))

@@ -14,6 +14,7 @@ the clothed ground truth (specs/outputs.md), and the CPU time. A start counts as
 when its mean joint error is over 60 mm.
 
     nice -n 5 .venv/bin/python bench/init.py [--starts kick arm_raise ...]
+    nice -n 5 .venv/bin/python bench/init.py --headings   # the A-pose start at 12 headings
 """
 
 from __future__ import annotations
@@ -87,10 +88,15 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--starts", nargs="+", default=None, help="names (default: all)")
+    ap.add_argument("--headings", action="store_true",
+                    help="instead: the demo's first frame (A pose) at 12 headings, 30 degrees apart")
     args = ap.parse_args()
     model = bench_track.load_or_build_default(bench_track.MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
     table = starts()
+    if args.headings:
+        table = {f"heading_{d:03d}": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=float(d)), 0)
+                 for d in range(0, 360, 30)}
     names = args.starts or list(table)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
     print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s}")
