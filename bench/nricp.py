@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # pykdtree uses OpenMP: one thread, as the chain runs per worker
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
