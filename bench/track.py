@@ -74,12 +74,11 @@ MESHSEQ = {"pdance": {"meshseq_start": 24, "yaw_deg": 90.0, "distance_m": 2.4},
            "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0}}
 MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 # Motion capture (CMU, ../shared/data/motion) on the clothed body model: real human motion
-# with known joints; (file, first frame, frame stride to 30 fps)
+# with known joints. (file, first frame, frame stride, synthesis options); the first frame
+# counts from the motion's start (the "daz" clips' leading T-pose reference frames are
+# skipped, stages/seq/bvh.py); the walk heads away from the camera, every 3rd frame (0.75 x
+# real speed) so that 60 frames end inside the Kinect v2's 4.5 m range
 BVH_DIR = REPO.parent / "shared" / "data" / "motion"
-# with the synthesis options; the walk heads away from the camera, every 3rd frame (0.75 x real
-# speed) so that 60 frames end inside the Kinect v2's 4.5 m range
-# (file, first frame, stride, options); the first frame counts from the motion's start: the
-# "daz" clips' leading T-pose reference frames are skipped (stages/seq/bvh.py)
 BVH = {"cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
        "cmu_walk": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7})}
 

@@ -246,7 +246,8 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
     seen[visible_ids(body)] = True
     for left, right in LIMB_CHAINS:
         ids = {side: [_joint(model, n) for n in chain] for side, chain in (("l", left), ("r", right))}
-        upper = {side: [j for j in js if model.joint_names[j].split("_")[1] in ("shoulder", "elbow", "hip", "knee")]
+        # the upper and middle segment: the joints LIMBS names for the limb search
+        upper = {side: [_joint(model, n) for limb in LIMBS for n in limb[:2] if _joint(model, n) in js]
                  for side, js in ids.items()}
         frac = {side: float(seen[np.isin(owner, upper[side])].mean()) for side in ids}
         for hidden, shown in (("l", "r"), ("r", "l")):
