@@ -61,7 +61,9 @@ from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 # Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
-# frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to face the camera;
+# frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to the camera's
+# axis (pjump faces the camera; at pdance's frame 24 the dancer has its back to it, arms
+# reaching forward, away from the camera: docs/tracking.md);
 # they start at a frame where the subject stands (the automatic initialisation's premise:
 # standing, arms down to T pose, facing the camera or away; pdance's frame 0 is a wide
 # dance pose, pjump's a crouch), and pjump (which jumps toward the camera) 3 m away so that
