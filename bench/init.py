@@ -10,7 +10,9 @@ uses, and pdance's first frame side-on to the camera, as its own frames have it.
 the hypotheses, the heading search, the limb search and the final refinement), its mean
 joint error against the true joints (body-model starts), the angle between the fitted and
 the true facing direction, the 50 / 95 percentile Hausdorff distance of the body against
-the clothed ground truth (specs/outputs.md), and the CPU time. A start counts as failed
+the clothed ground truth (specs/outputs.md), the CPU time, and the heading margin (the
+other told heading's two-sided residual over the chosen one's: near 1, front and back were
+hard to tell apart; NaN when another heading won). A start counts as failed
 when its mean joint error is over 60 mm.
 
     nice -n 5 .venv/bin/python bench/init.py [--starts kick arm_raise ...]
@@ -99,7 +101,7 @@ def main() -> None:
                  for d in range(0, 360, 30)}
     names = args.starts or list(table)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
-    print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s}")
+    print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s}")
     errors, cpus = [], []
     for name in names:
         params, k = table[name]
@@ -122,7 +124,8 @@ def main() -> None:
             heading = float(np.degrees(np.arccos(np.clip(true_front @ front, -1.0, 1.0))))
             errors.append(joint)
         cpus.append(cpu)
-        print(f"{name:14s} {joint * 1e3:8.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f}", flush=True)
+        print(f"{name:14s} {joint * 1e3:8.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f} "
+              f"{float(state['heading_margin']):6.3f}", flush=True)
     if errors:
         e = np.array(errors)
         print(f"\nbody-model starts: median joint error {np.median(e) * 1e3:.0f} mm, "

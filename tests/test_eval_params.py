@@ -21,7 +21,8 @@ def _tracked(model_arrays, T, rng, vary_betas=False):
         b = betas + (rng.normal(scale=0.1, size=10) if vary_betas else 0.0)
         out = bm.forward(pose, b, trans)
         state.append({"pose": pose, "betas": b, "trans": trans, "joints": out.joints[0],
-                      "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t)})
+                      "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t),
+                      "heading_margin": np.array(1.25 if t == 0 else np.nan)})
         body.append(Mesh(out.vertices[0], bm.faces))
     return state, body
 
@@ -43,6 +44,7 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     assert p["joints"].shape == (T, 24, 3) and p["mocap_framerate"].shape == () and p["model"].shape == ()
     assert float(p["mocap_framerate"]) == 30.0
     np.testing.assert_array_equal(p["flagged"], [False, True, False, False, False])
+    assert p["heading_margin"].shape == () and float(p["heading_margin"]) == 1.25  # frame 0's
     assert ("frame_betas" in p) == vary_betas
     betas = p["frame_betas"] if vary_betas else p["betas"]
     out = BodyModel.from_arrays(model).forward(p["poses"], betas, p["trans"])

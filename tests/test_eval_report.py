@@ -164,3 +164,17 @@ def test_report_names_unreadable_exports_instead_of_failing(tmp_path):
                "steps": []}
     page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
     assert page.count("unreadable export") == 3 and "render.png: not a PNG file (6 bytes)" in page
+
+
+def test_heading_warning_only_when_front_and_back_fit_alike():
+    def page(margin):
+        return report.heading_html({"params": {"heading_margin": np.array(margin)}})
+
+    assert "class='warn'" in page(1.004) and "fits 0.4 % worse" in page(1.004) and "markers.json" in page(1.004)
+    assert "class='warn'" in page(0.83) and "fits 17.0 % better" in page(0.83)
+    clear = page(1.6)
+    assert "class='warn'" not in clear and "fits 60.0 % worse" in clear
+    assert page(float("nan")) == "" and report.heading_html({"params": {}}) == "" and report.heading_html({}) == ""
+    # the threshold is the tracker's
+    below, above = report.HEADING_WARN_MARGIN - 1e-3, report.HEADING_WARN_MARGIN + 1e-3
+    assert "class='warn'" in page(below) and "class='warn'" not in page(above)

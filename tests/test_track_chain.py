@@ -53,6 +53,8 @@ def test_automatic_init_tells_front_from_back(default_model_arrays):
         assert front @ expected[:, 2] > 0.7, f"yaw {yaw}: front axis {front}"
         err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
         assert err < 0.08
+        # the other way round fits clearly worse: no heading warning
+        assert float(state["heading_margin"]) > chain.HEADING_WARN_MARGIN, f"yaw {yaw}"
 
 
 def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
@@ -62,6 +64,7 @@ def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
     tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
     params = chain.TrackParams()
     s0 = chain.initial_frame(bm, tri["mesh_sub"], seq["markers"], 0, params)
+    assert np.isnan(s0["heading_margin"])  # from markers.json: no heading was chosen
     # a frame with almost nothing in it: flagged, predicted from the previous state
     few = Mesh(tri["mesh_sub"].vertices[:10], np.zeros((0, 3), np.int32))
     s1 = chain.track_frame(bm, s0, tri["mesh_sub"], few, None, params)

@@ -5,7 +5,8 @@ the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/params.npz`` and
 ``<out>/<seq>/render.png``, each optional, plus the runner's summary dict. Per sequence
 it shows the key-frame renders, the paper's Figure 6 (drift and 50/75/95 percentile
 Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground truth, the fit
-residuals, a Table-1 style table, flagged frames, and time per stage with cache hits;
+residuals, a Table-1 style table, a warning when frame 0's automatic start hardly told
+front from back (params.npz ``heading_margin``), flagged frames, and time per stage with cache hits;
 failed sequences with their errors. Images are inlined as data: URIs and plots as SVG;
 a Content-Security-Policy forbids every network fetch, so the page renders offline.
 A small inline script sets ``#report-status[data-ready="1"]`` once every plot has drawn
@@ -28,6 +29,7 @@ import numpy as np
 from runner.codec import atomic_write_bytes
 from stages.evaluate.svgplot import Series, line_plot
 from stages.evaluate.style import PAGE_CSS, PAGE_SCRIPT
+from stages.track.chain import HEADING_WARN_MARGIN, heading_words
 
 KEYS = ("95", "75", "50")
 COLORS = {"95": "#d62728", "75": "#1f4fd6", "50": "#c000c0", "drift": "#222222"}
@@ -220,6 +222,24 @@ def flagged_html(export: Mapping[str, Any]) -> str:
     return f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}</p>"
 
 
+def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
+    """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
+    told heading's two-sided residual over the chosen one's, each after its limb search): a
+    warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, or
+    another heading won)."""
+    p = export.get("params")
+    if p is None or "heading_margin" not in p:
+        return ""
+    m = float(np.asarray(p["heading_margin"]))
+    if not np.isfinite(m):
+        return ""
+    words = html.escape(heading_words(m))
+    if m < warn_margin:
+        return (f"<p class='warn'>frame 0: heading uncertain: turned the other way round, the body {words} on "
+                "the first frame, so front and back may be swapped; a markers.json for frame 0 settles it</p>")
+    return f"<p>frame 0 heading: turned the other way round, the body {words}</p>"
+
+
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],
                      failed: bool) -> str:
     """One sequence's part of the page."""
@@ -243,6 +263,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
         parts.append("<div class='plots'>" + "".join(figure6(m) if gt else residual_plots(m)) + "</div>")
     elif not failed:
         parts.append("<p class='muted'>no metrics.json exported</p>")
+    parts.append(heading_html(export))
     parts.append(flagged_html(export))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
     parts.append("</section>")

@@ -32,6 +32,7 @@ All geometry in the camera frame, metres, OpenCV axes.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +46,12 @@ from stages.track.ik import IKParams, select_markers, solve_ik
 from stages.track.nricp import NricpParams, nricp
 from stages.track.refine import RefineParams, refine
 
+log = logging.getLogger(__name__)
+
 HISTORY = 15  # residuals kept in the state for the typical-residual estimate
+# frame 0, automatic start: the facing and turned-away fits' two-sided residuals within this
+# ratio of each other make a warning (log, report) that the heading may be wrong
+HEADING_WARN_MARGIN = 1.05
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,8 @@ class TrackParams:
         (init.mirror_hidden_limbs: side-on, the far arm or leg) set to its twin's mirror image
         and refined is kept unless its two-sided residual exceeds this x the current one's
     predict : also propose the constant-velocity prediction
+    heading_warn_margin : frame 0, automatic start: warn (log, report) when the facing and the
+        turned-away fit end with two-sided residuals within this ratio of each other
     """
 
     markers_per_bone: int = 8
@@ -95,11 +103,15 @@ class TrackParams:
     init_limb_gain: float = 0.9
     init_mirror_tolerance: float = 1.02
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
+    heading_warn_margin: float = HEADING_WARN_MARGIN
 
 
-def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None) -> dict:
-    """The chain's state port; ``velocity`` (75,) is pose (72) and trans (3) change per frame."""
+def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
+           heading_margin: float = float("nan")) -> dict:
+    """The chain's state port; ``velocity`` (75,) is pose (72) and trans (3) change per frame;
+    ``heading_margin`` is frame 0's (``initial_frame``), NaN at every other frame."""
     return {
+        "heading_margin": np.asarray(float(heading_margin), np.float64),
         "pose": np.asarray(pose, np.float64).reshape(72),
         "betas": np.asarray(betas, np.float64).reshape(10),
         "trans": np.asarray(trans, np.float64).reshape(3),
@@ -262,44 +274,80 @@ def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, hist
     return _state(prev["pose"], prev["betas"], trans, out.joints[0], r, history, True, len(cloud.vertices))
 
 
+def heading_words(margin: float) -> str:
+    """``heading_margin`` in words: "fits 0.3 % worse" (margin 1.003), "fits 17.0 % better" (0.83)."""
+    return f"fits {abs(100.0 * (margin - 1.0)):.1f} % {'worse' if margin >= 1.0 else 'better'}"
+
+
+def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams) -> tuple:
+    """Frame 0 without markers, from one of init's finalists: refined, each limb re-aimed
+    where that fits clearly better, and a limb hidden behind the body mirrored.
+
+    Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
+    def full(p, b, t):
+        return _refine(model, pts, p, b, t, None, params, iters=params.init_refine_iters, shape=True,
+                       max_pair_m=params.init_max_pair_m)
+
+    pose, betas, trans = full(pose, betas, trans)
+    # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
+    # limb where that fits better, refine again, keep it when the two-sided residual falls
+    # clearly
+    score = track_init.two_sided_residual(model, pts, pose, betas, trans)
+    for _ in range(params.init_limb_rounds):
+        aimed = track_init.limb_search(model, pts, pose, betas, trans)
+        if np.array_equal(aimed, pose):
+            break
+        cand = full(aimed, betas, trans)
+        cand_score = track_init.two_sided_residual(model, pts, *cand)
+        if not cand_score < params.init_limb_gain * score:
+            break
+        (pose, betas, trans), score = cand, cand_score
+    # a limb hidden behind the body (side-on) takes its seen twin's mirror image, kept
+    # when the points do not say otherwise (the refined two-sided residual rises by at
+    # most init_mirror_tolerance)
+    mirror = track_init.mirror_hidden_limbs(model, pose, betas, trans)
+    if not np.array_equal(mirror, pose):
+        cand = full(mirror, betas, trans)
+        cand_score = track_init.two_sided_residual(model, pts, *cand)
+        if cand_score <= params.init_mirror_tolerance * score:
+            (pose, betas, trans), score = cand, cand_score
+    return pose, betas, trans, score
+
+
 def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams) -> dict:
-    """State of the first frame: from markers.json when it is for this frame, else automatic."""
+    """State of the first frame: from markers.json when it is for this frame, else automatic.
+
+    Automatic: the best finalist of ``init.automatic_finalists`` (the facing or the
+    turned-away fit, or one at another heading) through :func:`_initial_limbs`. The other
+    told heading goes through it too, and the state's ``heading_margin`` is its two-sided
+    residual over the kept one's: near 1 (or below) the single view hardly tells front from
+    back (pdance's first frame, its back to the camera, fitted facing: 1.003; pjump's 0.854),
+    and the log and the report say so; NaN with markers.json or when another heading won.
+    """
     pts = np.asarray(cloud.vertices, np.float64)
     from_markers = markers is not None and int(markers.get("frame", 0)) == frame
+    margin = float("nan")
     if from_markers:
         pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
+        pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
+                                     iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
     else:
-        pose, betas, trans = track_init.automatic(model, pts, refine_iters=params.init_screen_iters,
-                                                  max_pair_m=params.init_max_pair_m)
-    pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
-                                 iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
-    if not from_markers:
-        # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
-        # limb where that fits better, refine again, keep it when the two-sided residual falls
-        # clearly
-        score = track_init.two_sided_residual(model, pts, pose, betas, trans)
-        for _ in range(params.init_limb_rounds):
-            aimed = track_init.limb_search(model, pts, pose, betas, trans)
-            if np.array_equal(aimed, pose):
-                break
-            cand = _refine(model, pts, aimed, betas, trans, None, params, iters=params.init_refine_iters, shape=True,
-                           max_pair_m=params.init_max_pair_m)
-            cand_score = track_init.two_sided_residual(model, pts, *cand)
-            if not cand_score < params.init_limb_gain * score:
-                break
-            (pose, betas, trans), score = cand, cand_score
-        # a limb hidden behind the body (side-on) takes its seen twin's mirror image, kept
-        # when the points do not say otherwise (the refined two-sided residual rises by at
-        # most init_mirror_tolerance)
-        mirror = track_init.mirror_hidden_limbs(model, pose, betas, trans)
-        if not np.array_equal(mirror, pose):
-            cand = _refine(model, pts, mirror, betas, trans, None, params, iters=params.init_refine_iters, shape=True,
-                           max_pair_m=params.init_max_pair_m)
-            if track_init.two_sided_residual(model, pts, *cand) <= params.init_mirror_tolerance * score:
-                pose, betas, trans = cand
+        finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
+                                                   max_pair_m=params.init_max_pair_m)
+        # the best finalist is kept even when the other heading ends lower after its limb
+        # search: chosen that way, pjump (facing the camera, a crouch) was fitted turned away
+        # and tracked worse (60 frames: H50 22.4 -> 33.2 mm, docs/tracking.md)
+        fits = [_initial_limbs(model, pts, *f, params) for f in finalists]
+        pose, betas, trans, score = fits[0]
+        if len(fits) > 1:
+            margin = float(fits[1][3] / score) if score > 0 else float("inf")
+            if margin < params.heading_warn_margin:
+                log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
+                            "back may be swapped (a markers.json for this frame settles it)", frame,
+                            heading_words(margin))
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
-    return _state(pose, betas, trans, joints, residual, [residual], False, len(pts))
+    return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
 
 
 def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,

@@ -257,9 +257,15 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
     return out
 
 
-def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
-              max_pair_m: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pose, betas and translation of a standing subject from its points alone.
+def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
+                        max_pair_m: float = 0.1) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The converged fits among which a standing subject's start is chosen, best first.
+
+    Either the facing and the turned-away fit (each the best arm hypothesis of its
+    heading, fitted to convergence), or, when another heading fits clearly better than both
+    (below OBLIQUE_MARGIN x their best two-sided residual), that one alone. Both told
+    headings are returned because the limb search can still reverse their order, and how
+    close they end is what says whether the heading was plain (``chain.initial_frame``).
 
     Parameters
     ----------
@@ -271,7 +277,7 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
 
     Returns
     -------
-    pose (72,), betas (10,), trans (3,)
+    [(pose (72,), betas (10,), trans (3,)), ...]: one or two fits
     """
     pts = np.asarray(points, np.float64)
     if len(pts) < 50:
@@ -296,7 +302,7 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     # best of each heading is fitted to convergence before the two are compared (after the
     # brief fits a mirror image can still score better than the right heading)
     heads = [min(fit_all((heading,), refine_iters), key=lambda c: c[0]) for heading in TOLD_HEADINGS_DEG]
-    best_told = min((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
+    told = sorted((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
     screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
     order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
@@ -305,8 +311,21 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     # 3. another heading only when it fits clearly better than the told ones, both converged
     # (a mirror image seen from the other side can fit nearly as well: the told poses get
     # the benefit of the doubt)
-    best = best_other if best_other[0] < OBLIQUE_MARGIN * best_told[0] else best_told
-    return best[1], best[2], best[3]
+    if best_other[0] < OBLIQUE_MARGIN * told[0][0]:
+        return [best_other[1:]]
+    return [c[1:] for c in told]
+
+
+def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
+              max_pair_m: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose, betas and translation of a standing subject from its points alone: the best
+    fit of :func:`automatic_finalists` (same parameters), before any limb is re-aimed.
+
+    Returns
+    -------
+    pose (72,), betas (10,), trans (3,)
+    """
+    return automatic_finalists(model, points, refine_iters, max_pair_m)[0]
 
 
 def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
