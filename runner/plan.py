@@ -40,7 +40,7 @@ class Step:
     """One unit of work as the scheduler holds it (no artifacts, only references)."""
 
     __slots__ = ("id", "node", "seq", "frame", "group", "inputs", "deps", "dependents", "waiting",
-                 "status", "key", "outputs", "error", "seconds", "reason", "attempts")
+                 "status", "key", "outputs", "error", "seconds", "reason", "attempts", "warnings")
 
     def __init__(self, sid: int, node: str, seq: str | None, frame: int | None, group: str | None):
         self.id, self.node, self.seq, self.frame, self.group = sid, node, seq, frame, group
@@ -55,6 +55,7 @@ class Step:
         self.seconds = 0.0
         self.reason: str | None = None
         self.attempts = 0
+        self.warnings: list[str] = []  # what the stage logged as warnings when it ran
 
     def partition_name(self) -> str:
         """File-safe partition id (for ``last/``)."""

@@ -9,6 +9,7 @@ skips only the steps that depend on it.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -23,6 +24,8 @@ from runner.plan import (CACHED, DONE, FAILED, READY, RESOLVED_BAD, RESOLVED_OK,
 from runner.spec import SOURCE
 from runner.store import Store
 from runner.types import Output
+
+log = logging.getLogger("runner")
 
 BATCH_SECONDS = 0.05  # target estimated work per round trip for cheap steps
 MAX_BATCH = 64
@@ -224,6 +227,9 @@ class Scheduler:
             step = self.plan.steps[sid]
             status = res["status"]
             if status == "done":
+                step.warnings = list(res.get("warnings", ()))
+                for message in step.warnings:
+                    log.warning("%s: %s", step.label(), message)
                 t = self.timing.setdefault(step_stage(self.plan, step), _StageTiming())
                 t.n, t.total = t.n + 1, t.total + res["seconds"]
                 self._finish(step, DONE, res["outputs"], seconds=res["seconds"])
@@ -306,7 +312,7 @@ def summary_steps(plan: Plan) -> list[dict]:
                                               s.group or ""))
     return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
              "seconds": s.seconds, "error": s.error or (s.reason if s.status == SKIPPED else None),
-             "key": s.key} for s in steps]
+             "key": s.key, **({"warnings": s.warnings} if s.warnings else {})} for s in steps]
 
 
 def counts(plan: Plan) -> dict[str, int]:

@@ -15,6 +15,7 @@ A ref is ``None``, ``["a", kind, ext, digest]`` (an artifact), ``["path", str]``
 from __future__ import annotations
 
 import importlib
+import logging
 import os
 import socket
 import sys
@@ -28,6 +29,20 @@ from runner.codec import ArtifactError, decode, encode, file_digest
 from runner.paramtypes import build_params
 from runner.store import Store, artifact_entry
 from runner.types import Output, Registry
+
+
+class _Warnings(logging.Handler):
+    """Collects what a stage logs at WARNING or above while it runs (messages only)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.messages.append(record.getMessage())
+        except Exception:  # a malformed log call must not fail the step
+            self.messages.append(str(record.msg))
 
 
 class InputCorrupt(Exception):
@@ -122,7 +137,16 @@ def run_step(p: dict, memo: dict) -> dict:
                 raise ValueError("; ".join(errs))
             kwargs = {port: _resolve(ref, store, memo) for port, ref in p["inputs"].items()}
             kwargs.update(p["context"])
-            result = sd.fn(params, **kwargs)
+            # what the stage logs as a warning goes back with the result (the scheduler logs it
+            # under the step's name, run.json and the step record keep it), not to the
+            # worker's stderr, where it would say neither the sequence nor the frame
+            caught = _Warnings()
+            root = logging.getLogger()
+            root.addHandler(caught)
+            try:
+                result = sd.fn(params, **kwargs)
+            finally:
+                root.removeHandler(caught)
             outputs = _encode_outputs(sd.name, dict(sd.outputs), result, store, t_epoch)
         except InputCorrupt as exc:
             return {"key": key, "status": "corrupt-input", "error": str(exc), "seconds": time.perf_counter() - t0}
@@ -138,11 +162,11 @@ def run_step(p: dict, memo: dict) -> dict:
         record.update(p.get("extra", {}))
         record.update({"key": key, "node": p["node"], "partition": p["partition"], "outputs": outputs,
                        "params_plain": p["params"], "host": socket.gethostname(), "pid": os.getpid(),
-                       "start": t_wall.isoformat(), "duration": seconds})
+                       "start": t_wall.isoformat(), "duration": seconds, "warnings": caught.messages})
         store.write_record(record)
         store.write_last(p["node"], p["last"], key)
         store.failure_path(key).unlink(missing_ok=True)
-    return {"key": key, "status": "done", "outputs": outputs, "seconds": seconds}
+    return {"key": key, "status": "done", "outputs": outputs, "seconds": seconds, "warnings": caught.messages}
 
 
 def run_batch(batch: list[dict]) -> list[dict]:

@@ -132,6 +132,19 @@ def test_failure_skips_only_dependents_then_rerun_completes(tmp_path):
     assert code == 1 and statuses(again, "double") == {"failed": 1, "cached": 11}
 
 
+def test_stage_warnings_are_logged_under_the_step_and_kept_in_the_summary(tmp_path, caplog):
+    caplog.set_level("WARNING", logger="runner")
+    code, summary = run(tmp_path, edit(double={"warn_frame": 1, "only_sequence": "alpha"}))
+    assert code == 0
+    warned = [s for s in summary["steps"] if s.get("warnings")]
+    assert [(s["stage"], s["sequence"], s["frame"], s["warnings"]) for s in warned] == [
+        ("double", "alpha", 1, ["toy warning at frame 1"])]
+    logged = [r.getMessage() for r in caplog.records if r.name == "runner" and r.levelname == "WARNING"]
+    assert logged == ["double[alpha #1]: toy warning at frame 1"]
+    rec = json.loads((tmp_path / "c" / "steps" / warned[0]["key"][:2] / f"{warned[0]['key']}.json").read_text())
+    assert rec["warnings"] == ["toy warning at frame 1"]
+
+
 def test_worker_crash_fails_only_its_step(tmp_path):
     code, summary = run(tmp_path, edit(double={"crash_frame": 2, "only_sequence": "gamma"}))
     assert code == 1

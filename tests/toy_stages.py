@@ -3,12 +3,14 @@
 A toy sequence folder holds ``meta.json`` ({"subject": str}) and ``frames.npy``
 ((T, H, W) uint16). ``gen`` makes the same ports from parameters. The frame stage
 ``double`` can be made slow (``sleep_s``), to fail (``fail_frame``), to crash its worker
-process (``crash_frame``) and to append one line per execution to a side log (``log``).
+process (``crash_frame``), to log a warning (``warn_frame``) and to append one line per execution to
+a side log (``log``).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import dataclass
@@ -75,6 +77,7 @@ class DoubleParams:
     spin_s: float = 0.0
     fail_frame: int = -1
     crash_frame: int = -1
+    warn_frame: int = -1  # log a warning at this frame
     only_sequence: str = ""  # fail_frame / crash_frame apply to this sequence only ("" = all)
     pad_bytes: int = 0  # add this many seeded random bytes to the output (slow writes, for kill tests)
     log: str = ""
@@ -87,6 +90,8 @@ def double(params: DoubleParams, *, depth: dict, sequence: str, frame: int) -> d
         os._exit(3)
     if chosen and frame == params.fail_frame:
         raise RuntimeError(f"toy failure at frame {frame}")
+    if chosen and frame == params.warn_frame:
+        logging.getLogger("toy").warning("toy warning at frame %d", frame)
     if params.sleep_s:
         time.sleep(params.sleep_s)
     end = time.perf_counter() + params.spin_s
