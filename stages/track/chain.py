@@ -49,8 +49,9 @@ from stages.track.refine import RefineParams, refine
 log = logging.getLogger(__name__)
 
 HISTORY = 15  # residuals kept in the state for the typical-residual estimate
-# frame 0, automatic start: the facing and turned-away fits' two-sided residuals within this
-# ratio of each other make a warning (log, report) that the heading may be wrong
+# frame 0, automatic start: the other told heading's two-sided residual under this x the kept
+# fit's (``heading_margin``; below 1 it fits better) makes a warning (log, report) that front and
+# back may be swapped
 HEADING_WARN_MARGIN = 1.05
 
 
@@ -73,8 +74,8 @@ class TrackParams:
         (init.mirror_hidden_limbs: side-on, the far arm or leg) set to its twin's mirror image
         and refined is kept unless its two-sided residual exceeds this x the current one's
     predict : also propose the constant-velocity prediction
-    heading_warn_margin : frame 0, automatic start: warn (log, report) when the facing and the
-        turned-away fit end with two-sided residuals within this ratio of each other
+    heading_warn_margin : frame 0, automatic start: warn (log, report) when the other told
+        heading's two-sided residual is under this x the kept fit's (``heading_margin``)
     """
 
     markers_per_bone: int = 8
