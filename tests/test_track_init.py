@@ -17,6 +17,7 @@ from stages.track.init import (
     R_CAM_FROM_MODEL_AWAY,
     R_CAM_FROM_MODEL_FACING,
     arms_pose,
+    automatic_finalists,
     limb_candidates,
     limb_search,
     mirror_hidden_limbs,
@@ -185,3 +186,18 @@ def test_mirror_hidden_limbs_sets_the_far_arm_side_on(default_model_arrays):
     facing = pose.copy()
     facing[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
     np.testing.assert_array_equal(mirror_hidden_limbs(bm, facing, np.zeros(10), trans), facing)
+
+
+def test_told_heading_is_taken_and_checked(default_model_arrays):
+    """init_heading: the user's word for the heading replaces the search (here against the
+    points: the subject faces the camera, and "away" still fits it turned away)."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
+    for told, expected in (("facing", R_CAM_FROM_MODEL_FACING), ("away", R_CAM_FROM_MODEL_AWAY)):
+        (pose, _, _), = automatic_finalists(bm, pts, refine_iters=6, heading=told)
+        front = Rotation.from_rotvec(pose[:3]).as_matrix()[:, 2]
+        assert front @ expected[:, 2] > 0.7, f"{told}: front axis {front}"
+    with pytest.raises(ValueError, match="heading must be one of"):
+        automatic_finalists(bm, pts, heading="sideways")

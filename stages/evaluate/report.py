@@ -236,7 +236,8 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
     words = html.escape(heading_words(m))
     if m < warn_margin:
         return (f"<p class='warn'>frame 0: heading uncertain: turned the other way round, the body {words} on "
-                "the first frame, so front and back may be swapped; a markers.json for frame 0 settles it</p>")
+                "the first frame, so front and back may be swapped; <code>--set track.init_heading=away</code> "
+                "(or <code>facing</code>), or a markers.json for frame 0, settles it</p>")
     return f"<p>frame 0 heading: turned the other way round, the body {words}</p>"
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -76,6 +77,8 @@ class TrackParams:
     predict : also propose the constant-velocity prediction
     heading_warn_margin : frame 0, automatic start: warn (log, report) when the other told
         heading's two-sided residual is under this x the kept fit's (``heading_margin``)
+    init_heading : frame 0 without markers.json: "auto" searches the heading; "facing" or
+        "away" says it (the fix the heading warning suggests, short of a markers.json)
     """
 
     markers_per_bone: int = 8
@@ -105,6 +108,7 @@ class TrackParams:
     init_mirror_tolerance: float = 1.02
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
+    init_heading: Literal["auto", "facing", "away"] = "auto"
 
 
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
@@ -334,7 +338,7 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
                                      iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
     else:
         finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
-                                                   max_pair_m=params.init_max_pair_m)
+                                                   max_pair_m=params.init_max_pair_m, heading=params.init_heading)
         # the best finalist is kept even when the other heading ends lower after its limb
         # search: chosen that way, pjump (facing the camera, a crouch) was fitted turned away
         # and tracked worse (60 frames: H50 22.4 -> 33.2 mm, docs/tracking.md)
@@ -344,8 +348,8 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
             margin = float(fits[1][3] / score) if score > 0 else float("inf")
             if margin < params.heading_warn_margin:
                 log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
-                            "back may be swapped (a markers.json for this frame settles it)", frame,
-                            heading_words(margin))
+                            "back may be swapped (track.init_heading 'facing' or 'away', or a markers.json for "
+                            "this frame, settles it)", frame, heading_words(margin))
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)

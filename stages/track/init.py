@@ -41,6 +41,8 @@ ARM_DROPS_DEG = (-60.0, 0.0, 45.0, 80.0)
 # rest (within about 30 degrees, measured: the 45-degree grid leaves at most 22.5).
 TOLD_HEADINGS_DEG = (0.0, 180.0)  # facing the camera or turned away: what users are told
 OTHER_HEADINGS_DEG = (45.0, 90.0, 135.0, 225.0, 270.0, 315.0)
+# what a user can tell the automatic start instead (TrackParams.init_heading): heading degrees
+HEADING_CHOICES = {"auto": None, "facing": 0.0, "away": 180.0}
 SCREEN_ITERS = 3  # iterations of the first, very brief fit of every other heading
 SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
 FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choice
@@ -258,7 +260,8 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
 
 
 def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
-                        max_pair_m: float = 0.1) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                        max_pair_m: float = 0.1,
+                        heading: str = "auto") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The converged fits among which a standing subject's start is chosen, best first.
 
     Either the facing and the turned-away fit (each the best arm hypothesis of its
@@ -274,11 +277,15 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     refine_iters : iterations of the brief fit of each hypothesis
     max_pair_m : metres, farthest point-to-body pair the brief fits use (limbs held away from
         the hypothesis' limbs are pulled only by points within this distance)
+    heading : "auto" (the search above), or "facing" / "away": the user's word for it, and
+        then only that told heading is fitted (the one fit returned)
 
     Returns
     -------
     [(pose (72,), betas (10,), trans (3,)), ...]: one or two fits
     """
+    if heading not in HEADING_CHOICES:
+        raise ValueError(f"heading must be one of {sorted(HEADING_CHOICES)}, got {heading!r}")
     pts = np.asarray(points, np.float64)
     if len(pts) < 50:
         raise ValueError(f"automatic initialisation needs at least 50 points, got {len(pts)}")
@@ -301,8 +308,11 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     # 1. what users are told: facing the camera or turned away, each arm hypothesis; the
     # best of each heading is fitted to convergence before the two are compared (after the
     # brief fits a mirror image can still score better than the right heading)
-    heads = [min(fit_all((heading,), refine_iters), key=lambda c: c[0]) for heading in TOLD_HEADINGS_DEG]
+    told_deg = TOLD_HEADINGS_DEG if heading == "auto" else (HEADING_CHOICES[heading],)
+    heads = [min(fit_all((deg,), refine_iters), key=lambda c: c[0]) for deg in told_deg]
     told = sorted((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
+    if heading != "auto":
+        return [told[0][1:]]
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
     screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
     order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
