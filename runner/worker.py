@@ -19,6 +19,7 @@ import logging
 import os
 import socket
 import sys
+import threading
 import time
 import traceback
 from datetime import datetime, timezone
@@ -32,13 +33,17 @@ from runner.types import Output, Registry
 
 
 class _Warnings(logging.Handler):
-    """Collects what a stage logs at WARNING or above while it runs (messages only)."""
+    """Collects what a stage logs at WARNING or above while it runs (messages only), from the
+    thread that runs it (a Dask worker with several threads runs other steps beside it)."""
 
     def __init__(self) -> None:
         super().__init__(logging.WARNING)
         self.messages: list[str] = []
+        self.thread = threading.get_ident()
 
     def emit(self, record: logging.LogRecord) -> None:
+        if record.thread != self.thread:
+            return
         try:
             self.messages.append(record.getMessage())
         except Exception:  # a malformed log call must not fail the step

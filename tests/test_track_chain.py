@@ -1,5 +1,7 @@
 """The tracking chain (paper section 4) on short synthetic clothed sequences."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from runner.types import Mesh
 from stages.body.model import BodyModel
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
-from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING
+from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING, two_sided_residual
 from stages.track.nricp import AlignParams, run_align
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -55,6 +57,15 @@ def test_automatic_init_tells_front_from_back(default_model_arrays):
         assert err < 0.08
         # the other way round fits clearly worse: no heading warning
         assert float(state["heading_margin"]) > chain.HEADING_WARN_MARGIN, f"yaw {yaw}"
+        if yaw == 0.0:
+            # the margin is the told headings' two-sided residuals, each start as init_heading gives it
+            pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
+            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(chain.TrackParams(), init_heading=h))
+                    for h in ("facing", "away")}
+            res = {h: two_sided_residual(bm, pts, s["pose"], s["betas"], s["trans"]) for h, s in told.items()}
+            np.testing.assert_allclose(float(state["heading_margin"]), res["away"] / res["facing"], rtol=1e-9)
+            np.testing.assert_allclose(told["facing"]["pose"], state["pose"])
+            assert np.isnan(told["away"]["heading_margin"])  # told: nothing to compare
 
 
 def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
