@@ -44,6 +44,8 @@ stages:
       cloud_prev: triangulate.mesh_sub@prev
       aligned: align.aligned
       state_prev: track.state@prev
+      depth: source.depth   # the segmented depth image: the refinement's free-space term
+      meta: source.meta
   smooth:                # zero-phase smoothing of the tracked pose and translation over time
     inputs: {state: track.state, model: body_model.model}
 

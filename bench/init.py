@@ -27,8 +27,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import ast  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -44,6 +46,7 @@ from stages.evaluate.metrics import sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.bodyfit import posed_mesh  # noqa: E402
+from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MOTION = REPO.parent / "shared" / "data" / "motion"
@@ -92,7 +95,11 @@ def main() -> None:
     ap.add_argument("--starts", nargs="+", default=None, help="names (default: all)")
     ap.add_argument("--headings", action="store_true",
                     help="instead: the demo's first frame (A pose) at 12 headings, 30 degrees apart")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override TrackParams fields, e.g. free_space_init_weight=0 (values parsed as Python literals)")
     args = ap.parse_args()
+    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    track_params = replace(chain.TrackParams(), **overrides)
     model = bench_track.load_or_build_default(bench_track.MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
     table = starts()
@@ -101,6 +108,8 @@ def main() -> None:
                  for d in range(0, 360, 30)}
     names = args.starts or list(table)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    if overrides:
+        print(f"TrackParams overrides: {overrides}")
     print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s}")
     errors, cpus = [], []
     for name in names:
@@ -111,7 +120,9 @@ def main() -> None:
             continue
         tri = tri_run(TriangulateParams(), depth=seq["depth"][k], meta=seq["meta"])
         c0 = time.process_time()
-        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams())
+        view = (depth_view(seq["depth"][k]["depth_mm"], seq["meta"]["camera"])
+                if track_params.free_space_init_weight > 0 else None)
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, track_params, view)
         cpu = time.process_time() - c0
         body, joints = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
         h = sequence_hausdorff({"b": [body.vertices]}, [np.asarray(seq["gt"][k].vertices, np.float64)],

@@ -184,7 +184,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             with clock.time("track (frame 0: init)" if i == 0 else "track"):
                 out = chain.run(params, model=model, markers=markers, cloud=tri["mesh_sub"],
                                 cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
-                                state_prev=prev, frame=i)
+                                state_prev=prev, frame=i, depth=seq["depth"][t], meta=meta)
             if i:
                 clock.rows.setdefault("chain, frames >= 1", []).append(
                     (time.perf_counter() - w, time.process_time() - c))

@@ -9,6 +9,7 @@ from runner.types import Mesh
 from stages.body.model import BodyModel
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
+from stages.track.freespace import depth_view
 from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING, two_sided_residual
 from stages.track.nricp import AlignParams, run_align
 from stages.track.sihks import SihksParams, run as sihks_run
@@ -26,7 +27,7 @@ def _track(model, seq, n, use_markers, params=chain.TrackParams()):
                             mesh_sub_prev=None if tri_prev is None else tri_prev["mesh_sub"], sihks_prev=s_prev)["aligned"]
         out = chain.run(params, model=model, markers=seq["markers"] if use_markers else None, cloud=tri["mesh_sub"],
                         cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
-                        state_prev=prev, frame=i)
+                        state_prev=prev, frame=i, depth=seq["depth"][i], meta=meta)
         prev, tri_prev, s_prev = out["state"], tri, s
         states.append(prev)
     return states
@@ -50,18 +51,20 @@ def test_automatic_init_tells_front_from_back(default_model_arrays):
         seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, yaw_deg=yaw), model=default_model_arrays,
                         sequence="t")
         tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
-        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams())
+        view = depth_view(seq["depth"][0]["depth_mm"], seq["meta"]["camera"])  # as chain.run makes it
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams(), view)
         front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]  # model Z (front) in the camera frame
         assert front @ expected[:, 2] > 0.7, f"yaw {yaw}: front axis {front}"
         err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
         assert err < 0.08
-        # the other way round fits clearly worse: no heading warning
-        assert float(state["heading_margin"]) > chain.HEADING_WARN_MARGIN, f"yaw {yaw}"
+        # the other way round fits clearly worse, or ends the same way round: no heading warning
+        margin = float(state["heading_margin"])
+        assert np.isnan(margin) or margin > chain.HEADING_WARN_MARGIN, f"yaw {yaw}: margin {margin}"
         if yaw == 0.0:
             # the margin is the told headings' two-sided residuals, each start as init_heading gives it
             pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
-            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(chain.TrackParams(), init_heading=h))
-                    for h in ("facing", "away")}
+            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(chain.TrackParams(), init_heading=h),
+                                           view) for h in ("facing", "away")}
             res = {h: two_sided_residual(bm, pts, s["pose"], s["betas"], s["trans"]) for h, s in told.items()}
             np.testing.assert_allclose(float(state["heading_margin"]), res["away"] / res["facing"], rtol=1e-9)
             np.testing.assert_allclose(told["facing"]["pose"], state["pose"])

@@ -225,8 +225,8 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
     """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
     told heading's two-sided residual over the chosen one's, each after its limb search): a
-    warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, or
-    another heading won)."""
+    warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, another
+    heading won, or both fits ended facing the same way)."""
     p = export.get("params")
     if p is None or "heading_margin" not in p:
         return ""

@@ -12,7 +12,10 @@ M_{t-1}, M_t (triangulate's subsampled meshes) with their SIHKS descriptors:
 3. fine NRICP: a coarse sub-mesh of the posed body rho_t onto M_t without landmarks;
 4. IK again, from rho_t's markers to their NRICP positions -> rho''_t;
 5. refinement of pose with the paper's energy (data, joint-limit, temporal terms)
-   against M_t -> S_t; the shape estimated at frame 0 is held (``refine_shape``).
+   against M_t -> S_t; the shape estimated at frame 0 is held (``refine_shape``). Beyond
+   the paper, with frame t's segmented depth image, a free-space term
+   (:mod:`stages.track.freespace`) pulls back body vertices that lie in front of the
+   measured surface or outside the silhouette: limbs that no point pulls.
 
 Every proposal is scored by its data residual (mean distance of M_t's points to the
 visible body), together with the previous fit, the previous fit moved by the clouds'
@@ -37,11 +40,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.body.names import SMPL_JOINTS
 from stages.track import init as track_init
+from stages.track.freespace import DepthView, depth_view
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
 from stages.track.ik import IKParams, select_markers, solve_ik
 from stages.track.nricp import NricpParams, nricp
@@ -79,6 +84,24 @@ class TrackParams:
         heading's two-sided residual is under this x the kept fit's (``heading_margin``)
     init_heading : frame 0 without markers.json: "auto" searches the heading; "facing" or
         "away" says it (the fix the heading warning suggests, short of a markers.json)
+    free_space_weight : the per-frame refinement's free-space term (RefineParams.free_space_weight),
+        per body vertex in seen free space, relative to one cloud point; 0 turns it off. It
+        needs the frame's depth image (``run``'s ``depth`` and ``meta``; without them it is
+        off)
+    free_space_tol_m, free_space_margin_px : a vertex is in free space when it lies this much
+        in front of the measured depth, or this many pixels outside the silhouette
+    free_space_max_m : per frame, a vertex farther outside the silhouette than this (sideways,
+        metres) says nothing: the term only knows the *nearest* allowed place, and where a limb
+        moved far since the last frame (an arm raised over 4 frames) that pulled it behind the
+        body (joints 145-173 mm off against 20-28 without the term; docs/tracking.md)
+    free_space_skip : joints whose vertices the term leaves out: hands and feet, which the
+        sensor resolves poorly (with the feet in, a kick's foot was twisted for 25 frames)
+    free_space_init_weight : the same term in frame 0's automatic fits (not from
+        markers.json), where no previous frame can mislead it
+    init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
+        told headings' fits, keep the one with the lower two-sided residual after its limb
+        search and mirror (else, and always without the term, the better finalist before
+        them: without it this rule fitted pjump turned away; docs/tracking.md)
     """
 
     markers_per_bone: int = 8
@@ -109,6 +132,13 @@ class TrackParams:
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
     init_heading: Literal["auto", "facing", "away"] = "auto"
+    free_space_weight: float = 0.3
+    free_space_tol_m: float = 0.03
+    free_space_margin_px: float = 3.0
+    free_space_max_m: float = 0.1
+    free_space_init_weight: float = 0.3
+    free_space_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
+    init_pick_final: bool = True
 
 
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
@@ -163,7 +193,8 @@ def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
 
 
 def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape,
-            max_pair_m: float = 0.1):
+            max_pair_m: float = 0.1, view: DepthView | None = None, fs_ids: np.ndarray | None = None,
+            fs_weight: float | None = None, fs_max_m: float | None = None):
     pts = np.asarray(cloud_pts, np.float64)
     if len(pts) > params.refine_points:  # an even, deterministic subset
         pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
@@ -172,12 +203,33 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                                      n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape,
                                      tangential_weight=params.refine_tangential,
                                      temporal_weights=_temporal_weights(params), pose_prior=_pose_prior(params),
-                                     max_pair_m=max_pair_m))
+                                     max_pair_m=max_pair_m,
+                                     free_space_weight=params.free_space_weight if fs_weight is None else fs_weight,
+                                     free_space_tol_m=params.free_space_tol_m,
+                                     free_space_margin_px=params.free_space_margin_px,
+                                     free_space_max_m=params.free_space_max_m if fs_max_m is None else fs_max_m),
+                 view=view, free_space_ids=None if view is None else
+                 fs_ids if fs_ids is not None else _free_space_ids(model, params))
     return res.pose, res.betas, res.trans
 
 
+def _free_space_ids(model: BodyModel, params: TrackParams, sub_ids: np.ndarray | None = None) -> np.ndarray:
+    """The body vertices the free-space term tests: the sub-body's (``sub_ids`` when the caller
+    has them; about even over the surface, where the raw vertices crowd the hands and the
+    face), less those of ``free_space_skip``."""
+    ids = make_sub_body(model, params.sub_body_vertices).ids if sub_ids is None else np.asarray(sub_ids, np.int64)
+    if not params.free_space_skip:
+        return ids
+    owner = np.argmax(np.asarray(model.weights)[ids], axis=1)
+    bad = sorted(set(params.free_space_skip) - set(SMPL_JOINTS))
+    if bad:
+        raise ValueError(f"free_space_skip: unknown joints {bad}; joints are {list(SMPL_JOINTS)}")
+    skip = [SMPL_JOINTS.index(n) for n in params.free_space_skip]
+    return ids[~np.isin(owner, skip)]
+
+
 def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, aligned: dict | None,
-                params: TrackParams = TrackParams()) -> dict:
+                params: TrackParams = TrackParams(), view: DepthView | None = None) -> dict:
     """One step of the chain: the fit of frame t from the state of frame t-1.
 
     Parameters
@@ -188,6 +240,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     aligned : the ``align`` stage's result for frame t: {"vertices": (N, 3)} M_{t-1}'s
         vertices moved onto frame t by NRICP with SIHKS landmarks (step 1); None when the
         alignment had nothing to work with (the markers then stay where they are)
+    view : frame t's segmented depth (:func:`stages.track.freespace.depth_view`) for the
+        refinement's free-space term (``free_space_weight``), or None
 
     Returns
     -------
@@ -256,7 +310,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
                                     iters=params.refine_iters, shape=params.refine_shape,
-                                    max_pair_m=params.refine_max_pair_m)
+                                    max_pair_m=params.refine_max_pair_m, view=view,
+                                    fs_ids=None if view is None else _free_space_ids(model, params, sub.ids))
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
     residual = fit_residual(pts, body3.vertices[visible_ids(body3)])
     typical = float(np.median(history)) if len(history) else residual
@@ -284,14 +339,18 @@ def heading_words(margin: float) -> str:
     return f"fits {abs(100.0 * (margin - 1.0)):.1f} % {'worse' if margin >= 1.0 else 'better'}"
 
 
-def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams) -> tuple:
+def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
+                   view: DepthView | None = None) -> tuple:
     """Frame 0 without markers, from one of init's finalists: refined, each limb re-aimed
     where that fits clearly better, and a limb hidden behind the body mirrored.
 
     Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
+    fs_ids = None if view is None else _free_space_ids(model, params)
+
     def full(p, b, t):
         return _refine(model, pts, p, b, t, None, params, iters=params.init_refine_iters, shape=True,
-                       max_pair_m=params.init_max_pair_m)
+                       max_pair_m=params.init_max_pair_m, view=view, fs_ids=fs_ids,
+                       fs_weight=params.free_space_init_weight, fs_max_m=float("inf"))
 
     pose, betas, trans = full(pose, betas, trans)
     # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
@@ -319,15 +378,24 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     return pose, betas, trans, score
 
 
-def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams) -> dict:
+def _front_axis(pose: np.ndarray) -> np.ndarray:
+    """(3,) the body's front (the model's +Z) in the camera frame, from the root rotation of ``pose`` (72,)."""
+    return Rotation.from_rotvec(np.asarray(pose, np.float64)[:3]).as_matrix()[:, 2]
+
+
+def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams,
+                  view: DepthView | None = None) -> dict:
     """State of the first frame: from markers.json when it is for this frame, else automatic.
 
-    Automatic: the best finalist of ``init.automatic_finalists`` (the facing or the
-    turned-away fit, or one at another heading) through :func:`_initial_limbs`. The other
-    told heading goes through it too, and the state's ``heading_margin`` is its two-sided
-    residual over the kept one's: near 1 (or below) the single view hardly tells front from
-    back (pdance's first frame, its back to the camera, fitted facing: 1.003; pjump's 0.854),
-    and the log and the report say so; NaN with markers.json or when another heading won.
+    Automatic: the finalists of ``init.automatic_finalists`` (the facing and the turned-away
+    fit, or one at another heading) through :func:`_initial_limbs`; with ``init_pick_final``
+    and a ``view`` the one that ends with the lower two-sided residual is kept, else the
+    best finalist.
+    The state's ``heading_margin`` is the other told heading's two-sided residual over the
+    kept one's: near 1 the single view hardly tells front from back, and the log and the
+    report say so; NaN with markers.json, when another heading won, or when both fits end
+    facing the same way (one basin: no rival heading). ``view`` (the frame's
+    DepthView) turns on the free-space term in the automatic fits.
     """
     pts = np.asarray(cloud.vertices, np.float64)
     from_markers = markers is not None and int(markers.get("frame", 0)) == frame
@@ -339,12 +407,16 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     else:
         finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
                                                    max_pair_m=params.init_max_pair_m, heading=params.init_heading)
-        # the best finalist is kept even when the other heading ends lower after its limb
-        # search: chosen that way, pjump (facing the camera, a crouch) was fitted turned away
-        # and tracked worse (60 frames: H50 22.4 -> 33.2 mm, docs/tracking.md)
-        fits = [_initial_limbs(model, pts, *f, params) for f in finalists]
+        # init_pick_final: the heading whose fit ends lower after the limb search. Without the
+        # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
+        # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading
+        # (docs/tracking.md)
+        fits = [_initial_limbs(model, pts, *f, params, view) for f in finalists]
+        if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][3] < fits[0][3]:
+            fits = fits[::-1]
         pose, betas, trans, score = fits[0]
-        if len(fits) > 1:
+        if len(fits) > 1 and _front_axis(fits[0][0]) @ _front_axis(fits[1][0]) < 0:
+            # the two fits still face opposite ways (they may also end in one basin: no rival)
             margin = float(fits[1][3] / score) if score > 0 else float("inf")
             if margin < params.heading_warn_margin:
                 log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
@@ -356,17 +428,25 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
 
 
 def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,
-        aligned: dict | None, state_prev: dict | None, frame: int) -> dict:
+        aligned: dict | None, state_prev: dict | None, frame: int, depth: dict | None = None,
+        meta: dict | None = None) -> dict:
     """Runner entry point (scope chain): the state and posed body of this frame.
 
     ``cloud`` is this frame's subsampled point-cloud mesh, ``cloud_prev`` and ``state_prev``
-    the previous frame's (wired ``@prev``; None at the first frame of the run).
+    the previous frame's (wired ``@prev``; None at the first frame of the run); ``depth``
+    ({"depth_mm": (H, W)}, the mask applied) and ``meta`` ({"camera": ...}) give the
+    free-space term its image.
     """
     bm = BodyModel.from_arrays(model)
-    if state_prev is None or cloud_prev is None:
-        state = initial_frame(bm, cloud, markers, frame, params)
+    view = None
+    first = state_prev is None or cloud_prev is None
+    weight = params.free_space_init_weight if first else params.free_space_weight
+    if weight > 0 and depth is not None and meta is not None:
+        view = depth_view(depth["depth_mm"], meta["camera"])
+    if first:
+        state = initial_frame(bm, cloud, markers, frame, params, view)
     else:
-        state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params)
+        state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)
     body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
     return {"state": state, "body": Mesh(body.vertices, body.faces)}
 
@@ -375,7 +455,7 @@ STAGE = StageDef(
     name="track",
     fn=run,
     scope="chain",
-    inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev"),
+    inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev", "depth", "meta"),
     outputs={"state": Output("arrays"), "body": Output("mesh")},
     params=TrackParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),

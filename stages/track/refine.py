@@ -22,6 +22,11 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
   feet, which a depth camera at 2-3 m barely resolves.
 - The shape prior (not in the paper) keeps betas near the population when the visible
   data say little about shape; set it to 0 to follow the paper exactly.
+- E4, free space (not in the paper, ``free_space_weight``; :mod:`stages.track.freespace`):
+  with the frame's segmented depth image, body vertices in front of the measured surface
+  or outside the silhouette are paired with a target on the nearest allowed ray and count
+  as ``free_space_weight`` data points each (alpha * w * sum_k |v_k - t_k|^2 / n_data, the
+  same normalisation as E1). Targets are re-made with E1's pairs.
 - The pose prior (not in the paper, off by default) sum_k p_k |theta_k|^2 keeps chosen
   joints near their rest rotation (``pose_prior``, per joint): for the wrists and hands,
   which a depth camera at 2-3 m barely resolves.
@@ -55,6 +60,7 @@ from scipy.optimize import least_squares, minimize
 from stages.body.limits import DEFAULT_LIMITS_CSV, JointLimits, load_joint_limits
 from stages.body.model import BodyModel
 from stages.body.names import N_BETAS, N_POSE
+from stages.track.freespace import DepthView, free_space_targets
 
 N_THETA = N_POSE + N_BETAS + 3
 # gauss_newton: a rejected step (energy not lowered) costs one model evaluation, an accepted
@@ -79,6 +85,10 @@ class RefineParams:
     optimise_shape: bool = True
     method: Literal["lbfgsb", "least_squares", "gauss_newton"] = "gauss_newton"
     damping: float = 1e-3  # gauss_newton: initial Levenberg-Marquardt damping (relative to diag)
+    free_space_weight: float = 0.0  # E4 per violating vertex, relative to one E1 pair (0 = off)
+    free_space_tol_m: float = 0.02  # E4: in front of the measured depth by more than this
+    free_space_margin_px: float = 1.5  # E4: outside the silhouette by more than this
+    free_space_max_m: float = float("inf")  # E4: ... and by no more than this
     limits_csv: Path = DEFAULT_LIMITS_CSV
 
 
@@ -104,13 +114,22 @@ class Pairs:
 
     vertex_ids : (K,) int, unique model vertices used; slot : (P,) int into vertex_ids;
     points : (P, 3) float64 target points, metres; normals : (P, 3) float64, unit normal of
-    each point's model vertex when the pair was made (camera frame), or None (then W = I)
+    each point's model vertex when the pair was made (camera frame), or None (then W = I);
+    weights : (P,) float64 per-pair factor, or None (all 1); n_data : the E1 pairs, which
+    come first and set the normalisation (None: all P)
     """
 
     vertex_ids: np.ndarray
     slot: np.ndarray
     points: np.ndarray
     normals: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    n_data: int | None = None
+
+    @property
+    def norm(self) -> int:
+        """The count E1 is a mean over (at least 1)."""
+        return max(int(len(self.points) if self.n_data is None else self.n_data), 1)
 
 
 def _weighted(diff: np.ndarray, normals: np.ndarray | None, w_t: float) -> np.ndarray:
@@ -161,11 +180,13 @@ def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limit
         jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
         diff = jac.vertex_positions[pairs.slot] - pairs.points  # (P, 3)
         wd = _weighted(diff, pairs.normals, params.tangential_weight)
-        e += params.alpha * float(np.sum(diff * wd)) / n
+        if pairs.weights is not None:
+            wd = wd * pairs.weights[:, None]
+        e += params.alpha * float(np.sum(diff * wd)) / pairs.norm
         # sum of weighted residuals per model vertex, then one contraction with its Jacobian
         r = np.zeros((len(pairs.vertex_ids), 3))
         np.add.at(r, pairs.slot, wd)
-        grad += (2.0 * params.alpha / n) * np.einsum("kc,kcp->p", r, jac.vertices)
+        grad += (2.0 * params.alpha / pairs.norm) * np.einsum("kc,kcp->p", r, jac.vertices)
     viol = limits.violation(pose)
     e += params.beta * float(viol @ viol)
     grad[:N_POSE] += 2.0 * params.beta * viol
@@ -192,9 +213,12 @@ def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, li
     n = len(pairs.points)
     if n:
         jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
-        s = np.sqrt(params.alpha / n)
+        s = np.sqrt(params.alpha / pairs.norm)
         diff = jac.vertex_positions[pairs.slot] - pairs.points
         Jv = jac.vertices[pairs.slot]  # (P, 3, 85)
+        if pairs.weights is not None:
+            sw = np.sqrt(pairs.weights)
+            diff, Jv = diff * sw[:, None], Jv * sw[:, None, None]
         if pairs.normals is not None and params.tangential_weight != 1.0:
             # W^(1/2) = sqrt(w_t) I + (1 - sqrt(w_t)) n n^T
             st, nrm = np.sqrt(params.tangential_weight), pairs.normals
@@ -246,7 +270,10 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
     if len(pairs.points):
         v = model.forward(pose, betas, theta[N_POSE + N_BETAS:]).vertices[0][pairs.vertex_ids[pairs.slot]]
         diff = v - pairs.points
-        e += params.alpha * float(np.sum(diff * _weighted(diff, pairs.normals, params.tangential_weight))) / len(pairs.points)
+        wd = _weighted(diff, pairs.normals, params.tangential_weight)
+        if pairs.weights is not None:
+            wd = wd * pairs.weights[:, None]
+        e += params.alpha * float(np.sum(diff * wd)) / pairs.norm
     viol = lim.violation(pose)
     e += params.beta * float(viol @ viol) + params.shape_prior * float(betas @ betas)
     if pose_prev is not None:
@@ -255,11 +282,11 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
     return e
 
 
-def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params):
+def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params, fs=None):
     """Levenberg-Marquardt with re-pairing after each accepted step; returns (theta, energy,
     pairs, (accepted, rejected) step counts)."""
     lam = params.damping
-    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
     r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
     e = float(r @ r)
     accepted = rejected = 0
@@ -280,7 +307,7 @@ def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, 
         accepted += 1
         lam = max(lam / 3.0, 1e-9)
         theta = cand
-        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
         r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
         e = float(r @ r)
     return theta, e, pairs, (accepted, rejected)
@@ -302,8 +329,9 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidates: np.ndarray,
-               max_pair_m: float) -> Pairs:
-    """Nearest visible model vertex (among ``candidates``) for every target point.
+               max_pair_m: float, free_space: FreeSpace | None = None) -> Pairs:
+    """Nearest visible model vertex (among ``candidates``) for every target point, then
+    (with ``free_space``) E4's pairs: the tested vertices in seen free space and their targets.
 
     Visible: the posed vertex normal faces the camera at the frame's origin
     (``dot(n, v) < 0``); self-occlusion is not modelled.
@@ -313,18 +341,47 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
     normals = vertex_normals(v, model.faces)
     cand = candidates[np.einsum("nc,nc->n", normals[candidates], v[candidates]) < 0]
     if cand.size == 0 or len(points) == 0:
-        return Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
-    dist, idx = KDTree(v[cand]).query(points, k=1)
-    keep = dist <= max_pair_m
-    used, slot = np.unique(cand[idx[keep]], return_inverse=True)
-    nrm = normals[used][slot]
-    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    return Pairs(used, slot.astype(np.int64), points[keep], nrm)
+        pairs = Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+    else:
+        dist, idx = KDTree(v[cand]).query(points, k=1)
+        keep = dist <= max_pair_m
+        used, slot = np.unique(cand[idx[keep]], return_inverse=True)
+        nrm = normals[used][slot]
+        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+        pairs = Pairs(used, slot.astype(np.int64), points[keep], nrm)
+    if free_space is None or free_space.weight <= 0:
+        return pairs
+    hit, targets = free_space_targets(free_space.view, v[free_space.ids], free_space.tol_m, free_space.margin_px,
+                                      free_space.max_m)
+    if len(hit) == 0:
+        return pairs
+    fs_ids = free_space.ids[hit]
+    d = v[fs_ids] - targets
+    n_fs = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)  # W d = d along d
+    ids, inverse = np.unique(np.r_[pairs.vertex_ids, fs_ids], return_inverse=True)
+    slot = np.r_[inverse[pairs.slot], inverse[len(pairs.vertex_ids):]].astype(np.int64)
+    n_data = len(pairs.points)
+    return Pairs(ids, slot, np.r_[pairs.points, targets], np.r_[pairs.normals, n_fs],
+                 np.r_[np.ones(n_data), np.full(len(fs_ids), free_space.weight)], n_data)
+
+
+@dataclass(frozen=True)
+class FreeSpace:
+    """E4's inputs: the frame's DepthView, the model vertices tested (ids (K,) int64), the
+    weight per violating vertex and the depth tolerance (metres)."""
+
+    view: DepthView
+    ids: np.ndarray
+    weight: float
+    tol_m: float = 0.02
+    margin_px: float = 1.5
+    max_m: float = float("inf")
 
 
 def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
            params: RefineParams = RefineParams(), pose_prev: np.ndarray | None = None,
-           limits: JointLimits | None = None) -> RefineResult:
+           limits: JointLimits | None = None, view: DepthView | None = None,
+           free_space_ids: np.ndarray | None = None) -> RefineResult:
     """Refine pose, shape and translation against a target point cloud.
 
     Parameters
@@ -335,6 +392,8 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
     params : RefineParams
     pose_prev : (72,) previous frame's pose for E3, or None
     limits : JointLimits (default: read from ``params.limits_csv``)
+    view : the frame's DepthView for E4 (used when ``params.free_space_weight`` > 0)
+    free_space_ids : (K,) int model vertices E4 tests (default: all)
 
     Returns
     -------
@@ -357,25 +416,31 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
     if not params.optimise_shape:
         bounds[N_POSE:N_POSE + N_BETAS] = [(b, b) for b in theta[N_POSE:N_POSE + N_BETAS]]
         free[N_POSE:N_POSE + N_BETAS] = False
-    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+    fs = None
+    if view is not None and params.free_space_weight > 0:
+        ids = np.arange(model.n_verts) if free_space_ids is None else np.asarray(free_space_ids, np.int64)
+        fs = FreeSpace(view, ids, params.free_space_weight, params.free_space_tol_m, params.free_space_margin_px,
+                       params.free_space_max_m)
+    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
     e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
     e_end = e_start
     steps = (0, 0)
     if params.method == "gauss_newton":
         theta, e_end, pairs, steps = _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev,
-                                                         params)
+                                                         params, fs)
     for outer in range(params.n_outer if params.method != "gauss_newton" else 0):
         if outer:
-            pairs = make_pairs(model, theta, points, candidates, params.max_pair_m)
+            pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
         if params.method == "least_squares":
             theta, e_end = _solve_least_squares(theta, free, model, pairs, lim, pose_prev, params)
         else:
             res = minimize(energy_and_gradient, theta, args=(model, pairs, lim, pose_prev, params), jac=True,
                            method="L-BFGS-B", bounds=bounds, options={"maxiter": params.max_iter})
             theta, e_end = res.x, float(res.fun)
+    n_data = len(pairs.points) if pairs.n_data is None else pairs.n_data  # E1's pairs (E4's follow)
     diff = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]).vertices[0][
-        pairs.vertex_ids[pairs.slot]] - pairs.points
+        pairs.vertex_ids[pairs.slot[:n_data]]] - pairs.points[:n_data]
     rms = float(np.sqrt(np.mean(np.sum(diff ** 2, axis=1)))) if len(diff) else float("nan")
     return RefineResult(pose=theta[:N_POSE].copy(), betas=theta[N_POSE:N_POSE + N_BETAS].copy(),
                         trans=theta[N_POSE + N_BETAS:].copy(), energy_start=e_start, energy_end=e_end,
-                        rms_m=rms, n_pairs=len(pairs.points), n_accepted=steps[0], n_rejected=steps[1])
+                        rms_m=rms, n_pairs=n_data, n_accepted=steps[0], n_rejected=steps[1])

@@ -1,0 +1,149 @@
+"""Free space of a segmented depth frame (stages/track/freespace.py) and the refinement's
+free-space term E4 (stages/track/refine.py)."""
+
+import numpy as np
+import pytest
+
+from stages.body.limits import load_joint_limits
+from stages.body.model import BodyModel
+from stages.body.toy import make_toy_model
+from stages.seq.camera import Camera
+from stages.seq.render import depth_to_mm, render_depth
+from stages.track.freespace import depth_view, free_space_targets
+from stages.track.refine import FreeSpace, RefineParams, energy_and_gradient, make_pairs, refine, residuals_and_jacobian
+
+CAM = Camera(width=64, height=48, fx=50.0, fy=50.0, cx=32.0, cy=24.0)
+
+
+def _wall(hole: bool = False) -> np.ndarray:
+    """A 2 m deep rectangle over columns 20-43, rows 10-37 (mm), optionally with a 1-pixel hole."""
+    d = np.zeros((48, 64), np.uint16)
+    d[10:38, 20:44] = 2000
+    if hole:
+        d[20, 30] = 0
+    return d
+
+
+def _at(row: float, col: float, z: float) -> np.ndarray:
+    """The camera-frame point at depth z through pixel (row, col) (its centre at +0.5)."""
+    return np.array([(col + 0.5 - CAM.cx) / CAM.fx * z, (row + 0.5 - CAM.cy) / CAM.fy * z, z])
+
+
+def test_targets_in_front_outside_and_behind():
+    view = depth_view(_wall(), CAM)
+    v = np.stack([_at(20, 30, 1.5),    # in front of the wall: pushed back along its ray
+                  _at(20, 30, 2.5),    # behind it: hidden, says nothing
+                  _at(20, 10, 2.0),    # left of the silhouette: to its nearest column (20)
+                  _at(20, 21, 2.0),    # on the wall, inside: nothing
+                  _at(20, 30, -1.0),   # behind the camera: nothing
+                  _at(20, 90, 2.0)])   # outside the image: nothing
+    idx, tgt = free_space_targets(view, v, tol_m=0.02)
+    assert idx.tolist() == [0, 2]
+    np.testing.assert_allclose(tgt[0], v[0] * (1.98 / 1.5))  # the same ray, at the wall less the tolerance
+    uv = CAM.project(tgt[1:2])[0]
+    assert np.floor(uv[0]) == 20 and np.floor(uv[1]) == 20  # the silhouette's nearest pixel
+    assert tgt[1, 2] == pytest.approx(2.0)  # at the vertex's depth
+    # 10 pixels out at 2 m is 0.4 m sideways: beyond max_m it says nothing (a limb far off)
+    assert free_space_targets(view, v, tol_m=0.02, max_m=0.5)[0].tolist() == [0, 2]
+    assert free_space_targets(view, v, tol_m=0.02, max_m=0.3)[0].tolist() == [0]
+
+
+def test_tolerance_and_closed_holes():
+    view = depth_view(_wall(hole=True), CAM)
+    assert view.inside[20, 30]  # a sensor hole inside the subject is not free space
+    idx, _ = free_space_targets(view, np.stack([_at(20, 30, 1.99), _at(20, 30, 1.97), _at(20, 30, 2.3)]), tol_m=0.02)
+    assert idx.tolist() == [1]  # within the tolerance: allowed; nearer: in front; behind the hole: hidden
+    with pytest.raises(ValueError, match="depth must be"):
+        depth_view(np.zeros((10, 10), np.uint16), CAM)
+
+
+def test_depth_edge_is_not_free_space_beside_a_nearer_surface():
+    d = _wall()
+    d[10:38, 32:44] = 1500  # a nearer block over the right half: a depth edge at column 32
+    view = depth_view(d, CAM)
+    idx, _ = free_space_targets(view, np.stack([_at(20, 31, 1.6), _at(20, 24, 1.6)]), tol_m=0.02)
+    assert idx.tolist() == [1]  # beside the edge the nearer surface counts; far from it, in front
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return BodyModel.from_arrays(make_toy_model())
+
+
+def _scene(toy):
+    """The toy body upright 2.5 m away, rendered (a 160 x 120 camera), its points and pose."""
+    cam = Camera(width=160, height=120, fx=120.0, fy=120.0, cx=80.0, cy=60.0)
+    pose = np.zeros(72)
+    pose[:3] = [np.pi, 0.0, 0.0]  # y down: upside up
+    betas, trans = np.zeros(10), np.array([0.0, 0.0, 2.5])
+    v = toy.forward(pose, betas, trans).vertices[0]
+    depth = render_depth(v, toy.faces, cam).depth_m
+    rows, cols = np.nonzero(depth)
+    pts = cam.rays_at(rows, cols).astype(np.float64) * depth[rows, cols, None]
+    return cam, pose, betas, trans, depth_to_mm(depth), pts
+
+
+def test_body_in_its_own_view_has_no_free_space_pairs_and_a_moved_one_does(toy):
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    fs = FreeSpace(depth_view(depth_mm, cam), np.arange(toy.n_verts), weight=1.0)
+    theta = np.r_[pose, betas, trans]
+    assert make_pairs(toy, theta, pts, np.arange(toy.n_verts), 0.1, fs).n_data is None  # nothing added
+    moved = theta.copy()
+    moved[-3:] += [0.15, 0.0, -0.2]  # sideways and nearer: out of the silhouette, in front of the wall
+    pairs = make_pairs(toy, moved, pts, np.arange(toy.n_verts), 0.1, fs)
+    assert pairs.n_data is not None and len(pairs.points) > pairs.n_data
+    assert np.all(pairs.weights[pairs.n_data:] == 1.0)
+
+
+def test_gradient_with_free_space_pairs(toy):
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    limits = load_joint_limits()
+    rng = np.random.default_rng(3)
+    theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
+    theta[-3:] += [0.1, 0.0, -0.1]
+    params = RefineParams(tangential_weight=0.3)
+    fs = FreeSpace(depth_view(depth_mm, cam), np.arange(toy.n_verts), weight=2.5)
+    pairs = make_pairs(toy, theta, pts, np.arange(toy.n_verts), 0.2, fs)
+    assert len(pairs.points) - pairs.n_data > 10
+    e, g = energy_and_gradient(theta, toy, pairs, limits, None, params)
+    h = 1e-6
+    dirs = rng.normal(size=(8, 85))
+    fd = np.array([(energy_and_gradient(theta + h * d, toy, pairs, limits, None, params)[0]
+                    - energy_and_gradient(theta - h * d, toy, pairs, limits, None, params)[0]) / (2 * h) for d in dirs])
+    assert np.abs(dirs @ g - fd).max() / np.abs(fd).max() < 1e-5
+    r, J = residuals_and_jacobian(theta, toy, pairs, limits, None, params)
+    np.testing.assert_allclose(r @ r, e, rtol=1e-12)
+    np.testing.assert_allclose(2 * J.T @ r, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+def test_free_space_pulls_a_limb_that_no_point_sees(toy):
+    """The points of one arm cut away (as when a limb is lost), the arm raised into empty
+    space: without E4 no point pulls it back; with it the arm returns into the silhouette."""
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    v_true = toy.forward(pose, betas, trans).vertices[0]
+    owner = np.argmax(np.asarray(toy.weights), axis=1)
+    names = list(toy.joint_names)
+    arm = np.isin(owner, [names.index(n) for n in ("left_shoulder", "left_elbow", "left_wrist", "left_hand")])
+    d_arm = np.linalg.norm(pts[:, None, :] - v_true[arm][None, :, :], axis=2).min(axis=1)
+    d_rest = np.linalg.norm(pts[:, None, :] - v_true[~arm][None, :, :], axis=2).min(axis=1)
+    kept = pts[d_rest < d_arm]
+    assert len(kept) < len(pts) - 30
+    start = pose.copy()
+    j = names.index("left_shoulder")
+    start[3 * j:3 * j + 3] += [0.0, 0.0, 0.9]
+    view = depth_view(depth_mm, cam)
+    params = dict(max_iter=15, optimise_shape=False, max_pair_m=0.05)
+    off = refine(toy, kept, start, betas, trans, RefineParams(**params))
+    on = refine(toy, kept, start, betas, trans, RefineParams(free_space_weight=1.0, **params), view=view)
+
+    def violations(p, t):
+        return len(free_space_targets(view, toy.forward(p, betas, t).vertices[0])[0])
+
+    def arm_error(p, t):
+        return np.linalg.norm(toy.forward(p, betas, t).vertices[0][arm] - v_true[arm], axis=1).mean()
+
+    assert violations(start, trans) > 20
+    assert violations(on.pose, on.trans) < 0.3 * violations(off.pose, off.trans)
+    # one-sided: the arm may end anywhere the camera sees no free space, so nearer, not on it
+    assert arm_error(on.pose, on.trans) < 0.7 * arm_error(off.pose, off.trans)
+    assert arm_error(off.pose, off.trans) > 0.95 * arm_error(start, trans)  # nothing else moved it
