@@ -96,8 +96,11 @@ class TrackParams:
         body (joints 145-173 mm off against 20-28 without the term; docs/tracking.md)
     free_space_skip : joints whose vertices the term leaves out: hands and feet, which the
         sensor resolves poorly (with the feet in, a kick's foot was twisted for 25 frames)
-    free_space_init_weight : the same term in frame 0's automatic fits (not from
-        markers.json), where no previous frame can mislead it
+    free_space_init_weight, free_space_init_skip : the same term in frame 0's automatic fits
+        (not from markers.json), where no previous frame can mislead it. Hands and feet are
+        left out there too: with the hands tested, pjump's start went wrong (60 frames: H50
+        18.7 -> 25.7 mm); without them a side-on start's hidden arm can be fitted reaching
+        out behind the body (`bench/init.py` yaw_90: 20 -> 102 mm; docs/tracking.md)
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
@@ -138,6 +141,7 @@ class TrackParams:
     free_space_max_m: float = 0.1
     free_space_init_weight: float = 0.3
     free_space_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
+    free_space_init_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
     init_pick_final: bool = True
 
 
@@ -213,18 +217,20 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
     return res.pose, res.betas, res.trans
 
 
-def _free_space_ids(model: BodyModel, params: TrackParams, sub_ids: np.ndarray | None = None) -> np.ndarray:
+def _free_space_ids(model: BodyModel, params: TrackParams, sub_ids: np.ndarray | None = None,
+                    skip_names: tuple[str, ...] | None = None) -> np.ndarray:
     """The body vertices the free-space term tests: the sub-body's (``sub_ids`` when the caller
     has them; about even over the surface, where the raw vertices crowd the hands and the
-    face), less those of ``free_space_skip``."""
+    face), less those of the joints ``skip_names`` (default ``free_space_skip``)."""
     ids = make_sub_body(model, params.sub_body_vertices).ids if sub_ids is None else np.asarray(sub_ids, np.int64)
-    if not params.free_space_skip:
+    names = params.free_space_skip if skip_names is None else skip_names
+    if not names:
         return ids
     owner = np.argmax(np.asarray(model.weights)[ids], axis=1)
-    bad = sorted(set(params.free_space_skip) - set(SMPL_JOINTS))
+    bad = sorted(set(names) - set(SMPL_JOINTS))
     if bad:
         raise ValueError(f"free_space_skip: unknown joints {bad}; joints are {list(SMPL_JOINTS)}")
-    skip = [SMPL_JOINTS.index(n) for n in params.free_space_skip]
+    skip = [SMPL_JOINTS.index(n) for n in names]
     return ids[~np.isin(owner, skip)]
 
 
@@ -345,7 +351,7 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     where that fits clearly better, and a limb hidden behind the body mirrored.
 
     Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
-    fs_ids = None if view is None else _free_space_ids(model, params)
+    fs_ids = None if view is None else _free_space_ids(model, params, skip_names=params.free_space_init_skip)
 
     def full(p, b, t):
         return _refine(model, pts, p, b, t, None, params, iters=params.init_refine_iters, shape=True,
