@@ -48,6 +48,7 @@ from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain, smooth  # noqa: E402
+from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
@@ -88,7 +89,7 @@ def sequence(model: dict, name: str, params: SynthParams) -> dict:
     s = synth_run(params, model=model, sequence=name)
     tri = [tri_run(TriangulateParams(), depth=d, meta=s["meta"]) for d in s["depth"]]
     return {"meta": s["meta"], "markers": s["markers"], "gt": s["gt"], "gt_params": s["gt_params"],
-            "cloud": [t["mesh"] for t in tri], "cloud_sub": [t["mesh_sub"] for t in tri]}
+            "cloud": [t["mesh"] for t in tri], "cloud_sub": [t["mesh_sub"] for t in tri], "depth": s["depth"]}
 
 
 def true_states(seq: dict) -> list[dict]:
@@ -98,15 +99,17 @@ def true_states(seq: dict) -> list[dict]:
 
 
 def tracked_states(bm: BodyModel, seq: dict, model: dict) -> tuple[list[dict], float]:
-    """The tracking chain frame by frame (no SIHKS align step), then the ``smooth`` stage,
-    as the pipeline runs them; (states, median s per frame of the chain)."""
+    """The tracking chain frame by frame (no SIHKS align step; the free-space term on each
+    frame's depth), then the ``smooth`` stage, as the pipeline runs them; (states, median s
+    per frame of the chain)."""
     params, states, secs = chain.TrackParams(), [], []
     for t, cloud in enumerate(seq["cloud_sub"]):
         w = time.perf_counter()
+        view = depth_view(seq["depth"][t]["depth_mm"], seq["meta"]["camera"])
         if t == 0:
-            states.append(chain.initial_frame(bm, cloud, seq["markers"], 0, params))
+            states.append(chain.initial_frame(bm, cloud, seq["markers"], 0, params, view))
         else:
-            states.append(chain.track_frame(bm, states[-1], seq["cloud_sub"][t - 1], cloud, None, params))
+            states.append(chain.track_frame(bm, states[-1], seq["cloud_sub"][t - 1], cloud, None, params, view))
         secs.append(time.perf_counter() - w)
     return smooth.run(smooth.SmoothParams(), state=states, model=model)["state"], float(np.median(secs))
 

@@ -147,3 +147,19 @@ def test_free_space_pulls_a_limb_that_no_point_sees(toy):
     # one-sided: the arm may end anywhere the camera sees no free space, so nearer, not on it
     assert arm_error(on.pose, on.trans) < 0.7 * arm_error(off.pose, off.trans)
     assert arm_error(off.pose, off.trans) > 0.95 * arm_error(start, trans)  # nothing else moved it
+
+
+def test_free_space_ids_leave_out_the_named_joints(toy):
+    from dataclasses import replace
+
+    from stages.track import chain
+    params = replace(chain.TrackParams(), sub_body_vertices=10_000)  # the toy's whole (face) vertex set
+    every = chain._free_space_ids(toy, replace(params, free_space_skip=()))
+    assert len(every) > 0.9 * toy.n_verts
+    kept = chain._free_space_ids(toy, params)
+    owner = np.argmax(np.asarray(toy.weights), axis=1)
+    names = list(toy.joint_names)
+    skipped = np.isin(owner[every], [names.index(n) for n in params.free_space_skip])
+    assert skipped.any() and set(kept.tolist()) == set(every[~skipped].tolist())
+    with pytest.raises(ValueError, match="unknown joints"):
+        chain._free_space_ids(toy, replace(params, free_space_skip=("left_paw",)))

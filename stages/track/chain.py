@@ -46,8 +46,8 @@ from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.body.names import SMPL_JOINTS
 from stages.track import init as track_init
-from stages.track.freespace import DepthView, depth_view
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
+from stages.track.freespace import DepthView, depth_view
 from stages.track.ik import IKParams, select_markers, solve_ik
 from stages.track.nricp import NricpParams, nricp
 from stages.track.refine import RefineParams, refine
@@ -200,6 +200,8 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
             max_pair_m: float = 0.1, view: DepthView | None = None, fs_ids: np.ndarray | None = None,
             fs_weight: float | None = None, fs_max_m: float | None = None):
     pts = np.asarray(cloud_pts, np.float64)
+    if view is not None and fs_ids is None:
+        fs_ids = _free_space_ids(model, params)
     if len(pts) > params.refine_points:  # an even, deterministic subset
         pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
     res = refine(model, pts, pose, betas, trans, pose_prev=prev_pose,
@@ -212,8 +214,7 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                                      free_space_tol_m=params.free_space_tol_m,
                                      free_space_margin_px=params.free_space_margin_px,
                                      free_space_max_m=params.free_space_max_m if fs_max_m is None else fs_max_m),
-                 view=view, free_space_ids=None if view is None else
-                 fs_ids if fs_ids is not None else _free_space_ids(model, params))
+                 view=view, free_space_ids=fs_ids)
     return res.pose, res.betas, res.trans
 
 
