@@ -99,8 +99,7 @@ class TrackParams:
     free_space_init_weight, free_space_init_skip : the same term in frame 0's automatic fits
         (not from markers.json), where no previous frame can mislead it. Hands and feet are
         left out there too: with the hands tested, pjump's start went wrong (60 frames: H50
-        18.7 -> 25.7 mm); without them a side-on start's hidden arm can be fitted reaching
-        out behind the body (`bench/init.py` yaw_90: 20 -> 102 mm; docs/tracking.md)
+        18.7 -> 25.7 mm; docs/tracking.md)
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
@@ -131,7 +130,7 @@ class TrackParams:
     init_max_pair_m: float = 0.1
     init_limb_rounds: int = 2
     init_limb_gain: float = 0.9
-    init_mirror_tolerance: float = 1.02
+    init_mirror_tolerance: float = 1.05
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
     init_heading: Literal["auto", "facing", "away"] = "auto"
