@@ -164,3 +164,16 @@ def test_gauss_newton_max_iter_counts_accepted_steps(toy, limits):
     assert res.n_rejected > 0, "the scenario should provoke rejected steps"
     assert res.n_accepted == 6
     assert res.energy_end < 0.5 * res.energy_start
+
+
+def test_forward_energy_matches_the_squares_with_every_term(toy, limits):
+    """The Levenberg-Marquardt acceptance test (a forward pass only) sees the same energy as
+    the residuals it minimises, pose prior and temporal term included."""
+    from stages.track.refine import _energy
+    pose, betas, trans, points, rng = _scene(toy, limits, 4)
+    theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
+    params = RefineParams(tangential_weight=0.3, pose_prior=tuple(np.linspace(0.0, 5.0, 24)))
+    prev = pose + rng.normal(size=72) * 0.1
+    pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
+    r, _ = residuals_and_jacobian(theta, toy, pairs, limits, prev, params)
+    np.testing.assert_allclose(_energy(theta, toy, pairs, limits, prev, params), r @ r, rtol=1e-10)

@@ -279,6 +279,9 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
     if pose_prev is not None:
         dp = pose - pose_prev
         e += float(dp @ (_temporal_weights(params) * dp))
+    wp = _pose_prior_weights(params)
+    if wp is not None:
+        e += float(pose @ (wp * pose))
     return e
 
 
@@ -368,7 +371,8 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
 @dataclass(frozen=True)
 class FreeSpace:
     """E4's inputs: the frame's DepthView, the model vertices tested (ids (K,) int64), the
-    weight per violating vertex and the depth tolerance (metres)."""
+    weight per violating vertex, and :func:`stages.track.freespace.free_space_targets`'s
+    ``tol_m`` (metres), ``margin_px`` (pixels) and ``max_m`` (metres)."""
 
     view: DepthView
     ids: np.ndarray
