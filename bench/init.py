@@ -27,21 +27,19 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import ast  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 import track as bench_track  # noqa: E402
-from stages.body.model import BodyModel  # noqa: E402
+from stages.body.model import BodyModel, facing  # noqa: E402
 from stages.evaluate.metrics import sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
@@ -98,7 +96,7 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. free_space_init_weight=0 (values parsed as Python literals)")
     args = ap.parse_args()
-    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    overrides = bench_track.parse_overrides(args.set)
     track_params = replace(chain.TrackParams(), **overrides)
     model = bench_track.load_or_build_default(bench_track.MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
@@ -130,8 +128,7 @@ def main() -> None:
         joint = heading = float("nan")
         if seq.get("gt_params") is not None:
             joint = float(np.linalg.norm(joints - seq["gt_params"]["joints"][k], axis=1).mean())
-            true_front = Rotation.from_rotvec(seq["gt_params"]["pose"][k][:3]).as_matrix()[:, 2]
-            front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]
+            true_front, front = facing(seq["gt_params"]["pose"][k]), facing(state["pose"])
             heading = float(np.degrees(np.arccos(np.clip(true_front @ front, -1.0, 1.0))))
             errors.append(joint)
         cpus.append(cpu)

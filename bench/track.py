@@ -251,6 +251,17 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items -> {field: value}, values parsed as Python literals."""
+    out = {}
+    for kv in items:
+        if "=" not in kv:
+            raise SystemExit(f"--set {kv!r}: expected KEY=VALUE")
+        k, v = kv.split("=", 1)
+        out[k] = ast.literal_eval(v)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=30)
@@ -270,7 +281,7 @@ def main() -> None:
     if args.rss:
         return rss_report(MODEL_CACHE)
     model = load_or_build_default(MODEL_CACHE)
-    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    overrides = parse_overrides(args.set)
     params = replace(chain.TrackParams(), **overrides)
     if overrides:
         print(f"TrackParams overrides: {overrides}")

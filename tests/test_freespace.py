@@ -57,6 +57,39 @@ def test_tolerance_and_closed_holes():
         depth_view(np.zeros((10, 10), np.uint16), CAM)
 
 
+def test_an_empty_frame_says_nothing():
+    view = depth_view(np.zeros((48, 64), np.uint16), CAM)
+    assert not view.inside.any()
+    assert len(free_space_targets(view, np.stack([_at(20, 30, 2.0)]), max_m=np.inf)[0]) == 0
+
+
+def test_run_gives_the_chain_the_frames_depth_view(toy, monkeypatch):
+    """chain.run builds the DepthView from ``depth`` and ``meta`` (frame 0 and later frames),
+    and builds none when the weight of that frame's term is 0."""
+    from dataclasses import replace
+
+    from runner.types import Mesh
+    from stages.track import chain
+    seen = []
+    state = {"pose": None, "betas": None, "trans": None}
+    monkeypatch.setattr(chain, "initial_frame", lambda *a: seen.append(("init", a[-1])) or state)
+    monkeypatch.setattr(chain, "track_frame", lambda *a: seen.append(("track", a[-1])) or state)
+    monkeypatch.setattr(chain, "posed_mesh", lambda *a: (Mesh(np.zeros((1, 3)), np.zeros((0, 3), np.int32)), None))
+    monkeypatch.setattr(chain.BodyModel, "from_arrays", staticmethod(lambda m: toy))
+    cloud = Mesh(np.zeros((1, 3)), np.zeros((0, 3), np.int32))
+    depth, meta = {"depth_mm": _wall()}, {"camera": CAM.to_json()}
+    on, off = chain.TrackParams(), replace(chain.TrackParams(), free_space_weight=0.0, free_space_init_weight=0.0)
+    for params in (on, off):
+        for prev in (None, state):
+            chain.run(params, model={}, markers=None, cloud=cloud, cloud_prev=None if prev is None else cloud,
+                      aligned=None, state_prev=prev, frame=0, depth=depth, meta=meta)
+    assert [w for w, _ in seen] == ["init", "track", "init", "track"]
+    views = [v for _, v in seen]
+    assert views[0] is not None and views[0].inside[20, 30] and not views[0].inside[0, 0]
+    assert views[1] is not None
+    assert views[2] is None and views[3] is None
+
+
 def test_depth_edge_is_not_free_space_beside_a_nearer_surface():
     d = _wall()
     d[10:38, 32:44] = 1500  # a nearer block over the right half: a depth edge at column 32

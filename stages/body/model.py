@@ -26,6 +26,19 @@ from stages.body.names import N_BETAS, N_JOINTS, N_POSE, SMPL_JOINTS
 from stages.body.derivatives import NormalEquations, jacobian_from_terms, normal_equations_from_terms, skinning_terms
 from stages.rotation import axis_angle_to_matrix
 
+# The subject's front in the model's frame (SMPL: Z to the front).
+MODEL_FORWARD = np.array([0.0, 0.0, 1.0])
+
+
+def facing(pose: np.ndarray, forward: np.ndarray = MODEL_FORWARD) -> np.ndarray:
+    """(3,) float64 unit direction the subject faces in the world (camera) frame.
+
+    pose : (72,) float, axis-angle, root first (the root rotation is world from model);
+    forward : (3,) float, the subject's front in the model's frame
+    """
+    d = axis_angle_to_matrix(np.asarray(pose, np.float64)[:3]) @ np.asarray(forward, np.float64)
+    return d / np.linalg.norm(d)
+
 
 @dataclass(frozen=True)
 class BodyOutput:

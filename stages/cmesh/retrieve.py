@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from runner.types import Output, StageDef
+from stages.body.model import facing
 from stages.body.names import JOINT_INDEX
 
 
@@ -60,18 +61,6 @@ def turn_root(pose: np.ndarray, joints: np.ndarray, axis: np.ndarray, angle_rad:
     out[:3] = (R * Rotation.from_rotvec(p[:3])).as_rotvec()
     J_turned = R.apply(J - J[pivot]) + J[pivot]
     return out, J_turned
-
-
-def facing(pose: np.ndarray, forward: np.ndarray) -> np.ndarray:
-    """(3,) float64 unit direction the subject faces, camera frame.
-
-    Parameters
-    ----------
-    pose : (72,) float, axis-angle, root first (the root rotation is camera from model)
-    forward : (3,) float, the subject's front in the body model's frame (SMPL: +z)
-    """
-    d = Rotation.from_rotvec(np.asarray(pose, np.float64)[:3]).apply(np.asarray(forward, np.float64))
-    return d / np.linalg.norm(d)
 
 
 def joint_distance(candidates: np.ndarray, target: np.ndarray, pivot: int) -> np.ndarray:
@@ -168,9 +157,6 @@ class RetrieveParams:
             raise ValueError(f"RetrieveParams.max_facing_deg must be in (0, 180], got {self.max_facing_deg}")
 
 
-# The subject's front in the body model's frame (SMPL convention, stages/body/model.py: Z to the front).
-MODEL_FORWARD = np.array([0.0, 0.0, 1.0])
-
 
 def source_sequences(meta: Mapping[str, dict]) -> tuple[str, list[str]]:
     """Which of a subject's sequences the consensus mesh is built from.
@@ -222,11 +208,11 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     front_joints = joints[0]
     axis = up_axis(front_joints, pelvis, neck)
     back_pose, back_joints = turn_root(front_pose, front_joints, axis, np.deg2rad(params.back_angle_deg), pelvis)
-    faces = np.stack([facing(s["pose"], MODEL_FORWARD) for s in frames])
+    faces = np.stack([facing(s["pose"]) for s in frames])
     cos_max = np.cos(np.deg2rad(params.max_facing_deg))
     picks = {}
     for side, pose, target in (("front", front_pose, front_joints), ("back", back_pose, back_joints)):
-        ok = valid & (faces @ facing(pose, MODEL_FORWARD) >= cos_max)
+        ok = valid & (faces @ facing(pose) >= cos_max)
         idx = nearest_frames(joints, target, params.n_frames, pelvis, ok) if ok.any() else []
         picks[side] = [[refs[i][0], int(refs[i][1])] for i in idx]
     if not picks["front"]:

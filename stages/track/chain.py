@@ -40,10 +40,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from runner.types import Mesh, Output, StageDef
-from stages.body.model import BodyModel
+from stages.body.model import BodyModel, facing
 from stages.body.names import SMPL_JOINTS
 from stages.track import init as track_init
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
@@ -384,11 +383,6 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     return pose, betas, trans, score
 
 
-def _front_axis(pose: np.ndarray) -> np.ndarray:
-    """(3,) the body's front (the model's +Z) in the camera frame, from the root rotation of ``pose`` (72,)."""
-    return Rotation.from_rotvec(np.asarray(pose, np.float64)[:3]).as_matrix()[:, 2]
-
-
 def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams,
                   view: DepthView | None = None) -> dict:
     """State of the first frame: from markers.json when it is for this frame, else automatic.
@@ -421,7 +415,7 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
         if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][3] < fits[0][3]:
             fits = fits[::-1]
         pose, betas, trans, score = fits[0]
-        if len(fits) > 1 and _front_axis(fits[0][0]) @ _front_axis(fits[1][0]) < 0:
+        if len(fits) > 1 and facing(fits[0][0]) @ facing(fits[1][0]) < 0:
             # the two fits still face opposite ways (they may also end in one basin: no rival)
             margin = float(fits[1][3] / score) if score > 0 else float("inf")
             if margin < params.heading_warn_margin:

@@ -118,7 +118,7 @@ def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.0
     ids = np.flatnonzero(ok)
     r, c, zz = r[ids], c[ids], z[ids]
     off = view.outside_px[r, c]
-    out = (off > margin_px) & (off * zz / cam.fx <= max_m)
+    out = (off > margin_px) & (off * zz / cam.fx <= max_m) & np.isfinite(off)  # (inf: no silhouette at all)
     near = view.near_m[r, c]
     front = view.inside[r, c] & (zz < near - tol_m)
     tgt = np.empty((len(ids), 3))

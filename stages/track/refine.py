@@ -331,6 +331,20 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([np.bincount(idx, w[:, c], minlength=len(v)) for c in range(3)], axis=1)
 
 
+@dataclass(frozen=True)
+class FreeSpace:
+    """E4's inputs: the frame's DepthView, the model vertices tested (ids (K,) int64), the
+    weight per violating vertex, and :func:`stages.track.freespace.free_space_targets`'s
+    ``tol_m`` (metres), ``margin_px`` (pixels) and ``max_m`` (metres)."""
+
+    view: DepthView
+    ids: np.ndarray
+    weight: float
+    tol_m: float = 0.02
+    margin_px: float = 1.5
+    max_m: float = float("inf")
+
+
 def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidates: np.ndarray,
                max_pair_m: float, free_space: FreeSpace | None = None) -> Pairs:
     """Nearest visible model vertex (among ``candidates``) for every target point, then
@@ -352,7 +366,7 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
         nrm = normals[used][slot]
         nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
         pairs = Pairs(used, slot.astype(np.int64), points[keep], nrm)
-    if free_space is None or free_space.weight <= 0:
+    if free_space is None:
         return pairs
     hit, targets = free_space_targets(free_space.view, v[free_space.ids], free_space.tol_m, free_space.margin_px,
                                       free_space.max_m)
@@ -366,20 +380,6 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
     n_data = len(pairs.points)
     return Pairs(ids, slot, np.r_[pairs.points, targets], np.r_[pairs.normals, n_fs],
                  np.r_[np.ones(n_data), np.full(len(fs_ids), free_space.weight)], n_data)
-
-
-@dataclass(frozen=True)
-class FreeSpace:
-    """E4's inputs: the frame's DepthView, the model vertices tested (ids (K,) int64), the
-    weight per violating vertex, and :func:`stages.track.freespace.free_space_targets`'s
-    ``tol_m`` (metres), ``margin_px`` (pixels) and ``max_m`` (metres)."""
-
-    view: DepthView
-    ids: np.ndarray
-    weight: float
-    tol_m: float = 0.02
-    margin_px: float = 1.5
-    max_m: float = float("inf")
 
 
 def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
