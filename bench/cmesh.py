@@ -8,7 +8,10 @@ sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.
 - ``dress``: the default body model in a dress (turntable 36 frames, the ``demo`` motion);
 - ``pdance``: ../shared/data/meshseq/pdance.npz (a real clothed mesh sequence, its own
   topology), the turntable made from its first frame as the paper did with its ground truth,
-  the motion every 2nd frame.
+  the motion every 2nd frame;
+- ``pdance_front``: the same mesh sequence as bench/track.py's ``pdance_front`` (scaled to
+  1.75 m, from its frame 24, the dancer facing the camera), the turntable made from that
+  frame, the motion every frame from there.
 
 The body states that drive retrieve/fusion/poisson/arap are either the true parameters
 (``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
@@ -20,7 +23,7 @@ Quality is the figures of specs/outputs.md as the evaluate stage computes them
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
-Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance] [--states true tracked]
+Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front] [--states true tracked]
        [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03]
 """
 
@@ -40,6 +43,7 @@ import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
@@ -50,6 +54,7 @@ from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain, smooth  # noqa: E402
 from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
+import track as bench_track  # noqa: E402
 
 MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
@@ -71,6 +76,15 @@ def subjects(n_frames: int) -> dict[str, dict[str, SynthParams]]:
                                             subject="pdance", kind="turntable"),
             "pdance_motion": SynthParams(meshseq=pdance, motion="demo", meshseq_step=2, n_frames=n_frames, seed=0,
                                          subject="pdance")}
+        # the frames and view of bench/track.py's pdance_front: scaled to 1.75 m, from its
+        # frame 24, the dancer facing the camera 2.4 m away; the turntable spins that frame
+        opts = dict(bench_track.MESHSEQ["pdance_front"])
+        scaled = bench_track.scaled_meshseq(pdance, bench_track.MESHSEQ_HEIGHT_M["pdance"])
+        out["pdance_front"] = {
+            "pdance_front_turntable": SynthParams(meshseq=scaled, motion="turntable", n_frames=36, seed=1,
+                                                  subject="pdance_front", kind="turntable", **opts),
+            "pdance_front_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0,
+                                               subject="pdance_front", **opts)}
     return out
 
 

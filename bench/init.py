@@ -77,7 +77,7 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         if (MOTION / f).is_file():
             out[name] = (SynthParams(motion="bvh", bvh=MOTION / f, bvh_start=first, bvh_step=step, n_frames=3, seed=0,
                                      **opts), 0)
-    for name in ("pdance", "pjump"):
+    for name in ("pdance", "pdance_front", "pjump"):
         out[name] = (None, 0)
     # pdance's first frame as its own frames have it: side-on to the camera (the first frame
     # of bench/cmesh.py's pdance turntable and motion)

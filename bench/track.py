@@ -69,11 +69,17 @@ MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 # dance pose, pjump's a crouch), and pjump (which jumps toward the camera) 3 m away so that
 # it stays in view. pjump's ground truth has no head: the tracked body's head counts in the
 # body -> ground-truth direction of the percentile Hausdorff distance.
+# ``pdance_front`` is the same frames seen from the other side (yaw -90: the dancer faces the
+# camera, the usual capture set-up): with its back to the camera, pdance's arms reach out
+# where the camera cannot see them (behind the body from the camera; docs/tracking.md), so
+# the two views separate what the tracker does from what a single view cannot show.
 # Their scale is not a person's (pdance is 1.98 m tall, headless pjump 1.95 m): they are
 # scaled about their first frame's feet to 1.75 m (pdance) and 1.52 m (pjump, a 1.75 m
 # person without the head), inside the default body model's shape space.
 MESHSEQ = {"pdance": {"meshseq_start": 24, "yaw_deg": 90.0, "distance_m": 2.4},
+           "pdance_front": {"meshseq_start": 24, "yaw_deg": -90.0, "distance_m": 2.4},
            "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0}}
+MESHSEQ_FILE = {"pdance": "pdance", "pdance_front": "pdance", "pjump": "pjump"}
 MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 # Motion capture (CMU, ../shared/data/motion) on the clothed body model: real human motion
 # with known joints. (file, first frame, frame stride, synthesis options); the first frame
@@ -137,14 +143,15 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
 
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None) -> dict | None:
-    """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance / pjump."""
+    """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
+    (pdance_front) / pjump."""
     if name in MESHSEQ:
-        path = MESHSEQ_DIR / f"{name}.npz"
+        path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
             print(f"{name}: {path} absent, skipped")
             return None
         opts = dict(MESHSEQ[name], **({} if yaw is None else {"yaw_deg": yaw}))
-        p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[name]), n_frames=frames, seed=0, subject=name,
+        p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[MESHSEQ_FILE[name]]), n_frames=frames, seed=0, subject=name,
                         **opts)
     elif name in BVH:
         path = BVH_DIR / BVH[name][0]

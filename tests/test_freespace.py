@@ -196,3 +196,37 @@ def test_free_space_ids_leave_out_the_named_joints(toy):
     assert skipped.any() and set(kept.tolist()) == set(every[~skipped].tolist())
     with pytest.raises(ValueError, match="unknown joints"):
         chain._free_space_ids(toy, replace(params, free_space_skip=("left_paw",)))
+
+
+def test_chain_score_counts_free_space(toy):
+    """The chain's candidate score (``chain._score``) adds the free-space term: an arm raised
+    into seen free space, whose own points were cut away, explains the other points as well
+    as the arm where it belongs, and only the free-space part tells the two apart."""
+    from dataclasses import replace
+
+    from stages.track import chain
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    v_true = toy.forward(pose, betas, trans).vertices[0]
+    owner = np.argmax(np.asarray(toy.weights), axis=1)
+    names = list(toy.joint_names)
+    arm = np.isin(owner, [names.index(n) for n in ("left_shoulder", "left_elbow", "left_wrist", "left_hand")])
+    d_arm = np.linalg.norm(pts[:, None, :] - v_true[arm][None, :, :], axis=2).min(axis=1)
+    d_rest = np.linalg.norm(pts[:, None, :] - v_true[~arm][None, :, :], axis=2).min(axis=1)
+    kept = pts[d_rest < d_arm - 0.02]
+    raised = pose.copy()
+    j = names.index("left_shoulder")
+    raised[3 * j:3 * j + 3] += [0.0, 0.0, 0.9]
+    params = replace(chain.TrackParams(), sub_body_vertices=10_000, free_space_skip=(), free_space_max_m=1.0)
+    fs = chain._FreeSpaceScore(depth_view(depth_mm, cam), chain._free_space_ids(toy, params), params)
+    plain = [chain._score(toy, kept, p, betas, trans) for p in (pose, raised)]
+    with_fs = [chain._score(toy, kept, p, betas, trans, fs) for p in (pose, raised)]
+    assert abs(plain[1] - plain[0]) < 0.002  # the points alone hardly tell them apart
+    assert with_fs[0] == pytest.approx(plain[0])  # in its own rendering: nothing in free space
+    v = toy.forward(raised, betas, trans).vertices[0][fs.ids]
+    idx, tgt = free_space_targets(fs.view, v, params.free_space_tol_m, params.free_space_margin_px, 1.0)
+    assert len(idx) > 20
+    expected = plain[1] + params.free_space_weight * np.linalg.norm(v[idx] - tgt, axis=1).sum() / len(kept)
+    assert with_fs[1] == pytest.approx(expected)
+    assert with_fs[1] > with_fs[0] + 0.005
+    off = replace(params, free_space_weight=0.0)
+    assert chain._score(toy, kept, raised, betas, trans, chain._FreeSpaceScore(fs.view, fs.ids, off)) == plain[1]

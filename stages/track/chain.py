@@ -46,7 +46,7 @@ from stages.body.model import BodyModel, facing
 from stages.body.names import SMPL_JOINTS
 from stages.track import init as track_init
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
-from stages.track.freespace import DepthView, depth_view
+from stages.track.freespace import DepthView, depth_view, free_space_targets
 from stages.track.ik import IKParams, select_markers, solve_ik
 from stages.track.nricp import NricpParams, nricp
 from stages.track.refine import RefineParams, refine
@@ -99,6 +99,9 @@ class TrackParams:
         (not from markers.json), where no previous frame can mislead it. Hands and feet are
         left out there too: with the hands tested, pjump's start went wrong (60 frames: H50
         18.7 -> 25.7 mm; docs/tracking.md)
+    score_free_space : with a depth view, the refinement's start candidates (previous fit,
+        prediction, centroid shift, coarse IK, IK again) are scored by their data residual plus
+        the free-space term as the refinement weighs it (``_score``), not by the residual alone
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
@@ -141,6 +144,7 @@ class TrackParams:
     free_space_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
     free_space_init_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
     init_pick_final: bool = True
+    score_free_space: bool = True
 
 
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
@@ -161,10 +165,29 @@ def _state(pose, betas, trans, joints, residual, history, flagged, n_points, vel
     }
 
 
-def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
-    """Data residual of a candidate: mean distance (m) of the points to the visible body."""
+@dataclass(frozen=True)
+class _FreeSpaceScore:
+    """What a candidate's score needs for the free-space part: frame t's depth view, the
+    tested body vertices (``_free_space_ids``) and the chain's parameters."""
+
+    view: DepthView
+    ids: np.ndarray
+    params: TrackParams
+
+
+def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpaceScore | None = None) -> float:
+    """Score of a candidate (metres, lower is better): the mean distance of the points (P, 3)
+    to the visible body; with ``fs``, plus the free-space term as the refinement weighs it
+    (each tested vertex in seen free space adds ``free_space_weight`` x its distance to its
+    target, per point)."""
     body, _ = posed_mesh(model, pose, betas, trans)
-    return fit_residual(pts, body.vertices[visible_ids(body)])
+    score = fit_residual(pts, body.vertices[visible_ids(body)])
+    if fs is not None and fs.params.free_space_weight > 0 and len(pts):
+        p = fs.params
+        v = body.vertices[fs.ids]
+        idx, tgt = free_space_targets(fs.view, v, p.free_space_tol_m, p.free_space_margin_px, p.free_space_max_m)
+        score += p.free_space_weight * float(np.linalg.norm(v[idx] - tgt, axis=1).sum()) / len(pts)
+    return score
 
 
 def _ik(model, targets, ids, pose, betas, trans, params: TrackParams):
@@ -259,6 +282,9 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     if len(pts) < params.min_points or len(cloud.faces) == 0:
         return _predicted(model, prev, cloud_prev, cloud, history)
     score_pts = pts[np.linspace(0, len(pts) - 1, min(len(pts), params.refine_points)).astype(np.int64)]
+    sub = make_sub_body(model, params.sub_body_vertices)
+    fs_ids = None if view is None else _free_space_ids(model, params, sub.ids)
+    fs = _FreeSpaceScore(view, fs_ids, params) if view is not None and params.score_free_space else None
     # candidates for the refinement's start, each scored by its data residual: steps 2-4 can
     # only help (on fast limbs the frame-to-frame flow is poor; a bad IK never replaces a good start)
     cands = [(pose0, trans0)]
@@ -271,7 +297,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     seen = body_p.vertices[visible_ids(body_p)]
     if len(seen):
         cands.append((pose0, trans0 + pts.mean(axis=0) - seen.mean(axis=0)))
-    scores = [_score(model, score_pts, p, betas, t) for p, t in cands]
+    scores = [_score(model, score_pts, p, betas, t, fs) for p, t in cands]
     start_pose, start_trans = cands[int(np.argmin(scores))]
 
     # 1. mesh alignment M_{t-1} -> M'_{t-1}: the align stage's displacement field
@@ -291,12 +317,11 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], start_pose, betas,
                         start_trans, params)
     cands.append((pose1, trans1))
-    scores.append(_score(model, score_pts, pose1, betas, trans1))
+    scores.append(_score(model, score_pts, pose1, betas, trans1, fs))
     best = int(np.argmin(scores))
     pose1, trans1 = cands[best]
 
     # 3. fine NRICP of the posed sub-body onto M_t (no landmarks)
-    sub = make_sub_body(model, params.sub_body_vertices)
     body1, _ = posed_mesh(model, pose1, betas, trans1)
     sub_mesh = Mesh(body1.vertices[sub.ids], sub.faces, vertex_normals=body1.vertex_normals[sub.ids])
     fitted, _ = nricp(sub_mesh, cloud, None,
@@ -308,15 +333,14 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     vis1[visible_ids(body1)] = True
     keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
     pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params)
-    score2 = _score(model, score_pts, pose2, betas, trans2)
+    score2 = _score(model, score_pts, pose2, betas, trans2, fs)
     if score2 > scores[best]:
         pose2, trans2 = pose1, trans1
 
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
                                     iters=params.refine_iters, shape=params.refine_shape,
-                                    max_pair_m=params.refine_max_pair_m, view=view,
-                                    fs_ids=None if view is None else _free_space_ids(model, params, sub.ids))
+                                    max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids)
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
     residual = fit_residual(pts, body3.vertices[visible_ids(body3)])
     typical = float(np.median(history)) if len(history) else residual
