@@ -205,21 +205,21 @@ def main() -> None:
                              track_s))
                 print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
     print("figures on the motion sequence (mm; red % = 100 (body - cmesh) / body, outputs.md reduction_pct)")
-    print(f"{'subject':7} {'states':7} {'snap':>4} {'mesh':5} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
+    print(f"{'subject':12} {'states':7} {'snap':>4} {'mesh':5} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
     for subject, kind, snap, figs, *_ in rows:
         for name in ("body", "cmesh"):
             f = figs[name]
             h = f["hausdorff_m"]
-            print(f"{subject:7} {kind:7} {snap * 100:4.1f} {name:5} {fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
+            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {name:5} {fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
                   f"{h['50'] * 1000:6.2f} {h['75'] * 1000:6.2f} {h['95'] * 1000:6.2f}")
         red = figs["reduction_pct"]
-        print(f"{subject:7} {kind:7} {snap * 100:4.1f} {'red %':5} " + " ".join(fmt(red[k], "6.1f")
+        print(f"{subject:12} {kind:7} {snap * 100:4.1f} {'red %':5} " + " ".join(fmt(red[k], "6.1f")
                                                                            for k in ("drift", "50", "75", "95")))
     print("\ntimes (s; medians; wall / CPU of this process)")
-    print(f"{'subject':7} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
+    print(f"{'subject':12} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
           f"{'arap/frame':>10} {'arap cpu':>8} {'track/frame':>11}")
     for subject, kind, snap, figs, times, aw, ac, closed, nf, nb, track_s in rows:
-        print(f"{subject:7} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
+        print(f"{subject:12} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
               f"{aw:10.3f} {ac:8.3f} {fmt(track_s, '11.2f')}")
 
 
