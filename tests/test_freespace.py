@@ -230,3 +230,35 @@ def test_chain_score_counts_free_space(toy):
     assert with_fs[1] > with_fs[0] + 0.005
     off = replace(params, free_space_weight=0.0)
     assert chain._score(toy, kept, raised, betas, trans, chain._FreeSpaceScore(fs.view, fs.ids, off)) == plain[1]
+
+
+def test_initial_shape_restarts_keep_only_what_fits_better(toy, monkeypatch):
+    """Frame 0's shape restarts (``chain._shape_restarts``): each refit starts from the kept
+    betas plus seeded noise and is kept only when ``chain._score`` falls; the same input gives
+    the same result, and 0 restarts leave the fit as it was. (The refinement is replaced by
+    the identity here, so that what is kept is decided by the score alone.)"""
+    from dataclasses import replace
+
+    from stages.track import chain
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    monkeypatch.setattr(chain, "_refine", lambda model, p, po, b, t, *a, **k: (po, np.asarray(b, np.float64), t))
+    view = depth_view(depth_mm, cam)
+    start = betas.copy()
+    start[:3] = [2.0, -1.5, 1.0]  # a shape away from the rendered one (betas 0)
+    params = replace(chain.TrackParams(), sub_body_vertices=10_000, init_shape_restarts=12,
+                     init_shape_restart_sd=0.7)
+    fs = chain._FreeSpaceScore(view, chain._free_space_ids(toy, params, skip_names=params.free_space_init_skip),
+                               replace(params, free_space_weight=params.free_space_init_weight,
+                                       free_space_max_m=float("inf")))
+    tries = []
+    real_score = chain._score
+    monkeypatch.setattr(chain, "_score", lambda *a, **k: tries.append(real_score(*a, **k)) or tries[-1])
+    out = chain._shape_restarts(toy, pts, pose, start, trans, params, view)
+    assert len(tries) == 1 + params.init_shape_restarts
+    kept = real_score(toy, pts, out[0], out[1], out[2], fs)
+    assert kept == pytest.approx(min(tries))  # the best of the chain of kept refits
+    assert kept < tries[0]  # some restart fitted better than the start's shape
+    again = chain._shape_restarts(toy, pts, pose, start, trans, params, view)
+    np.testing.assert_array_equal(again[1], out[1])  # seeded
+    none = chain._shape_restarts(toy, pts, pose, start, trans, replace(params, init_shape_restarts=0), view)
+    np.testing.assert_array_equal(none[1], start)

@@ -61,13 +61,17 @@ def test_automatic_init_tells_front_from_back(default_model_arrays):
         margin = float(state["heading_margin"])
         assert np.isnan(margin) or margin > chain.HEADING_WARN_MARGIN, f"yaw {yaw}: margin {margin}"
         if yaw == 0.0:
-            # the margin is the told headings' two-sided residuals, each start as init_heading gives it
+            # the margin is the told headings' two-sided residuals, each start as init_heading gives it,
+            # before the kept fit's shape restarts (which do not change it)
             pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
-            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(chain.TrackParams(), init_heading=h),
-                                           view) for h in ("facing", "away")}
+            plain = replace(chain.TrackParams(), init_shape_restarts=0)
+            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(plain, init_heading=h), view)
+                    for h in ("facing", "away")}
             res = {h: two_sided_residual(bm, pts, s["pose"], s["betas"], s["trans"]) for h, s in told.items()}
             np.testing.assert_allclose(float(state["heading_margin"]), res["away"] / res["facing"], rtol=1e-9)
-            np.testing.assert_allclose(told["facing"]["pose"], state["pose"])
+            no_restarts = chain.initial_frame(bm, tri["mesh_sub"], None, 0, plain, view)
+            np.testing.assert_allclose(told["facing"]["pose"], no_restarts["pose"])
+            assert float(no_restarts["heading_margin"]) == float(state["heading_margin"])
             assert np.isnan(told["away"]["heading_margin"])  # told: nothing to compare
 
 

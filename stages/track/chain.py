@@ -36,7 +36,7 @@ All geometry in the camera frame, metres, OpenCV axes.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -99,6 +99,12 @@ class TrackParams:
         (not from markers.json), where no previous frame can mislead it. Hands and feet are
         left out there too: with the hands tested, pjump's start went wrong (60 frames: H50
         18.7 -> 25.7 mm; docs/tracking.md)
+    init_shape_restarts, init_shape_restart_sd, init_shape_seed : automatic frame 0: after the
+        limb search and mirror, refit from this many starts whose betas are the kept ones
+        plus normal noise of this standard deviation (per unit beta; seeded: the same input
+        gives the same start), each kept when it lowers the data residual with the
+        free-space term (what the fit minimises, ``_score``). One view's shape fit stops in
+        a local minimum that the sensor noise picks (docs/tracking.md); 0 turns it off
     score_free_space : with a depth view, the refinement's start candidates (previous fit,
         prediction, centroid shift, coarse IK, IK again) are scored by their data residual plus
         the free-space term as the refinement weighs it (``_score``), not by the residual alone
@@ -145,6 +151,9 @@ class TrackParams:
     free_space_init_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
     init_pick_final: bool = True
     score_free_space: bool = True
+    init_shape_restarts: int = 4
+    init_shape_restart_sd: float = 1.0
+    init_shape_seed: int = 0
 
 
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
@@ -407,6 +416,31 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     return pose, betas, trans, score
 
 
+def _shape_restarts(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
+                    view: DepthView | None = None) -> tuple:
+    """Frame 0's kept fit refitted from ``init_shape_restarts`` starts whose betas are the
+    kept ones plus seeded normal noise (``init_shape_restart_sd``), each kept when it lowers
+    what the fit minimises (the data residual with the free-space term, ``_score``): one
+    view's shape fit stops in a local minimum that the sensor noise picks. Returns pose
+    (72,), betas (10,), trans (3,)."""
+    if params.init_shape_restarts <= 0:
+        return pose, betas, trans
+    fs_ids = None if view is None else _free_space_ids(model, params, skip_names=params.free_space_init_skip)
+    fs = None if view is None else _FreeSpaceScore(
+        view, fs_ids, replace(params, free_space_weight=params.free_space_init_weight, free_space_max_m=float("inf")))
+    own = _score(model, pts, pose, betas, trans, fs)
+    rng = np.random.default_rng(params.init_shape_seed)
+    for _ in range(params.init_shape_restarts):
+        start = np.asarray(betas, np.float64) + params.init_shape_restart_sd * rng.standard_normal(len(betas))
+        cand = _refine(model, pts, pose, start, trans, None, params, iters=params.init_refine_iters, shape=True,
+                       max_pair_m=params.init_max_pair_m, view=view, fs_ids=fs_ids,
+                       fs_weight=params.free_space_init_weight, fs_max_m=float("inf"))
+        cand_own = _score(model, pts, *cand, fs)
+        if cand_own < own:
+            (pose, betas, trans), own = cand, cand_own
+    return pose, betas, trans
+
+
 def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams,
                   view: DepthView | None = None) -> dict:
     """State of the first frame: from markers.json when it is for this frame, else automatic.
@@ -414,7 +448,7 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     Automatic: the finalists of ``init.automatic_finalists`` (the facing and the turned-away
     fit, or one at another heading) through :func:`_initial_limbs`; with ``init_pick_final``
     and a ``view`` the one that ends with the lower two-sided residual is kept, else the
-    best finalist.
+    best finalist; then its shape is refitted from perturbed starts (:func:`_shape_restarts`).
     The state's ``heading_margin`` is the other told heading's two-sided residual over the
     kept one's: near 1 the single view hardly tells front from back, and the log and the
     report say so; NaN with markers.json, when another heading won, or when both fits end
@@ -446,6 +480,9 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
                 log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
                             "back may be swapped (track.init_heading 'facing' or 'away', or a markers.json for "
                             "this frame, settles it)", frame, heading_words(margin))
+        # the heading is decided (and its margin measured) before: restarts of the shape
+        # could make a wrong heading's fit the better one (a back view fitted facing)
+        pose, betas, trans = _shape_restarts(model, pts, pose, betas, trans, params, view)
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
