@@ -149,21 +149,29 @@ def test_gradient_with_free_space_pairs(toy):
     np.testing.assert_allclose(2 * J.T @ r, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
 
 
-def test_free_space_pulls_a_limb_that_no_point_sees(toy):
-    """The points of one arm cut away (as when a limb is lost), the arm raised into empty
-    space: without E4 no point pulls it back; with it the arm returns into the silhouette."""
-    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+def _arm_cut(toy, pose, betas, trans, pts, margin_m=0.0):
+    """The toy's left arm (vertex mask), the points nearer the rest of the body than the
+    arm by more than ``margin_m`` (the arm's points cut away, as when a limb is lost), and
+    the pose with that arm raised 0.9 rad at the shoulder, into empty space."""
     v_true = toy.forward(pose, betas, trans).vertices[0]
     owner = np.argmax(np.asarray(toy.weights), axis=1)
     names = list(toy.joint_names)
     arm = np.isin(owner, [names.index(n) for n in ("left_shoulder", "left_elbow", "left_wrist", "left_hand")])
     d_arm = np.linalg.norm(pts[:, None, :] - v_true[arm][None, :, :], axis=2).min(axis=1)
     d_rest = np.linalg.norm(pts[:, None, :] - v_true[~arm][None, :, :], axis=2).min(axis=1)
-    kept = pts[d_rest < d_arm]
-    assert len(kept) < len(pts) - 30
-    start = pose.copy()
+    raised = pose.copy()
     j = names.index("left_shoulder")
-    start[3 * j:3 * j + 3] += [0.0, 0.0, 0.9]
+    raised[3 * j:3 * j + 3] += [0.0, 0.0, 0.9]
+    return arm, pts[d_rest < d_arm - margin_m], raised
+
+
+def test_free_space_pulls_a_limb_that_no_point_sees(toy):
+    """The points of one arm cut away (as when a limb is lost), the arm raised into empty
+    space: without E4 no point pulls it back; with it the arm returns into the silhouette."""
+    cam, pose, betas, trans, depth_mm, pts = _scene(toy)
+    v_true = toy.forward(pose, betas, trans).vertices[0]
+    arm, kept, start = _arm_cut(toy, pose, betas, trans, pts)
+    assert len(kept) < len(pts) - 30
     view = depth_view(depth_mm, cam)
     params = dict(max_iter=15, optimise_shape=False, max_pair_m=0.05)
     off = refine(toy, kept, start, betas, trans, RefineParams(**params))
@@ -206,16 +214,7 @@ def test_chain_score_counts_free_space(toy):
 
     from stages.track import chain
     cam, pose, betas, trans, depth_mm, pts = _scene(toy)
-    v_true = toy.forward(pose, betas, trans).vertices[0]
-    owner = np.argmax(np.asarray(toy.weights), axis=1)
-    names = list(toy.joint_names)
-    arm = np.isin(owner, [names.index(n) for n in ("left_shoulder", "left_elbow", "left_wrist", "left_hand")])
-    d_arm = np.linalg.norm(pts[:, None, :] - v_true[arm][None, :, :], axis=2).min(axis=1)
-    d_rest = np.linalg.norm(pts[:, None, :] - v_true[~arm][None, :, :], axis=2).min(axis=1)
-    kept = pts[d_rest < d_arm - 0.02]
-    raised = pose.copy()
-    j = names.index("left_shoulder")
-    raised[3 * j:3 * j + 3] += [0.0, 0.0, 0.9]
+    _, kept, raised = _arm_cut(toy, pose, betas, trans, pts, margin_m=0.02)
     params = replace(chain.TrackParams(), sub_body_vertices=10_000, free_space_skip=(), free_space_max_m=1.0)
     fs = chain._FreeSpaceScore(depth_view(depth_mm, cam), chain._free_space_ids(toy, params), params)
     plain = [chain._score(toy, kept, p, betas, trans) for p in (pose, raised)]

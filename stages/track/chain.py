@@ -18,13 +18,17 @@ M_{t-1}, M_t (triangulate's subsampled meshes) with their SIHKS descriptors:
    measured surface or outside the silhouette: limbs that no point pulls.
 
 Every proposal is scored by its data residual (mean distance of M_t's points to the
-visible body), together with the previous fit, the previous fit moved by the clouds'
+visible body; with the depth image, plus the free-space term as the refinement weighs it:
+a limb put into seen free space explains the other points as well), together with the
+previous fit, the previous fit moved by the clouds'
 centroid shift and the constant-velocity prediction; IK and NRICP start from the best so
 far, and the refinement from the best of all. Measured on synthetic sequences, the flow
 of step 1 is poor on fast limbs (docs/tracking.md), and an unguarded coarse IK moved the
 well-fitted torso by 5-20 mm per frame; the prediction is where fast hands are.
 
-Frame 0 (no previous state) is initialised by :mod:`stages.track.init`.
+Frame 0 (no previous state) is initialised by :mod:`stages.track.init`; without
+markers.json the kept fit's shape is then refitted from perturbed starts
+(:func:`_shape_restarts`).
 
 Lost track: a frame with too few points, or whose fit residual is far above the
 sequence's typical residual, is flagged; its state is then the prediction (the previous
@@ -294,7 +298,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     sub = make_sub_body(model, params.sub_body_vertices)
     fs_ids = None if view is None else _free_space_ids(model, params, sub.ids)
     fs = _FreeSpaceScore(view, fs_ids, params) if view is not None and params.score_free_space else None
-    # candidates for the refinement's start, each scored by its data residual: steps 2-4 can
+    # candidates for the refinement's start, each scored by its data residual (with the frame's
+    # depth view, plus the free-space term, as the refinement weighs it): steps 2-4 can
     # only help (on fast limbs the frame-to-frame flow is poor; a bad IK never replaces a good start)
     cands = [(pose0, trans0)]
     vel = np.asarray(prev.get("velocity", np.zeros(75)), np.float64)
