@@ -246,7 +246,7 @@ def test_initial_shape_restarts_keep_only_what_fits_better(toy, monkeypatch):
     start[:3] = [2.0, -1.5, 1.0]  # a shape away from the rendered one (betas 0)
     params = replace(chain.TrackParams(), sub_body_vertices=10_000, init_shape_restarts=12,
                      init_shape_restart_sd=0.7)
-    fs = chain._FreeSpaceScore(view, chain._free_space_ids(toy, params, skip_names=params.free_space_init_skip),
+    fs = chain._FreeSpaceScore(view, chain._init_fs_ids(toy, params, view),
                                replace(params, free_space_weight=params.free_space_init_weight,
                                        free_space_max_m=float("inf")))
     tries = []

@@ -157,7 +157,6 @@ class RetrieveParams:
             raise ValueError(f"RetrieveParams.max_facing_deg must be in (0, 180], got {self.max_facing_deg}")
 
 
-
 def source_sequences(meta: Mapping[str, dict]) -> tuple[str, list[str]]:
     """Which of a subject's sequences the consensus mesh is built from.
 

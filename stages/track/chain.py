@@ -382,18 +382,33 @@ def heading_words(margin: float) -> str:
     return f"fits {abs(100.0 * (margin - 1.0)):.1f} % {'worse' if margin >= 1.0 else 'better'}"
 
 
+def _init_fs_ids(model: BodyModel, params: TrackParams, view: DepthView | None) -> np.ndarray | None:
+    """The vertices frame 0's automatic fits test for free space (``free_space_init_skip``
+    left out), or None without a depth view; made once per frame (a decimation, ~35 ms)."""
+    return None if view is None else _free_space_ids(model, params, skip_names=params.free_space_init_skip)
+
+
+def _init_refine(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
+                 view: DepthView | None, fs_ids: np.ndarray | None) -> tuple:
+    """One of frame 0's automatic fits: pose and shape to convergence, with the frame-0
+    free-space term (``free_space_init_weight``, no cap). Returns pose, betas, trans."""
+    return _refine(model, pts, pose, betas, trans, None, params, iters=params.init_refine_iters, shape=True,
+                   max_pair_m=params.init_max_pair_m, view=view, fs_ids=fs_ids,
+                   fs_weight=params.free_space_init_weight, fs_max_m=float("inf"))
+
+
 def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
-                   view: DepthView | None = None) -> tuple:
+                   view: DepthView | None = None, fs_ids: np.ndarray | None = None) -> tuple:
     """Frame 0 without markers, from one of init's finalists: refined, each limb re-aimed
-    where that fits clearly better, and a limb hidden behind the body mirrored.
+    where that fits clearly better, and a limb hidden behind the body mirrored. ``fs_ids``:
+    :func:`_init_fs_ids` (made here when None and there is a view).
 
     Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
-    fs_ids = None if view is None else _free_space_ids(model, params, skip_names=params.free_space_init_skip)
+    if fs_ids is None:
+        fs_ids = _init_fs_ids(model, params, view)
 
     def full(p, b, t):
-        return _refine(model, pts, p, b, t, None, params, iters=params.init_refine_iters, shape=True,
-                       max_pair_m=params.init_max_pair_m, view=view, fs_ids=fs_ids,
-                       fs_weight=params.free_space_init_weight, fs_max_m=float("inf"))
+        return _init_refine(model, pts, p, b, t, params, view, fs_ids)
 
     pose, betas, trans = full(pose, betas, trans)
     # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
@@ -422,24 +437,24 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
 
 
 def _shape_restarts(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
-                    view: DepthView | None = None) -> tuple:
+                    view: DepthView | None = None, fs_ids: np.ndarray | None = None) -> tuple:
     """Frame 0's kept fit refitted from ``init_shape_restarts`` starts whose betas are the
     kept ones plus seeded normal noise (``init_shape_restart_sd``), each kept when it lowers
     what the fit minimises (the data residual with the free-space term, ``_score``): one
-    view's shape fit stops in a local minimum that the sensor noise picks. Returns pose
-    (72,), betas (10,), trans (3,)."""
+    view's shape fit stops in a local minimum that the sensor noise picks. ``fs_ids``:
+    :func:`_init_fs_ids` (made here when None and there is a view). Returns pose (72,),
+    betas (10,), trans (3,)."""
     if params.init_shape_restarts <= 0:
         return pose, betas, trans
-    fs_ids = None if view is None else _free_space_ids(model, params, skip_names=params.free_space_init_skip)
+    if fs_ids is None:
+        fs_ids = _init_fs_ids(model, params, view)
     fs = None if view is None else _FreeSpaceScore(
         view, fs_ids, replace(params, free_space_weight=params.free_space_init_weight, free_space_max_m=float("inf")))
     own = _score(model, pts, pose, betas, trans, fs)
     rng = np.random.default_rng(params.init_shape_seed)
     for _ in range(params.init_shape_restarts):
         start = np.asarray(betas, np.float64) + params.init_shape_restart_sd * rng.standard_normal(len(betas))
-        cand = _refine(model, pts, pose, start, trans, None, params, iters=params.init_refine_iters, shape=True,
-                       max_pair_m=params.init_max_pair_m, view=view, fs_ids=fs_ids,
-                       fs_weight=params.free_space_init_weight, fs_max_m=float("inf"))
+        cand = _init_refine(model, pts, pose, start, trans, params, view, fs_ids)
         cand_own = _score(model, pts, *cand, fs)
         if cand_own < own:
             (pose, betas, trans), own = cand, cand_own
@@ -474,7 +489,8 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
         # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
         # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading
         # (docs/tracking.md)
-        fits = [_initial_limbs(model, pts, *f, params, view) for f in finalists]
+        fs_ids = _init_fs_ids(model, params, view)
+        fits = [_initial_limbs(model, pts, *f, params, view, fs_ids) for f in finalists]
         if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][3] < fits[0][3]:
             fits = fits[::-1]
         pose, betas, trans, score = fits[0]
@@ -487,7 +503,7 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
                             "this frame, settles it)", frame, heading_words(margin))
         # the heading is decided (and its margin measured) before: restarts of the shape
         # could make a wrong heading's fit the better one (a back view fitted facing)
-        pose, betas, trans = _shape_restarts(model, pts, pose, betas, trans, params, view)
+        pose, betas, trans = _shape_restarts(model, pts, pose, betas, trans, params, view, fs_ids)
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
