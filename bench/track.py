@@ -17,7 +17,11 @@ automatic initialisation; mesh sequences have no markers):
 - accuracy of the tracked body mesh against the ground-truth clothed surface, as
   specs/outputs.md defines it (stages/evaluate/metrics.py): mean |drift|, mean 50 / 95
   percentile Hausdorff distance, the worst frame's 95 percentile; on body-model
-  sequences the mean joint error against the true joints; flagged frames.
+  sequences the mean joint error against the true joints; flagged frames;
+- the floor of those figures: frame 0's body carried through the frames by the ground
+  truth's own part motion (stages/evaluate/floor.py), what a perfect articulated tracker
+  from that frame 0 would score; its drift is the part of the drift that comes from the
+  ground truth moving non-rigidly (clothes and skin sliding over the body).
 
 ``--rss`` instead prints the peak RSS of a chain run over 60 and over 300 frames (each
 in its own process; the input is a 60-frame sequence played forward and back, so that
@@ -50,6 +54,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
+from stages.evaluate.floor import carried_by_reference  # noqa: E402
 from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
@@ -226,6 +231,16 @@ ORDER = ("triangulate", "sihks", "align", "track (frame 0: init)", "track", "  t
          "  track: IK again", "  track: refine", "chain, frames >= 1")
 
 
+def floor_accuracy(model: dict, seq: dict, body0: np.ndarray) -> dict:
+    """The figures of frame 0's body carried through the frames by the ground truth's own part
+    motion (stages/evaluate/floor.py): what a perfect articulated tracker from that frame 0
+    would score."""
+    gt = np.stack([np.asarray(m.vertices, np.float64) for m in seq["gt"]])
+    carried = carried_by_reference(body0, np.asarray(model["weights"]), gt)
+    h = sequence_hausdorff({"body": list(carried)}, list(gt), percentiles=(50, 95))["body"]
+    return {"drift": mean_abs_drift(carried, gt)[0], "h50": float(h[:, 0].mean()), "h95": float(h[:, 1].mean())}
+
+
 def print_times(clock: StageClock) -> None:
     """Medians per step; ``track: refine`` includes frame 0's refinement."""
     for name in sorted(clock.rows, key=lambda k: ORDER.index(k) if k in ORDER else len(ORDER)):
@@ -312,15 +327,20 @@ def main() -> None:
                 print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
                       f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
                       f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
+            floor = floor_accuracy(model, seq, s_bodies[0])
+            print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
+                  f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
             chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
-            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc))
+            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc, floor))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
-          "smoothed trajectory, with the chain's own drift beside it)")
+          "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
+          "ground truth's own part motion)")
     print(f"  {'sequence':44s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
-          f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s}   (mm)")
-    for label, w, c, r, a in summary:
+          f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")
+    for label, w, c, r, a, f in summary:
         print(f"  {label:44s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
-              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f}")
+              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f} "
+              f"{f['drift'] * 1e3:11.2f}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """Refinement energy (paper eq. 2-3): exact gradient, energy decreases, pose recovered (issue 5)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -151,6 +153,30 @@ def test_pose_prior_holds_its_joints_at_rest(toy, limits):
     held = np.linalg.norm(res.pose.reshape(24, 3)[[7, 8]], axis=1)
     assert held.max() < 0.02  # radians: at rest
     assert np.linalg.norm(free.pose.reshape(24, 3)[[7, 8]], axis=1).max() > 5 * held.max()
+
+
+def test_pose_prior_per_component_holds_only_its_components(toy, limits):
+    """A (72,) prior on one axis of each ankle holds that axis at rest and leaves the ankles'
+    other axes free to follow the points (a (24,) prior holds all three: the test above); a
+    weight vector of another length is refused."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 3)
+    start = pose + rng.normal(size=72) * 0.05
+    start[:3] = pose[:3]
+    held_k = [3 * 7 + 1, 3 * 8 + 1]  # the ankles' y components
+    free_k = [3 * 7, 3 * 7 + 2, 3 * 8, 3 * 8 + 2]
+    prior = np.zeros(72)
+    prior[held_k] = 1e4
+    params = RefineParams(method="gauss_newton", max_iter=15)
+    res = refine(toy, points, start, betas, trans, replace(params, pose_prior=tuple(prior)), limits=limits)
+    free = refine(toy, points, start, betas, trans, params, limits=limits)
+    assert np.abs(res.pose[held_k]).max() < 0.02
+    assert np.abs(free.pose[held_k]).max() > 5 * np.abs(res.pose[held_k]).max()
+    # the ankles' other components are not held: they turn as the points say (0.3 rad here),
+    # where the per-joint prior holds all three at rest
+    assert np.abs(res.pose[free_k]).max() > 0.2
+    assert np.abs(free.pose[free_k]).max() > 0.2
+    with pytest.raises(ValueError, match="pose_prior"):
+        refine(toy, points, start, betas, trans, replace(params, pose_prior=tuple(np.ones(25))), limits=limits)
 
 
 def test_gauss_newton_max_iter_counts_accepted_steps(toy, limits):

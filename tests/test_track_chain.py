@@ -113,3 +113,20 @@ def test_a_wrong_flow_cannot_pull_the_fit_off(default_model_arrays):
         errs.append(np.linalg.norm(s1["joints"] - truth["joints"][6], axis=1).mean())
     assert errs[1] < errs[0] + 0.005, f"joint error {errs[0] * 1e3:.1f} mm without flow, {errs[1] * 1e3:.1f} with garbage"
     assert errs[0] < 0.03
+
+
+def test_pose_prior_weights_name_their_joints_and_axes():
+    """The chain's pose prior: none by default; the hand prior on all three components of
+    the wrists and hands; the twist prior on the neck's and head's vertical axis and the
+    wrists' roll only, and the two add where they meet."""
+    from stages.body.names import SMPL_JOINTS
+    assert chain._pose_prior(chain.TrackParams()) == ()
+    w = np.asarray(chain._pose_prior(chain.TrackParams(refine_twist_prior=2.0))).reshape(24, 3)
+    expect = np.zeros((24, 3))
+    for name, axis in (("neck", 1), ("head", 1), ("left_wrist", 0), ("right_wrist", 0)):
+        expect[SMPL_JOINTS.index(name), axis] = 2.0
+    np.testing.assert_array_equal(w, expect)
+    both = np.asarray(chain._pose_prior(chain.TrackParams(refine_twist_prior=2.0, refine_hand_prior=3.0))).reshape(24, 3)
+    hands = [SMPL_JOINTS.index(n) for n in chain.HANDS]
+    np.testing.assert_array_equal(np.delete(both, hands, axis=0), np.delete(expect, hands, axis=0))
+    np.testing.assert_array_equal(both[hands], 3.0 + expect[hands])

@@ -70,6 +70,11 @@ class TrackParams:
 
     refine_tangential : RefineParams.tangential_weight (1 = the paper's point-to-point E1)
     refine_gamma_extremities : factor on the temporal weight of wrists, hands, ankles, feet
+    refine_twist_prior : pose prior (per rad^2 from rest) on TWISTS only: the neck's and the
+        head's turn about the vertical, the wrists' roll. One view barely sees them (the
+        automatic start turns pdance_front's head 126 degrees against its torso), but held
+        near rest they changed which basin frame 0 fell in (bench/init.py's `away` start
+        fitted facing): off, docs/tracking.md ("The drift against its floor")
     refine_points : cloud points (even subset of mesh_sub) for scoring and refinement
     refine_max_pair_m : farthest point-to-body pair in the per-frame refinement: a limb that
         moved farther than this between frames is not pulled back (pdance: 0.1 left its arms
@@ -134,6 +139,7 @@ class TrackParams:
     refine_max_pair_m: float = 0.2
     refine_gamma_extremities: float = 1.0  # factor on refine_gamma for wrists, hands, ankles, feet
     refine_hand_prior: float = 0.0  # pose prior (per rad^2 from rest) on the wrists and hands (off: see docs)
+    refine_twist_prior: float = 0.0  # pose prior (per rad^2 from rest) on TWISTS (off: see docs)
     min_points: int = 300
     flag_factor: float = 3.0
     flag_floor_m: float = 0.02
@@ -218,11 +224,21 @@ EXTREMITIES = ("left_wrist", "right_wrist", "left_hand", "right_hand", "left_ank
 HANDS = ("left_wrist", "right_wrist", "left_hand", "right_hand")
 
 
+# pose components (joint, axis of the rest frame) that one view barely constrains: the turn
+# of the neck and head about the vertical (a head is nearly round seen in depth), and the
+# wrists' roll about the forearm (along x in the rest T pose)
+TWISTS = (("neck", "y"), ("head", "y"), ("left_wrist", "x"), ("right_wrist", "x"))
+
+
 def _pose_prior(params: TrackParams) -> tuple[float, ...]:
-    """(24,) pose-prior weights: ``refine_hand_prior`` on HANDS, or () when it is 0."""
-    if not params.refine_hand_prior:
+    """(72,) pose-prior weights: ``refine_hand_prior`` on HANDS' components,
+    ``refine_twist_prior`` on TWISTS, or () when both are 0."""
+    if not (params.refine_hand_prior or params.refine_twist_prior):
         return ()
-    return tuple(params.refine_hand_prior if n in HANDS else 0.0 for n in SMPL_JOINTS)
+    w = np.repeat([params.refine_hand_prior if n in HANDS else 0.0 for n in SMPL_JOINTS], 3)
+    for name, axis in TWISTS:
+        w[3 * SMPL_JOINTS.index(name) + "xyz".index(axis)] += params.refine_twist_prior
+    return tuple(float(x) for x in w)
 
 
 def _temporal_weights(params: TrackParams) -> tuple[float, ...]:

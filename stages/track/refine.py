@@ -28,8 +28,9 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
   as ``free_space_weight`` data points each (alpha * w * sum_k |v_k - t_k|^2 / n_data, the
   same normalisation as E1). Targets are re-made with E1's pairs.
 - The pose prior (not in the paper, off by default) sum_k p_k |theta_k|^2 keeps chosen
-  joints near their rest rotation (``pose_prior``, per joint): for the wrists and hands,
-  which a depth camera at 2-3 m barely resolves.
+  joints, or chosen components of them, near their rest rotation (``pose_prior``, per
+  joint (24,) or per pose component (72,)): for rotations a depth camera at 2-3 m barely
+  resolves (the hands; the head's turn about its own vertical axis).
 
 Theta = pose (72), betas (10), trans (3). E is a sum of squares, minimised (never with
 finite differences) by one of:
@@ -76,7 +77,7 @@ class RefineParams:
     gamma: float = 1.0  # per rad^2 of change since the previous frame
     temporal_weights: tuple[float, ...] = ()  # (24,) per-joint factors on gamma; () = all 1
     shape_prior: float = 1e-2  # per unit beta^2
-    pose_prior: tuple[float, ...] = ()  # (24,) per-joint weights per rad^2 of rotation from rest; () = none
+    pose_prior: tuple[float, ...] = ()  # (24,) per joint or (72,) per component, per rad^2 from rest; () = none
     n_outer: int = 3  # lbfgsb / least_squares: correspondence and visibility updates
     max_iter: int = 15  # gauss_newton: accepted steps; lbfgsb / least_squares: iterations per outer update
     max_pair_m: float = 0.1
@@ -154,9 +155,9 @@ def _pose_prior_weights(params: RefineParams) -> np.ndarray | None:
     if not params.pose_prior:
         return None
     w = np.asarray(params.pose_prior, np.float64)
-    if w.shape != (N_POSE // 3,) or (w < 0).any():
-        raise ValueError(f"pose_prior must hold 24 per-joint weights >= 0, got {w.shape}")
-    return np.repeat(w, 3)
+    if w.shape not in ((N_POSE // 3,), (N_POSE,)) or (w < 0).any():
+        raise ValueError(f"pose_prior must hold 24 per-joint or 72 per-component weights >= 0, got {w.shape}")
+    return np.repeat(w, 3) if w.shape == (N_POSE // 3,) else w
 
 
 def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
