@@ -162,11 +162,20 @@ def test_dask_executor_matches_local_pool(tmp_path):
     assert local_keys == dask_keys
 
 
+def _sigint_default() -> None:
+    """In the child before exec: SIGINT as a terminal user's Ctrl-C finds it. A test suite run
+    as a background job (``make test &``) has SIGINT ignored, the child would inherit that,
+    and Python then installs no KeyboardInterrupt handler (the run would finish as if never
+    interrupted)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT])
 def test_interrupt_cancels_cleanly(tmp_path, sig):
     pipe = _pipeline(tmp_path, sleep_s=0.5)
     proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_sigint_default)
     steps = tmp_path / "cache" / "steps"
     deadline = time.monotonic() + 60
     while not any(steps.rglob("*.json")) and time.monotonic() < deadline:  # interrupt mid-run, not before or after
