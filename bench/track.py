@@ -29,6 +29,9 @@ the input's own size is the same for both).
 
     nice -n 5 .venv/bin/python bench/track.py [--frames 30] [--sequences demo kick turn pdance pjump]
     nice -n 5 .venv/bin/python bench/track.py --rss
+
+``--seeds N`` runs each sequence with N sensor-noise draws and prints each figure's median
+too: on the real sequences one draw's figures say little (docs/tracking.md).
 """
 
 from __future__ import annotations
@@ -147,16 +150,17 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
     return out
 
 
-def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None) -> dict | None:
+def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
+               seed: int = 0) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
-    (pdance_front) / pjump."""
+    (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
             print(f"{name}: {path} absent, skipped")
             return None
         opts = dict(MESHSEQ[name], **({} if yaw is None else {"yaw_deg": yaw}))
-        p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[MESHSEQ_FILE[name]]), n_frames=frames, seed=0, subject=name,
+        p = SynthParams(meshseq=scaled_meshseq(path, MESHSEQ_HEIGHT_M[MESHSEQ_FILE[name]]), n_frames=frames, seed=seed, subject=name,
                         **opts)
     elif name in BVH:
         path = BVH_DIR / BVH[name][0]
@@ -164,13 +168,13 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
             print(f"{name}: {path} absent, skipped")
             return None
         p = SynthParams(motion="bvh", bvh=path, bvh_start=BVH[name][1], bvh_step=BVH[name][2], n_frames=frames,
-                        seed=0, garment=garment, **BVH[name][3])
+                        seed=seed, garment=garment, **BVH[name][3])
     elif name.endswith("_near"):  # a procedural motion 1.4 m away: the head and feet leave the image
-        p = SynthParams(motion=name.removesuffix("_near"), n_frames=frames, seed=0, garment=garment, distance_m=1.4)
+        p = SynthParams(motion=name.removesuffix("_near"), n_frames=frames, seed=seed, garment=garment, distance_m=1.4)
     elif name.endswith("_side"):  # a procedural motion seen side-on (the subject's left away from the camera)
-        p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=0, garment=garment, yaw_deg=90.0)
+        p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
-        p = SynthParams(motion=name, n_frames=frames, seed=0, garment=garment)
+        p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
     return synth_run(p, model=model, sequence=name)
 
 
@@ -273,6 +277,37 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
+def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
+            params: chain.TrackParams) -> tuple:
+    """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
+    smoothed figures, floor figures) for the summary (``group``: the label without the seed)."""
+    clock = StageClock()
+    states, bodies = track_sequence(model, seq, use_markers, clock, params=params)
+    raw = accuracy(seq, states, bodies)
+    s_states, s_bodies, s_cpu = smoothed(model, states)
+    acc = accuracy(seq, s_states, s_bodies)
+    group = f"{name} ({len(bodies)} frames, {'markers.json' if use_markers else 'automatic init'})"
+    label = group if seed is None else f"{group[:-1]}, seed {seed})"
+    print(f"{label}:")
+    print_times(clock)
+    print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
+    for what, a in (("chain", raw), ("smoothed", acc)):
+        print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
+              f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
+              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
+    floor = floor_accuracy(model, seq, s_bodies[0])
+    print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
+          f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
+    chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
+    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc, floor
+
+
+def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict) -> None:
+    print(f"  {label:54s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
+          f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f} "
+          f"{f['drift'] * 1e3:11.2f}")
+
+
 def parse_overrides(items: list[str]) -> dict:
     """``--set KEY=VALUE`` items -> {field: value}, values parsed as Python literals."""
     out = {}
@@ -293,6 +328,9 @@ def main() -> None:
     ap.add_argument("--markers", choices=["both", "yes", "no"], default="both")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. refine_iters=8 (values parsed as Python literals)")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="run each sequence with this many sensor-noise seeds (0, 1, ...) and print their medians: "
+                         "frame 0's basin, and with it a real sequence's figures, moves with the noise")
     ap.add_argument("--rss", action="store_true")
     ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -309,38 +347,30 @@ def main() -> None:
         print(f"TrackParams overrides: {overrides}")
     summary = []
     for name in args.sequences:
-        seq = synthesise(name, args.frames, model, args.garment, args.yaw)
-        if seq is None:
-            continue
-        settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
-        for use_markers in settings:
-            clock = StageClock()
-            states, bodies = track_sequence(model, seq, use_markers, clock, params=params)
-            raw = accuracy(seq, states, bodies)
-            s_states, s_bodies, s_cpu = smoothed(model, states)
-            acc = accuracy(seq, s_states, s_bodies)
-            label = f"{name} ({len(bodies)} frames, {'markers.json' if use_markers else 'automatic init'})"
-            print(f"{label}:")
-            print_times(clock)
-            print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
-            for what, a in (("chain", raw), ("smoothed", acc)):
-                print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
-                      f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
-                      f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
-            floor = floor_accuracy(model, seq, s_bodies[0])
-            print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
-                  f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
-            chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
-            summary.append((label, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc, floor))
+        for seed in range(args.seeds):
+            seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed)
+            if seq is None:
+                break
+            settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
+            for use_markers in settings:
+                summary.append(run_one(model, seq, name, seed if args.seeds > 1 else None, use_markers, params))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
           "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
-    print(f"  {'sequence':44s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
-          f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")
-    for label, w, c, r, a, f in summary:
-        print(f"  {label:44s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
-              f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f} "
-              f"{f['drift'] * 1e3:11.2f}")
+    header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
+              f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")
+    print(header)
+    for label, _, w, c, r, a, f in summary:
+        print_summary_row(label, w, c, r, a, f)
+    if args.seeds > 1:
+        print(f"\nmedian over the {args.seeds} noise seeds, per sequence (each figure's own median)")
+        print(header)
+        for group in dict.fromkeys(row[1] for row in summary):
+            rows = [row for row in summary if row[1] == group]
+            med = [{k: float(np.median([row[i][k] for row in rows])) for k in rows[0][i]} for i in (4, 5, 6)]
+            med[1]["flagged"] = int(np.median([row[5]["flagged"] for row in rows]))
+            print_summary_row(group, float(np.median([row[2] for row in rows])), float(np.median([row[3] for row in rows])),
+                              *med)
 
 
 if __name__ == "__main__":
