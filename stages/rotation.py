@@ -1,4 +1,5 @@
-"""Batched rotations: axis-angle (rotation vector) <-> rotation matrix, with derivatives.
+"""Batched rotations: axis-angle (rotation vector) <-> rotation matrix, with derivatives;
+and the least-squares rigid fit of two point sets (``rigid_fit``, Kabsch).
 
 Conventions
 -----------
@@ -165,3 +166,22 @@ def compose_axis_angle(r_outer: np.ndarray, r_inner: np.ndarray) -> np.ndarray:
     (..., 3) float64
     """
     return matrix_to_axis_angle(axis_angle_to_matrix(r_outer) @ axis_angle_to_matrix(r_inner))
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 T_dst_from_src: the least-squares rigid transform (Kabsch, no reflection).
+
+    Parameters
+    ----------
+    src, dst : (H, 3) float, metres, corresponding points (H >= 1; H < 3 gives a translation)
+    """
+    a = np.asarray(src, np.float64)
+    b = np.asarray(dst, np.float64)
+    T = np.eye(4)
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    if len(a) >= 3:
+        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+        T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = cb - T[:3, :3] @ ca
+    return T

@@ -4,7 +4,8 @@ from scipy.spatial.transform import Rotation
 
 from stages.body.model import BodyModel
 from stages.body.toy import make_toy_model
-from stages.cmesh.arap import ArapParams, deform_arap, repose, rigid_fit, run, select_handles
+from stages.cmesh.arap import ArapParams, deform_arap, repose, run, select_handles
+from stages.rotation import rigid_fit
 from stages.cmesh.poisson import vertex_normals
 from stages.cmesh.skinning import PosedBody, posed_bodies
 from stages.o3d import o3d

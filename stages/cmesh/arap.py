@@ -21,6 +21,7 @@ from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.cmesh.skinning import PosedBody, posed_bodies, transfer_points
 from stages.o3d import o3d
+from stages.rotation import rigid_fit
 
 
 @dataclass(frozen=True)
@@ -75,25 +76,6 @@ def _spread(idx: np.ndarray, budget: int) -> np.ndarray:
     if budget and len(idx) > budget:
         idx = idx[np.linspace(0, len(idx) - 1, budget).round().astype(np.int64)]
     return np.asarray(idx, np.int64)
-
-
-def rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(4, 4) float64 T_dst_from_src: the least-squares rigid transform (Kabsch, no reflection).
-
-    Parameters
-    ----------
-    src, dst : (H, 3) float, metres, corresponding points (H >= 1; H < 3 gives a translation)
-    """
-    a = np.asarray(src, np.float64)
-    b = np.asarray(dst, np.float64)
-    T = np.eye(4)
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    if len(a) >= 3:
-        U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-        T[:3, :3] = Vt.T @ D @ U.T
-    T[:3, 3] = cb - T[:3, :3] @ ca
-    return T
 
 
 def deform_arap(vertices: np.ndarray, faces: np.ndarray, handles: np.ndarray,

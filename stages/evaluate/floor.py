@@ -19,17 +19,19 @@ from __future__ import annotations
 import numpy as np
 
 from stages.evaluate.metrics import nearest_index
+from stages.rotation import rigid_fit
 
 
-def part_transforms(ref0: np.ndarray, ref_t: np.ndarray, labels: np.ndarray, n_parts: int,
-                    min_points: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Per part, the rigid transform x -> R x + t that best maps ref0's points onto ref_t's.
+def part_transforms(ref0: np.ndarray, ref_t: np.ndarray, labels: np.ndarray,
+                    n_parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per part, the rigid transform x -> R x + t that best maps ref0's points onto ref_t's
+    (:func:`stages.rotation.rigid_fit`: Kabsch, no reflection; a part of 1-2 points only
+    translates, a part with none keeps the identity).
 
     Parameters
     ----------
     ref0, ref_t : (N, 3) float, metres, the same points at two frames
     labels : (N,) int in [0, n_parts), each point's part
-    min_points : parts with fewer points keep the identity
 
     Returns
     -------
@@ -38,22 +40,10 @@ def part_transforms(ref0: np.ndarray, ref_t: np.ndarray, labels: np.ndarray, n_p
     x = np.asarray(ref0, np.float64)
     y = np.asarray(ref_t, np.float64)
     lab = np.asarray(labels, np.int64)
-    m = np.zeros((len(x), n_parts))
-    m[np.arange(len(x)), lab] = 1.0
-    n = m.sum(0)
-    ok = n >= min_points
-    safe = np.maximum(n, 1.0)[:, None]
-    mx, my = (m.T @ x) / safe, (m.T @ y) / safe
-    H = np.einsum("nj,na,nb->jab", m, x, y) - n[:, None, None] * np.einsum("ja,jb->jab", mx, my)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("jab,jbc->jac", U, Vt)))
-    D = np.broadcast_to(np.eye(3), (n_parts, 3, 3)).copy()
-    D[:, 2, 2] = np.where(d == 0, 1.0, d)
-    R = np.einsum("jba,jbc,jdc->jad", Vt, D, U)  # V D U^T
-    R[~ok] = np.eye(3)
-    t = my - np.einsum("jab,jb->ja", R, mx)
-    t[~ok] = 0.0
-    return R, t
+    T = np.tile(np.eye(4), (n_parts, 1, 1))
+    for j in np.unique(lab):
+        T[j] = rigid_fit(x[lab == j], y[lab == j])
+    return T[:, :3, :3], T[:, :3, 3]
 
 
 def carried_by_reference(verts0: np.ndarray, weights: np.ndarray, reference: np.ndarray) -> np.ndarray:
