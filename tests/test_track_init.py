@@ -19,6 +19,7 @@ from stages.track.init import (
     arms_pose,
     automatic_finalists,
     limb_candidates,
+    limb_hypotheses,
     limb_search,
     mirror_hidden_limbs,
     mirrored,
@@ -106,6 +107,57 @@ def test_limb_search_finds_a_raised_arm_and_a_lifted_leg(default_model_arrays):
     assert load_joint_limits().contains(found)
     before = two_sided_residual(bm, pts, start_pose, np.zeros(10), trans)
     assert two_sided_residual(bm, pts, found, np.zeros(10), trans) < 0.5 * before
+
+
+def test_fine_limb_candidates_also_rest_the_distal_joints(default_model_arrays):
+    """The fine grid: more candidates than the coarse one, within the limits, changing only
+    the limb's root, middle and distal joints; half of them with the distal joints at rest."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    limits = load_joint_limits()
+    start = arms_pose(bm, 80.0)
+    start[3 * bm.joint_names.index("right_ankle"):][:3] = [0.3, 0.2, -0.1]
+    start[3 * bm.joint_names.index("left_wrist"):][:3] = [0.4, 0.0, 0.2]
+    for limb, distal in ((LIMBS[0], ("left_wrist", "left_hand")), (LIMBS[3], ("right_ankle", "right_foot"))):
+        coarse = limb_candidates(bm, start, np.zeros(10), limb, limits)
+        fine = limb_candidates(bm, start, np.zeros(10), limb, limits, fine=True)
+        assert len(fine) > 2 * len(coarse)
+        assert limits.contains(fine).all()
+        joints = (limb[0], limb[1]) + distal
+        allowed = {3 * bm.joint_names.index(j) + k for j in joints for k in range(3)}
+        assert set(np.flatnonzero(np.any(fine != start, axis=0)).tolist()) <= allowed
+        d = [3 * bm.joint_names.index(j) + k for j in distal for k in range(3)]
+        kept, rested = fine[: len(fine) // 2], fine[len(fine) // 2:]
+        np.testing.assert_array_equal(rested[:, d], 0.0)
+        np.testing.assert_array_equal(kept[:, d], np.broadcast_to(limits.clamp(start)[d], kept[:, d].shape))
+
+
+def test_limb_hypotheses_recover_a_leg_that_the_greedy_search_misses(default_model_arrays):
+    """The right thigh back 20 degrees and the knee bent 100 (the shin behind, as a dancer's
+    leg), the start with that leg across onto the left one's points. The greedy limb search
+    alone, refined, left the right ankle 0.26 m off; with each limb's own best candidates
+    also refined and judged, the chain's frame-0 step ends on the true pose."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    n = bm.joint_names
+    true, start = arms_pose(bm, 80.0), arms_pose(bm, 80.0)
+    true[3 * n.index("right_hip")] = np.deg2rad(20.0)
+    true[3 * n.index("right_knee")] = np.deg2rad(100.0)
+    start[3 * n.index("right_hip") + 2] = np.deg2rad(15.0)
+    true_pose, trans = place(bm, true, R_CAM_FROM_MODEL_FACING, np.array([0.0, 0.0, 2.4]))
+    start_pose, _ = place(bm, start, R_CAM_FROM_MODEL_FACING, np.array([0.0, 0.0, 2.4]))
+    body, true_joints = posed_mesh(bm, true_pose, np.zeros(10), trans)
+    pts = body.vertices[visible_ids(body)]
+    hyps = limb_hypotheses(bm, pts, start_pose, np.zeros(10), trans, per_limb=2)
+    assert len(hyps) >= 2
+    np.testing.assert_array_equal(hyps[0], limb_search(bm, pts, start_pose, np.zeros(10), trans))
+    assert load_joint_limits().contains(np.array(hyps)).all()
+    greedy_only = limb_hypotheses(bm, pts, start_pose, np.zeros(10), trans, per_limb=0)
+    assert len(greedy_only) == 1 and np.array_equal(greedy_only[0], hyps[0])
+    pose, betas, trans_fit, score = chain._initial_limbs(bm, pts, start_pose, np.zeros(10), trans,
+                                                         chain.TrackParams(init_limb_per_limb=2))
+    ankle = n.index("right_ankle")
+    err = np.linalg.norm(bm.forward(pose, betas, trans_fit).joints[0][ankle] - true_joints[ankle])
+    assert err < 0.03, f"right ankle {err * 1000:.0f} mm off"
+    assert score < 0.5 * two_sided_residual(bm, pts, start_pose, np.zeros(10), trans)
 
 
 @pytest.mark.slow

@@ -277,7 +277,7 @@ class BodyModel:
         J = self._J_template + (betas @ self._J_shapedirs.reshape(N_JOINTS * 3, N_BETAS).T).reshape(-1, N_JOINTS, 3)
         return v, J
 
-    def forward(self, pose, betas=None, trans=None) -> BodyOutput:
+    def forward(self, pose, betas=None, trans=None, vertex_ids=None) -> BodyOutput:
         """Posed vertices, joints and skinning transforms for a batch of frames.
 
         Parameters
@@ -285,10 +285,13 @@ class BodyModel:
         pose : (72,) | (B, 72) | (B, 24, 3) float, axis-angle, radians, SMPL order
         betas : (10,) | (B, 10) float, shape coefficients (None: zeros)
         trans : (3,) | (B, 3) float, metres (None: zeros)
+        vertex_ids : (K,) int, optional: pose only these vertices (a sub-body scored for
+            many poses), the same values as the full forward's rows ``vertex_ids``
 
         Returns
         -------
-        BodyOutput with vertices (B, N, 3), joints (B, 24, 3), T_world_from_rest (B, 24, 4, 4)
+        BodyOutput with vertices (B, N, 3) (or (B, K, 3)), joints (B, 24, 3),
+        T_world_from_rest (B, 24, 4, 4)
         """
         pose = np.asarray(pose, dtype=np.float64)
         if pose.ndim == 3:
@@ -300,19 +303,25 @@ class BodyModel:
         for name, a in (("pose", pose), ("betas", betas), ("trans", trans)):
             if len(a) not in (1, B):
                 raise ValueError(f"{name} batch {len(a)} does not match batch {B}")
-        pose, betas, trans = (np.broadcast_to(a, (B, a.shape[1])) for a in (pose, betas, trans))
-        n = self.n_verts
+        # one shape for the whole batch (many poses of one subject): blended once
         v_shaped, J = self._shaped(betas)
+        weights, posedirs = self._weights_csr, self.posedirs
+        if vertex_ids is not None:
+            ids = np.asarray(vertex_ids, np.int64)
+            v_shaped, weights, posedirs = v_shaped[:, ids], weights[ids], posedirs[ids]
+        n = v_shaped.shape[1]
+        v_shaped, J = np.broadcast_to(v_shaped, (B, n, 3)), np.broadcast_to(J, (B, N_JOINTS, 3))
+        pose, betas, trans = (np.broadcast_to(a, (B, a.shape[1])) for a in (pose, betas, trans))
         R = axis_angle_to_matrix(pose.reshape(B, N_JOINTS, 3))
         if self._has_posedirs:
             feat = (R[:, 1:] - np.eye(3)).reshape(B, 207)
-            v_shaped = v_shaped + (self.posedirs.reshape(n * 3, 207) @ feat.T).T.reshape(B, n, 3)
+            v_shaped = v_shaped + (posedirs.reshape(n * 3, 207) @ feat.T).T.reshape(B, n, 3)
         T = self._chain(R, J)
         GR, Gt = T[:, :, :3, :3], T[:, :, :3, 3].copy()
         T[:, :, :3, 3] -= np.einsum("bjik,bjk->bji", GR, J) - trans[:, None]
         # legend: b batch, n vertex, j joint; M = per-vertex blended [R | t] (3 x 4)
         A = np.ascontiguousarray(T[:, :, :3, :].reshape(B, N_JOINTS, 12).transpose(1, 0, 2)).reshape(N_JOINTS, B * 12)
-        M = (self._weights_csr @ A).reshape(n, B, 3, 4).transpose(1, 0, 2, 3)  # sparse weights: ~2 per vertex
+        M = (weights @ A).reshape(n, B, 3, 4).transpose(1, 0, 2, 3)  # sparse weights: ~2 per vertex
         verts = (M[..., 0] * v_shaped[..., 0:1] + M[..., 1] * v_shaped[..., 1:2]
                  + M[..., 2] * v_shaped[..., 2:3] + M[..., 3])
         return BodyOutput(vertices=verts, joints=Gt + trans[:, None], T_world_from_rest=T)

@@ -148,6 +148,7 @@ class TrackParams:
     init_max_pair_m: float = 0.1
     init_limb_rounds: int = 2
     init_limb_gain: float = 0.9
+    init_limb_per_limb: int = 2
     init_mirror_tolerance: float = 1.05
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
@@ -432,14 +433,15 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     # clearly
     score = track_init.two_sided_residual(model, pts, pose, betas, trans)
     for _ in range(params.init_limb_rounds):
-        aimed = track_init.limb_search(model, pts, pose, betas, trans)
-        if np.array_equal(aimed, pose):
+        hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb)
+        if not hyps:
             break
-        cand = full(aimed, betas, trans)
-        cand_score = track_init.two_sided_residual(model, pts, *cand)
-        if not cand_score < params.init_limb_gain * score:
+        fits = [full(h, betas, trans) for h in hyps]
+        scores = [track_init.two_sided_residual(model, pts, *c) for c in fits]
+        k = int(np.argmin(scores))
+        if not scores[k] < params.init_limb_gain * score:
             break
-        (pose, betas, trans), score = cand, cand_score
+        (pose, betas, trans), score = fits[k], scores[k]
     # a limb hidden behind the body (side-on) takes its seen twin's mirror image, kept
     # when the points do not say otherwise (the refined two-sided residual rises by at
     # most init_mirror_tolerance)

@@ -57,6 +57,10 @@ LIMBS = (("left_shoulder", "left_elbow", 1, -1.0), ("right_shoulder", "right_elb
 LIMB_DIRECTIONS = 26  # upper-limb directions tried per limb (a Fibonacci sphere, minus those across the body)
 ARM_BENDS_DEG = (0.0, 60.0, 110.0)
 LEG_BENDS_DEG = (0.0, 45.0, 90.0)
+# the finer grid of each limb's own hypotheses (limb_hypotheses)
+FINE_LIMB_DIRECTIONS = 60
+FINE_ARM_BENDS_DEG = (0.0, 40.0, 80.0, 120.0)
+FINE_LEG_BENDS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0)
 SCORE_VERTICES = 1500  # the limb search scores a sub-body of about this many vertices
 # Hidden limbs: (left chain, right chain) of joints mirrored as a whole
 LIMB_CHAINS = ((("left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_hand"),
@@ -146,25 +150,36 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def limb_candidates(model: BodyModel, pose: np.ndarray, betas: np.ndarray, limb: tuple,
-                    limits: JointLimits) -> np.ndarray:
+                    limits: JointLimits, fine: bool = False) -> np.ndarray:
     """(K, 72) poses: ``pose`` with one limb re-aimed.
 
     The limb's root joint (shoulder or hip) turns its bone from the rest direction onto
     each of LIMB_DIRECTIONS directions of its parent's frame (those pointing across the
     body left out), and its middle joint (elbow or knee) takes each bend of
-    ARM_BENDS_DEG / LEG_BENDS_DEG; every pose is clamped into the joint limits.
+    ARM_BENDS_DEG / LEG_BENDS_DEG; every pose is clamped into the joint limits. ``fine``:
+    FINE_LIMB_DIRECTIONS and FINE_ARM_BENDS_DEG / FINE_LEG_BENDS_DEG instead, each also with
+    the limb's distal joints (wrist and hand, ankle and foot) at rest, since a refined fit
+    can leave them twisted to suit the wrong limb placement.
     """
     root, mid, bend_axis, sign = limb
     r, m = model.joint_names.index(root), model.joint_names.index(mid)
     J = np.asarray(model.rest_joints(betas)).reshape(-1, 24, 3)[0]
     rest = (J[m] - J[r]) / np.linalg.norm(J[m] - J[r])
-    dirs = _fibonacci_sphere(LIMB_DIRECTIONS)
+    dirs = _fibonacci_sphere(FINE_LIMB_DIRECTIONS if fine else LIMB_DIRECTIONS)
     dirs = dirs[dirs @ rest > -0.35]
-    bends = np.deg2rad(ARM_BENDS_DEG if "shoulder" in root else LEG_BENDS_DEG)
+    arm = "shoulder" in root
+    bends = np.deg2rad((FINE_ARM_BENDS_DEG if arm else FINE_LEG_BENDS_DEG) if fine else
+                       (ARM_BENDS_DEG if arm else LEG_BENDS_DEG))
     cand = np.repeat(np.asarray(pose, np.float64)[None], len(dirs) * len(bends), axis=0)
     cand[:, 3 * r:3 * r + 3] = np.repeat(_rotation_onto(rest, dirs), len(bends), axis=0)
     cand[:, 3 * m:3 * m + 3] = 0.0
     cand[:, 3 * m + bend_axis] = sign * np.tile(bends, len(dirs))
+    if fine:
+        side = root.split("_")[0]
+        distal = [model.joint_names.index(f"{side}_{n}") for n in (("wrist", "hand") if arm else ("ankle", "foot"))]
+        rested = cand.reshape(len(cand), 24, 3).copy()
+        rested[:, distal] = 0.0
+        cand = np.concatenate([cand, rested.reshape(len(cand), 72)])
     return limits.clamp(cand)
 
 
@@ -178,7 +193,7 @@ class _SubBodyScore:
     def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(K,) metres: mean distance of the points to the visible sub-body plus that of the
         visible sub-body to the points (each capped at 0.5 m), for (K, 72) poses."""
-        verts = self.model.forward(poses, betas, trans).vertices[:, self.sub.ids]
+        verts = self.model.forward(poses, betas, trans, vertex_ids=self.sub.ids).vertices
         out = np.full(len(verts), np.inf)
         for k, v in enumerate(verts):
             vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
@@ -219,6 +234,38 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
         if s[k] < current:
             best, current = cand[k], s[k]
     return best
+
+
+def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
+                    per_limb: int, limits: JointLimits | None = None) -> list[np.ndarray]:
+    """Poses for the caller to refine and judge, each (72,), within the joint limits.
+
+    First :func:`limb_search`'s (every limb re-aimed greedily by the sub-body score), then,
+    for each arm and leg alone, its ``per_limb`` best candidates of :func:`limb_candidates`
+    that score below ``pose`` on the sub-body. The sub-body score of an unrefined candidate
+    misjudges what refinement makes of it (a candidate near the truth scores worse than a
+    wrong limb that refinement has settled), so the caller judges them all after refining:
+    a leg folded onto its twin's points is found here although no greedy step takes it.
+    Poses equal to ``pose`` are left out; the list may be empty. ``points`` (P, 3), camera
+    frame, metres.
+    """
+    lim = limits if limits is not None else load_joint_limits()
+    start = lim.clamp(pose)
+    out = []
+    greedy = limb_search(model, points, pose, betas, trans, lim)
+    if not np.array_equal(greedy, np.asarray(pose, np.float64)):
+        out.append(greedy)
+    if per_limb <= 0:
+        return out
+    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
+    current = score(start[None], betas, trans)[0]
+    for limb in LIMBS:
+        cand = limb_candidates(model, start, betas, limb, lim, fine=True)
+        s = score(cand, betas, trans)
+        for k in np.argsort(s, kind="stable")[:per_limb]:
+            if s[k] < current and not any(np.array_equal(cand[k], o) for o in out):
+                out.append(cand[k])
+    return out
 
 
 def mirrored(pose: np.ndarray, joints: list[int]) -> np.ndarray:
