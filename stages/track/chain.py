@@ -84,6 +84,11 @@ class TrackParams:
         refinement after the first fit, each kept only when it lowers the two-sided residual
         below ``init_limb_gain`` x the current one's (a standing start gains 1-2 %, and more
         shape iterations there fit the body further into the clothes: demo H95 24 -> 28 mm)
+    init_limb_per_limb : automatic initialisation: besides the greedy limb search, each
+        limb's best few candidates of a finer grid (init.limb_hypotheses) are refined and
+        judged by the two-sided residual in every round (0: the greedy search alone). An
+        unrefined candidate's sub-body score misjudges it: pdance_front's frame 0 kept a leg
+        folded onto its twin (H95 206 -> 68 mm with 2; docs/tracking.md)
     init_mirror_tolerance : automatic initialisation: a limb hidden behind the body
         (init.mirror_hidden_limbs: side-on, the far arm or leg) set to its twin's mirror image
         and refined is kept unless its two-sided residual exceeds this x the current one's
