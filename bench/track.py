@@ -30,8 +30,9 @@ the input's own size is the same for both).
     nice -n 5 .venv/bin/python bench/track.py [--frames 30] [--sequences demo kick turn pdance pjump]
     nice -n 5 .venv/bin/python bench/track.py --rss
 
-``--seeds N`` runs each sequence with N sensor-noise draws and prints each figure's median
-too: on the real sequences one draw's figures say little (docs/tracking.md).
+``--seeds N`` runs each sequence with N sensor-noise draws (seeds 0 .. N-1, or from
+``--first-seed``) and prints each figure's median too: on the real sequences one draw's
+figures say little (docs/tracking.md).
 """
 
 from __future__ import annotations
@@ -331,6 +332,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1,
                     help="run each sequence with this many sensor-noise seeds (0, 1, ...) and print their medians: "
                          "frame 0's basin, and with it a real sequence's figures, moves with the noise")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the first of the --seeds seeds (more draws after a run of 0 .. N-1)")
     ap.add_argument("--rss", action="store_true")
     ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -347,13 +350,13 @@ def main() -> None:
         print(f"TrackParams overrides: {overrides}")
     summary = []
     for name in args.sequences:
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed)
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
-                summary.append(run_one(model, seq, name, seed if args.seeds > 1 else None, use_markers, params))
+                summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers, params))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
           "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
