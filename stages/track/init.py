@@ -62,6 +62,7 @@ FINE_LIMB_DIRECTIONS = 60
 FINE_ARM_BENDS_DEG = (0.0, 40.0, 80.0, 120.0)
 FINE_LEG_BENDS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0)
 SCORE_VERTICES = 1500  # the limb search scores a sub-body of about this many vertices
+SCORE_BATCH = 64  # poses posed at once by the sub-body score
 # Hidden limbs: (left chain, right chain) of joints mirrored as a whole
 LIMB_CHAINS = ((("left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_hand"),
                 ("right_collar", "right_shoulder", "right_elbow", "right_wrist", "right_hand")),
@@ -193,12 +194,14 @@ class _SubBodyScore:
     def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(K,) metres: mean distance of the points to the visible sub-body plus that of the
         visible sub-body to the points (each capped at 0.5 m), for (K, 72) poses."""
-        verts = self.model.forward(poses, betas, trans, vertex_ids=self.sub.ids).vertices
-        out = np.full(len(verts), np.inf)
-        for k, v in enumerate(verts):
-            vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
-            if len(vis):
-                out[k] = fit_residual(self.points, vis) + float(np.minimum(self.tree.query(vis, k=1)[0], 0.5).mean())
+        poses = np.asarray(poses, np.float64).reshape(-1, 72)
+        out = np.full(len(poses), np.inf)
+        for start in range(0, len(poses), SCORE_BATCH):  # posed in batches: bounded memory
+            verts = self.model.forward(poses[start:start + SCORE_BATCH], betas, trans, vertex_ids=self.sub.ids).vertices
+            for k, v in enumerate(verts, start):
+                vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
+                if len(vis):
+                    out[k] = fit_residual(self.points, vis) + float(np.minimum(self.tree.query(vis, k=1)[0], 0.5).mean())
         return out
 
 
