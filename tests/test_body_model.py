@@ -82,6 +82,21 @@ def test_batch_equals_single_frames_and_inputs_untouched(toy, rng):
     np.testing.assert_allclose(bc.vertices[1], toy.forward(pose[1], betas[0], trans[0]).vertices[0], atol=1e-13)
 
 
+def test_vertex_subset_poses_the_same_vertices(toy, rng):
+    """``vertex_ids`` poses only those vertices, with the full forward's values and joints,
+    for per-frame and for shared shapes (with and without pose blend shapes)."""
+    pose = rng.normal(size=(3, 72)) * 0.5
+    betas = rng.normal(size=(3, 10))
+    trans = rng.normal(size=(3, 3))
+    ids = rng.choice(toy.n_verts, size=toy.n_verts // 3, replace=False)
+    for b in (betas, betas[0]):
+        full = toy.forward(pose, b, trans)
+        sub = toy.forward(pose, b, trans, vertex_ids=ids)
+        assert sub.vertices.shape == (3, len(ids), 3)
+        np.testing.assert_allclose(sub.vertices, full.vertices[:, ids], atol=1e-13)
+        np.testing.assert_array_equal(sub.joints, full.joints)
+
+
 def test_root_rotation_and_trans_move_the_body_rigidly(toy, rng):
     pose = np.zeros(72)
     pose[:3] = rng.normal(size=3)

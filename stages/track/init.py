@@ -206,7 +206,7 @@ class _SubBodyScore:
 
 
 def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                limits: JointLimits | None = None) -> np.ndarray:
+                limits: JointLimits | None = None, score: _SubBodyScore | None = None) -> np.ndarray:
     """Re-aim each arm and leg in turn where that fits the points better: (72,) pose.
 
     For a start stance outside the hypotheses (a raised arm, a step, a kick), the brief
@@ -215,10 +215,12 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
     :func:`limb_candidates` with the lowest two-sided residual on a sub-body, when that is
     below the current pose's; the limbs go in the order of what each alone would gain
     from the start pose. ``points`` (P, 3), camera frame, metres. The result lies within
-    the joint limits.
+    the joint limits. ``score``: a sub-body score of these points to reuse (made here when
+    None).
     """
     lim = limits if limits is not None else load_joint_limits()
-    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
+    if score is None:
+        score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
     best = lim.clamp(pose)
     current = score(best[None], betas, trans)[0]
     # the limb that gains most first: a limb re-aimed first takes the points it can reach,
@@ -253,14 +255,14 @@ def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, beta
     frame, metres.
     """
     lim = limits if limits is not None else load_joint_limits()
+    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
     start = lim.clamp(pose)
     out = []
-    greedy = limb_search(model, points, pose, betas, trans, lim)
+    greedy = limb_search(model, points, pose, betas, trans, lim, score)
     if not np.array_equal(greedy, np.asarray(pose, np.float64)):
         out.append(greedy)
     if per_limb <= 0:
         return out
-    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
     current = score(start[None], betas, trans)[0]
     for limb in LIMBS:
         cand = limb_candidates(model, start, betas, limb, lim, fine=True)
