@@ -66,11 +66,13 @@ stages:
     inputs: {front: fusion.front, back: fusion.back, model: body_model.model, canon: retrieve.canon}
   arap:                  # the consensus mesh reposed to every frame
     inputs: {cmesh: poisson.cmesh, canon: retrieve.canon, state: smooth.state, model: body_model.model}
+  surface:               # ... and moved along its normals onto each frame's depth (smoothed over time)
+    inputs: {cmesh_posed: arap.cmesh_posed, cloud: triangulate.mesh_sub}
 
   evaluate:
     inputs:
       body: smooth.body
-      cmesh_posed: arap.cmesh_posed
+      cmesh_posed: surface.cmesh_posed
       gt: source.gt
       state: smooth.state
       cloud: triangulate.mesh
@@ -80,17 +82,17 @@ stages:
     inputs:
       cloud: triangulate.mesh_sub
       body: smooth.body
-      cmesh_posed: arap.cmesh_posed
+      cmesh_posed: surface.cmesh_posed
       state: smooth.state
       meta: source.meta
       model: body_model.model
   render:
-    inputs: {cloud: triangulate.mesh, body: smooth.body, cmesh_posed: arap.cmesh_posed, meta: source.meta}
+    inputs: {cloud: triangulate.mesh, body: smooth.body, cmesh_posed: surface.cmesh_posed, meta: source.meta}
 
 exports:
   "{sequence}/params.npz": export_params.params
   "{sequence}/body/{frame:06d}.ply": smooth.body
-  "{sequence}/cmesh_posed/{frame:06d}.ply": arap.cmesh_posed
+  "{sequence}/cmesh_posed/{frame:06d}.ply": surface.cmesh_posed
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet

@@ -24,7 +24,11 @@ mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with 
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
 Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front] [--states true tracked]
-       [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03]
+       [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1]
+
+Each consensus-mesh row comes twice: reposed by ARAP alone (``cmesh``) and then fitted to
+each frame's depth along its normals by the ``surface`` stage (``fitN``, its offsets
+smoothed over N frames; stages/cmesh/surface.py), the pipeline's output.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
-from stages.cmesh import arap, fusion, poisson, retrieve  # noqa: E402
+from stages.cmesh import arap, fusion, poisson, retrieve, surface  # noqa: E402
 from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
@@ -147,17 +151,27 @@ def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fu
 
 
 def evaluate(model: dict, bm: BodyModel, r: dict, cmesh, seq: dict, states: list[dict],
-             params: arap.ArapParams) -> tuple[dict, float, float]:
-    """outputs.md figures of body vs reposed consensus mesh; (metrics, ARAP median wall, CPU s/frame)."""
+             params: arap.ArapParams, surface_params: surface.SurfaceParams | None = None
+             ) -> tuple[dict, float, float, dict | None, float | None]:
+    """outputs.md figures of body vs reposed consensus mesh; (metrics, ARAP median wall, CPU
+    s/frame, metrics with the ``surface`` step after ARAP (None without ``surface_params``),
+    its CPU s/frame)."""
     posed, walls, cpus = [], [], []
     for st in states:
         out, w, c = timed(lambda: arap.run(params, cmesh=cmesh, canon=r["canon"], state=st, model=model), 1)
-        posed.append(out["cmesh_posed"].vertices)
+        posed.append(out["cmesh_posed"])
         walls.append(w)
         cpus.append(c)
     body = [bm.forward(s["pose"], s["betas"], s["trans"]).vertices[0] for s in states]
     gt = [np.asarray(g.vertices, np.float64) for g in seq["gt"]]
-    return evaluate_gt(body, posed, gt), float(np.median(walls)), float(np.median(cpus))
+    figs = evaluate_gt(body, [m.vertices for m in posed], gt)
+    if surface_params is None:
+        return figs, float(np.median(walls)), float(np.median(cpus)), None, None
+    c = time.process_time()
+    fitted = surface.fit_sequence(posed, seq["cloud_sub"], surface_params)
+    fit_cpu = (time.process_time() - c) / max(len(posed), 1)
+    return (figs, float(np.median(walls)), float(np.median(cpus)),
+            evaluate_gt(body, [m.vertices for m in fitted], gt), fit_cpu)
 
 
 def fmt(x, spec):
@@ -172,6 +186,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="repeats of the build (median)")
     ap.add_argument("--snap", type=float, nargs="+", default=[arap.ArapParams().snap_m],
                     help="ArapParams.snap_m values to evaluate (metres)")
+    ap.add_argument("--surface", type=int, nargs="*", default=[surface.SurfaceParams().window],
+                    help="also evaluate the surface step after ARAP with these SurfaceParams.window values "
+                         "(none: ARAP alone)")
     ap.add_argument("--icp", type=float, default=fusion.FusionParams().icp_max_m,
                     help="FusionParams.icp_max_m (metres; 0: off)")
     args = ap.parse_args()
@@ -200,27 +217,39 @@ def main() -> None:
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
             for snap in args.snap:
-                figs, aw, ac = evaluate(model, bm, r, cm, seqs[motion], states[motion], arap.ArapParams(snap_m=snap))
-                rows.append((subject, kind, snap, figs, times, aw, ac, closed, len(sel["front"]), len(sel["back"]),
-                             track_s))
+                figs, aw, ac, _, _ = evaluate(model, bm, r, cm, seqs[motion], states[motion],
+                                              arap.ArapParams(snap_m=snap))
+                rows.append((subject, kind, snap, "cmesh", figs, times, aw, ac, closed, len(sel["front"]),
+                             len(sel["back"]), track_s, None))
+                for window in args.surface:
+                    _, _, _, fit, fc = evaluate(model, bm, r, cm, seqs[motion], states[motion],
+                                                arap.ArapParams(snap_m=snap), surface.SurfaceParams(window=window))
+                    rows.append((subject, kind, snap, f"fit{window}", fit, times, aw, ac, closed, len(sel["front"]),
+                                 len(sel["back"]), track_s, fc))
                 print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
     print("figures on the motion sequence (mm; red % = 100 (body - cmesh) / body, outputs.md reduction_pct)")
-    print(f"{'subject':12} {'states':7} {'snap':>4} {'mesh':5} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
-    for subject, kind, snap, figs, *_ in rows:
-        for name in ("body", "cmesh"):
+    print("(mesh: body = the tracked body; cmesh = ARAP alone; fitN = ARAP, then the surface step with a "
+          "window of N frames)")
+    print(f"{'subject':12} {'states':7} {'snap':>4} {'mesh':6} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
+    for subject, kind, snap, label, figs, *_ in rows:
+        for name in (("body", "cmesh") if label == "cmesh" else ("cmesh",)):
             f = figs[name]
             h = f["hausdorff_m"]
-            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {name:5} {fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
+            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {name if name == 'body' else label:6} "
+                  f"{fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
                   f"{h['50'] * 1000:6.2f} {h['75'] * 1000:6.2f} {h['95'] * 1000:6.2f}")
         red = figs["reduction_pct"]
-        print(f"{subject:12} {kind:7} {snap * 100:4.1f} {'red %':5} " + " ".join(fmt(red[k], "6.1f")
-                                                                           for k in ("drift", "50", "75", "95")))
+        print(f"{subject:12} {kind:7} {snap * 100:4.1f} {'red %':6} " + " ".join(fmt(red[k], "6.1f")
+                                                                            for k in ("drift", "50", "75", "95")))
     print("\ntimes (s; medians; wall / CPU of this process)")
     print(f"{'subject':12} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
-          f"{'arap/frame':>10} {'arap cpu':>8} {'track/frame':>11}")
-    for subject, kind, snap, figs, times, aw, ac, closed, nf, nb, track_s in rows:
+          f"{'arap/frame':>10} {'arap cpu':>8} {'fit cpu':>7} {'track/frame':>11}")
+    for subject, kind, snap, label, figs, times, aw, ac, closed, nf, nb, track_s, fc in rows:
+        if label != "cmesh":
+            continue
+        fcs = [r[-1] for r in rows if r[:3] == (subject, kind, snap) and r[-1] is not None]
         print(f"{subject:12} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
-              f"{aw:10.3f} {ac:8.3f} {fmt(track_s, '11.2f')}")
+              f"{aw:10.3f} {ac:8.3f} {fmt(float(np.median(fcs)) if fcs else None, '7.3f')} {fmt(track_s, '11.2f')}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ pipeline.yaml (someone else's file) can reach.
 
 from runner.types import Registry
 from stages.body import build_default
-from stages.cmesh import arap, fusion, poisson, retrieve
+from stages.cmesh import arap, fusion, poisson, retrieve, surface
 from stages.evaluate import evaluate, foxglove, params, render, report
 from stages.seq import ingest, synth
 from stages.track import chain, nricp, sihks, smooth, triangulate
@@ -24,6 +24,7 @@ REGISTRY = Registry.of(
     fusion.STAGE,
     poisson.STAGE,
     arap.STAGE,
+    surface.STAGE,
     evaluate.STAGE,
     params.STAGE,
     foxglove.STAGE,

@@ -131,3 +131,30 @@ def test_consensus_mesh_in_the_body_topology_beats_the_body_on_the_figures(defau
     m = evaluate_gt(body, posed, truth)
     red = m["reduction_pct"]
     assert red["50"] > 50 and red["75"] > 50 and red["95"] > 15, red
+
+
+def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
+    """A tracked body 1 cm off in depth carries the reposed consensus mesh 1 cm off; the
+    surface step moves its camera-facing side back onto the frame's clothes and leaves the
+    far side where ARAP put it."""
+    from stages.cmesh import surface
+
+    arrays, model, betas = toy
+    rng = np.random.default_rng(4)
+    states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng)
+    r, fu, cm = build(arrays, states, clouds, "turntable")
+    frames = [0, 1, 11]  # facing the camera, give or take 30 degrees
+    off = [dict(states[t], trans=TRANS + [0.0, 0.0, 0.01]) for t in frames]  # tracked 1 cm too far
+    posed = [arap.run(arap.ArapParams(), cmesh=cm, canon=r["canon"], state=s, model=arrays)["cmesh_posed"]
+             for s in off]
+    fitted = surface.run(surface.SurfaceParams(), cmesh_posed=posed, cloud=[clouds[t] for t in frames])["cmesh_posed"]
+    for t, p, f in zip(frames, posed, fitted):
+        np.testing.assert_array_equal(f.faces, p.faces)
+        gt_t = clothed(model, states[t]["pose"], betas, TRANS)
+        n = surface.unit_normals(p.vertices, p.faces)
+        facing = np.einsum("ij,ij->i", n, p.vertices) < -0.5 * np.linalg.norm(p.vertices, axis=1)  # squarely seen
+        before = np.median(distances_to(p.vertices[facing], gt_t, model.faces))
+        after = np.median(distances_to(f.vertices[facing], gt_t, model.faces))
+        assert before > 0.006 and after < 0.3 * before, (t, before, after)
+        far = np.einsum("ij,ij->i", n, p.vertices) > 0
+        np.testing.assert_allclose(f.vertices[far], p.vertices[far], atol=1e-9)

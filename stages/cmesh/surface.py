@@ -1,0 +1,156 @@
+"""The reposed consensus mesh fitted to each frame's depth along its normals (beyond the paper).
+
+ARAP (:mod:`stages.cmesh.arap`) carries the consensus mesh to a frame through the tracked
+body, so the posed mesh inherits the frame's tracking error: where the tracked body sits a
+few millimetres inside or outside the subject, so does the clothed template. The camera
+saw that frame's surface, though. This step moves every vertex the camera faces along its
+own normal onto the frame's point-cloud mesh, by a signed offset:
+
+- a ray from ``max_offset_m`` below the vertex along its outward normal; its first hit on
+  the cloud mesh counts when it lies within ``max_offset_m`` of the vertex and the cloud
+  faces the same way there (cosine of the two normals >= ``min_cos``: not the other
+  side of a limb) (:func:`stages.cmesh.displace.ray_offsets`);
+- vertices facing away from the camera keep offset 0 (the template stands where nothing
+  was seen), camera-facing vertices no ray answered (holes, grazing profiles) are
+  interpolated harmonically from their neighbours (:func:`displace.harmonic_fill`), so the
+  seen patch blends into the unseen part without a step;
+- the offsets, one per vertex and frame, are smoothed over time per vertex (Savitzky-Golay,
+  ``window`` frames, order ``order``) before they are applied: a single frame's offsets
+  follow the sensor's noise (about 3 mm), which would add frame-to-frame jitter.
+
+Only motion along the normal is allowed, so vertices cannot slide over the surface (a
+per-vertex fit in 3D did that: docs/cmesh.md). The consensus mesh's topology and vertex
+order are kept. Camera frame, metres, OpenCV axes (the camera at the origin, looking
+along +z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from runner.types import Mesh, Output, StageDef
+from stages.cmesh.displace import harmonic_fill, ray_offsets
+from stages.track.meshops import vertex_normals
+
+
+@dataclass(frozen=True)
+class SurfaceParams:
+    """max_offset_m : farthest a vertex moves (metres; 0: the step is off);
+    min_cos : the cloud must face the vertex's way (cosine of the normals);
+    window, order : Savitzky-Golay filter of each vertex's offset over frames (window odd;
+    1: no smoothing); a sequence shorter than the window uses the longest odd window it has."""
+
+    max_offset_m: float = 0.03
+    min_cos: float = 0.5
+    window: int = 31
+    order: int = 2
+
+    def __post_init__(self) -> None:
+        if self.max_offset_m < 0:
+            raise ValueError(f"SurfaceParams.max_offset_m must be >= 0, got {self.max_offset_m}")
+        if not -1.0 <= self.min_cos <= 1.0:
+            raise ValueError(f"SurfaceParams.min_cos must be in [-1, 1], got {self.min_cos}")
+        if self.window < 1 or self.window % 2 == 0:
+            raise ValueError(f"SurfaceParams.window must be odd and >= 1, got {self.window}")
+        if self.order < 0 or (self.window > 1 and self.order >= self.window):
+            raise ValueError(f"SurfaceParams.order must be in [0, window), got {self.order}")
+
+
+def unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 outward unit vertex normals (area-weighted; 0 for an isolated vertex)."""
+    n = np.asarray(vertex_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)), np.float64)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: SurfaceParams = SurfaceParams()
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's signed offsets of a mesh onto the frame's point-cloud mesh, along its normals.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame: the posed consensus mesh
+    faces : (F, 3) int, wound outwards
+    cloud : the frame's point-cloud mesh (camera frame, metres, faces wound toward the camera)
+
+    Returns
+    -------
+    offset : (N,) float64 metres along each vertex's outward normal: measured where a ray
+        answered, interpolated on the rest of the camera-facing side, 0 on the far side
+    seen : (N,) bool, where a ray answered
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (N, 3), got {v.shape}")
+    zero = np.zeros(len(v)), np.zeros(len(v), bool)
+    if params.max_offset_m == 0 or len(cloud.faces) == 0 or len(v) == 0:
+        return zero
+    n = unit_normals(v, f)
+    facing = np.einsum("ij,ij->i", n, v) < 0  # the camera at the origin sees the outward side
+    off, hit = ray_offsets(v, n, [(np.asarray(cloud.vertices), np.asarray(cloud.faces))],
+                           params.max_offset_m, params.max_offset_m, params.min_cos)
+    seen = hit & facing
+    if not seen.any():
+        return zero
+    known = seen | ~facing
+    return harmonic_fill(np.where(seen, off, 0.0), known, f), seen
+
+
+def smooth_offsets(offsets: np.ndarray, params: SurfaceParams = SurfaceParams()) -> np.ndarray:
+    """(T, N) offsets filtered over time per vertex (Savitzky-Golay, zero phase); a new array.
+
+    A sequence shorter than ``window`` uses its longest odd window; one too short for the
+    polynomial (fewer than order + 2 frames) is returned as it is.
+    """
+    o = np.array(offsets, np.float64)
+    if o.ndim != 2:
+        raise ValueError(f"offsets must be (T, N), got {o.shape}")
+    w = min(params.window, len(o) if len(o) % 2 else len(o) - 1)
+    if w < max(3, params.order + 2):
+        return o
+    return savgol_filter(o, w, params.order, axis=0, mode="interp")
+
+
+def fit_sequence(meshes: list[Mesh], clouds: list[Mesh], params: SurfaceParams = SurfaceParams()) -> list[Mesh]:
+    """Every frame's posed consensus mesh moved along its normals onto that frame's cloud.
+
+    Parameters
+    ----------
+    meshes : T posed consensus meshes (one topology: the same vertex count and faces)
+    clouds : T point-cloud meshes of the same frames
+
+    Returns
+    -------
+    T meshes, the same faces, vertex i moved by its time-smoothed offset along its normal
+    """
+    if len(meshes) != len(clouds):
+        raise ValueError(f"{len(meshes)} posed meshes but {len(clouds)} clouds: one of each per frame")
+    if not meshes:
+        return []
+    sizes = {len(m.vertices) for m in meshes}
+    if len(sizes) != 1:
+        raise ValueError(f"posed meshes must share one topology, got vertex counts {sorted(sizes)}")
+    rows, normals = [], []
+    for m, c in zip(meshes, clouds):
+        off, _ = depth_offsets(m.vertices, m.faces, c, params)
+        rows.append(off)
+        normals.append(unit_normals(m.vertices, m.faces))
+    offsets = smooth_offsets(np.stack(rows), params)
+    return [Mesh(np.asarray(m.vertices, np.float64) + offsets[t][:, None] * normals[t], m.faces)
+            for t, m in enumerate(meshes)]
+
+
+def run(params: SurfaceParams, *, cmesh_posed: list[Mesh], cloud: list[Mesh]) -> dict:
+    """Runner entry point (sequence scope): the fitted posed consensus mesh of every frame."""
+    return {"cmesh_posed": fit_sequence(list(cmesh_posed), list(cloud), params)}
+
+
+STAGE = StageDef(
+    name="surface", fn=run, scope="sequence", inputs=("cmesh_posed", "cloud"),
+    outputs={"cmesh_posed": Output("mesh", fanout=True)}, params=SurfaceParams,
+    libraries=("numpy", "scipy", "open3d"),
+    doc="reposed consensus mesh moved along its normals onto each frame's depth, smoothed over time")
