@@ -60,10 +60,9 @@ class SurfaceParams:
 
 
 def unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 outward unit vertex normals (area-weighted; 0 for an isolated vertex)."""
-    n = np.asarray(vertex_normals(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)), np.float64)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    """(N, 3) float64 unit area-weighted vertex normals of a mesh wound outwards (the
+    consensus mesh is; :func:`stages.track.meshops.vertex_normals`)."""
+    return vertex_normals(vertices, faces)
 
 
 def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: SurfaceParams = SurfaceParams()
