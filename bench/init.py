@@ -2,7 +2,8 @@
 
 Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
 512x424) of the default body model: standing stances of the procedural motions (the
-peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees), the first
+peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees; standing
+so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
@@ -72,6 +73,9 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         "yaw_120": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=120.0), 0),
         "yaw_60": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=60.0), 0),
         "yaw_90": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=90.0), 0),
+        # standing close: the image border cuts off the feet and the top of the head
+        "close_1.3m": (SynthParams(motion="demo", n_frames=3, seed=3, distance_m=1.3), 0),
+        "close_1.2m": (SynthParams(motion="demo", n_frames=3, seed=4, distance_m=1.2), 0),
     }
     for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():

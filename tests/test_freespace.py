@@ -65,14 +65,16 @@ def test_an_empty_frame_says_nothing():
 
 def test_run_gives_the_chain_the_frames_depth_view(toy, monkeypatch):
     """chain.run builds the DepthView from ``depth`` and ``meta`` (frame 0 and later frames),
-    and builds none when the weight of that frame's term is 0."""
+    and builds none when the weight of that frame's term is 0; frame 0 gets the camera
+    from ``meta`` either way."""
     from dataclasses import replace
 
     from runner.types import Mesh
     from stages.track import chain
-    seen = []
+    seen, cams = [], []
     state = {"pose": None, "betas": None, "trans": None}
-    monkeypatch.setattr(chain, "initial_frame", lambda *a: seen.append(("init", a[-1])) or state)
+    # initial_frame(model, cloud, markers, frame, params, view, camera)
+    monkeypatch.setattr(chain, "initial_frame", lambda *a: cams.append(a[6]) or seen.append(("init", a[5])) or state)
     monkeypatch.setattr(chain, "track_frame", lambda *a: seen.append(("track", a[-1])) or state)
     monkeypatch.setattr(chain, "posed_mesh", lambda *a: (Mesh(np.zeros((1, 3)), np.zeros((0, 3), np.int32)), None))
     monkeypatch.setattr(chain.BodyModel, "from_arrays", staticmethod(lambda m: toy))
@@ -88,6 +90,7 @@ def test_run_gives_the_chain_the_frames_depth_view(toy, monkeypatch):
     assert views[0] is not None and views[0].inside[20, 30] and not views[0].inside[0, 0]
     assert views[1] is not None
     assert views[2] is None and views[3] is None
+    assert len(cams) == 2 and all(c == CAM for c in cams)
 
 
 def test_depth_edge_is_not_free_space_beside_a_nearer_surface():

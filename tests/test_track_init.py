@@ -10,7 +10,7 @@ from stages.track import chain
 from stages.body.limits import load_joint_limits
 from stages.seq.camera import Camera
 from stages.seq.render import depth_to_mm, render_depth
-from stages.track.bodyfit import posed_mesh, visible_ids
+from stages.track.bodyfit import in_view, posed_mesh, visible_ids
 from stages.track.init import (
     BODY_HALF_DEPTH_M,
     LIMBS,
@@ -253,3 +253,57 @@ def test_told_heading_is_taken_and_checked(default_model_arrays):
         assert front @ expected[:, 2] > 0.7, f"{told}: front axis {front}"
     with pytest.raises(ValueError, match="heading must be one of"):
         automatic_finalists(bm, pts, heading="sideways")
+
+
+def test_in_view_keeps_what_the_image_holds():
+    cam = Camera(width=512, height=424, fx=365.0, fy=365.0, cx=256.0, cy=212.0)
+    z = 2.0
+    px = np.array([[256.0, 212.0], [1.0, 212.0], [3.0, 212.0], [600.0, 212.0], [256.0, 422.5], [256.0, 419.0]])
+    pts = np.c_[(px - [cam.cx, cam.cy]) / [cam.fx, cam.fy] * z, np.full(len(px), z)]
+    behind = np.array([[0.0, 0.0, -1.0]])
+    got = in_view(cam, np.r_[pts, behind])
+    # centre in; 1 px from the left border out (margin 2 px), 3 px in; off the image out;
+    # 1.5 px from the bottom out, 4 px in; behind the camera out
+    np.testing.assert_array_equal(got, [True, False, True, False, False, True, False])
+    np.testing.assert_array_equal(in_view(cam, pts, margin_px=0.0), [True, True, True, False, True, True])
+
+
+def test_two_sided_residual_ignores_body_parts_outside_the_image(default_model_arrays):
+    """A subject standing close, cut off by the image: with the camera, the true fit's
+    two-sided residual is the points' own distance again, not the cut-off legs' 0.5 m each."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, distance_m=1.2, noise=False),
+                    model=default_model_arrays, sequence="t")
+    cam = Camera(**seq["meta"]["camera"])
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
+    g = seq["gt_params"]
+    body, _ = posed_mesh(bm, g["pose"][0], g["betas"], g["trans"][0])
+    vis = body.vertices[visible_ids(body)]
+    assert (~in_view(cam, vis)).mean() > 0.1  # the feet and the head's top are off the image
+    with_cam = two_sided_residual(bm, pts, g["pose"][0], g["betas"], g["trans"][0], cam)
+    without = two_sided_residual(bm, pts, g["pose"][0], g["betas"], g["trans"][0])
+    # the same subject wholly in view (2.4 m) scores the same either way: the level to compare with
+    far = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, noise=False), model=default_model_arrays,
+                    sequence="t")
+    gf = far["gt_params"]
+    p = np.asarray(tri_run(TriangulateParams(), depth=far["depth"][0], meta=far["meta"])["mesh_sub"].vertices)
+    level = two_sided_residual(bm, p, gf["pose"][0], gf["betas"], gf["trans"][0], cam)
+    assert level == pytest.approx(two_sided_residual(bm, p, gf["pose"][0], gf["betas"], gf["trans"][0]), rel=1e-12)
+    assert with_cam < 1.5 * level and without > 2.0 * level, (with_cam, without, level)
+
+
+@pytest.mark.slow
+def test_automatic_init_of_a_subject_cut_off_by_the_image(default_model_arrays):
+    """Standing 1.3 m from the camera, feet and the top of the head out of the image: the
+    start compared its fits with the cut-off parts counted as missed and chose the fit
+    turned away (mean joint error about 390 mm)."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, distance_m=1.3), model=default_model_arrays,
+                    sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    out = chain.run(chain.TrackParams(), model=default_model_arrays, markers=None, cloud=tri["mesh_sub"],
+                    cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=seq["depth"][0], meta=seq["meta"])
+    err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
+    assert np.median(err) < 0.03 and err.mean() < 0.06, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
+                                                        f"mean {err.mean() * 1e3:.0f} mm"

@@ -17,6 +17,8 @@ from runner.types import Mesh
 from stages.body.model import BodyModel
 from stages.track.meshops import vertex_normals, visible_vertex_mask
 
+IN_VIEW_MARGIN_PX = 2.0  # in_view: a body vertex this near the image border is taken as cut off
+
 
 @dataclass(frozen=True)
 class SubBody:
@@ -67,6 +69,20 @@ def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01) -> np.ndarray:
     """(V,) int64 ids of the mesh's vertices that the camera at the origin sees."""
     return np.flatnonzero(visible_vertex_mask(mesh.vertices, mesh.faces, mesh.vertex_normals,
                                               occlusion_tol_m=occlusion_tol_m))
+
+
+def in_view(camera, points: np.ndarray, margin_px: float = IN_VIEW_MARGIN_PX) -> np.ndarray:
+    """(N,) bool: the camera-frame points (N, 3) (metres) in front of the camera whose pixel
+    lies at least ``margin_px`` inside the image border. A body part outside the image
+    (a subject standing close, the feet or the head cut off) was not seen, whether or
+    not it is there: it says nothing about the fit. ``camera``: a
+    :class:`stages.seq.camera.Camera`."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    ok = p[:, 2] > 1e-3
+    uv = np.full((len(p), 2), -np.inf)
+    uv[ok] = camera.project(p[ok])
+    return (ok & (uv[:, 0] >= margin_px) & (uv[:, 0] <= camera.width - 1 - margin_px)
+            & (uv[:, 1] >= margin_px) & (uv[:, 1] <= camera.height - 1 - margin_px))
 
 
 def fit_residual(cloud_points: np.ndarray, body_points: np.ndarray, max_m: float = 0.5) -> float:

@@ -48,6 +48,7 @@ import numpy as np
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel, facing
 from stages.body.names import SMPL_JOINTS
+from stages.seq.camera import Camera
 from stages.track import init as track_init
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
 from stages.track.freespace import DepthView, depth_view, free_space_targets
@@ -420,14 +421,19 @@ def _init_refine(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: 
 
 
 def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
-                   view: DepthView | None = None, fs_ids: np.ndarray | None = None) -> tuple:
+                   view: DepthView | None = None, fs_ids: np.ndarray | None = None, camera: Camera | None = None
+                   ) -> tuple:
     """Frame 0 without markers, from one of init's finalists: refined, each limb re-aimed
     where that fits clearly better, and a limb hidden behind the body mirrored. ``fs_ids``:
-    :func:`_init_fs_ids` (made here when None and there is a view).
+    :func:`_init_fs_ids` (made here when None and there is a view). ``camera``: the
+    frame's, for the two-sided residual (default: the view's; body parts outside the image
+    say nothing).
 
     Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
     if fs_ids is None:
         fs_ids = _init_fs_ids(model, params, view)
+    if camera is None and view is not None:
+        camera = view.camera
 
     def full(p, b, t):
         return _init_refine(model, pts, p, b, t, params, view, fs_ids)
@@ -436,13 +442,13 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     # a start stance outside the hypotheses (a raised arm, a step, a kick): re-aim each
     # limb where that fits better, refine again, keep it when the two-sided residual falls
     # clearly
-    score = track_init.two_sided_residual(model, pts, pose, betas, trans)
+    score = track_init.two_sided_residual(model, pts, pose, betas, trans, camera)
     for _ in range(params.init_limb_rounds):
-        hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb)
+        hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb, camera=camera)
         if not hyps:
             break
         fits = [full(h, betas, trans) for h in hyps]
-        scores = [track_init.two_sided_residual(model, pts, *c) for c in fits]
+        scores = [track_init.two_sided_residual(model, pts, *c, camera) for c in fits]
         k = int(np.argmin(scores))
         if not scores[k] < params.init_limb_gain * score:
             break
@@ -453,7 +459,7 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     mirror = track_init.mirror_hidden_limbs(model, pose, betas, trans)
     if not np.array_equal(mirror, pose):
         cand = full(mirror, betas, trans)
-        cand_score = track_init.two_sided_residual(model, pts, *cand)
+        cand_score = track_init.two_sided_residual(model, pts, *cand, camera)
         if cand_score <= params.init_mirror_tolerance * score:
             (pose, betas, trans), score = cand, cand_score
     return pose, betas, trans, score
@@ -485,7 +491,7 @@ def _shape_restarts(model: BodyModel, pts: np.ndarray, pose, betas, trans, param
 
 
 def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: int, params: TrackParams,
-                  view: DepthView | None = None) -> dict:
+                  view: DepthView | None = None, camera: Camera | None = None) -> dict:
     """State of the first frame: from markers.json when it is for this frame, else automatic.
 
     Automatic: the finalists of ``init.automatic_finalists`` (the facing and the turned-away
@@ -496,8 +502,12 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     kept one's: near 1 the single view hardly tells front from back, and the log and the
     report say so; NaN with markers.json, when another heading won, or when both fits end
     facing the same way (one basin: no rival heading). ``view`` (the frame's
-    DepthView) turns on the free-space term in the automatic fits.
+    DepthView) turns on the free-space term in the automatic fits. ``camera`` (the frame's;
+    default the view's): the automatic fits are compared without the body parts that fall
+    outside its image (a subject standing close, cut off by the image border).
     """
+    if camera is None and view is not None:
+        camera = view.camera
     pts = np.asarray(cloud.vertices, np.float64)
     from_markers = markers is not None and int(markers.get("frame", 0)) == frame
     margin = float("nan")
@@ -507,13 +517,14 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
                                      iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
     else:
         finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
-                                                   max_pair_m=params.init_max_pair_m, heading=params.init_heading)
+                                                   max_pair_m=params.init_max_pair_m, heading=params.init_heading,
+                                                   camera=camera)
         # init_pick_final: the heading whose fit ends lower after the limb search. Without the
         # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
         # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading
         # (docs/tracking.md)
         fs_ids = _init_fs_ids(model, params, view)
-        fits = [_initial_limbs(model, pts, *f, params, view, fs_ids) for f in finalists]
+        fits = [_initial_limbs(model, pts, *f, params, view, fs_ids, camera) for f in finalists]
         if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][3] < fits[0][3]:
             fits = fits[::-1]
         pose, betas, trans, score = fits[0]
@@ -549,7 +560,8 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
     if weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
     if first:
-        state = initial_frame(bm, cloud, markers, frame, params, view)
+        camera = None if meta is None else Camera(**meta["camera"])
+        state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
         state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)
     body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
-from stages.track.bodyfit import SubBody, fit_residual, make_sub_body, posed_mesh, visible_ids
+from stages.track.bodyfit import SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
 from stages.track.meshops import face_normals, vertex_normals, visible_vertex_mask
 from stages.track.refine import RefineParams, refine
@@ -122,11 +122,18 @@ def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (area[:, None] * v[f].mean(axis=1)).sum(axis=0) / area.sum()
 
 
-def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans) -> float:
+def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, camera=None) -> float:
     """Metres: mean distance of the points (P, 3) to the visible body plus that of the
-    visible body vertices to the points (each capped at 0.5 m); camera frame."""
+    visible body vertices to the points (each capped at 0.5 m); camera frame. With the
+    frame's ``camera`` (:class:`stages.seq.camera.Camera`), body vertices outside its image
+    (:func:`stages.track.bodyfit.in_view`) are left out of the second term: no point can
+    answer them, and a subject cut off by the image border would otherwise be fitted with
+    its limbs pulled into the picture."""
     body, _ = posed_mesh(model, pose, betas, trans)
     vis = body.vertices[visible_ids(body)]
+    if camera is not None:
+        vis_in = vis[in_view(camera, vis)]
+        return fit_residual(pts, vis) + fit_residual(vis_in, pts)
     return fit_residual(pts, vis) + fit_residual(vis, pts)
 
 
@@ -187,8 +194,8 @@ def limb_candidates(model: BodyModel, pose: np.ndarray, betas: np.ndarray, limb:
 class _SubBodyScore:
     """Two-sided residual of many poses against one frame's points, on a sub-body (fast)."""
 
-    def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody) -> None:
-        self.model, self.points, self.sub = model, points, sub
+    def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody, camera=None) -> None:
+        self.model, self.points, self.sub, self.camera = model, points, sub, camera
         self.tree = KDTree(points)
 
     def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
@@ -201,12 +208,14 @@ class _SubBodyScore:
             for k, v in enumerate(verts, start):
                 vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
                 if len(vis):
-                    out[k] = fit_residual(self.points, vis) + float(np.minimum(self.tree.query(vis, k=1)[0], 0.5).mean())
+                    seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
+                    back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
+                    out[k] = fit_residual(self.points, vis) + back
         return out
 
 
 def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                limits: JointLimits | None = None, score: _SubBodyScore | None = None) -> np.ndarray:
+                limits: JointLimits | None = None, score: _SubBodyScore | None = None, camera=None) -> np.ndarray:
     """Re-aim each arm and leg in turn where that fits the points better: (72,) pose.
 
     For a start stance outside the hypotheses (a raised arm, a step, a kick), the brief
@@ -216,11 +225,11 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
     below the current pose's; the limbs go in the order of what each alone would gain
     from the start pose. ``points`` (P, 3), camera frame, metres. The result lies within
     the joint limits. ``score``: a sub-body score of these points to reuse (made here when
-    None).
+    None, with ``camera`` as :func:`two_sided_residual` takes it).
     """
     lim = limits if limits is not None else load_joint_limits()
     if score is None:
-        score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
+        score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES), camera)
     best = lim.clamp(pose)
     current = score(best[None], betas, trans)[0]
     # the limb that gains most first: a limb re-aimed first takes the points it can reach,
@@ -242,7 +251,7 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
 
 
 def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                    per_limb: int, limits: JointLimits | None = None) -> list[np.ndarray]:
+                    per_limb: int, limits: JointLimits | None = None, camera=None) -> list[np.ndarray]:
     """Poses for the caller to refine and judge, each (72,), within the joint limits.
 
     First :func:`limb_search`'s (every limb re-aimed greedily by the sub-body score), then,
@@ -252,10 +261,10 @@ def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, beta
     wrong limb that refinement has settled), so the caller judges them all after refining:
     a leg folded onto its twin's points is found here although no greedy step takes it.
     Poses equal to ``pose`` are left out; the list may be empty. ``points`` (P, 3), camera
-    frame, metres.
+    frame, metres; ``camera`` as :func:`two_sided_residual` takes it.
     """
     lim = limits if limits is not None else load_joint_limits()
-    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES))
+    score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES), camera)
     start = lim.clamp(pose)
     out = []
     greedy = limb_search(model, points, pose, betas, trans, lim, score)
@@ -313,7 +322,7 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
 
 def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
                         max_pair_m: float = 0.1,
-                        heading: str = "auto") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                        heading: str = "auto", camera=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The converged fits among which a standing subject's start is chosen, best first.
 
     Either the facing and the turned-away fit (each the best arm hypothesis of its
@@ -331,6 +340,8 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
         the hypothesis' limbs are pulled only by points within this distance)
     heading : "auto" (the search above), or "facing" / "away": the user's word for it, and
         then only that told heading is fitted (the one fit returned)
+    camera : the frame's Camera, or None: the fits are compared by :func:`two_sided_residual`
+        with it (body parts outside the image say nothing)
 
     Returns
     -------
@@ -347,7 +358,7 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     def fit(pose, betas, trans, iters):
         res = refine(model, sample, pose, betas, trans,
                      RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m))
-        return two_sided_residual(model, sample, res.pose, res.betas, res.trans), res.pose, res.betas, res.trans
+        return two_sided_residual(model, sample, res.pose, res.betas, res.trans, camera), res.pose, res.betas, res.trans
 
     def fit_all(headings, iters):
         out = []
