@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
+from stages.seq.camera import Camera
 from stages.track.bodyfit import SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
 from stages.track.meshops import face_normals, vertex_normals, visible_vertex_mask
@@ -122,7 +123,7 @@ def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (area[:, None] * v[f].mean(axis=1)).sum(axis=0) / area.sum()
 
 
-def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, camera=None) -> float:
+def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, camera: Camera | None = None) -> float:
     """Metres: mean distance of the points (P, 3) to the visible body plus that of the
     visible body vertices to the points (each capped at 0.5 m); camera frame. With the
     frame's ``camera`` (:class:`stages.seq.camera.Camera`), body vertices outside its image
@@ -194,7 +195,7 @@ def limb_candidates(model: BodyModel, pose: np.ndarray, betas: np.ndarray, limb:
 class _SubBodyScore:
     """Two-sided residual of many poses against one frame's points, on a sub-body (fast)."""
 
-    def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody, camera=None) -> None:
+    def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody, camera: Camera | None = None) -> None:
         self.model, self.points, self.sub, self.camera = model, points, sub, camera
         self.tree = KDTree(points)
 
@@ -215,7 +216,8 @@ class _SubBodyScore:
 
 
 def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                limits: JointLimits | None = None, score: _SubBodyScore | None = None, camera=None) -> np.ndarray:
+                limits: JointLimits | None = None, score: _SubBodyScore | None = None,
+                camera: Camera | None = None) -> np.ndarray:
     """Re-aim each arm and leg in turn where that fits the points better: (72,) pose.
 
     For a start stance outside the hypotheses (a raised arm, a step, a kick), the brief
@@ -251,7 +253,8 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
 
 
 def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                    per_limb: int, limits: JointLimits | None = None, camera=None) -> list[np.ndarray]:
+                    per_limb: int, limits: JointLimits | None = None, camera: Camera | None = None
+                    ) -> list[np.ndarray]:
     """Poses for the caller to refine and judge, each (72,), within the joint limits.
 
     First :func:`limb_search`'s (every limb re-aimed greedily by the sub-body score), then,
@@ -322,7 +325,8 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
 
 def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
                         max_pair_m: float = 0.1,
-                        heading: str = "auto", camera=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                        heading: str = "auto", camera: Camera | None = None
+                        ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The converged fits among which a standing subject's start is chosen, best first.
 
     Either the facing and the turned-away fit (each the best arm hypothesis of its
