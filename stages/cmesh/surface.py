@@ -10,6 +10,8 @@ own normal onto the frame's point-cloud mesh, by a signed offset:
   the cloud mesh counts when it lies within ``max_offset_m`` of the vertex and the cloud
   faces the same way there (cosine of the two normals >= ``min_cos``: not the other
   side of a limb) (:func:`stages.cmesh.displace.ray_offsets`);
+- an outward offset is at most half the vertex's own free room along its normal (a vertex
+  inside the mouth or an ear is not pushed out onto the face in front of it);
 - vertices facing away from the camera keep offset 0 (the template stands where nothing
   was seen), camera-facing vertices no ray answered (holes, grazing profiles) are
   interpolated harmonically from their neighbours (:func:`displace.harmonic_fill`), so the
@@ -32,7 +34,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from runner.types import Mesh, Output, StageDef
-from stages.cmesh.displace import harmonic_fill, ray_offsets
+from stages.cmesh.displace import free_length, harmonic_fill, ray_offsets
 from stages.track.meshops import vertex_normals
 
 
@@ -95,6 +97,10 @@ def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: 
     seen = hit & facing
     if not seen.any():
         return zero
+    # a vertex in a cavity of the mesh itself (the mouth, a nostril, an ear) must not be
+    # pushed out onto the surface in front of it: at most half its own free room outwards,
+    # as the consensus mesh's offsets are limited (stages.cmesh.displace.free_length)
+    off = np.minimum(off, 0.5 * free_length(v, n, f))
     known = seen | ~facing
     return harmonic_fill(np.where(seen, off, 0.0), known, f), seen
 
