@@ -138,6 +138,7 @@ def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
     surface step moves its camera-facing side back onto the frame's clothes and leaves the
     far side where ARAP put it."""
     from stages.cmesh import surface
+    from stages.track.meshops import vertex_normals as unit_normals
 
     arrays, model, betas = toy
     rng = np.random.default_rng(4)
@@ -151,7 +152,7 @@ def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
     for t, p, f in zip(frames, posed, fitted):
         np.testing.assert_array_equal(f.faces, p.faces)
         gt_t = clothed(model, states[t]["pose"], betas, TRANS)
-        n = surface.unit_normals(p.vertices, p.faces)
+        n = unit_normals(p.vertices, p.faces)
         facing = np.einsum("ij,ij->i", n, p.vertices) < -0.5 * np.linalg.norm(p.vertices, axis=1)  # squarely seen
         before = np.median(distances_to(p.vertices[facing], gt_t, model.faces))
         after = np.median(distances_to(f.vertices[facing], gt_t, model.faces))

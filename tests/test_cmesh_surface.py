@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from runner.types import Mesh
-from stages.cmesh.surface import (SurfaceParams, depth_offsets, fit_sequence, run, smooth_offsets,
-                                  unit_normals)
+from stages.cmesh.surface import SurfaceParams, depth_offsets, fit_sequence, run, smooth_offsets
+from stages.track.meshops import vertex_normals
 from stages.o3d import o3d
 
 CENTRE = np.array([0.0, 0.0, 2.0])  # camera frame, metres: 2 m in front of the camera
@@ -31,7 +31,7 @@ def test_offsets_reach_the_seen_surface_and_leave_the_far_side():
     """A template 1 cm inside the cloud: camera-facing vertices get +1 cm, far ones 0."""
     v, f = sphere(0.20)
     off, seen = depth_offsets(v, f, front_cloud(0.21))
-    n = unit_normals(v, f)
+    n = vertex_normals(v, f)
     facing = np.einsum("ij,ij->i", n, v) < 0
     # seen: most of the camera-facing side (the grazing rim may miss the half-sphere's edge)
     assert seen.sum() > 0.8 * facing.sum()
@@ -67,7 +67,7 @@ def test_unseen_camera_facing_vertices_are_interpolated_between_seen_and_far():
     centre_dir = cv[np.asarray(cloud.faces)].mean(axis=1) - CENTRE
     hole = np.linalg.norm(centre_dir[:, :2], axis=1) < 0.05  # the patch nearest the camera
     off, seen = depth_offsets(v, f, Mesh(cv, np.asarray(cloud.faces)[~hole]))
-    n = unit_normals(v, f)
+    n = vertex_normals(v, f)
     facing = np.einsum("ij,ij->i", n, v) < 0
     gap = facing & ~seen & (np.linalg.norm(v[:, :2], axis=1) < 0.03)
     assert gap.sum() > 3
@@ -105,7 +105,7 @@ def test_fit_sequence_moves_each_frame_onto_its_cloud_and_keeps_the_topology():
     for m, s, src in zip(out, shifts, meshes):
         assert np.array_equal(m.faces, src.faces) and m.vertices.shape == src.vertices.shape
         r = np.linalg.norm(m.vertices - CENTRE - s, axis=1)
-        n = unit_normals(src.vertices, f)
+        n = vertex_normals(src.vertices, f)
         facing = np.einsum("ij,ij->i", n, src.vertices) < 0
         near = facing & (np.einsum("ij,ij->i", n, -src.vertices / np.linalg.norm(src.vertices, axis=1,
                                                                                     keepdims=True)) > 0.5)

@@ -61,14 +61,8 @@ class SurfaceParams:
             raise ValueError(f"SurfaceParams.order must be in [0, window), got {self.order}")
 
 
-def unit_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 unit area-weighted vertex normals of a mesh wound outwards (the
-    consensus mesh is; :func:`stages.track.meshops.vertex_normals`)."""
-    return vertex_normals(vertices, faces)
-
-
-def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: SurfaceParams = SurfaceParams()
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: SurfaceParams = SurfaceParams(),
+                  normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One frame's signed offsets of a mesh onto the frame's point-cloud mesh, along its normals.
 
     Parameters
@@ -76,6 +70,8 @@ def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: 
     vertices : (N, 3) float, metres, camera frame: the posed consensus mesh
     faces : (F, 3) int, wound outwards
     cloud : the frame's point-cloud mesh (camera frame, metres, faces wound toward the camera)
+    normals : (N, 3) unit outward vertex normals of the mesh, or None to compute them
+        (:func:`stages.track.meshops.vertex_normals`)
 
     Returns
     -------
@@ -90,7 +86,7 @@ def depth_offsets(vertices: np.ndarray, faces: np.ndarray, cloud: Mesh, params: 
     zero = np.zeros(len(v)), np.zeros(len(v), bool)
     if params.max_offset_m == 0 or len(cloud.faces) == 0 or len(v) == 0:
         return zero
-    n = unit_normals(v, f)
+    n = vertex_normals(v, f) if normals is None else np.asarray(normals, np.float64)
     facing = np.einsum("ij,ij->i", n, v) < 0  # the camera at the origin sees the outward side
     off, hit = ray_offsets(v, n, [(np.asarray(cloud.vertices), np.asarray(cloud.faces))],
                            params.max_offset_m, params.max_offset_m, params.min_cos)
@@ -141,9 +137,8 @@ def fit_sequence(meshes: list[Mesh], clouds: list[Mesh], params: SurfaceParams =
         raise ValueError(f"posed meshes must share one topology, got vertex counts {sorted(sizes)}")
     rows, normals = [], []
     for m, c in zip(meshes, clouds):
-        off, _ = depth_offsets(m.vertices, m.faces, c, params)
-        rows.append(off)
-        normals.append(unit_normals(m.vertices, m.faces))
+        normals.append(vertex_normals(m.vertices, m.faces))
+        rows.append(depth_offsets(m.vertices, m.faces, c, params, normals[-1])[0])
     offsets = smooth_offsets(np.stack(rows), params)
     return [Mesh(np.asarray(m.vertices, np.float64) + offsets[t][:, None] * normals[t], m.faces)
             for t, m in enumerate(meshes)]

@@ -132,10 +132,8 @@ def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, ca
     its limbs pulled into the picture."""
     body, _ = posed_mesh(model, pose, betas, trans)
     vis = body.vertices[visible_ids(body)]
-    if camera is not None:
-        vis_in = vis[in_view(camera, vis)]
-        return fit_residual(pts, vis) + fit_residual(vis_in, pts)
-    return fit_residual(pts, vis) + fit_residual(vis, pts)
+    seen = vis if camera is None else vis[in_view(camera, vis)]
+    return fit_residual(pts, vis) + fit_residual(seen, pts)
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
