@@ -25,7 +25,7 @@ sequences:               # default sequences when no --input is given
 stages:
   body_model: {}         # the free default body model (MakeHuman CC0 body, SMPL layout)
 
-  triangulate:           # depth -> point-cloud mesh (+ ~3k-vertex subsample)
+  triangulate:           # depth -> point-cloud mesh, segmentation leftovers dropped (+ ~2k-vertex subsample)
     inputs: {depth: source.depth, meta: source.meta}
   sihks:                 # scale-invariant heat kernel signatures of the subsample
     inputs: {mesh: triangulate.mesh_sub}
@@ -44,7 +44,7 @@ stages:
       cloud_prev: triangulate.mesh_sub@prev
       aligned: align.aligned
       state_prev: track.state@prev
-      depth: source.depth   # the segmented depth image: the refinement's free-space term
+      depth: triangulate.depth   # the segmented depth image, leftovers dropped: the free-space term
       meta: source.meta
   smooth:                # zero-phase smoothing of the tracked pose and translation over time
     inputs: {state: track.state, model: body_model.model}

@@ -3,7 +3,8 @@
 Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
 512x424) of the default body model: standing stances of the procedural motions (the
 peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees; standing
-so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head), the first
+so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head; with the
+segmentation bled onto the floor around the feet, ``noise.floor_bleed``), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
@@ -76,6 +77,10 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         # standing close: the image border cuts off the feet and the top of the head
         "close_1.3m": (SynthParams(motion="demo", n_frames=3, seed=3, distance_m=1.3), 0),
         "close_1.2m": (SynthParams(motion="demo", n_frames=3, seed=4, distance_m=1.2), 0),
+        # the segmentation bled onto the floor around the feet, 4 and 12 pixels wide
+        "floor_4px": (SynthParams(motion="demo", n_frames=3, seed=3, floor_bleed_px=4), 0),
+        "floor_12px": (SynthParams(motion="demo", n_frames=3, seed=4, floor_bleed_px=12), 0),
+        "floor_12px_away": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=180.0, floor_bleed_px=12), 0),
     }
     for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():
@@ -99,9 +104,12 @@ def main() -> None:
                     help="instead: the demo's first frame (A pose) at 12 headings, 30 degrees apart")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. free_space_init_weight=0 (values parsed as Python literals)")
+    ap.add_argument("--triangulate-set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override TriangulateParams fields, e.g. leftover_gap_px=0 floor_tol_m=0 (no leftover removal)")
     args = ap.parse_args()
     overrides = bench_track.parse_overrides(args.set)
     track_params = replace(chain.TrackParams(), **overrides)
+    tri_params = replace(TriangulateParams(), **bench_track.parse_overrides(args.triangulate_set))
     model = bench_track.load_or_build_default(bench_track.MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
     table = starts()
@@ -112,6 +120,8 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
     if overrides:
         print(f"TrackParams overrides: {overrides}")
+    if args.triangulate_set:
+        print(f"TriangulateParams overrides: {tri_params}")
     print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s}")
     errors, cpus = [], []
     for name in names:
@@ -120,9 +130,9 @@ def main() -> None:
             bench_track.synthesise(name, 1, model)
         if seq is None:
             continue
-        tri = tri_run(TriangulateParams(), depth=seq["depth"][k], meta=seq["meta"])
+        tri = tri_run(tri_params, depth=seq["depth"][k], meta=seq["meta"])
         c0 = time.process_time()
-        view = (depth_view(seq["depth"][k]["depth_mm"], seq["meta"]["camera"])
+        view = (depth_view(tri["depth"]["depth_mm"], seq["meta"]["camera"])
                 if track_params.free_space_init_weight > 0 else None)
         state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, track_params, view)
         cpu = time.process_time() - c0

@@ -33,6 +33,11 @@ the input's own size is the same for both).
 ``--seeds N`` runs each sequence with N sensor-noise draws (seeds 0 .. N-1, or from
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
+
+``--floor-bleed PX`` bleeds each frame's segmentation onto the floor around the feet (PX
+pixels wide, ``stages/seq/noise.py floor_bleed``), and ``--triangulate-set
+leftover_gap_px=0 floor_tol_m=0`` turns the triangulate stage's leftover removal off: the
+two together say what the removal is worth.
 """
 
 from __future__ import annotations
@@ -152,9 +157,10 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
 
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
-               seed: int = 0) -> dict | None:
+               seed: int = 0, floor_bleed_px: int = 0) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
-    (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's)."""
+    (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's); ``floor_bleed_px``
+    bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
@@ -176,11 +182,12 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
-    return synth_run(p, model=model, sequence=name)
+    return synth_run(replace(p, floor_bleed_px=floor_bleed_px), model=model, sequence=name)
 
 
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
-                   keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams()) -> tuple[list, list]:
+                   keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
+                   tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices)."""
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
@@ -191,7 +198,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
         for i, t in enumerate(order):
             w, c = time.perf_counter(), time.process_time()
             with clock.time("triangulate"):
-                tri = tri_run(TriangulateParams(), depth=seq["depth"][t], meta=meta)
+                tri = tri_run(tri_params, depth=seq["depth"][t], meta=meta)
             with clock.time("sihks"):
                 s = sihks_run(SihksParams(), mesh=tri["mesh_sub"])["sihks"]
             with clock.time("align"):
@@ -201,7 +208,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             with clock.time("track (frame 0: init)" if i == 0 else "track"):
                 out = chain.run(params, model=model, markers=markers, cloud=tri["mesh_sub"],
                                 cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
-                                state_prev=prev, frame=i, depth=seq["depth"][t], meta=meta)
+                                state_prev=prev, frame=i, depth=tri["depth"], meta=meta)
             if i:
                 clock.rows.setdefault("chain, frames >= 1", []).append(
                     (time.perf_counter() - w, time.process_time() - c))
@@ -279,11 +286,11 @@ def rss_report(model_path: Path) -> None:
 
 
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
-            params: chain.TrackParams) -> tuple:
+            params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams()) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     smoothed figures, floor figures) for the summary (``group``: the label without the seed)."""
     clock = StageClock()
-    states, bodies = track_sequence(model, seq, use_markers, clock, params=params)
+    states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params)
     raw = accuracy(seq, states, bodies)
     s_states, s_bodies, s_cpu = smoothed(model, states)
     acc = accuracy(seq, s_states, s_bodies)
@@ -334,6 +341,10 @@ def main() -> None:
                          "frame 0's basin, and with it a real sequence's figures, moves with the noise")
     ap.add_argument("--first-seed", type=int, default=0,
                     help="the first of the --seeds seeds (more draws after a run of 0 .. N-1)")
+    ap.add_argument("--triangulate-set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override TriangulateParams fields, e.g. leftover_gap_px=0 floor_tol_m=0 (no leftover removal)")
+    ap.add_argument("--floor-bleed", type=int, default=0, metavar="PX",
+                    help="bleed the segmentation onto the floor around the feet, PX pixels wide (noise.floor_bleed)")
     ap.add_argument("--rss", action="store_true")
     ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -348,15 +359,19 @@ def main() -> None:
     params = replace(chain.TrackParams(), **overrides)
     if overrides:
         print(f"TrackParams overrides: {overrides}")
+    tri_params = replace(TriangulateParams(), **parse_overrides(args.triangulate_set))
+    if args.triangulate_set or args.floor_bleed:
+        print(f"{tri_params}; floor bleed {args.floor_bleed} px")
     summary = []
     for name in args.sequences:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed)
+            seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed)
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
-                summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers, params))
+                summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
+                                       params, tri_params))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
           "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")

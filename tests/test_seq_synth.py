@@ -165,3 +165,38 @@ def test_outputs_survive_the_runner_codec(demo):
                 assert set(back) == set(item)
                 for k in item:
                     np.testing.assert_array_equal(back[k], item[k])
+
+
+def test_floor_bleed_puts_the_floor_around_the_feet_only():
+    from stages.seq.noise import floor_bleed
+
+    cam = Camera()  # 512 x 424, level
+    floor_y, z0 = 0.85, 2.4
+    v_floor = int(cam.cy + cam.fy * floor_y / z0)  # the feet's last row
+    d = np.zeros((cam.height, cam.width), np.float32)
+    d[100 : v_floor + 1, 240:270] = z0  # a flat "subject" standing on the floor
+    before = d.copy()
+    out = floor_bleed(d, cam, floor_y, 4, np.random.default_rng(0))
+    assert np.array_equal(d, before)
+    added = (out > 0) & (d == 0)
+    assert np.array_equal(out[d > 0], d[d > 0])
+    assert added.sum() > 100
+    rows, cols = np.nonzero(added)
+    # within 4 px of the silhouette, below the horizon, beside or under the feet only
+    assert (rows > cam.cy).all() and rows.min() >= v_floor - 4 * 5 and (np.abs(cols - 254.5) <= 15 + 4).all()
+    assert rows.max() <= v_floor + 4
+    # on the floor plane: the back-projected points' y is the floor's, within the sensor noise
+    y = (rows - cam.cy) * out[rows, cols] / cam.fy
+    assert np.abs(y - floor_y).max() < 0.02
+    assert np.array_equal(floor_bleed(d, cam, floor_y, 0, np.random.default_rng(0)), d)
+
+
+def test_floor_bleed_param_reaches_the_frames(toy):
+    base = SynthParams(motion="still", n_frames=2, seed=1, **SMALL)
+    clean = run(base, model=toy, sequence="s")["depth"]
+    bled = run(SynthParams(motion="still", n_frames=2, seed=1, floor_bleed_px=3, **SMALL), model=toy, sequence="s")["depth"]
+    for c, b in zip(clean, bled):
+        c, b = c["depth_mm"], b["depth_mm"]
+        assert np.array_equal(b[c > 0], c[c > 0]) and ((b > 0) & (c == 0)).sum() > 10
+    with pytest.raises(ValueError, match="floor_bleed_px"):
+        SynthParams(floor_bleed_px=-1)

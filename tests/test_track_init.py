@@ -307,3 +307,19 @@ def test_automatic_init_of_a_subject_cut_off_by_the_image(default_model_arrays):
     err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
     assert np.median(err) < 0.03 and err.mean() < 0.06, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
                                                         f"mean {err.mean() * 1e3:.0f} mm"
+
+
+@pytest.mark.slow
+def test_automatic_init_with_the_segmentation_bled_onto_the_floor(default_model_arrays):
+    """The body index bled 12 px onto the floor around the feet: kept, the floor pulled the
+    feet and the start turned the subject round (about 400 mm mean joint error); the
+    triangulate stage drops it, and the start is as on a clean frame."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=2, floor_bleed_px=12), model=default_model_arrays,
+                    sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    assert (tri["depth"]["depth_mm"] > 0).sum() < (seq["depth"][0]["depth_mm"] > 0).sum() - 1000
+    out = chain.run(chain.TrackParams(), model=default_model_arrays, markers=None, cloud=tri["mesh_sub"],
+                    cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=tri["depth"], meta=seq["meta"])
+    err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
+    assert np.median(err) < 0.03 and err.mean() < 0.04, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
+                                                        f"mean {err.mean() * 1e3:.0f} mm"

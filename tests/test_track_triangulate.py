@@ -85,7 +85,7 @@ def test_stage_returns_meshes_and_validates():
     depth = {"depth_mm": d}
     before = d.copy()
     out = run(TriangulateParams(sub_target_vertices=20), depth=depth, meta={"camera": {**CAM, "width": 7, "height": 6}})
-    assert set(out) == set(STAGE.outputs) == {"mesh", "mesh_sub"}
+    assert set(out) == set(STAGE.outputs) == {"mesh", "mesh_sub", "depth"}
     assert isinstance(out["mesh"], Mesh) and len(out["mesh"].vertices) == 42
     assert 10 <= len(out["mesh_sub"].vertices) <= 30
     assert np.array_equal(d, before)

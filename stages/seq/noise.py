@@ -1,4 +1,5 @@
-"""Kinect v2 depth noise: axial, lateral, flying pixels, grazing-angle dropout.
+"""Kinect v2 depth noise: axial, lateral, flying pixels, grazing-angle dropout; and the
+body segmentation's bleed onto the floor (``floor_bleed``).
 
 The axial model is Fankhauser et al. 2015 (DESIGN.md, "Other facts measured here"):
 sigma_z [mm] = 1.5 - 0.5 z + 0.3 z^2 + 0.1 z^1.5 theta^2 / (pi/2 - theta)^2, with z in
@@ -13,7 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from stages.seq.camera import Camera
 from stages.seq.render import Render, coverage, render_depth
@@ -144,3 +147,50 @@ def kinect_depth(
     rows, cols = np.nonzero(coverage(vertices, faces, camera, margin_px=2.0 * params.lateral_px))
     shift = rng.standard_normal((2, len(rows)), dtype=np.float32) * np.float32(params.lateral_px)
     return add_kinect_noise(render_depth(vertices, faces, camera, (rows, cols), shift[0], shift[1]), rng, params)
+
+
+def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px: int, rng: np.random.Generator,
+                reach_m: float = 0.3, feet_band_m: float = 0.15, theta_cap_deg: float = 80.0) -> np.ndarray:
+    """A body segmentation's bleed onto the floor around the feet (the Kinect SDK's body
+    index does this where the feet touch the floor): the floor's pixels within
+    ``width_px`` of the subject's silhouette whose floor point lies within ``reach_m`` of
+    the subject's feet (its points within ``feet_band_m`` of the floor) get the floor's
+    depth, with the axial noise of a surface seen at that angle.
+
+    Parameters
+    ----------
+    depth_m : (H, W) float, metres, 0 = none: the subject's segmented depth
+    camera : the intrinsics; the camera is level (its y axis points down, at the floor)
+    floor_y_m : the floor plane y = floor_y_m, camera frame (metres below the camera)
+    width_px : the bleed's width in pixels (0 = none)
+    rng : seeded generator
+
+    Returns
+    -------
+    (H, W) float32 metres: ``depth_m`` with the bleed added (a new array)
+    """
+    d = np.asarray(depth_m, np.float32)
+    out = d.copy()
+    sil = d > 0
+    if width_px <= 0 or not sil.any() or not floor_y_m > 0:
+        return out
+    h, w = d.shape
+    grown = cv2.dilate(sil.astype(np.uint8), np.ones((2 * width_px + 1, 2 * width_px + 1), np.uint8)) > 0
+    rows, cols = np.nonzero(grown & ~sil & (np.arange(h)[:, None] > camera.cy + 0.5))
+    if len(rows) == 0:
+        return out
+    z = floor_y_m * camera.fy / (rows - camera.cy)
+    floor_pts = np.stack([(cols - camera.cx) * z / camera.fx, np.full_like(z, floor_y_m), z], axis=1)
+    sv, su = np.nonzero(sil)
+    sz = d[sv, su]
+    pts = np.stack([(su - camera.cx) * sz / camera.fx, (sv - camera.cy) * sz / camera.fy, sz], axis=1)
+    feet = pts[pts[:, 1] > floor_y_m - feet_band_m]
+    if len(feet) == 0:
+        return out
+    near = cKDTree(feet).query(floor_pts, distance_upper_bound=reach_m)[0] < reach_m
+    near &= (z > 0.5) & (z < 4.5)
+    rows, cols, z, p = rows[near], cols[near], z[near], floor_pts[near]
+    cos_inc = floor_y_m / np.linalg.norm(p, axis=1)  # the ray against the floor's normal (0, -1, 0)
+    sigma = axial_sigma_m(z, np.arccos(np.clip(cos_inc, 0.0, 1.0)), theta_cap_deg)
+    out[rows, cols] = (z + rng.standard_normal(len(z)) * sigma).astype(np.float32)
+    return out

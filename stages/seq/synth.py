@@ -29,7 +29,7 @@ from stages.seq.camera import Camera
 from stages.seq.clothing import ClothingParams, animate, dress_rest
 from stages.seq.ingest import OUTPUTS
 from stages.seq.motion import PROCEDURAL, Motion, procedural
-from stages.seq.noise import KinectNoise, kinect_depth
+from stages.seq.noise import KinectNoise, floor_bleed, kinect_depth
 from stages.seq.render import depth_to_mm, render_depth
 
 # Model frame (Y up, X subject's left, Z subject's front) to camera frame (y down, z
@@ -52,6 +52,9 @@ class SynthParams:
     garment, cloth_seed : "none" | "shirt_trousers" | "dress", and the seed of its wrinkles
         (keep it, with betas, the same for every sequence of one subject)
     seed : depth noise and marker noise
+    floor_bleed_px : the segmentation's bleed onto the floor around the feet, pixels wide
+        (``noise.floor_bleed``; 0 = a clean segmentation); the floor is the lowest point
+        of the ground truth over the sequence
     """
 
     motion: str = "demo"
@@ -66,6 +69,7 @@ class SynthParams:
     yaw_deg: float = 0.0
     noise: bool = True
     markers_noise_m: float = 0.02
+    floor_bleed_px: int = 0
     betas: tuple[float, ...] = ()
     meshseq: Path | None = None
     meshseq_start: int = 0
@@ -92,6 +96,8 @@ class SynthParams:
             raise ValueError(f"kind must be 'motion', 'turntable' or '', got {self.kind!r}")
         if not self.distance_m > 0.5:
             raise ValueError(f"distance_m must exceed the sensor's 0.5 m minimum, got {self.distance_m}")
+        if self.floor_bleed_px < 0:
+            raise ValueError(f"floor_bleed_px must be >= 0, got {self.floor_bleed_px}")
         if len(self.betas) not in (0, 10):
             raise ValueError(f"betas must have 10 values (or none), got {len(self.betas)}")
 
@@ -131,11 +137,14 @@ def _yaw(params: SynthParams, n: int) -> np.ndarray:
 def render_frames(surfaces: np.ndarray, faces: np.ndarray, params: SynthParams) -> list[np.ndarray]:
     """(T, N, 3) camera-frame surfaces -> T frames of (H, W) uint16 mm (frame t noise seeded by (seed, t))."""
     cam, out = params.camera, []
+    floor_y = float(np.max(np.asarray(surfaces)[..., 1]))
     for t, v in enumerate(surfaces):
         if params.noise:
             d = kinect_depth(v, faces, cam, np.random.default_rng([params.seed, t]), KinectNoise())
         else:
             d = render_depth(v, faces, cam).depth_m
+        if params.floor_bleed_px:
+            d = floor_bleed(d, cam, floor_y, params.floor_bleed_px, np.random.default_rng([params.seed, t, 7]))
         out.append(depth_to_mm(d))
     return out
 

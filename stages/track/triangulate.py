@@ -9,6 +9,9 @@ of its (top-right, bottom-left) diagonal when all their corners are valid and al
 corner gives the one triangle of the other diagonal instead. Faces are wound so that
 their normals face the camera, and vertex normals are oriented toward the camera.
 
+Before that, the frame's segmentation leftovers are dropped (``stages.track.leftovers``):
+pieces apart from the subject in the image, and the floor around the feet.
+
 A second, subsampled mesh of about ``sub_target_vertices`` vertices (quadric
 decimation by fast-simplification, which keeps the full mesh's connectivity: it never
 bridges a gap the full mesh does not) feeds the expensive steps (SIHKS, NRICP).
@@ -22,21 +25,33 @@ import fast_simplification
 import numpy as np
 
 from runner.types import Mesh, Output, StageDef
+from stages.track.leftovers import LeftoverParams, subject_mask
 from stages.track.meshops import face_normals, vertex_normals
 
 
 @dataclass(frozen=True)
 class TriangulateParams:
-    """max_edge_m: longest 3D edge kept (metres); sub_target_vertices: size of mesh_sub."""
+    """max_edge_m: longest 3D edge kept (metres); sub_target_vertices: size of mesh_sub;
+    leftover_gap_px, floor_tol_m, floor_max_tilt_deg: the segmentation-leftover removal
+    (``LeftoverParams``' gap_px, floor_tol_m, floor_max_tilt_deg; 0 and 0 turn it off)."""
 
     max_edge_m: float = 0.05
     sub_target_vertices: int = 2000
+    leftover_gap_px: int = 4
+    floor_tol_m: float = 0.02
+    floor_max_tilt_deg: float = 20.0
 
     def __post_init__(self) -> None:
         if not self.max_edge_m > 0:
             raise ValueError(f"max_edge_m must be > 0, got {self.max_edge_m}")
         if self.sub_target_vertices < 4:
             raise ValueError(f"sub_target_vertices must be >= 4, got {self.sub_target_vertices}")
+        self.leftovers  # checks the leftover parameters
+
+    @property
+    def leftovers(self) -> LeftoverParams:
+        return LeftoverParams(gap_px=self.leftover_gap_px, floor_tol_m=self.floor_tol_m,
+                              floor_max_tilt_deg=self.floor_max_tilt_deg)
 
 
 def backproject(depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -152,6 +167,32 @@ def triangulate_depth(
     return vertices, faces, normals, pixel
 
 
+def keep_vertices(
+    vertices: np.ndarray, faces: np.ndarray, pixel: np.ndarray, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The sub-mesh of the kept vertices: faces with a dropped corner go, and so do the
+    vertices left in no face; normals are recomputed (toward the camera).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float32, metres, camera frame; faces : (F, 3) int; pixel : (N,) int64
+    keep : (N,) bool
+
+    Returns
+    -------
+    vertices (M, 3) float32, faces (G, 3) int32, normals (M, 3) float32, pixel (M,) int64
+    """
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    f = f[np.asarray(keep, bool)[f].all(axis=1)]
+    used = np.zeros(len(vertices), bool)
+    used[f.ravel()] = True
+    remap = np.cumsum(used, dtype=np.int64) - 1
+    v = np.asarray(vertices, np.float32)[used]
+    faces_out = remap[f].astype(np.int32)
+    normals = vertex_normals(v, faces_out, toward_camera=True).astype(np.float32)
+    return v, faces_out, normals, np.asarray(pixel, np.int64)[used]
+
+
 def subsample_mesh(
     vertices: np.ndarray, faces: np.ndarray, target_vertices: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -190,16 +231,32 @@ def subsample_mesh(
 
 
 def run(params: TriangulateParams, *, depth: dict, meta: dict) -> dict:
-    """Runner entry point: ``depth`` {"depth_mm": (H, W) uint16}, ``meta`` {"camera": {...}}."""
+    """Runner entry point: ``depth`` {"depth_mm": (H, W) uint16}, ``meta`` {"camera": {...}}.
+
+    Returns ``mesh`` and ``mesh_sub`` (the leftovers dropped), and ``depth``: the input
+    frame with the leftovers' pixels set to 0 (the input itself when there were none),
+    for the steps that read the image (the refinement's free-space term).
+    """
     if "depth_mm" not in depth:
         raise ValueError(f"depth must hold 'depth_mm', got keys {sorted(depth)}")
     if "camera" not in meta:
         raise ValueError(f"meta must hold 'camera', got keys {sorted(meta)}")
-    v, f, n, _ = triangulate_depth(depth["depth_mm"], meta["camera"], max_edge_m=params.max_edge_m)
+    depth_mm = np.asarray(depth["depth_mm"])
+    cam = meta["camera"]
+    v, f, n, px = triangulate_depth(depth_mm, cam, max_edge_m=params.max_edge_m)
+    valid = depth_mm > 0
+    points = backproject(depth_mm, float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
+    subject = subject_mask(points, valid, px, n, params.leftovers)
+    if not np.array_equal(subject, valid):
+        depth_mm = np.where(subject, depth_mm, 0).astype(depth_mm.dtype)
+        keep = subject.reshape(-1)[px]
+        if not keep.all():
+            v, f, n, px = keep_vertices(v, f, px, keep)
     vs, fs, ns = subsample_mesh(v, f, params.sub_target_vertices)
     return {
         "mesh": Mesh(vertices=v, faces=f, vertex_normals=n),
         "mesh_sub": Mesh(vertices=vs, faces=fs, vertex_normals=ns),
+        "depth": {"depth_mm": depth_mm},
     }
 
 
@@ -208,8 +265,8 @@ STAGE = StageDef(
     fn=run,
     scope="frame",
     inputs=("depth", "meta"),
-    outputs={"mesh": Output("mesh"), "mesh_sub": Output("mesh")},
+    outputs={"mesh": Output("mesh"), "mesh_sub": Output("mesh"), "depth": Output("arrays")},
     params=TriangulateParams,
-    libraries=("numpy", "fast-simplification"),
-    doc="depth frame -> point-cloud mesh (camera frame, metres) and a ~2k-vertex subsample",
+    libraries=("numpy", "fast-simplification", "opencv-python-headless"),
+    doc="depth frame -> point-cloud mesh (camera frame, metres), segmentation leftovers dropped, and a ~2k-vertex subsample",
 )

@@ -1,0 +1,188 @@
+"""Segmentation leftovers: what a subject's depth frame holds that is not the subject.
+
+A sensor's body segmentation (the Kinect SDK's body index, or a ``mask/`` made by other
+tools) leaves two kinds of foreign pixels in a "segmented" frame:
+
+- **pieces apart from the subject in the image**: specks of background, another object,
+  a patch of wall. A piece is kept only when it lies within ``2 * gap_px`` pixels (in
+  the image) of the frame's largest piece, directly or through other kept pieces. The
+  test is in the image, not in 3D, because the subject's own depth mesh falls apart into
+  many pieces at its occlusion edges, and a piece of an arm seen beside the torso can lie
+  0.4 m behind it in 3D (pdance), yet always next to it in the image.
+- **the floor around the feet** (the body index bleeds onto it where the feet touch it):
+  a plane under the subject, seen from above, joined to the feet in the image and in 3D.
+  It is found by RANSAC over the camera-facing points whose normals point up, with the
+  camera assumed roughly level (its image rows within ``floor_max_tilt_deg`` of
+  horizontal, as on a tripod). A candidate plane counts as floor only when enough points
+  lie on it facing up and hardly any of the subject lies below it; a horizontal slice
+  through the legs, or a squatting subject's thighs, has the shins and feet below it.
+  Every point within ``floor_tol_m`` of the floor, or below it, is dropped: the soles'
+  last 2 cm go with it.
+
+The tests run on pixels, all of them (a pixel in no triangle of the depth mesh is a
+leftover or not as any other); the floor is found from the depth mesh's vertices, whose
+normals it needs.
+
+open3d's ``segment_plane`` is RANSAC too, but it takes no orientation or normal test and
+draws from a process-wide seed; this one is a few vectorised lines with its own seeded
+generator, so a frame always gives the same result (the stage's cache relies on it).
+
+Points are in the camera frame (metres, OpenCV axes: x right, y down, z forward), so
+"up" is -y.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+UP = np.array([0.0, -1.0, 0.0])  # camera frame, a level camera
+
+
+@dataclass(frozen=True)
+class LeftoverParams:
+    """gap_px: image distance (pixels) up to which pieces join (2 * gap_px; 0 = keep all);
+    floor_tol_m: distance to the floor plane dropped (metres; 0 = no floor removal);
+    floor_max_tilt_deg: largest angle between the floor's normal and the camera's -y axis;
+    floor_normal_deg: a floor point's own normal lies within this of the plane's;
+    floor_min_points: fewest points on a floor plane; floor_max_below: most points below
+    the floor, as a fraction of those on it; floor_hypotheses: RANSAC draws, each scored
+    on at most floor_score_points of the candidates."""
+
+    gap_px: int = 4
+    floor_tol_m: float = 0.02
+    floor_max_tilt_deg: float = 20.0
+    floor_normal_deg: float = 35.0
+    floor_min_points: int = 150
+    floor_max_below: float = 0.2
+    floor_hypotheses: int = 512
+    floor_score_points: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.gap_px < 0:
+            raise ValueError(f"gap_px must be >= 0, got {self.gap_px}")
+        if self.floor_tol_m < 0:
+            raise ValueError(f"floor_tol_m must be >= 0, got {self.floor_tol_m}")
+        for name in ("floor_max_tilt_deg", "floor_normal_deg"):
+            if not 0.0 < getattr(self, name) < 90.0:
+                raise ValueError(f"{name} must be in (0, 90), got {getattr(self, name)}")
+        if self.floor_min_points < 3:
+            raise ValueError(f"floor_min_points must be >= 3, got {self.floor_min_points}")
+        if not self.floor_max_below >= 0:
+            raise ValueError(f"floor_max_below must be >= 0, got {self.floor_max_below}")
+        if self.floor_hypotheses < 1 or self.floor_score_points < 3:
+            raise ValueError(f"floor_hypotheses must be >= 1 and floor_score_points >= 3, got "
+                             f"{self.floor_hypotheses} and {self.floor_score_points}")
+
+
+def main_piece(mask: np.ndarray, gap_px: int) -> np.ndarray:
+    """The largest piece of a pixel mask, pieces within ``2 * gap_px`` pixels joined.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    gap_px : int >= 0; 0 keeps the whole mask
+
+    Returns
+    -------
+    (H, W) bool, a subset of ``mask``
+    """
+    m = np.asarray(mask, bool)
+    if gap_px == 0 or not m.any():
+        return m.copy()
+    grown = cv2.dilate(m.astype(np.uint8), np.ones((2 * gap_px + 1, 2 * gap_px + 1), np.uint8))
+    n, labels = cv2.connectedComponents(grown, connectivity=8)
+    counts = np.bincount(labels[m], minlength=n)
+    return m & (labels == int(np.argmax(counts)))
+
+
+def floor_plane(vertices: np.ndarray, normals: np.ndarray, params: LeftoverParams = LeftoverParams(),
+                seed: int = 0) -> tuple[np.ndarray, float] | None:
+    """The floor the subject stands on, when the frame shows some.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float, metres, camera frame
+    normals : (N, 3) float, unit, toward the camera
+    params : the floor_* thresholds
+    seed : the RANSAC draws' generator seed
+
+    Returns
+    -------
+    (n, d) with n (3,) the unit normal pointing down (into the floor, n_y > 0) and d the
+    offset: a point x lies n . x - d metres below the floor. None when no plane passes.
+    """
+    v = np.asarray(vertices, np.float64)
+    nv = np.asarray(normals, np.float64)
+    cos_tilt = np.cos(np.deg2rad(params.floor_max_tilt_deg))
+    cos_normal = np.cos(np.deg2rad(params.floor_normal_deg))
+    # candidates: points whose normal could be a floor's (within tilt + normal angle of up)
+    up = nv @ UP > np.cos(np.deg2rad(min(params.floor_max_tilt_deg + params.floor_normal_deg, 89.0)))
+    cand, cand_n = v[up], nv[up]
+    if len(cand) < params.floor_min_points:
+        return None
+    rng = np.random.default_rng(seed)
+    tri = cand[rng.integers(0, len(cand), size=(params.floor_hypotheses, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n = n / length[:, None]
+    n = n * np.where(n[:, 1:2] < 0, -1.0, 1.0)  # point down
+    ok = (length > 1e-12) & (n[:, 1] >= cos_tilt)
+    if not ok.any():
+        return None
+    n, d = n[ok], np.einsum("hk,hk->h", n[ok], tri[ok, 0])
+
+    def on_plane(normal: np.ndarray, offset: np.ndarray, pts: np.ndarray, pts_n: np.ndarray) -> np.ndarray:
+        # (K, M): point m within tol of plane k and facing up like it
+        near = np.abs(pts @ normal.T - offset).T < params.floor_tol_m
+        return near & ((-pts_n @ normal.T).T > cos_normal)
+
+    score = rng.permutation(len(cand))[: params.floor_score_points]
+    best = int(np.argmax(on_plane(n, d, cand[score], cand_n[score]).sum(axis=1)))
+    inl = cand[on_plane(n[best : best + 1], d[best : best + 1], cand, cand_n)[0]]
+    if len(inl) < 3:
+        return None
+    centre = inl.mean(axis=0)
+    normal = np.linalg.svd(inl - centre, full_matrices=False)[2][2]
+    normal = normal if normal[1] > 0 else -normal
+    offset = float(normal @ centre)
+    if normal[1] < cos_tilt:
+        return None
+    n_on = int(on_plane(normal[None], np.array([offset]), cand, cand_n)[0].sum())
+    below = int((v @ normal - offset > params.floor_tol_m).sum())
+    if n_on < params.floor_min_points or below > params.floor_max_below * n_on:
+        return None
+    return normal, offset
+
+
+def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, normals: np.ndarray,
+                 params: LeftoverParams = LeftoverParams()) -> np.ndarray:
+    """Which pixels of a segmented frame are the subject (module docstring): the main
+    piece, less the floor and what lies below it, less what that leaves apart.
+
+    Parameters
+    ----------
+    points : (H, W, 3) float, metres, camera frame: every pixel's back-projected point
+    valid : (H, W) bool, the pixels with a measurement
+    pixel : (N,) int, row-major pixel index of each vertex of the frame's depth mesh
+        (``triangulate_depth``), which the floor is found from
+    normals : (N, 3) float, unit, toward the camera: those vertices' normals
+
+    Returns
+    -------
+    (H, W) bool, a subset of ``valid``
+    """
+    keep = main_piece(valid, params.gap_px)
+    px = np.asarray(pixel, np.int64)
+    if params.floor_tol_m > 0 and keep.any():
+        flat = np.asarray(points, np.float64).reshape(-1, 3)
+        on = keep.reshape(-1)[px]
+        plane = floor_plane(flat[px[on]], np.asarray(normals)[on], params)
+        if plane is not None:
+            normal, offset = plane
+            keep = keep & ((np.asarray(points, np.float64) @ normal - offset) <= -params.floor_tol_m)
+            keep = main_piece(keep, params.gap_px)
+    return keep

@@ -1,0 +1,196 @@
+"""Segmentation leftovers: pieces apart from the subject in the image, and the floor.
+
+The frames are ray-cast from primitives (a standing "subject" of vertical cylinders on a
+floor, seen by a 512x424 camera), so the true owner of every pixel is known.
+"""
+
+import numpy as np
+import pytest
+
+from stages.track.leftovers import LeftoverParams, floor_plane, main_piece, subject_mask
+from stages.track.triangulate import TriangulateParams, backproject, run, triangulate_depth
+
+CAM = {"fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0, "width": 512, "height": 424}
+H, W = 424, 512
+FLOOR_Y = 0.85  # metres below the camera (a level camera at a standing subject's mid-height)
+
+
+def _scene_from_camera(tilt_deg: float) -> np.ndarray:
+    """(3, 3) rotation of a camera pitched down by tilt_deg: x_scene = R @ x_camera."""
+    a = np.deg2rad(tilt_deg)
+    return np.array([[1, 0, 0], [0, np.cos(a), np.sin(a)], [0, -np.sin(a), np.cos(a)]])
+
+
+def _rays(tilt_deg: float = 0.0) -> np.ndarray:
+    """(H, W, 3) pixel rays in the scene frame (camera-frame rays (x, y, 1), rotated)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    d = np.stack([(u - CAM["cx"]) / CAM["fx"], (v - CAM["cy"]) / CAM["fy"], np.ones_like(u)], -1)
+    return d @ _scene_from_camera(tilt_deg).T
+
+
+def _cylinder(d: np.ndarray, x0: float, z0: float, r: float, y0: float, y1: float) -> np.ndarray:
+    """Ray parameter of the first hit with a vertical cylinder (inf where none)."""
+    a = d[..., 0] ** 2 + d[..., 2] ** 2
+    b = -2 * (d[..., 0] * x0 + d[..., 2] * z0)
+    c = x0**2 + z0**2 - r**2
+    disc = b**2 - 4 * a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / (2 * a)
+    y = t * d[..., 1]
+    return np.where((disc > 0) & (t > 0) & (y >= y0) & (y <= y1), t, np.inf)
+
+
+def _horizontal(d: np.ndarray, h: float, inside) -> np.ndarray:
+    """Ray parameter of the hit with the plane y = h where ``inside(x, z)`` (inf elsewhere)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[..., 1] * h > 0, h / d[..., 1], np.inf)
+        x, z = t * d[..., 0], t * d[..., 2]
+    return np.where(np.isfinite(t) & inside(x, z), t, np.inf)
+
+
+def _frame(parts: dict, d: np.ndarray, noise_m: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (mm, uint16) of the nearest part per pixel, and the owner's index (-1 none)."""
+    ts = np.stack(list(parts.values()))
+    owner = np.argmin(ts, axis=0)
+    t = np.min(ts, axis=0)
+    hit = np.isfinite(t)
+    # the camera-frame ray is (x, y, 1), so the ray parameter t is the hit's depth
+    z = t + np.random.default_rng(seed).normal(scale=noise_m, size=t.shape)
+    depth = np.where(hit, np.round(z * 1e3), 0).astype(np.uint16)
+    return depth, np.where(hit, owner, -1)
+
+
+def _subject(d: np.ndarray, floor_ring_m: float, z0: float = 2.4) -> dict:
+    """Two legs and a torso standing on the floor; the floor where it lies within
+    ``floor_ring_m`` of the legs' bases (the body index's bleed); 0 = no floor."""
+    parts = {
+        "torso": _cylinder(d, 0.0, z0, 0.17, -0.75, 0.05),
+        "left_leg": _cylinder(d, -0.1, z0, 0.07, 0.05, FLOOR_Y),
+        "right_leg": _cylinder(d, 0.1, z0, 0.07, 0.05, FLOOR_Y),
+    }
+    if floor_ring_m > 0:
+        def near_feet(x, z):
+            return np.minimum(np.hypot(x + 0.1, z - z0), np.hypot(x - 0.1, z - z0)) < 0.07 + floor_ring_m
+        parts["floor"] = _horizontal(d, FLOOR_Y, near_feet)
+    return parts
+
+
+def _mesh(depth: np.ndarray):
+    return triangulate_depth(depth, CAM)
+
+
+def _subject_mask(depth: np.ndarray, px: np.ndarray, n: np.ndarray, params: LeftoverParams = LeftoverParams()):
+    points = backproject(depth, CAM["fx"], CAM["fy"], CAM["cx"], CAM["cy"])
+    return subject_mask(points, depth > 0, px, n, params)
+
+
+def test_main_piece_keeps_the_largest_and_joins_within_twice_the_gap():
+    shape = (20, 30)
+    mask = np.zeros(shape, bool)
+    mask[2:12, 2:12] = True  # 100 px
+    mask[2:5, 18:21] = True  # 9 px, 6 px away
+    mask[15:18, 25:28] = True  # 9 px, far
+    before = mask.copy()
+    kept = main_piece(mask, gap_px=3)
+    assert kept[2:12, 2:12].all() and kept[2:5, 18:21].all() and not kept[15:18, 25:28].any()
+    assert kept.sum() == 109 and np.array_equal(mask, before)
+    assert main_piece(mask, gap_px=2).sum() == 100  # 6 px apart > 2 * 2
+    assert np.array_equal(main_piece(mask, gap_px=0), mask)
+    assert not main_piece(np.zeros(shape, bool), 3).any()
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 10.0])
+def test_the_floor_around_the_feet_is_found_and_dropped(tilt_deg):
+    d = _rays(tilt_deg)
+    depth, owner = _frame(_subject(d, floor_ring_m=0.08), d, noise_m=0.004)
+    v, f, n, px = _mesh(depth)
+    on_floor = owner.ravel()[px] == 3
+    assert on_floor.sum() > 400
+    plane = floor_plane(v, n)
+    assert plane is not None
+    normal, offset = plane
+    down = _scene_from_camera(tilt_deg).T @ [0.0, 1.0, 0.0]  # the scene's down, camera frame
+    np.testing.assert_allclose(normal, down, atol=0.02)
+    # the camera's centre is FLOOR_Y above the floor, whatever the tilt
+    assert offset == pytest.approx(FLOOR_Y, abs=0.005)
+    keep = _subject_mask(depth, px, n)
+    assert not keep[owner == 3].any()  # every floor pixel, in a triangle or not
+    # the soles' last floor_tol_m go with the floor: 2 cm of 80 cm of legs, and never the torso
+    assert keep[(owner >= 0) & (owner < 3)].mean() > 0.97
+    assert keep[owner == 0].all()
+
+
+def test_no_floor_is_found_on_a_subject_alone_or_beyond_the_tilt():
+    d = _rays()
+    depth, _ = _frame(_subject(d, floor_ring_m=0.0), d, noise_m=0.004)
+    v, f, n, px = _mesh(depth)
+    assert floor_plane(v, n) is None
+    assert np.array_equal(_subject_mask(depth, px, n), depth > 0)
+    d30 = _rays(30.0)
+    depth, owner = _frame(_subject(d30, floor_ring_m=0.08), d30, noise_m=0.004)
+    v, f, n, px = _mesh(depth)
+    assert (owner.ravel()[px] == 3).sum() > 400
+    assert floor_plane(v, n, LeftoverParams(floor_max_tilt_deg=20.0)) is None
+    assert floor_plane(v, n, LeftoverParams(floor_max_tilt_deg=40.0)) is not None
+
+
+def test_a_horizontal_surface_with_the_subject_below_it_is_not_floor():
+    """A squatting subject's thighs (or a slice through the legs): up-facing and flat, but the
+    shins and feet lie below it."""
+    d = _rays()
+    z0 = 2.4
+    parts = _subject(d, floor_ring_m=0.08)
+    parts["torso"] = _cylinder(d, 0.0, z0, 0.17, -0.75, 0.35)
+    parts["thighs"] = _horizontal(d, 0.35, lambda x, z: (np.abs(x) < 0.2) & (z > z0 - 0.45) & (z < z0))
+    parts["left_leg"] = _cylinder(d, -0.1, z0 - 0.45, 0.07, 0.35, FLOOR_Y)
+    parts["right_leg"] = _cylinder(d, 0.1, z0 - 0.45, 0.07, 0.35, FLOOR_Y)
+    del parts["floor"]
+    depth, owner = _frame(parts, d, noise_m=0.004)
+    v, f, n, px = _mesh(depth)
+    assert (owner.ravel()[px] == 3).sum() > 2 * LeftoverParams().floor_min_points  # the thighs: enough up-facing points
+    assert floor_plane(v, n) is None
+    assert np.array_equal(_subject_mask(depth, px, n), depth > 0)
+
+
+def test_floor_detection_is_deterministic_and_leaves_its_inputs():
+    d = _rays()
+    depth, _ = _frame(_subject(d, floor_ring_m=0.08), d, noise_m=0.004, seed=3)
+    v, f, n, px = _mesh(depth)
+    v0, n0 = v.copy(), n.copy()
+    a, b = floor_plane(v, n), floor_plane(v, n)
+    assert np.array_equal(a[0], b[0]) and a[1] == b[1]
+    assert np.array_equal(v, v0) and np.array_equal(n, n0)
+
+
+def test_stage_drops_a_blob_and_the_floor_and_keeps_a_clean_frame():
+    d = _rays()
+    clean, _ = _frame(_subject(d, floor_ring_m=0.0), d, noise_m=0.004)
+    dirty, owner = _frame(_subject(d, floor_ring_m=0.08), d, noise_m=0.004)
+    dirty[20:50, 10:40] = 3500  # a patch of background, far from the subject in the image
+    meta = {"camera": CAM}
+    off = TriangulateParams(leftover_gap_px=0, floor_tol_m=0.0)
+    out = run(TriangulateParams(), depth={"depth_mm": dirty}, meta=meta)
+    raw = run(off, depth={"depth_mm": dirty}, meta=meta)
+    assert len(out["mesh"].vertices) < len(raw["mesh"].vertices)
+    # no vertex of the blob (z 3.5 m) or of the floor (y within 2 cm of it) is left
+    v = out["mesh"].vertices
+    assert (v[:, 2] < 3.0).all() and (v[:, 1] < FLOOR_Y - 0.015).all()
+    kept = out["depth"]["depth_mm"]
+    assert kept.dtype == np.uint16 and kept.shape == dirty.shape
+    assert (kept[20:50, 10:40] == 0).all() and not (kept[owner == 3] > 0).any() and (kept[owner == 0] > 0).all()
+    assert np.array_equal(kept[kept > 0], dirty[kept > 0])
+    assert (out["mesh_sub"].vertices[:, 2] < 3.0).all()
+    # a clean frame passes through as it came
+    a = run(TriangulateParams(), depth={"depth_mm": clean}, meta=meta)
+    b = run(off, depth={"depth_mm": clean}, meta=meta)
+    assert np.array_equal(a["mesh"].vertices, b["mesh"].vertices) and np.array_equal(a["mesh"].faces, b["mesh"].faces)
+    assert np.array_equal(a["depth"]["depth_mm"], clean)
+
+
+def test_parameters_are_checked():
+    with pytest.raises(ValueError, match="gap_px"):
+        TriangulateParams(leftover_gap_px=-1)
+    with pytest.raises(ValueError, match="floor_max_tilt_deg"):
+        TriangulateParams(floor_max_tilt_deg=95.0)
+    with pytest.raises(ValueError, match="floor_min_points"):
+        LeftoverParams(floor_min_points=2)
