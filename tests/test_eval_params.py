@@ -22,7 +22,8 @@ def _tracked(model_arrays, T, rng, vary_betas=False):
         out = bm.forward(pose, b, trans)
         state.append({"pose": pose, "betas": b, "trans": trans, "joints": out.joints[0],
                       "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t),
-                      "heading_margin": np.array(1.25 if t == 0 else np.nan)})
+                      "heading_margin": np.array(1.25 if t == 0 else np.nan),
+                      "leftover_px": np.array(7 * t, np.int64)})
         body.append(Mesh(out.vertices[0], bm.faces))
     return state, body
 
@@ -44,6 +45,7 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     assert p["joints"].shape == (T, 24, 3) and p["mocap_framerate"].shape == () and p["model"].shape == ()
     assert float(p["mocap_framerate"]) == 30.0
     np.testing.assert_array_equal(p["flagged"], [False, True, False, False, False])
+    np.testing.assert_array_equal(p["leftover_px"], [0, 7, 14, 21, 28])
     assert p["heading_margin"].shape == () and float(p["heading_margin"]) == 1.25  # frame 0's
     assert ("frame_betas" in p) == vary_betas
     betas = p["frame_betas"] if vary_betas else p["betas"]

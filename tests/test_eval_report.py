@@ -61,7 +61,8 @@ def _export_run(out, rng, T=40):
     body = [g + rng.normal(scale=0.01, size=g.shape) for g in gt]
     cmesh = [g + rng.normal(scale=0.004, size=g.shape) for g in gt]
     state = [{"pose": np.zeros(72), "betas": np.zeros(10), "trans": np.zeros(3), "joints": np.zeros((24, 3)),
-              "flagged": np.array(t in (5, 6, 7, 20)), "residual_m": np.array(0.003 + 0.0001 * t)} for t in range(T)]
+              "flagged": np.array(t in (5, 6, 7, 20)), "residual_m": np.array(0.003 + 0.0001 * t),
+              "leftover_px": np.array(120 * (t in (2, 3, 30)) + 40 * (t == 3), np.int64)} for t in range(T)]
     spheres = [_sphere([0.01 * t, 0, 2.5]) for t in range(T)]
     for name in ("seqA", "seqB"):
         d = out / name
@@ -98,6 +99,7 @@ def test_report_content_from_exports_and_summary(tmp_path):
     assert page.count("data:image/png;base64,") == 2
     assert page.count('<svg class="plot"') == 3  # Figure 6 (2) for seqA, residuals (1) for seqB
     assert "flagged frames (4 of 40): 5-7, 20" in page
+    assert "in 3 of 40 frames (2-3, 30): 400 pixels, at most 160 in frame 3" in page
     assert "30/40" in page  # seqA triangulate cache hits
     assert "bad &lt;frame&gt; &amp; worse" in page and "<frame>" not in page
     assert "Run-wide steps" in page and "body_model" in page

@@ -27,7 +27,7 @@ def _track(model, seq, n, use_markers, params=chain.TrackParams()):
                             mesh_sub_prev=None if tri_prev is None else tri_prev["mesh_sub"], sihks_prev=s_prev)["aligned"]
         out = chain.run(params, model=model, markers=seq["markers"] if use_markers else None, cloud=tri["mesh_sub"],
                         cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
-                        state_prev=prev, frame=i, depth=seq["depth"][i], meta=meta)
+                        state_prev=prev, frame=i, depth=tri["depth"], meta=meta)
         prev, tri_prev, s_prev = out["state"], tri, s
         states.append(prev)
     return states
@@ -40,6 +40,7 @@ def test_chain_stays_on_track_with_and_without_markers(default_model_arrays):
     for use_markers in (True, False):
         states = _track(default_model_arrays, seq, 4, use_markers)
         assert not any(bool(s["flagged"]) for s in states)
+        assert all(int(s["leftover_px"]) == 0 for s in states)  # a clean segmentation: nothing dropped
         err = np.mean([np.linalg.norm(s["joints"] - truth[i], axis=1).mean() for i, s in enumerate(states)])
         assert err < 0.08, f"mean joint error {err * 1000:.0f} mm (markers={use_markers})"
         assert max(float(s["residual_m"]) for s in states) < 0.03

@@ -320,6 +320,7 @@ def test_automatic_init_with_the_segmentation_bled_onto_the_floor(default_model_
     assert (tri["depth"]["depth_mm"] > 0).sum() < (seq["depth"][0]["depth_mm"] > 0).sum() - 1000
     out = chain.run(chain.TrackParams(), model=default_model_arrays, markers=None, cloud=tri["mesh_sub"],
                     cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=tri["depth"], meta=seq["meta"])
+    assert int(out["state"]["leftover_px"]) == int(tri["depth"]["leftover_px"]) > 1000
     err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
     assert np.median(err) < 0.03 and err.mean() < 0.04, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
                                                         f"mean {err.mean() * 1e3:.0f} mm"

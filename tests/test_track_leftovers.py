@@ -179,12 +179,13 @@ def test_stage_drops_a_blob_and_the_floor_and_keeps_a_clean_frame():
     assert kept.dtype == np.uint16 and kept.shape == dirty.shape
     assert (kept[20:50, 10:40] == 0).all() and not (kept[owner == 3] > 0).any() and (kept[owner == 0] > 0).all()
     assert np.array_equal(kept[kept > 0], dirty[kept > 0])
+    assert int(out["depth"]["leftover_px"]) == int((dirty > 0).sum() - (kept > 0).sum()) > 900 + 400
     assert (out["mesh_sub"].vertices[:, 2] < 3.0).all()
     # a clean frame passes through as it came
     a = run(TriangulateParams(), depth={"depth_mm": clean}, meta=meta)
     b = run(off, depth={"depth_mm": clean}, meta=meta)
     assert np.array_equal(a["mesh"].vertices, b["mesh"].vertices) and np.array_equal(a["mesh"].faces, b["mesh"].faces)
-    assert np.array_equal(a["depth"]["depth_mm"], clean)
+    assert np.array_equal(a["depth"]["depth_mm"], clean) and int(a["depth"]["leftover_px"]) == 0
 
 
 def test_parameters_are_checked():

@@ -5,7 +5,8 @@ Keys of outputs.md: ``poses`` (T, 72), ``betas`` (10,), ``trans`` (T, 3), ``join
 SMPL tooling ignores as it ignores AMASS's ``gender`` or ``dmpls``: ``flagged`` (T,) bool
 and ``residual_m`` (T,) float64 (the tracker's per-frame state), ``heading_margin`` ()
 float64 (frame 0's automatic start: the other told heading's residual over the chosen
-one's, near 1 when front and back were hard to tell apart; NaN with markers.json), and, only when the
+one's, near 1 when front and back were hard to tell apart; NaN with markers.json),
+``leftover_px`` (T,) int64 (the segmentation leftovers' pixels triangulate dropped), and, only when the
 tracker changed the shape coefficients during the sequence, ``frame_betas`` (T, 10)
 (``betas`` is then frame 0's; repose frame t with ``frame_betas[t]`` to reproduce it).
 """
@@ -84,7 +85,8 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
     {"poses": (T, 72) float64, "betas": (10,) float64, "trans": (T, 3) float64,
      "joints": (T, 24, 3) float64, "mocap_framerate": () float64, "model": () str,
      "flagged": (T,) bool, "residual_m": (T,) float64, "heading_margin": () float64,
-     ["frame_betas": (T, 10) float64]}
+     "leftover_px": (T,) int64 (the segmentation leftovers triangulate dropped; 0 when the
+     state does not say), ["frame_betas": (T, 10) float64]}
     """
     if len(state) == 0:
         raise ValueError("export_params: state has 0 frames")
@@ -101,6 +103,7 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
         "flagged": np.array([bool(np.asarray(s.get("flagged", False))) for s in state], bool),
         "residual_m": np.array([float(np.asarray(s.get("residual_m", np.nan))) for s in state], np.float64),
         "heading_margin": np.array(float(np.asarray(state[0].get("heading_margin", np.nan))), np.float64),
+        "leftover_px": np.array([int(np.asarray(s.get("leftover_px", 0))) for s in state], np.int64),
     }
     if not np.array_equal(betas, np.broadcast_to(betas[0], betas.shape)):
         out["frame_betas"] = betas

@@ -6,7 +6,8 @@ the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/params.npz`` and
 it shows the key-frame renders, the paper's Figure 6 (drift and 50/75/95 percentile
 Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground truth, the fit
 residuals, a Table-1 style table, a warning when frame 0's automatic start hardly told
-front from back (params.npz ``heading_margin``), flagged frames, and time per stage with cache hits;
+front from back (params.npz ``heading_margin``), flagged frames, the segmentation leftovers
+triangulate dropped (params.npz ``leftover_px``), and time per stage with cache hits;
 failed sequences with their errors. Images are inlined as data: URIs and plots as SVG;
 a Content-Security-Policy forbids every network fetch, so the page renders offline.
 A small inline script sets ``#report-status[data-ready="1"]`` once every plot has drawn
@@ -222,6 +223,22 @@ def flagged_html(export: Mapping[str, Any]) -> str:
     return f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}</p>"
 
 
+def leftovers_html(export: Mapping[str, Any]) -> str:
+    """Segmentation leftovers from params.npz's ``leftover_px`` (T,) int: how many frames
+    had pixels dropped by triangulate (pieces apart from the subject, the floor), and the
+    most in one frame; nothing when the key is absent."""
+    p = export.get("params")
+    if p is None or "leftover_px" not in p:
+        return ""
+    px = np.asarray(p["leftover_px"], np.int64)
+    idx = np.flatnonzero(px > 0).tolist()
+    if not idx:
+        return f"<p>segmentation leftovers: none in {len(px)} frames</p>"
+    return (f"<p>segmentation leftovers dropped (the floor around the feet, pieces apart from the subject) in "
+            f"{len(idx)} of {len(px)} frames ({html.escape(_ranges(idx))}): {int(px.sum())} pixels, at most "
+            f"{int(px.max())} in frame {int(np.argmax(px))}</p>")
+
+
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
     """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
     told heading's two-sided residual over the chosen one's, each after its limb search): a
@@ -266,6 +283,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
         parts.append("<p class='muted'>no metrics.json exported</p>")
     parts.append(heading_html(export))
     parts.append(flagged_html(export))
+    parts.append(leftovers_html(export))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
     parts.append("</section>")
     return "".join(parts)

@@ -179,11 +179,10 @@ def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px:
     rows, cols = np.nonzero(grown & ~sil & (np.arange(h)[:, None] > camera.cy + 0.5))
     if len(rows) == 0:
         return out
-    z = floor_y_m * camera.fy / (rows - camera.cy)
-    floor_pts = np.stack([(cols - camera.cx) * z / camera.fx, np.full_like(z, floor_y_m), z], axis=1)
-    sv, su = np.nonzero(sil)
-    sz = d[sv, su]
-    pts = np.stack([(su - camera.cx) * sz / camera.fx, (sv - camera.cy) * sz / camera.fy, sz], axis=1)
+    rays = camera.rays_at(rows, cols).astype(np.float64)  # z = 1
+    z = floor_y_m / rays[:, 1]  # where each ray meets the floor
+    floor_pts = rays * z[:, None]
+    pts = camera.unproject(d)[sil]
     feet = pts[pts[:, 1] > floor_y_m - feet_band_m]
     if len(feet) == 0:
         return out

@@ -550,8 +550,9 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
 
     ``cloud`` is this frame's subsampled point-cloud mesh, ``cloud_prev`` and ``state_prev``
     the previous frame's (wired ``@prev``; None at the first frame of the run); ``depth``
-    ({"depth_mm": (H, W)}, the mask applied) and ``meta`` ({"camera": ...}) give the
-    free-space term its image.
+    ({"depth_mm": (H, W)}, the mask applied and triangulate's leftovers dropped) and
+    ``meta`` ({"camera": ...}) give the free-space term its image; the state carries
+    ``depth["leftover_px"]`` (how many pixels triangulate dropped) when it is there.
     """
     bm = BodyModel.from_arrays(model)
     view = None
@@ -564,6 +565,8 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
         state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
         state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)
+    if depth is not None and "leftover_px" in depth:  # what triangulate dropped (for the report)
+        state = {**state, "leftover_px": np.asarray(int(np.asarray(depth["leftover_px"])), np.int64)}
     body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
     return {"state": state, "body": Mesh(body.vertices, body.faces)}
 

@@ -235,7 +235,8 @@ def run(params: TriangulateParams, *, depth: dict, meta: dict) -> dict:
 
     Returns ``mesh`` and ``mesh_sub`` (the leftovers dropped), and ``depth``: the input
     frame with the leftovers' pixels set to 0 (the input itself when there were none),
-    for the steps that read the image (the refinement's free-space term).
+    for the steps that read the image (the refinement's free-space term), and
+    ``leftover_px`` (0-d int64), how many pixels were dropped.
     """
     if "depth_mm" not in depth:
         raise ValueError(f"depth must hold 'depth_mm', got keys {sorted(depth)}")
@@ -256,7 +257,7 @@ def run(params: TriangulateParams, *, depth: dict, meta: dict) -> dict:
     return {
         "mesh": Mesh(vertices=v, faces=f, vertex_normals=n),
         "mesh_sub": Mesh(vertices=vs, faces=fs, vertex_normals=ns),
-        "depth": {"depth_mm": depth_mm},
+        "depth": {"depth_mm": depth_mm, "leftover_px": np.asarray(int(valid.sum() - (depth_mm > 0).sum()), np.int64)},
     }
 
 
