@@ -66,7 +66,7 @@ def test_fuse_clouds_in_a_static_pose_keeps_the_surface():
         err = np.abs(np.linalg.norm(V - CENTRE, axis=1) - 0.3)
         assert np.percentile(err, 95) < 0.005 and err.max() < 0.02
     assert camera_from_meta({"camera": cam_json}) == CAMERA
-    with pytest.raises(ValueError, match="camera must hold"):
+    with pytest.raises(ValueError, match=r"camera lacks \['width', 'height', 'fy'"):
         camera_from_meta({"camera": {"fx": 1.0}})
 
 

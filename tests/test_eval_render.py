@@ -85,6 +85,11 @@ def test_render_stage_contact_sheet_rows_columns_and_png():
 def test_render_rejects_missing_camera_keys():
     with pytest.raises(ValueError, match=r"\['fx'\]"):
         render.Camera.from_meta({"width": 1, "height": 1, "fy": 1, "cx": 0, "cy": 0})
+    with pytest.raises(ValueError, match="mapping"):
+        render.Camera.from_meta(None)
+    # one camera class for every stage: the meta's extra keys are ignored
+    cam = render.Camera.from_meta({**CAM.to_json(), "model": "kinect"})
+    assert cam == CAM and cam.rays().shape == (CAM.height, CAM.width, 3)
 
 
 def test_smooth_normals_follow_the_sphere():
@@ -94,7 +99,7 @@ def test_smooth_normals_follow_the_sphere():
     depth, smooth = render.raycast(sph, CAM, smooth=True)
     _, flat = render.raycast(sph, CAM, smooth=False)
     hit = np.isfinite(depth)
-    pts = CAM.rays()[..., 3:][hit] * depth[hit][:, None]
+    pts = CAM.rays()[hit] * depth[hit][:, None]
     radial = (pts - [0, 0, 2.0]) / 0.3
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
     err_s = 1 - np.abs((smooth[hit] * radial).sum(1))

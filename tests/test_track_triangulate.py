@@ -107,3 +107,6 @@ def test_real_kinect_v1_frames():
         assert (np.einsum("ij,ij->i", n, v) <= 0).all()
         vs, fs, _ = subsample_mesh(v, f, 3000)
         assert 2500 <= len(vs) <= 3500
+        # their background was removed cleanly: the leftover removal finds nothing in the real noise
+        out = run(TriangulateParams(), depth={"depth_mm": d}, meta={"camera": cam})
+        assert int(out["depth"]["leftover_px"]) == 0 and len(out["mesh"].vertices) == len(v)

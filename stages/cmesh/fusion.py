@@ -179,11 +179,7 @@ def icp_align(points: np.ndarray, reference: np.ndarray, max_dist_m: float) -> n
 # ---------------------------------------------------------------------- runner entry point
 def camera_from_meta(meta: dict) -> Camera:
     """The depth camera of a sequence's meta json (``camera``: width, height, fx, fy, cx, cy)."""
-    cam = meta.get("camera")
-    keys = ("width", "height", "fx", "fy", "cx", "cy")
-    if not isinstance(cam, dict) or any(k not in cam for k in keys):
-        raise ValueError(f"meta camera must hold {keys}, got {cam!r}")
-    return Camera(**{k: cam[k] for k in keys})
+    return Camera.from_meta(meta.get("camera"))
 
 
 def _frame_bodies(model: BodyModel, state: Mapping[str, list[dict]], picks: list) -> list[PosedBody]:

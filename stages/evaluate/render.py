@@ -20,6 +20,7 @@ import trimesh
 
 from runner.types import Mesh, Output, StageDef
 from stages.o3d import o3d
+from stages.seq.camera import Camera
 
 BACKGROUND = 245  # grey level of empty pixels
 # Tile colours, BGR in [0, 1] (OpenCV's channel order).
@@ -35,30 +36,11 @@ class RenderParams:
     margin_px: int = 12
 
 
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole intrinsics of the input depth image, pixels."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @classmethod
-    def from_meta(cls, camera: Mapping[str, float]) -> "Camera":
-        missing = sorted({"width", "height", "fx", "fy", "cx", "cy"} - set(camera))
-        if missing:
-            raise ValueError(f"render: meta camera lacks {missing}; has {sorted(camera)}")
-        return cls(int(camera["width"]), int(camera["height"]), float(camera["fx"]), float(camera["fy"]),
-                   float(camera["cx"]), float(camera["cy"]))
-
-    def rays(self) -> np.ndarray:
-        """(H, W, 6) float32: origin 0 and direction ((u - cx) / fx, (v - cy) / fy, 1), camera frame."""
-        u, v = np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32))
-        d = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
-        return np.concatenate([np.zeros_like(d), d], axis=-1).astype(np.float32)
+def _o3d_rays(cam: Camera) -> np.ndarray:
+    """(H, W, 6) float32 for open3d's ``cast_rays``: origin 0 and the pixel's direction
+    (``Camera.rays``: z = 1, so a hit's ``t`` is its depth)."""
+    d = cam.rays()
+    return np.concatenate([np.zeros_like(d), d], axis=-1)
 
 
 def key_frames(n_frames: int, n_key: int) -> np.ndarray:
@@ -95,7 +77,7 @@ def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, n
     if len(mesh.faces):
         scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                             o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    hit = scene.cast_rays(o3d.core.Tensor(cam.rays()))
+    hit = scene.cast_rays(o3d.core.Tensor(_o3d_rays(cam)))
     depth = hit["t_hit"].numpy()
     normals = hit["primitive_normals"].numpy()
     ok = np.isfinite(depth)
@@ -112,7 +94,7 @@ def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, n
 
 def shade(depth: np.ndarray, normals: np.ndarray, cam: Camera, bgr: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 BGR: headlight Lambert shading, 0.25 ambient + 0.75 |n . view|."""
-    d = cam.rays()[..., 3:]
+    d = cam.rays()
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     lam = np.abs((normals * d).sum(-1))
     img = np.full((*depth.shape, 3), BACKGROUND, np.float64)

@@ -7,9 +7,13 @@ distortion (``../shared/specs/sequence-format.md``).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
+
+KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,22 @@ class Camera:
             object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("fx", "fy", "cx", "cy"):
             object.__setattr__(self, name, float(getattr(self, name)))
+
+    @classmethod
+    def from_meta(cls, camera: Mapping[str, Any]) -> "Camera":
+        """The camera of a ``meta["camera"]`` (or sequence.json ``camera``) mapping: its
+        width, height, fx, fy, cx, cy; other keys are ignored.
+
+        Raises
+        ------
+        ValueError naming the missing keys (or the mapping's type).
+        """
+        if not isinstance(camera, Mapping):
+            raise ValueError(f"camera must be a mapping with {list(KEYS)}, got {type(camera).__name__}")
+        missing = [k for k in KEYS if k not in camera]
+        if missing:
+            raise ValueError(f"camera lacks {missing}; has {sorted(camera)}")
+        return cls(**{k: camera[k] for k in KEYS})
 
     def to_json(self) -> dict:
         """The ``camera`` object of sequence.json and of the ``meta`` port."""

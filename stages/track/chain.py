@@ -561,7 +561,7 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
     if weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
     if first:
-        camera = None if meta is None else Camera(**meta["camera"])
+        camera = None if meta is None else Camera.from_meta(meta["camera"])
         state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
         state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)

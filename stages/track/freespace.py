@@ -62,7 +62,7 @@ def depth_view(depth_mm: np.ndarray, camera: Camera | dict, close_px: int = 2, w
         (hair, dark cloth, grazing angles) inside the subject are not free space
     window_px : side of the window of ``near_m``
     """
-    cam = camera if isinstance(camera, Camera) else Camera(**camera)
+    cam = camera if isinstance(camera, Camera) else Camera.from_meta(camera)
     d = np.asarray(depth_mm)
     if d.shape != (cam.height, cam.width):
         raise ValueError(f"depth must be ({cam.height}, {cam.width}), got {d.shape}")
