@@ -144,6 +144,12 @@ def test_cli_writes_an_ingestible_sequence(tmp_path, capsys):
     assert back["meta"]["name"] == "kick3" and back["meta"]["n_frames"] == 3
     assert back["meta"]["camera"] == {"width": 512, "height": 424, "fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0}
     assert len(back["gt"]) == 3 and set(back["markers"]["joints"]) >= {"pelvis", "head"}
+    main([str(tmp_path / "kick3_floor"), "--toy-model", "--motion", "kick", "--frames", "3", "--garment", "dress",
+          "--floor-bleed", "4"])
+    bled = ingest(IngestParams(), source=tmp_path / "kick3_floor")
+    for a, b in zip(back["depth"], bled["depth"]):
+        a, b = a["depth_mm"], b["depth_mm"]
+        assert np.array_equal(b[a > 0], a[a > 0]) and ((b > 0) & (a == 0)).sum() > 50
 
 
 def test_outputs_survive_the_runner_codec(demo):

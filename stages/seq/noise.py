@@ -174,7 +174,7 @@ def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px:
     sil = d > 0
     if width_px <= 0 or not sil.any() or not floor_y_m > 0:
         return out
-    h, w = d.shape
+    h = d.shape[0]
     grown = cv2.dilate(sil.astype(np.uint8), np.ones((2 * width_px + 1, 2 * width_px + 1), np.uint8)) > 0
     rows, cols = np.nonzero(grown & ~sil & (np.arange(h)[:, None] > camera.cy + 0.5))
     if len(rows) == 0:

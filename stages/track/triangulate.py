@@ -9,8 +9,9 @@ of its (top-right, bottom-left) diagonal when all their corners are valid and al
 corner gives the one triangle of the other diagonal instead. Faces are wound so that
 their normals face the camera, and vertex normals are oriented toward the camera.
 
-Before that, the frame's segmentation leftovers are dropped (``stages.track.leftovers``):
-pieces apart from the subject in the image, and the floor around the feet.
+Then the frame's segmentation leftovers are dropped (``stages.track.leftovers``): pieces
+apart from the subject in the image, and the floor around the feet (found from the mesh's
+normals); the mesh keeps the faces of the pixels left.
 
 A second, subsampled mesh of about ``sub_target_vertices`` vertices (quadric
 decimation by fast-simplification, which keeps the full mesh's connectivity: it never
@@ -46,7 +47,7 @@ class TriangulateParams:
             raise ValueError(f"max_edge_m must be > 0, got {self.max_edge_m}")
         if self.sub_target_vertices < 4:
             raise ValueError(f"sub_target_vertices must be >= 4, got {self.sub_target_vertices}")
-        self.leftovers  # checks the leftover parameters
+        _ = self.leftovers  # LeftoverParams checks its own fields
 
     @property
     def leftovers(self) -> LeftoverParams:
