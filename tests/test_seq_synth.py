@@ -195,6 +195,8 @@ def test_floor_bleed_puts_the_floor_around_the_feet_only():
     y = (rows - cam.cy) * out[rows, cols] / cam.fy
     assert np.abs(y - floor_y).max() < 0.02
     assert np.array_equal(floor_bleed(d, cam, floor_y, 0, np.random.default_rng(0)), d)
+    # in the air (the feet 10 cm above the floor): no bleed
+    assert np.array_equal(floor_bleed(d, cam, floor_y + 0.1, 4, np.random.default_rng(0)), d)
 
 
 def test_floor_bleed_param_reaches_the_frames(toy):

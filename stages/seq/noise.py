@@ -150,12 +150,14 @@ def kinect_depth(
 
 
 def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px: int, rng: np.random.Generator,
-                reach_m: float = 0.3, feet_band_m: float = 0.15, theta_cap_deg: float = 80.0) -> np.ndarray:
+                reach_m: float = 0.3, feet_band_m: float = 0.15, contact_m: float = 0.05,
+                theta_cap_deg: float = 80.0) -> np.ndarray:
     """A body segmentation's bleed onto the floor around the feet (the Kinect SDK's body
     index does this where the feet touch the floor): the floor's pixels within
     ``width_px`` of the subject's silhouette whose floor point lies within ``reach_m`` of
     the subject's feet (its points within ``feet_band_m`` of the floor) get the floor's
-    depth, with the axial noise of a surface seen at that angle.
+    depth, with the axial noise of a surface seen at that angle. A frame with no point
+    within ``contact_m`` of the floor (the subject in the air) gets none.
 
     Parameters
     ----------
@@ -184,7 +186,7 @@ def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px:
     floor_pts = rays * z[:, None]
     pts = camera.unproject(d)[sil]
     feet = pts[pts[:, 1] > floor_y_m - feet_band_m]
-    if len(feet) == 0:
+    if not (pts[:, 1] > floor_y_m - contact_m).any():
         return out
     near = cKDTree(feet).query(floor_pts, distance_upper_bound=reach_m)[0] < reach_m
     near &= (z > 0.5) & (z < 4.5)
