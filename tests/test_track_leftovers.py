@@ -99,6 +99,23 @@ def test_main_piece_keeps_the_largest_and_joins_within_twice_the_gap():
     assert not main_piece(np.zeros(shape, bool), 3).any()
 
 
+def test_main_piece_joins_pieces_near_in_3d():
+    """A subject the sensor cut in two (a 20 px band of no return at the waist, 13 cm at
+    2.4 m) stays whole; a patch 1 m behind it, as far apart in the image, does not."""
+    d = _rays()
+    depth, owner = _frame(_subject(d, floor_ring_m=0.0), d)
+    v_waist = int(CAM["cy"] + CAM["fy"] * 0.05 / 2.4)
+    depth[v_waist - 10 : v_waist + 10] = 0
+    depth[60:90, 100:140] = 3400  # 1 m behind, 90+ px from the subject
+    points = backproject(depth, CAM["fx"], CAM["fy"], CAM["cx"], CAM["cy"])
+    valid = depth > 0
+    kept = main_piece(valid, 4, points, link_m=0.3)
+    assert np.array_equal(kept, valid & (owner >= 0))
+    alone = main_piece(valid, 4)  # by the image alone the legs (the smaller piece) go too
+    assert alone.sum() < kept.sum() and not alone[60:90, 100:140].any()
+    assert np.array_equal(main_piece(valid, 4, points, link_m=1.5), valid)
+
+
 @pytest.mark.parametrize("tilt_deg", [0.0, 10.0])
 def test_the_floor_around_the_feet_is_found_and_dropped(tilt_deg):
     d = _rays(tilt_deg)
@@ -195,3 +212,5 @@ def test_parameters_are_checked():
         TriangulateParams(floor_max_tilt_deg=95.0)
     with pytest.raises(ValueError, match="floor_min_points"):
         LeftoverParams(floor_min_points=2)
+    with pytest.raises(ValueError, match="link_m"):
+        TriangulateParams(leftover_link_m=-0.1)

@@ -5,10 +5,12 @@ tools) leaves two kinds of foreign pixels in a "segmented" frame:
 
 - **pieces apart from the subject in the image**: specks of background, another object,
   a patch of wall. A piece is kept only when it lies within ``2 * gap_px`` pixels (in
-  the image) of the frame's largest piece, directly or through other kept pieces. The
-  test is in the image, not in 3D, because the subject's own depth mesh falls apart into
-  many pieces at its occlusion edges, and a piece of an arm seen beside the torso can lie
-  0.4 m behind it in 3D (pdance), yet always next to it in the image.
+  the image) of the frame's largest piece, directly or through other kept pieces, or
+  within ``link_m`` of them in 3D. The first test is in the image, because the subject's
+  own depth mesh falls apart into many pieces at its occlusion edges, and a piece of an
+  arm seen beside the torso can lie 0.4 m behind it in 3D (pdance), yet always next to
+  it in the image. The second keeps a subject that the sensor itself cut in two (a
+  black sleeve or belt that returns no light leaves a gap wider than 8 px).
 - **the floor around the feet** (the body index bleeds onto it where the feet touch it):
   a plane under the subject, seen from above, joined to the feet in the image and in 3D.
   It is found by RANSAC over the camera-facing points whose normals point up, with the
@@ -37,6 +39,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 UP = np.array([0.0, -1.0, 0.0])  # camera frame, a level camera
 
@@ -44,6 +47,7 @@ UP = np.array([0.0, -1.0, 0.0])  # camera frame, a level camera
 @dataclass(frozen=True)
 class LeftoverParams:
     """gap_px: image distance (pixels) up to which pieces join (2 * gap_px; 0 = keep all);
+    link_m: 3D distance (metres) up to which pieces apart in the image join too (0 = none);
     floor_tol_m: distance to the floor plane dropped (metres; 0 = no floor removal);
     floor_max_tilt_deg: largest angle between the floor's normal and the camera's -y axis;
     floor_normal_deg: a floor point's own normal lies within this of the plane's;
@@ -52,6 +56,7 @@ class LeftoverParams:
     on at most floor_score_points of the candidates."""
 
     gap_px: int = 4
+    link_m: float = 0.3
     floor_tol_m: float = 0.02
     floor_max_tilt_deg: float = 20.0
     floor_normal_deg: float = 35.0
@@ -63,6 +68,8 @@ class LeftoverParams:
     def __post_init__(self) -> None:
         if self.gap_px < 0:
             raise ValueError(f"gap_px must be >= 0, got {self.gap_px}")
+        if self.link_m < 0:
+            raise ValueError(f"link_m must be >= 0, got {self.link_m}")
         if self.floor_tol_m < 0:
             raise ValueError(f"floor_tol_m must be >= 0, got {self.floor_tol_m}")
         for name in ("floor_max_tilt_deg", "floor_normal_deg"):
@@ -77,13 +84,16 @@ class LeftoverParams:
                              f"{self.floor_hypotheses} and {self.floor_score_points}")
 
 
-def main_piece(mask: np.ndarray, gap_px: int) -> np.ndarray:
-    """The largest piece of a pixel mask, pieces within ``2 * gap_px`` pixels joined.
+def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, link_m: float = 0.0) -> np.ndarray:
+    """The largest piece of a pixel mask, pieces within ``2 * gap_px`` pixels joined, and
+    the pieces within ``link_m`` of it in 3D (directly or through other joined pieces).
 
     Parameters
     ----------
     mask : (H, W) bool
     gap_px : int >= 0; 0 keeps the whole mask
+    points : (H, W, 3) float, metres, camera frame: each pixel's point (needed when link_m > 0)
+    link_m : metres; 0 joins by the image alone
 
     Returns
     -------
@@ -95,7 +105,23 @@ def main_piece(mask: np.ndarray, gap_px: int) -> np.ndarray:
     grown = cv2.dilate(m.astype(np.uint8), np.ones((2 * gap_px + 1, 2 * gap_px + 1), np.uint8))
     n, labels = cv2.connectedComponents(grown, connectivity=8)
     counts = np.bincount(labels[m], minlength=n)
-    return m & (labels == int(np.argmax(counts)))
+    kept = np.zeros(n, bool)
+    kept[int(np.argmax(counts))] = True
+    if link_m > 0 and points is not None and n > 2:
+        flat = np.asarray(points, np.float64).reshape(-1, 3)
+        lab = labels.reshape(-1)
+        px = np.flatnonzero(m.reshape(-1))
+        new = kept.copy()
+        while new.any():  # join what lies within link_m of the pieces joined last
+            tree = cKDTree(flat[px[new[lab[px]]]])
+            rest = px[~kept[lab[px]]]
+            if len(rest) == 0:
+                break
+            near = tree.query(flat[rest], distance_upper_bound=link_m)[0] <= link_m
+            new = np.zeros(n, bool)
+            new[np.unique(lab[rest[near]])] = True
+            kept |= new
+    return m & kept[labels]
 
 
 def floor_plane(vertices: np.ndarray, normals: np.ndarray, params: LeftoverParams = LeftoverParams(),
@@ -175,7 +201,7 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
     -------
     (H, W) bool, a subset of ``valid``
     """
-    keep = main_piece(valid, params.gap_px)
+    keep = main_piece(valid, params.gap_px, points, params.link_m)
     px = np.asarray(pixel, np.int64)
     if params.floor_tol_m > 0 and keep.any():
         flat = np.asarray(points, np.float64).reshape(-1, 3)
@@ -184,5 +210,5 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
         if plane is not None:
             normal, offset = plane
             keep = keep & ((np.asarray(points, np.float64) @ normal - offset) <= -params.floor_tol_m)
-            keep = main_piece(keep, params.gap_px)
+            keep = main_piece(keep, params.gap_px, points, params.link_m)
     return keep

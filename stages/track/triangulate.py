@@ -33,12 +33,14 @@ from stages.track.meshops import face_normals, vertex_normals
 @dataclass(frozen=True)
 class TriangulateParams:
     """max_edge_m: longest 3D edge kept (metres); sub_target_vertices: size of mesh_sub;
-    leftover_gap_px, floor_tol_m, floor_max_tilt_deg: the segmentation-leftover removal
-    (``LeftoverParams``' gap_px, floor_tol_m, floor_max_tilt_deg; 0 and 0 turn it off)."""
+    leftover_gap_px, leftover_link_m, floor_tol_m, floor_max_tilt_deg: the
+    segmentation-leftover removal (``LeftoverParams``' gap_px, link_m, floor_tol_m,
+    floor_max_tilt_deg; leftover_gap_px 0 and floor_tol_m 0 turn it off)."""
 
     max_edge_m: float = 0.05
     sub_target_vertices: int = 2000
     leftover_gap_px: int = 4
+    leftover_link_m: float = 0.3
     floor_tol_m: float = 0.02
     floor_max_tilt_deg: float = 20.0
 
@@ -51,7 +53,7 @@ class TriangulateParams:
 
     @property
     def leftovers(self) -> LeftoverParams:
-        return LeftoverParams(gap_px=self.leftover_gap_px, floor_tol_m=self.floor_tol_m,
+        return LeftoverParams(gap_px=self.leftover_gap_px, link_m=self.leftover_link_m, floor_tol_m=self.floor_tol_m,
                               floor_max_tilt_deg=self.floor_max_tilt_deg)
 
 
