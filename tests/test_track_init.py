@@ -10,7 +10,7 @@ from stages.track import chain
 from stages.body.limits import load_joint_limits
 from stages.seq.camera import Camera
 from stages.seq.render import depth_to_mm, render_depth
-from stages.track.bodyfit import in_view, posed_mesh, visible_ids
+from stages.track.bodyfit import fit_residual, in_view, posed_mesh, visible_ids
 from stages.track.init import (
     BODY_HALF_DEPTH_M,
     LIMBS,
@@ -291,6 +291,12 @@ def test_two_sided_residual_ignores_body_parts_outside_the_image(default_model_a
     level = two_sided_residual(bm, p, gf["pose"][0], gf["betas"], gf["trans"][0], cam)
     assert level == pytest.approx(two_sided_residual(bm, p, gf["pose"][0], gf["betas"], gf["trans"][0]), rel=1e-12)
     assert with_cam < 1.5 * level and without > 2.0 * level, (with_cam, without, level)
+    # no body vertex in view at all: the second term takes its cap (0.5 m), as the limb
+    # search's sub-body score does, not infinity
+    blind = Camera(width=512, height=424, fx=365.0, fy=365.0, cx=-5000.0, cy=212.0)
+    assert not in_view(blind, vis).any()
+    got = two_sided_residual(bm, pts, g["pose"][0], g["betas"], g["trans"][0], blind)
+    assert got == pytest.approx(fit_residual(pts, vis) + 0.5, rel=1e-12)
 
 
 @pytest.mark.slow

@@ -12,7 +12,7 @@ consensus mesh; every tile is cropped to the union of what any tile shows.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np

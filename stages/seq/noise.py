@@ -185,9 +185,9 @@ def floor_bleed(depth_m: np.ndarray, camera: Camera, floor_y_m: float, width_px:
     z = floor_y_m / rays[:, 1]  # where each ray meets the floor
     floor_pts = rays * z[:, None]
     pts = camera.unproject(d)[sil]
-    feet = pts[pts[:, 1] > floor_y_m - feet_band_m]
     if not (pts[:, 1] > floor_y_m - contact_m).any():
         return out
+    feet = pts[pts[:, 1] > floor_y_m - feet_band_m]
     near = cKDTree(feet).query(floor_pts, distance_upper_bound=reach_m)[0] < reach_m
     near &= (z > 0.5) & (z < 4.5)
     rows, cols, z, p = rows[near], cols[near], z[near], floor_pts[near]

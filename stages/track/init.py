@@ -133,7 +133,8 @@ def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, ca
     body, _ = posed_mesh(model, pose, betas, trans)
     vis = body.vertices[visible_ids(body)]
     seen = vis if camera is None else vis[in_view(camera, vis)]
-    return fit_residual(pts, vis) + fit_residual(seen, pts)
+    back = fit_residual(seen, pts) if len(seen) else 0.5  # none in view: the cap, as _SubBodyScore
+    return fit_residual(pts, vis) + back
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:

@@ -204,11 +204,11 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
     keep = main_piece(valid, params.gap_px, points, params.link_m)
     px = np.asarray(pixel, np.int64)
     if params.floor_tol_m > 0 and keep.any():
-        flat = np.asarray(points, np.float64).reshape(-1, 3)
+        pts = np.asarray(points, np.float64)
         on = keep.reshape(-1)[px]
-        plane = floor_plane(flat[px[on]], np.asarray(normals)[on], params)
+        plane = floor_plane(pts.reshape(-1, 3)[px[on]], np.asarray(normals)[on], params)
         if plane is not None:
             normal, offset = plane
-            keep = keep & ((np.asarray(points, np.float64) @ normal - offset) <= -params.floor_tol_m)
-            keep = main_piece(keep, params.gap_px, points, params.link_m)
+            keep = keep & (pts @ normal - offset <= -params.floor_tol_m)
+            keep = main_piece(keep, params.gap_px, pts, params.link_m)
     return keep
