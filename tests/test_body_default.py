@@ -136,6 +136,17 @@ def test_cached_copy_is_identical(arrays, tmp_path_factory):
     assert sorted(again) == sorted(arrays) and all(np.array_equal(again[k], arrays[k]) for k in arrays)
 
 
+def test_cache_folder_is_made_when_missing(arrays, tmp_path, monkeypatch):
+    import stages.body.build_default as bd
+
+    monkeypatch.setattr(bd, "build_default_model", lambda params: arrays)  # the build itself is tested above
+    path = tmp_path / "not" / "yet" / "default_body.npz"
+    built = load_or_build_default(path)
+    assert path.is_file() and sorted(path.parent.iterdir()) == [path]  # no temporary left behind
+    again = load_or_build_default(path)
+    assert all(np.array_equal(again[k], built[k]) for k in arrays)
+
+
 def test_npz_written_reproduces_forward_exactly(arrays, bm, tmp_path):
     save_smpl_npz(tmp_path / "default.npz", arrays)
     loaded = BodyModel.load(tmp_path / "default.npz")

@@ -206,7 +206,7 @@ def load_or_build_default(path: str | Path, params: BodyModelParams = BodyModelP
 
     For tests and benchmarks elsewhere: e.g. a session fixture passing
     ``tmp_path_factory.getbasetemp() / "default_body.npz"``. The file is written atomically
-    (temporary name, then rename); it is not keyed by ``params``, so use one path per
+    (temporary name, then rename; its folder made when missing); it is not keyed by ``params``, so use one path per
     parameter set.
     """
     path = Path(path)
@@ -214,6 +214,7 @@ def load_or_build_default(path: str | Path, params: BodyModelParams = BodyModelP
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     arrays = build_default_model(params)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
