@@ -46,6 +46,12 @@ stages:
       state_prev: track.state@prev
       depth: triangulate.depth   # the segmented depth image, leftovers dropped: the free-space term
       meta: source.meta
+      # an automatic first frame is judged by the 5 frames after it (track.init_lookahead_frames):
+      # at the first frame, the first 6 frames' values; None at the others
+      mesh_head: triangulate.mesh@head:1
+      cloud_head: triangulate.mesh_sub@head:6
+      aligned_head: align.aligned@head:6
+      depth_head: triangulate.depth@head:6
   smooth:                # zero-phase smoothing of the tracked pose and translation over time
     inputs: {state: track.state, model: body_model.model}
 

@@ -187,32 +187,55 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
 
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
-                   tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, list]:
-    """Run triangulate, sihks, align and track over the frames (``order``: frame indices)."""
+                   tri_params: TriangulateParams = TriangulateParams(), head: int = 6) -> tuple[list, list]:
+    """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
+
+    As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
+    frames' meshes, clouds, alignments and depth images (``@head:6``), so those frames'
+    triangulate, sihks and align run before it; each frame's time counts its own steps."""
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
-    order = range(len(seq["depth"])) if order is None else order
+    order = list(range(len(seq["depth"])) if order is None else order)
     states, bodies = [], []
-    prev = tri_prev = s_prev = None
-    with timed_chain_steps(clock):
-        for i, t in enumerate(order):
+    prep: dict[int, tuple] = {}  # position in order -> (tri, sihks, aligned), kept while needed
+    spent = {}  # position -> [wall, cpu] of its triangulate, sihks and align
+
+    def prepare(i: int) -> tuple:
+        if i not in prep:
+            before = prepare(i - 1) if i else None
             w, c = time.perf_counter(), time.process_time()
             with clock.time("triangulate"):
-                tri = tri_run(tri_params, depth=seq["depth"][t], meta=meta)
+                tri = tri_run(tri_params, depth=seq["depth"][order[i]], meta=meta)
             with clock.time("sihks"):
                 s = sihks_run(SihksParams(), mesh=tri["mesh_sub"])["sihks"]
             with clock.time("align"):
                 aligned = run_align(AlignParams(), mesh=tri["mesh"], mesh_sub=tri["mesh_sub"], sihks=s,
-                                    mesh_sub_prev=None if tri_prev is None else tri_prev["mesh_sub"],
-                                    sihks_prev=s_prev)["aligned"]
+                                    mesh_sub_prev=None if before is None else before[0]["mesh_sub"],
+                                    sihks_prev=None if before is None else before[1])["aligned"]
+            prep[i] = (tri, s, aligned)
+            spent[i] = [time.perf_counter() - w, time.process_time() - c]
+        return prep[i]
+
+    prev = None
+    with timed_chain_steps(clock):
+        for i in range(len(order)):
+            tri, _, aligned = prepare(i)
+            heads = {}
+            if i == 0 and head > 0:
+                ahead = [prepare(j) for j in range(min(head, len(order)))]
+                heads = {"mesh_head": [ahead[0][0]["mesh"]], "cloud_head": [a[0]["mesh_sub"] for a in ahead],
+                         "aligned_head": [a[2] for a in ahead], "depth_head": [a[0]["depth"] for a in ahead]}
+            w, c = time.perf_counter(), time.process_time()
             with clock.time("track (frame 0: init)" if i == 0 else "track"):
                 out = chain.run(params, model=model, markers=markers, cloud=tri["mesh_sub"],
-                                cloud_prev=None if tri_prev is None else tri_prev["mesh_sub"], aligned=aligned,
-                                state_prev=prev, frame=i, depth=tri["depth"], meta=meta)
+                                cloud_prev=None if i == 0 else prep[i - 1][0]["mesh_sub"], aligned=aligned,
+                                state_prev=prev, frame=i, depth=tri["depth"], meta=meta, **heads)
             if i:
                 clock.rows.setdefault("chain, frames >= 1", []).append(
-                    (time.perf_counter() - w, time.process_time() - c))
-            prev, tri_prev, s_prev = out["state"], tri, s
+                    (time.perf_counter() - w + spent[i][0], time.process_time() - c + spent[i][1]))
+            prev = out["state"]
+            for j in [j for j in prep if j < i]:  # frame i+1 needs frame i's results only
+                del prep[j]
             states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))

@@ -235,6 +235,10 @@ class Plan:
             elif w.prev:
                 first = self.frames[seq].start
                 out[port] = ("none",) if frame <= first else ("one", self._sid(w.node, seq, frame - 1, None), w.port)
+            elif w.head:
+                r = self.frames[seq]
+                out[port] = ("none",) if frame != r.start else (
+                    "list", [self._seq_value(w.node, w.port, seq, f) for f in r[:w.head]])
             else:
                 out[port] = self._seq_value(w.node, w.port, seq, frame)
         return out

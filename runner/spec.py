@@ -24,7 +24,7 @@ _TOP_KEYS = {"stages", "source", "sequences", "exports"}
 _STAGE_KEYS = {"stage", "inputs", "params", "group_by"}
 _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
 _SEQ_KEYS = {"name", "generator", "params", "inputs"}
-_WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(@prev)?$")
+_WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|@head:([1-9]\d*))?$")
 _NAME = re.compile(r"^[A-Za-z_][\w-]*$")
 _SEQ_NAME = re.compile(r"^[\w.-]+$")
 
@@ -46,9 +46,10 @@ def _unknown_keys(d: dict, allowed: set[str], where: str, problems: list[str]) -
 def _parse_wire(text: Any, where: str, problems: list[str]) -> Wire | None:
     m = _WIRE.match(text) if isinstance(text, str) else None
     if m is None:
-        problems.append(f"{where}: expected 'stage.port' or 'stage.port@prev', got {text!r}")
+        problems.append(f"{where}: expected 'stage.port', 'stage.port@prev' or 'stage.port@head:K' (K >= 1), "
+                        f"got {text!r}")
         return None
-    return Wire(m.group(1), m.group(2), bool(m.group(3)))
+    return Wire(m.group(1), m.group(2), bool(m.group(3)), int(m.group(4) or 0))
 
 
 def _check_signature(sd: StageDef, where: str, problems: list[str]) -> None:
@@ -147,6 +148,10 @@ def _check_edge(nodes: dict[str, NodeSpec], registry: Registry, consumer: NodeSp
     elif w.prev and w.node == consumer.name and cs != "chain":
         problems.append(f"{where}: a stage that reads its own previous result must have scope chain, "
                         f"{consumer.name!r} has scope {cs}")
+    fanout = outputs[w.port].fanout
+    if w.head and (cs not in ("frame", "chain") or not (ps in ("frame", "chain") or (ps == "sequence" and fanout))):
+        problems.append(f"{where}: '@head:{w.head}' needs a frame or chain consumer and a frame, chain or "
+                        f"sequence-fanout producer, got {ps}{' fanout' if fanout else ''} -> {cs}")
     if ps == "group" and cs == "group" and prod.group_by != consumer.group_by:
         problems.append(f"{where}: group stages {prod.name!r} and {consumer.name!r} group by different keys "
                         f"({prod.group_by} vs {consumer.group_by})")
@@ -159,7 +164,7 @@ def _exports(raw: Any, nodes: dict[str, NodeSpec], registry: Registry, problems:
         w = _parse_wire(target, where, problems)
         if w is None:
             continue
-        if w.prev or w.node not in nodes or w.port not in registry.stages[nodes[w.node].stage].outputs:
+        if w.prev or w.head or w.node not in nodes or w.port not in registry.stages[nodes[w.node].stage].outputs:
             problems.append(f"{where}: no stage produces {target!r}")
             continue
         try:

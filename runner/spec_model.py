@@ -20,14 +20,17 @@ class SpecError(Exception):
 
 @dataclass(frozen=True)
 class Wire:
-    """An input's source: ``node.port`` or ``node.port@prev`` (previous frame)."""
+    """An input's source: ``node.port``, ``node.port@prev`` (previous frame) or
+    ``node.port@head:K`` (``head`` K: at the slice's first frame, the list of the first K
+    frames' values; None at the others)."""
 
     node: str
     port: str
     prev: bool = False
+    head: int = 0
 
     def __str__(self) -> str:
-        return f"{self.node}.{self.port}" + ("@prev" if self.prev else "")
+        return f"{self.node}.{self.port}" + ("@prev" if self.prev else f"@head:{self.head}" if self.head else "")
 
 
 @dataclass(frozen=True)

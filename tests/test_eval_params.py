@@ -23,7 +23,9 @@ def _tracked(model_arrays, T, rng, vary_betas=False):
         state.append({"pose": pose, "betas": b, "trans": trans, "joints": out.joints[0],
                       "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t),
                       "heading_margin": np.array(1.25 if t == 0 else np.nan),
-                      "leftover_px": np.array(7 * t, np.int64)})
+                      "leftover_px": np.array(7 * t, np.int64),
+                      **({"init_lookahead_m": np.array([0.016, 0.015, 0.017]), "init_start": np.array(1)}
+                         if t == 0 else {})})
         body.append(Mesh(out.vertices[0], bm.faces))
     return state, body
 
@@ -47,6 +49,8 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     np.testing.assert_array_equal(p["flagged"], [False, True, False, False, False])
     np.testing.assert_array_equal(p["leftover_px"], [0, 7, 14, 21, 28])
     assert p["heading_margin"].shape == () and float(p["heading_margin"]) == 1.25  # frame 0's
+    np.testing.assert_array_equal(p["init_lookahead_m"], [0.016, 0.015, 0.017])
+    assert p["init_start"].shape == () and int(p["init_start"]) == 1
     assert ("frame_betas" in p) == vary_betas
     betas = p["frame_betas"] if vary_betas else p["betas"]
     out = BodyModel.from_arrays(model).forward(p["poses"], betas, p["trans"])
@@ -54,6 +58,14 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
         assert np.abs(out.vertices[t] - body_ply[t].vertices).max() < 1e-6
         np.testing.assert_array_equal(body_ply[t].faces, body[t].faces)
     assert np.abs(out.joints - p["joints"]).max() < 1e-6
+
+
+def test_params_without_a_judged_start_say_so():
+    model = make_toy_model()
+    state, _ = _tracked(model, 2, np.random.default_rng(3), False)
+    del state[0]["init_lookahead_m"], state[0]["init_start"]  # markers.json, or a one-frame slice
+    p = params.run(params.ExportParamsParams(), state=state, meta={"fps": 30.0}, model=model)["params"]
+    assert p["init_lookahead_m"].shape == (0,) and int(p["init_start"]) == -1
 
 
 def test_model_tag_names_the_model_and_hashes_its_content():

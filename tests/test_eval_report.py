@@ -168,6 +168,14 @@ def test_report_names_unreadable_exports_instead_of_failing(tmp_path):
     assert page.count("unreadable export") == 3 and "render.png: not a PNG file (6 bytes)" in page
 
 
+def test_start_line_names_the_kept_start_and_the_others():
+    page = report.start_html({"params": {"init_lookahead_m": np.array([0.01612, 0.01549, 0.01694]),
+                                         "init_start": np.array(1)}})
+    assert "3 starts" in page and "kept start 1 (mean residual 15.49 mm; the others 16.12, 16.94 mm)" in page
+    assert report.start_html({"params": {"init_lookahead_m": np.zeros(0), "init_start": np.array(-1)}}) == ""
+    assert report.start_html({"params": {}}) == "" and report.start_html({}) == ""
+
+
 def test_heading_warning_only_when_front_and_back_fit_alike():
     def page(margin):
         return report.heading_html({"params": {"heading_margin": np.array(margin)}})

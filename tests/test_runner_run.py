@@ -157,6 +157,35 @@ def test_worker_crash_fails_only_its_step(tmp_path):
     assert (tmp_path / "o" / "ann" / "shape.ply").exists()
 
 
+def test_head_wire_gives_the_first_frames_at_the_first_frame_only(tmp_path):
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["head_sum"] = {"inputs": {"xs": "double.x@head:3", "depths": "source.depth@head:2"}}
+    doc["exports"]["{sequence}/head/{frame:06d}.json"] = "head_sum.sums"
+    text = yaml.safe_dump(doc)
+    code, _ = run(tmp_path, text)
+    assert code == 0
+    out = tmp_path / "o"
+
+    def sums(seq, frame):
+        return json.loads((out / seq / "head" / f"{frame:06d}.json").read_text())
+
+    def x_sum(seq, frame):  # double.x of that frame, as exported
+        from runner.codec import decode
+        from runner.types import Output
+        return float(decode(Output("arrays"), out / seq / "x" / f"{frame:06d}.mcap")["x"].sum())
+
+    first = sums("alpha", 0)
+    assert first["n_x"] == 3 and first["n_depth"] == 2
+    assert first["x"] == [x_sum("alpha", f) for f in range(3)]
+    assert all(sums("alpha", f) == {"n_x": -1, "n_depth": -1, "x": []} for f in (1, 2, 3))
+    # a slice: its own first frame looks ahead, as far as the slice reaches
+    code, _ = run(tmp_path, text, "--frames", "1:3", out="o2")
+    head = json.loads((tmp_path / "o2" / "alpha" / "head" / "000001.json").read_text())
+    assert code == 0 and head["n_x"] == 2 and head["n_depth"] == 2
+    assert head["x"] == [x_sum("alpha", f) for f in (1, 2)]
+    assert json.loads((tmp_path / "o2" / "alpha" / "head" / "000002.json").read_text())["n_x"] == -1
+
+
 def test_frames_slice_and_input_folders(tmp_path, capsys):
     seqs = [write_toy_sequence(tmp_path / "in" / n, 6, subj, seed)
             for n, subj, seed in (("s1", "ann", 1), ("s2", "bob", 2))]

@@ -7,6 +7,7 @@ import pytest
 
 from runner.types import Mesh
 from stages.body.model import BodyModel
+from stages.seq.camera import Camera
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.track.freespace import depth_view
@@ -131,3 +132,101 @@ def test_pose_prior_weights_name_their_joints_and_axes():
     hands = [SMPL_JOINTS.index(n) for n in chain.HANDS]
     np.testing.assert_array_equal(np.delete(both, hands, axis=0), np.delete(expect, hands, axis=0))
     np.testing.assert_array_equal(both[hands], 3.0 + expect[hands])
+
+
+def test_start_clouds_sample_frame_0_several_ways(default_model_arrays):
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    starts = chain.start_clouds(tri["mesh_sub"], tri["mesh"], (2400, 1700))
+    assert starts[0] is tri["mesh_sub"] and len(starts) == 3
+    for mesh, n in zip(starts[1:], (2400, 1700)):
+        assert abs(len(mesh.vertices) - n) < 0.1 * n and len(mesh.faces) > n  # a mesh, decimated like mesh_sub
+        assert np.all(np.einsum("ij,ij->i", mesh.vertex_normals, mesh.vertices) < 0.2)  # normals toward the camera
+    again = chain.start_clouds(tri["mesh_sub"], tri["mesh"], (2400,))[1]
+    assert np.array_equal(again.vertices, starts[1].vertices)  # deterministic
+    assert chain.start_clouds(tri["mesh_sub"], None, (2400, 1700)) == [tri["mesh_sub"]]
+
+
+def test_frame_0_keeps_the_start_whose_next_frames_fit_best(default_model_arrays, monkeypatch):
+    """The choice itself, with stand-ins for the fits: start 1 tracks best; start 2 ends in
+    start 0's fit (tracked once, scored alike); the kept residual is measured on frame 0's cloud."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    rng = np.random.default_rng(0)
+    clouds = [Mesh(rng.normal(size=(50, 3)) * 0.2 + [0, 0, 2.5], np.zeros((0, 3), np.int32)) for _ in range(4)]
+    starts = [clouds[0], Mesh(clouds[0].vertices + 0.001, clouds[0].faces), Mesh(clouds[0].vertices - 0.001, clouds[0].faces)]
+    fit_of = {id(starts[0]): 0.0, id(starts[1]): 0.2, id(starts[2]): 0.0}
+    tracked = []
+
+    def fake_initial(model, cloud, markers, frame, params, view=None, camera=None):
+        pose = np.zeros(72)
+        pose[3] = fit_of[id(cloud)]
+        return chain._state(pose, np.zeros(10), np.array([0, 0, 2.5]), np.zeros((24, 3)), 0.05, [0.05], False,
+                            len(cloud.vertices), heading_margin=1.3)
+
+    def fake_track(model, prev, cloud_prev, cloud, aligned, params=None, view=None):
+        tracked.append((float(prev["pose"][3]), aligned))
+        r = 0.02 - 0.05 * float(prev["pose"][3]) + 0.001 * len(tracked)  # start 1 (pose 0.2) fits best
+        return chain._state(prev["pose"], prev["betas"], prev["trans"], prev["joints"], r, [r], False, 50)
+
+    monkeypatch.setattr(chain, "initial_frame", fake_initial)
+    monkeypatch.setattr(chain, "track_frame", fake_track)
+    state = chain.initial_frame_ahead(bm, starts, clouds, ["a0", "a1", "a2", "a3"], [None] * 4, 0, chain.TrackParams())
+    assert len(tracked) == 6 and [a for _, a in tracked] == ["a1", "a2", "a3"] * 2  # two distinct fits, 3 frames each
+    r = state["init_lookahead_m"]
+    assert r.shape == (3,) and r[0] == r[2] and int(state["init_start"]) == int(np.argmin(r)) == 1
+    assert state["pose"][3] == 0.2 and float(state["heading_margin"]) == 1.3
+    # better by less than the gain: a tie, frame 0's own cloud keeps it
+    tracked.clear()
+    tie = chain.initial_frame_ahead(bm, starts, clouds, ["a0", "a1", "a2", "a3"], [None] * 4, 0,
+                                    replace(chain.TrackParams(), init_lookahead_gain=1 - 1.01 * (1 - r[1] / r[0])))
+    assert int(tie["init_start"]) == 0 and tie["pose"][3] == 0.0 and np.array_equal(tie["init_lookahead_m"], r)
+    body = bm.forward(state["pose"], state["betas"], state["trans"])
+    from stages.track.bodyfit import fit_residual, posed_mesh, visible_ids
+    b, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
+    assert float(state["residual_m"]) == fit_residual(clouds[0].vertices, b.vertices[visible_ids(b)])
+    np.testing.assert_allclose(state["joints"], body.joints[0])
+
+
+@pytest.mark.slow
+def test_automatic_first_frame_through_run_is_judged_by_the_frames_after_it(default_model_arrays):
+    """chain.run given the first frames (pipeline.yaml's @head wires): three starts, the kept
+    one the best ahead, and its fit the one its own cloud gives; with markers.json the plain
+    start."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=3, seed=1), model=default_model_arrays, sequence="t")
+    meta = seq["meta"]
+    params = replace(chain.TrackParams(), init_limb_rounds=0, init_shape_restarts=0, init_lookahead_frames=2)
+    tris, aligned, s_prev = [], [], None
+    for i in range(3):
+        tris.append(tri_run(TriangulateParams(), depth=seq["depth"][i], meta=meta))
+        s = sihks_run(SihksParams(), mesh=tris[-1]["mesh_sub"])["sihks"]
+        aligned.append(run_align(AlignParams(), mesh=tris[-1]["mesh"], mesh_sub=tris[-1]["mesh_sub"], sihks=s,
+                                 mesh_sub_prev=tris[-2]["mesh_sub"] if i else None, sihks_prev=s_prev)["aligned"])
+        s_prev = s
+    heads = {"mesh_head": [tris[0]["mesh"]], "cloud_head": [t["mesh_sub"] for t in tris], "aligned_head": aligned,
+             "depth_head": [t["depth"] for t in tris]}
+
+    def first(markers, **kw):
+        return chain.run(params, model=default_model_arrays, markers=markers, cloud=tris[0]["mesh_sub"], cloud_prev=None,
+                         aligned=aligned[0], state_prev=None, frame=0, depth=tris[0]["depth"], meta=meta, **kw)["state"]
+
+    state = first(None, **heads)
+    r = state["init_lookahead_m"]
+    k = int(state["init_start"])
+    assert r.shape == (3,) and np.all(r > 0) and np.all(r < 0.03)
+    assert k == (int(np.argmin(r)) if r.min() < params.init_lookahead_gain * r[0] else 0)
+    bm = BodyModel.from_arrays(default_model_arrays)
+    kept = chain.start_clouds(tris[0]["mesh_sub"], tris[0]["mesh"], params.init_start_vertices)[int(state["init_start"])]
+    view = depth_view(tris[0]["depth"]["depth_mm"], meta["camera"])
+    own = chain.initial_frame(bm, kept, None, 0, params, view, Camera.from_meta(meta["camera"]))
+    np.testing.assert_array_equal(state["pose"], own["pose"])
+    err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
+    assert err < 0.08
+    with_markers = first(seq["markers"], **heads)
+    assert "init_lookahead_m" not in with_markers
+
+
+@pytest.mark.parametrize("field,value", [("init_lookahead_frames", -1), ("init_start_vertices", (2400, 3)),
+                                         ("init_lookahead_gain", 0.0), ("init_lookahead_gain", 1.2)])
+def test_lookahead_parameters_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        chain.TrackParams(**{field: value})

@@ -137,6 +137,14 @@ def frame_mesh(params: ShapeParams, *, x: dict | None, shape: Mesh) -> dict:
     return {"mesh": Mesh(v, shape.faces)}
 
 
+def head_sum(params: ShapeParams, *, xs: list | None, depths: list | None) -> dict:
+    """Wired ``@head:K``: lists at the slice's first frame, None at the others."""
+    if xs is None:
+        return {"sums": {"n_x": -1, "n_depth": -1 if depths is None else len(depths), "x": []}}
+    return {"sums": {"n_x": len(xs), "n_depth": -1 if depths is None else len(depths),
+                     "x": [float(x["x"].sum()) for x in xs]}}
+
+
 def const(params: ShapeParams) -> dict:
     return {"table": {"a": np.arange(5, dtype=np.int32)}}
 
@@ -158,6 +166,8 @@ STAGES = (
              outputs={"report": Output("json")}),
     StageDef(name="frame_mesh", fn=frame_mesh, scope="frame", inputs=("x", "shape"), params=ShapeParams,
              outputs={"mesh": Output("mesh")}),
+    StageDef(name="head_sum", fn=head_sum, scope="frame", inputs=("xs", "depths"), params=ShapeParams,
+             outputs={"sums": Output("json")}),
     StageDef(name="const", fn=const, scope="global", inputs=(), params=ShapeParams,
              outputs={"table": Output("npz")}),
 )

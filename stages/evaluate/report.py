@@ -239,6 +239,22 @@ def leftovers_html(export: Mapping[str, Any]) -> str:
             f"{int(px.max())} in frame {int(np.argmax(px))}</p>")
 
 
+def start_html(export: Mapping[str, Any]) -> str:
+    """Frame 0's automatic start judged by the frames after it (params.npz's
+    ``init_lookahead_m`` and ``init_start``): which start was kept and how the others
+    fitted; nothing without it (markers.json, a one-frame slice, or turned off)."""
+    p = export.get("params")
+    if p is None or "init_lookahead_m" not in p:
+        return ""
+    r = np.asarray(p["init_lookahead_m"], np.float64).reshape(-1)
+    if len(r) < 2:
+        return ""
+    k = int(np.asarray(p.get("init_start", np.argmin(r))))
+    others = ", ".join(f"{1e3 * x:.2f}" for i, x in enumerate(r) if i != k)
+    return (f"<p>frame 0: {len(r)} starts (the cloud sampled {len(r)} ways) tracked over the next frames; kept "
+            f"start {k} (mean residual {1e3 * r[k]:.2f} mm; the others {html.escape(others)} mm)</p>")
+
+
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
     """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
     told heading's two-sided residual over the chosen one's, each after its limb search): a
@@ -282,6 +298,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     elif not failed:
         parts.append("<p class='muted'>no metrics.json exported</p>")
     parts.append(heading_html(export))
+    parts.append(start_html(export))
     parts.append(flagged_html(export))
     parts.append(leftovers_html(export))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))

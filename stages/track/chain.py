@@ -55,6 +55,7 @@ from stages.track.freespace import DepthView, depth_view, free_space_targets
 from stages.track.ik import IKParams, select_markers, solve_ik
 from stages.track.nricp import NricpParams, nricp
 from stages.track.refine import RefineParams, refine
+from stages.track.triangulate import subsample_mesh
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +124,17 @@ class TrackParams:
     score_free_space : with a depth view, the refinement's start candidates (previous fit,
         prediction, centroid shift, coarse IK, IK again) are scored by their data residual plus
         the free-space term as the refinement weighs it (``_score``), not by the residual alone
+    init_lookahead_frames, init_start_vertices, init_lookahead_gain : automatic frame 0, when
+        ``run`` is given the first frames (``*_head``, pipeline.yaml's ``@head`` wires):
+        frame 0 is fitted from its own cloud and from its full mesh decimated to each of
+        ``init_start_vertices`` vertices, each fit is tracked ``init_lookahead_frames``
+        frames ahead, and the start whose frames fit best (lowest mean residual) is kept; one
+        other than frame 0's own cloud only when its mean residual is under
+        ``init_lookahead_gain`` x the own one's (starts that fit alike are a tie, not a
+        choice: the demo's three within 0.6 %). Frame 0's basin moves with tiny changes of
+        the cloud, and neither residual of frame 0 itself tells the better start; the frames
+        after it do (docs/tracking.md, "Frame 0 judged by the frames after it"). 0 frames or
+        no other decimation turns it off; the wires bound how far it can look
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
@@ -171,6 +183,17 @@ class TrackParams:
     init_shape_restarts: int = 4
     init_shape_restart_sd: float = 1.0
     init_shape_seed: int = 0
+    init_lookahead_frames: int = 5
+    init_start_vertices: tuple[int, ...] = (2400, 1700)
+    init_lookahead_gain: float = 0.98
+
+    def __post_init__(self) -> None:
+        if self.init_lookahead_frames < 0:
+            raise ValueError(f"init_lookahead_frames must be >= 0, got {self.init_lookahead_frames}")
+        if any(n < 4 for n in self.init_start_vertices):
+            raise ValueError(f"init_start_vertices must each be >= 4, got {self.init_start_vertices}")
+        if not 0.0 < self.init_lookahead_gain <= 1.0:
+            raise ValueError(f"init_lookahead_gain must be in (0, 1], got {self.init_lookahead_gain}")
 
 
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
@@ -543,9 +566,79 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
 
 
+def start_clouds(cloud: Mesh, full: Mesh | None, counts: tuple[int, ...]) -> list[Mesh]:
+    """Frame 0's subsampled cloud, then its full mesh decimated to each of ``counts``
+    vertices (as triangulate makes ``mesh_sub``): the same surface, sampled differently."""
+    out = [cloud]
+    if full is not None and len(full.faces):
+        for n in counts:
+            v, f, nrm = subsample_mesh(full.vertices, full.faces, n)
+            out.append(Mesh(v, f, vertex_normals=nrm))
+    return out
+
+
+def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh], aligned: list,
+                        views: list, frame: int, params: TrackParams, camera: Camera | None = None) -> dict:
+    """Frame 0 without markers, judged by the frames after it.
+
+    Each of ``starts`` (:func:`start_clouds`: frame 0's cloud first) gets its automatic fit
+    (:func:`initial_frame`); each distinct fit is tracked over ``clouds[1:]`` by
+    :func:`track_frame` (``aligned[t]``, ``views[t]`` as the chain gets them at frame t), and
+    the start whose tracked frames have the lowest mean residual is kept (another than
+    ``starts[0]`` only when under ``init_lookahead_gain`` x its mean residual). A fit that fell
+    in the wrong basin (a limb or the head turned where one view cannot tell) explains
+    frame 0 about as well as the right one, but fits worse as the subject moves.
+
+    Parameters
+    ----------
+    starts : Meshes, the clouds the candidates are fitted to (camera frame, metres)
+    clouds : frames 0..K's subsampled clouds (``clouds[0]``: the one the chain goes on from)
+    aligned : frames 0..K's ``align`` results (element 0 unused)
+    views : frames 0..K's DepthViews or None (``views[0]`` for the frame-0 fits)
+
+    Returns
+    -------
+    the kept start's state (:func:`initial_frame`), its residual measured on ``clouds[0]``,
+    plus ``init_lookahead_m`` (len(starts),) each start's mean residual over the frames
+    ahead (metres), and ``init_start`` () the kept start's index
+    """
+    fits, of_start = [], []
+    for cloud in starts:
+        st = initial_frame(model, cloud, None, frame, params, views[0], camera)
+        same = [i for i, o in enumerate(fits) if np.array_equal(o["pose"], st["pose"])
+                and np.array_equal(o["betas"], st["betas"]) and np.array_equal(o["trans"], st["trans"])]
+        if same:
+            of_start.append(same[0])
+            continue
+        of_start.append(len(fits))
+        fits.append(st)
+    ahead = []
+    for st in fits:
+        prev, res = st, []
+        for t in range(1, len(clouds)):
+            prev = track_frame(model, prev, clouds[t - 1], clouds[t], aligned[t], params, views[t])
+            res.append(float(prev["residual_m"]))
+        ahead.append(float(np.mean(res)) if res else 0.0)
+    per_start = np.array([ahead[i] for i in of_start], np.float64)
+    k = int(np.argmin(per_start))
+    if not per_start[k] < params.init_lookahead_gain * per_start[0]:
+        k = 0
+    st = fits[of_start[k]]
+    pts = np.asarray(clouds[0].vertices, np.float64)
+    body, joints = posed_mesh(model, st["pose"], st["betas"], st["trans"])
+    residual = fit_residual(pts, body.vertices[visible_ids(body)])
+    state = _state(st["pose"], st["betas"], st["trans"], joints, residual, [residual], False, len(pts),
+                   heading_margin=float(st["heading_margin"]))
+    if len(per_start) > 1:
+        log.info("frame %d: %d starts tracked %d frames ahead, mean residual %s mm; kept start %d", frame,
+                 len(per_start), len(clouds) - 1, " / ".join(f"{1e3 * r:.2f}" for r in per_start), k)
+    return {**state, "init_lookahead_m": per_start, "init_start": np.asarray(k, np.int64)}
+
+
 def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,
         aligned: dict | None, state_prev: dict | None, frame: int, depth: dict | None = None,
-        meta: dict | None = None) -> dict:
+        meta: dict | None = None, mesh_head: list | None = None, cloud_head: list | None = None,
+        aligned_head: list | None = None, depth_head: list | None = None) -> dict:
     """Runner entry point (scope chain): the state and posed body of this frame.
 
     ``cloud`` is this frame's subsampled point-cloud mesh, ``cloud_prev`` and ``state_prev``
@@ -553,6 +646,10 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
     ({"depth_mm": (H, W)}, the mask applied and triangulate's leftovers dropped) and
     ``meta`` ({"camera": ...}) give the free-space term its image; the state carries
     ``depth["leftover_px"]`` (how many pixels triangulate dropped) when it is there.
+    ``mesh_head``, ``cloud_head``, ``aligned_head``, ``depth_head`` (wired ``@head:K``: at the
+    first frame the first frames' full meshes, clouds, alignments and depth images; None
+    at the others): an automatic first frame is judged by the frames after it
+    (:func:`initial_frame_ahead`, ``init_lookahead_frames``).
     """
     bm = BodyModel.from_arrays(model)
     view = None
@@ -562,7 +659,18 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
         view = depth_view(depth["depth_mm"], meta["camera"])
     if first:
         camera = None if meta is None else Camera.from_meta(meta["camera"])
-        state = initial_frame(bm, cloud, markers, frame, params, view, camera)
+        k = min(params.init_lookahead_frames, len(cloud_head or ()) - 1, len(aligned_head or ()) - 1)
+        automatic = markers is None or int(markers.get("frame", 0)) != frame
+        if automatic and k > 0 and mesh_head and params.init_start_vertices:
+            views = [view]
+            for t in range(1, k + 1):
+                use = params.free_space_weight > 0 and depth_head is not None and meta is not None
+                views.append(depth_view(depth_head[t]["depth_mm"], meta["camera"]) if use else None)
+            starts = start_clouds(cloud, mesh_head[0], params.init_start_vertices)
+            state = initial_frame_ahead(bm, starts, [cloud, *cloud_head[1:k + 1]], [aligned, *aligned_head[1:k + 1]],
+                                        views, frame, params, camera)
+        else:
+            state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
         state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)
     if depth is not None and "leftover_px" in depth:  # what triangulate dropped (for the report)
@@ -575,7 +683,8 @@ STAGE = StageDef(
     name="track",
     fn=run,
     scope="chain",
-    inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev", "depth", "meta"),
+    inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev", "depth", "meta", "mesh_head",
+            "cloud_head", "aligned_head", "depth_head"),
     outputs={"state": Output("arrays"), "body": Output("mesh")},
     params=TrackParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
