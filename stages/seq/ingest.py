@@ -19,7 +19,7 @@ import numpy as np
 import trimesh
 
 from runner.types import Mesh, Output, StageDef
-from stages.seq.camera import Camera
+from stages.seq.camera import KEYS as CAMERA_KEYS, Camera
 from stages.seq.errors import SequenceError
 from stages.body.names import SMPL_JOINTS as SMPL_JOINT_NAMES
 from stages.seq.mcap_io import read_mcap
@@ -29,7 +29,6 @@ log = logging.getLogger(__name__)
 
 REQUIRED = ("camera", "depth_scale", "fps", "subject")
 KNOWN = REQUIRED + ("kind",)
-CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 _FRAME = re.compile(r"^\d{6}$")
 
 
