@@ -147,6 +147,23 @@ def test_cache_folder_is_made_when_missing(arrays, tmp_path, monkeypatch):
     assert all(np.array_equal(again[k], built[k]) for k in arrays)
 
 
+def test_a_cache_built_otherwise_is_rebuilt(arrays, tmp_path, monkeypatch):
+    import stages.body.build_default as bd
+
+    builds = []
+    monkeypatch.setattr(bd, "build_default_model", lambda params: builds.append(1) or arrays)
+    path = tmp_path / "default_body.npz"
+    np.savez(path, **{k: (v * 0 if v.dtype.kind in "fiu" else v) for k, v in arrays.items()})  # no key: older code
+    got = load_or_build_default(path)
+    assert len(builds) == 1 and np.array_equal(got["v_template"], arrays["v_template"])
+    load_or_build_default(path)
+    assert len(builds) == 1  # its own key now: taken
+    assert bd.build_key(BodyModelParams(n_samples=199)) != bd.build_key(BodyModelParams())
+    monkeypatch.setattr(bd, "build_key", lambda params: "other code")
+    load_or_build_default(path)
+    assert len(builds) == 2
+
+
 def test_npz_written_reproduces_forward_exactly(arrays, bm, tmp_path):
     save_smpl_npz(tmp_path / "default.npz", arrays)
     loaded = BodyModel.load(tmp_path / "default.npz")

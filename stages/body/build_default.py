@@ -201,22 +201,52 @@ def build_default_model(params: BodyModelParams = BodyModelParams()) -> dict[str
     }
 
 
+_BUILD_MODULES = ("stages/body/build_default.py", "stages/body/makehuman.py", "stages/body/model.py",
+                  "stages/body/names.py", "stages/rotation.py")
+_BUILD_LIBRARIES = ("anny", "numpy", "scipy", "open3d", "fast-simplification")
+_KEY_ENTRY = "_build_key"
+
+
+def build_key(params: BodyModelParams) -> str:
+    """Hex digest of what the default model is built from: the parameters (the anny data
+    by the installed anny version, not its path), the building modules' source and the
+    versions of the libraries they call. A cached model with another key is stale."""
+    import hashlib
+    from importlib import metadata
+
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr({k: v for k, v in vars(params).items() if k != "anny_data_dir"}).encode())
+    for name in _BUILD_LIBRARIES:
+        try:
+            h.update(f"{name}={metadata.version(name)};".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{name}=absent;".encode())
+    for rel in _BUILD_MODULES:
+        h.update(rel.encode() + b"\0" + (root / rel).read_bytes())
+    return h.hexdigest()
+
+
 def load_or_build_default(path: str | Path, params: BodyModelParams = BodyModelParams()) -> dict[str, np.ndarray]:
     """The default model's arrays from ``path`` (an ``.npz`` this function wrote), building it once.
 
     For tests and benchmarks elsewhere: e.g. a session fixture passing
     ``tmp_path_factory.getbasetemp() / "default_body.npz"``. The file is written atomically
-    (temporary name, then rename; its folder made when missing); it is not keyed by ``params``, so use one path per
-    parameter set.
+    (temporary name, then rename; its folder made when missing) and carries the
+    :func:`build_key` it was built with: a file from other parameters, other building code
+    or other library versions is rebuilt, not taken (a benchmark folder outlives the code
+    that filled it).
     """
     path = Path(path)
+    key = build_key(params)
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            if _KEY_ENTRY in z.files and str(z[_KEY_ENTRY]) == key:
+                return {k: z[k] for k in z.files if k != _KEY_ENTRY}
     arrays = build_default_model(params)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **arrays, **{_KEY_ENTRY: np.array(key)})
     os.replace(tmp, path)
     return arrays
 
