@@ -225,8 +225,8 @@ def test_automatic_first_frame_through_run_is_judged_by_the_frames_after_it(defa
     assert "init_lookahead_m" not in with_markers
 
 
-@pytest.mark.parametrize("field,value", [("init_limb_screen", -1), ("init_lookahead_frames", -1), ("init_start_vertices", (2400, 3)),
+@pytest.mark.parametrize("field,value", [("init_lookahead_frames", -1), ("init_start_vertices", (2400, 3)),
                                          ("init_lookahead_gain", 0.0), ("init_lookahead_gain", 1.2)])
-def test_frame_0_parameters_are_checked(field, value):
+def test_lookahead_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         chain.TrackParams(**{field: value})

@@ -160,35 +160,6 @@ def test_limb_hypotheses_recover_a_leg_that_the_greedy_search_misses(default_mod
     assert score < 0.5 * two_sided_residual(bm, pts, start_pose, np.zeros(10), trans)
 
 
-def test_screened_score_judges_exactly_what_the_rough_ranking_keeps(default_model_arrays):
-    """The rough score is the exact one with every camera-facing vertex seen (no occlusion
-    test); the screen judges exactly the rough ranking's best ``keep``, inf for the rest."""
-    from stages.track.bodyfit import make_sub_body
-    from stages.track.init import SCORE_VERTICES, _SubBodyScore
-    from stages.track.meshops import vertex_normals
-
-    bm = BodyModel.from_arrays(default_model_arrays)
-    pose, trans = place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, np.array([0.0, 0.0, 2.4]))
-    body, _ = posed_mesh(bm, pose, np.zeros(10), trans)
-    pts = body.vertices[visible_ids(body)]
-    sub = make_sub_body(bm, SCORE_VERTICES)
-    score = _SubBodyScore(bm, pts, sub)
-    cands = limb_candidates(bm, pose, np.zeros(10), LIMBS[0], load_joint_limits(), fine=True)[:80]
-    rough = score.rough(cands, np.zeros(10), trans)
-    for k in (0, 17, 79):  # the facing-only score, one pose at a time
-        v = bm.forward(cands[k], np.zeros(10), trans, vertex_ids=sub.ids).vertices[0]
-        facing = np.einsum("ij,ij->i", vertex_normals(v, sub.faces), -v) > 0
-        vis = v[facing]
-        ref = fit_residual(pts, vis) + float(np.minimum(score.tree.query(vis, k=1)[0], 0.5).mean())
-        assert rough[k] == pytest.approx(ref, rel=1e-12)
-    exact = score(cands, np.zeros(10), trans)
-    screened = score.screened(cands, np.zeros(10), trans, keep=10)
-    kept = np.argsort(rough, kind="stable")[:10]
-    assert np.isfinite(screened).sum() == 10 and np.array_equal(screened[kept], exact[kept])
-    assert int(np.argmin(exact)) in kept  # here the screen keeps the exact best
-    assert np.array_equal(score.screened(cands[:8], np.zeros(10), trans, keep=10), exact[:8])
-
-
 @pytest.mark.slow
 def test_automatic_init_finds_a_kick_start(default_model_arrays):
     """A subject who starts mid-kick (right thigh 70 degrees up, knee bent 40): before the

@@ -91,9 +91,6 @@ class TrackParams:
         judged by the two-sided residual in every round (0: the greedy search alone). An
         unrefined candidate's sub-body score misjudges it: pdance_front's frame 0 kept a leg
         folded onto its twin (H95 206 -> 68 mm with 2; docs/tracking.md)
-    init_limb_screen : each limb's fine candidates (300-400) are ranked by the sub-body score
-        without its occlusion test and only this many best judged exactly (ray-cast
-        visibility is most of frame 0's cost); 0 judges all exactly
     init_mirror_tolerance : automatic initialisation: a limb hidden behind the body
         (init.mirror_hidden_limbs: side-on, the far arm or leg) set to its twin's mirror image
         and refined is kept unless its two-sided residual exceeds this x the current one's
@@ -170,7 +167,6 @@ class TrackParams:
     init_limb_rounds: int = 2
     init_limb_gain: float = 0.9
     init_limb_per_limb: int = 2
-    init_limb_screen: int = track_init.FINE_SCREEN_KEEP
     init_mirror_tolerance: float = 1.05
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
@@ -192,8 +188,6 @@ class TrackParams:
     init_lookahead_gain: float = 0.98
 
     def __post_init__(self) -> None:
-        if self.init_limb_screen < 0:
-            raise ValueError(f"init_limb_screen must be >= 0, got {self.init_limb_screen}")
         if self.init_lookahead_frames < 0:
             raise ValueError(f"init_lookahead_frames must be >= 0, got {self.init_lookahead_frames}")
         if any(n < 4 for n in self.init_start_vertices):
@@ -473,8 +467,7 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     # clearly
     score = track_init.two_sided_residual(model, pts, pose, betas, trans, camera)
     for _ in range(params.init_limb_rounds):
-        hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb, camera=camera,
-                                          screen_keep=params.init_limb_screen)
+        hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb, camera=camera)
         if not hyps:
             break
         fits = [full(h, betas, trans) for h in hyps]

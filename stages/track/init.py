@@ -18,7 +18,6 @@ behind the body (side-on) takes its seen twin's mirror image (``mirror_hidden_li
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
@@ -65,10 +64,6 @@ FINE_ARM_BENDS_DEG = (0.0, 40.0, 80.0, 120.0)
 FINE_LEG_BENDS_DEG = (0.0, 30.0, 60.0, 90.0, 120.0)
 SCORE_VERTICES = 1500  # the limb search scores a sub-body of about this many vertices
 SCORE_BATCH = 64  # poses posed at once by the sub-body score
-# each limb's fine candidates (300-400) are ranked by the sub-body score without its
-# occlusion test, and only this many best judged exactly (the exact best two ranked 0-50
-# of 300-400 on pdance_front, pjump and the demo; docs/tracking.md); 0: all judged exactly
-FINE_SCREEN_KEEP = 64
 # Hidden limbs: (left chain, right chain) of joints mirrored as a whole
 LIMB_CHAINS = ((("left_collar", "left_shoulder", "left_elbow", "left_wrist", "left_hand"),
                 ("right_collar", "right_shoulder", "right_elbow", "right_wrist", "right_hand")),
@@ -202,17 +197,6 @@ class _SubBodyScore:
     def __init__(self, model: BodyModel, points: np.ndarray, sub: SubBody, camera: Camera | None = None) -> None:
         self.model, self.points, self.sub, self.camera = model, points, sub, camera
         self.tree = KDTree(points)
-        # vertex <- face incidence: a batch's area-weighted vertex normals in one product
-        f = np.asarray(sub.faces, np.int64)
-        self.incidence = sp.csr_matrix((np.ones(f.size), (f.ravel(), np.repeat(np.arange(len(f)), 3))),
-                                       shape=(len(sub.ids), len(f)))
-
-    def _two_sided(self, vis: np.ndarray) -> float:
-        if not len(vis):
-            return float("inf")
-        seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
-        back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
-        return fit_residual(self.points, vis) + back
 
     def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(K,) metres: mean distance of the points to the visible sub-body plus that of the
@@ -222,34 +206,11 @@ class _SubBodyScore:
         for start in range(0, len(poses), SCORE_BATCH):  # posed in batches: bounded memory
             verts = self.model.forward(poses[start:start + SCORE_BATCH], betas, trans, vertex_ids=self.sub.ids).vertices
             for k, v in enumerate(verts, start):
-                out[k] = self._two_sided(v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))])
-        return out
-
-    def rough(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
-        """(K,) metres: as ``__call__`` with every camera-facing sub-body vertex taken as
-        seen (no occlusion test: no ray casting, about a third of the cost), to rank many
-        poses before the exact score judges the best of them."""
-        poses = np.asarray(poses, np.float64).reshape(-1, 72)
-        f = np.asarray(self.sub.faces, np.int64)
-        out = np.full(len(poses), np.inf)
-        for start in range(0, len(poses), SCORE_BATCH):
-            verts = self.model.forward(poses[start:start + SCORE_BATCH], betas, trans, vertex_ids=self.sub.ids).vertices
-            cross = np.cross(verts[:, f[:, 1]] - verts[:, f[:, 0]], verts[:, f[:, 2]] - verts[:, f[:, 0]])  # (B, F, 3)
-            acc = (self.incidence @ cross.transpose(1, 0, 2).reshape(len(f), -1)).reshape(len(self.sub.ids), -1, 3)
-            facing = np.einsum("nbj,bnj->bn", acc, -verts) > 0
-            for k, (v, m) in enumerate(zip(verts, facing), start):
-                out[k] = self._two_sided(v[m])
-        return out
-
-    def screened(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray, keep: int) -> np.ndarray:
-        """(K,) metres: the exact score of the ``keep`` poses that :meth:`rough` ranks best
-        (ties by order), inf for the others; all exact when K <= keep."""
-        poses = np.asarray(poses, np.float64).reshape(-1, 72)
-        if len(poses) <= keep:
-            return self(poses, betas, trans)
-        best = np.argsort(self.rough(poses, betas, trans), kind="stable")[:keep]
-        out = np.full(len(poses), np.inf)
-        out[best] = self(poses[best], betas, trans)
+                vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
+                if len(vis):
+                    seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
+                    back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
+                    out[k] = fit_residual(self.points, vis) + back
         return out
 
 
@@ -291,8 +252,8 @@ def limb_search(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: n
 
 
 def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.ndarray, trans: np.ndarray,
-                    per_limb: int, limits: JointLimits | None = None, camera: Camera | None = None,
-                    screen_keep: int = FINE_SCREEN_KEEP) -> list[np.ndarray]:
+                    per_limb: int, limits: JointLimits | None = None, camera: Camera | None = None
+                    ) -> list[np.ndarray]:
     """Poses for the caller to refine and judge, each (72,), within the joint limits.
 
     First :func:`limb_search`'s (every limb re-aimed greedily by the sub-body score), then,
@@ -302,9 +263,7 @@ def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, beta
     wrong limb that refinement has settled), so the caller judges them all after refining:
     a leg folded onto its twin's points is found here although no greedy step takes it.
     Poses equal to ``pose`` are left out; the list may be empty. ``points`` (P, 3), camera
-    frame, metres; ``camera`` as :func:`two_sided_residual` takes it. The fine candidates
-    are screened (:meth:`_SubBodyScore.screened`, ``screen_keep``): ranked without the
-    occlusion test, that many best judged exactly (0: all judged exactly).
+    frame, metres; ``camera`` as :func:`two_sided_residual` takes it.
     """
     lim = limits if limits is not None else load_joint_limits()
     score = _SubBodyScore(model, np.asarray(points, np.float64), make_sub_body(model, SCORE_VERTICES), camera)
@@ -318,7 +277,7 @@ def limb_hypotheses(model: BodyModel, points: np.ndarray, pose: np.ndarray, beta
     current = score(start[None], betas, trans)[0]
     for limb in LIMBS:
         cand = limb_candidates(model, start, betas, limb, lim, fine=True)
-        s = score.screened(cand, betas, trans, screen_keep) if screen_keep > 0 else score(cand, betas, trans)
+        s = score(cand, betas, trans)
         for k in np.argsort(s, kind="stable")[:per_limb]:
             if s[k] < current and not any(np.array_equal(cand[k], o) for o in out):
                 out.append(cand[k])
