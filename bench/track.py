@@ -235,7 +235,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                     (time.perf_counter() - w + spent[i][0], time.process_time() - c + spent[i][1]))
             prev = out["state"]
             for j in [j for j in prep if j < i]:  # frame i+1 needs frame i's results only
-                del prep[j]
+                del prep[j], spent[j]
             states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))

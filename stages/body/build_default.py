@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse
 from scipy.optimize import nnls
 
+from runner.hashing import blake, canonical_params, code_closure, code_digest, dumps, library_versions
 from runner.types import Output, StageDef
 from stages.body import makehuman as mh
 from stages.body.model import BodyModel
@@ -201,30 +202,17 @@ def build_default_model(params: BodyModelParams = BodyModelParams()) -> dict[str
     }
 
 
-_BUILD_MODULES = ("stages/body/build_default.py", "stages/body/makehuman.py", "stages/body/model.py",
-                  "stages/body/names.py", "stages/rotation.py")
-_BUILD_LIBRARIES = ("anny", "numpy", "scipy", "open3d", "fast-simplification")
 _KEY_ENTRY = "_build_key"
 
 
 def build_key(params: BodyModelParams) -> str:
-    """Hex digest of what the default model is built from: the parameters (the anny data
-    by the installed anny version, not its path), the building modules' source and the
-    versions of the libraries they call. A cached model with another key is stale."""
-    import hashlib
-    from importlib import metadata
-
+    """Hex digest of what the default model is built from, as the runner keys the
+    ``body_model`` step: the parameters (the anny data folder by content), the source of
+    this module and the project modules it imports, and the versions of the stage's
+    libraries (and anny). A cached model with another key is stale."""
     root = Path(__file__).resolve().parents[2]
-    h = hashlib.blake2b(digest_size=16)
-    h.update(repr({k: v for k, v in vars(params).items() if k != "anny_data_dir"}).encode())
-    for name in _BUILD_LIBRARIES:
-        try:
-            h.update(f"{name}={metadata.version(name)};".encode())
-        except metadata.PackageNotFoundError:
-            h.update(f"{name}=absent;".encode())
-    for rel in _BUILD_MODULES:
-        h.update(rel.encode() + b"\0" + (root / rel).read_bytes())
-    return h.hexdigest()
+    return blake(dumps({"code": code_digest(code_closure(__name__, root)), "params": canonical_params(params),
+                        "libraries": library_versions((*STAGE.libraries, "anny"))}))
 
 
 def load_or_build_default(path: str | Path, params: BodyModelParams = BodyModelParams()) -> dict[str, np.ndarray]:

@@ -662,10 +662,9 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
         k = min(params.init_lookahead_frames, len(cloud_head or ()) - 1, len(aligned_head or ()) - 1)
         automatic = markers is None or int(markers.get("frame", 0)) != frame
         if automatic and k > 0 and mesh_head and params.init_start_vertices:
-            views = [view]
-            for t in range(1, k + 1):
-                use = params.free_space_weight > 0 and depth_head is not None and meta is not None
-                views.append(depth_view(depth_head[t]["depth_mm"], meta["camera"]) if use else None)
+            seen = params.free_space_weight > 0 and depth_head is not None and meta is not None
+            views = [view] + [depth_view(depth_head[t]["depth_mm"], meta["camera"]) if seen else None
+                              for t in range(1, k + 1)]
             starts = start_clouds(cloud, mesh_head[0], params.init_start_vertices)
             state = initial_frame_ahead(bm, starts, [cloud, *cloud_head[1:k + 1]], [aligned, *aligned_head[1:k + 1]],
                                         views, frame, params, camera)
