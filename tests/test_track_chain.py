@@ -48,13 +48,17 @@ def test_chain_stays_on_track_with_and_without_markers(default_model_arrays):
 
 
 def test_automatic_init_tells_front_from_back(default_model_arrays):
+    # the heading is told by automatic_finalists and the refined finalists' two-sided residuals;
+    # the limb search (tested in test_track_init.py) re-aims limbs after it and costs three
+    # quarters of the time here, so it is left out (init_limb_rounds=0)
     bm = BodyModel.from_arrays(default_model_arrays)
+    quick = replace(chain.TrackParams(), init_limb_rounds=0)
     for yaw, expected in ((0.0, R_CAM_FROM_MODEL_FACING), (180.0, R_CAM_FROM_MODEL_AWAY)):
         seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, yaw_deg=yaw), model=default_model_arrays,
                         sequence="t")
         tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
         view = depth_view(seq["depth"][0]["depth_mm"], seq["meta"]["camera"])  # as chain.run makes it
-        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, chain.TrackParams(), view)
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, quick, view)
         front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]  # model Z (front) in the camera frame
         assert front @ expected[:, 2] > 0.7, f"yaw {yaw}: front axis {front}"
         err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
@@ -62,19 +66,30 @@ def test_automatic_init_tells_front_from_back(default_model_arrays):
         # the other way round fits clearly worse, or ends the same way round: no heading warning
         margin = float(state["heading_margin"])
         assert np.isnan(margin) or margin > chain.HEADING_WARN_MARGIN, f"yaw {yaw}: margin {margin}"
-        if yaw == 0.0:
-            # the margin is the told headings' two-sided residuals, each start as init_heading gives it,
-            # before the kept fit's shape restarts (which do not change it)
-            pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
-            plain = replace(chain.TrackParams(), init_shape_restarts=0)
-            told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(plain, init_heading=h), view)
-                    for h in ("facing", "away")}
-            res = {h: two_sided_residual(bm, pts, s["pose"], s["betas"], s["trans"]) for h, s in told.items()}
-            np.testing.assert_allclose(float(state["heading_margin"]), res["away"] / res["facing"], rtol=1e-9)
-            no_restarts = chain.initial_frame(bm, tri["mesh_sub"], None, 0, plain, view)
-            np.testing.assert_allclose(told["facing"]["pose"], no_restarts["pose"])
-            assert float(no_restarts["heading_margin"]) == float(state["heading_margin"])
-            assert np.isnan(told["away"]["heading_margin"])  # told: nothing to compare
+
+
+def test_heading_margin_is_the_told_headings_residual_ratio_before_the_shape_restarts(default_model_arrays):
+    # how the margin is made does not depend on how thorough the fits are: without the limb
+    # search (init_limb_rounds=0) the four fits cost a quarter of the full ones
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    view = depth_view(seq["depth"][0]["depth_mm"], seq["meta"]["camera"])
+    quick = replace(chain.TrackParams(), init_limb_rounds=0, init_shape_restarts=1)
+    state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, quick, view)
+    assert np.isfinite(float(state["heading_margin"]))  # the two fits face opposite ways
+    # the margin is the told headings' two-sided residuals, each start as init_heading gives it,
+    # before the kept fit's shape restarts (which do not change it)
+    pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
+    plain = replace(quick, init_shape_restarts=0)
+    told = {h: chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(plain, init_heading=h), view)
+            for h in ("facing", "away")}
+    res = {h: two_sided_residual(bm, pts, s["pose"], s["betas"], s["trans"]) for h, s in told.items()}
+    np.testing.assert_allclose(float(state["heading_margin"]), res["away"] / res["facing"], rtol=1e-9)
+    no_restarts = chain.initial_frame(bm, tri["mesh_sub"], None, 0, plain, view)
+    np.testing.assert_allclose(told["facing"]["pose"], no_restarts["pose"])
+    assert float(no_restarts["heading_margin"]) == float(state["heading_margin"])
+    assert np.isnan(told["away"]["heading_margin"])  # told: nothing to compare
 
 
 def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
