@@ -10,12 +10,14 @@ from stages.track import chain
 from stages.body.limits import load_joint_limits
 from stages.seq.camera import Camera
 from stages.seq.render import depth_to_mm, render_depth
-from stages.track.bodyfit import fit_residual, in_view, posed_mesh, visible_ids
+from stages.track.bodyfit import fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.init import (
     BODY_HALF_DEPTH_M,
     LIMBS,
     R_CAM_FROM_MODEL_AWAY,
     R_CAM_FROM_MODEL_FACING,
+    SCORE_VERTICES,
+    _SubBodyScore,
     arms_pose,
     automatic_finalists,
     limb_candidates,
@@ -330,3 +332,18 @@ def test_automatic_init_with_the_segmentation_bled_onto_the_floor(default_model_
     err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
     assert np.median(err) < 0.03 and err.mean() < 0.04, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
                                                         f"mean {err.mean() * 1e3:.0f} mm"
+
+
+def test_sub_body_score_of_a_batch_equals_pose_by_pose(default_model_arrays):
+    # the batch shares what its poses have in common (ray-casting scene, nearest vertices):
+    # each pose scores as it would alone
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
+    pose, trans = place(bm, arms_pose(bm, 60.0), r_cam_from_model(0.0), pts.mean(axis=0))
+    cand = limb_candidates(bm, pose, np.zeros(10), LIMBS[0], load_joint_limits())[::7]
+    score = _SubBodyScore(bm, pts, make_sub_body(bm, SCORE_VERTICES), Camera.from_meta(seq["meta"]["camera"]))
+    batch = score(cand, np.zeros(10), trans)
+    assert len(set(batch.tolist())) > 1
+    assert np.array_equal(batch, [score(p[None], np.zeros(10), trans)[0] for p in cand])

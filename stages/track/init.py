@@ -26,7 +26,7 @@ from stages.body.model import BodyModel
 from stages.seq.camera import Camera
 from stages.track.bodyfit import SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
-from stages.track.meshops import face_normals, vertex_normals, visible_vertex_mask
+from stages.track.meshops import face_normals, vertex_normals_batch, visible_vertex_masks
 from stages.track.refine import RefineParams, refine
 
 # The model faces the camera: subject's left -> camera +x, up -> camera -y, front -> camera -z.
@@ -205,12 +205,26 @@ class _SubBodyScore:
         out = np.full(len(poses), np.inf)
         for start in range(0, len(poses), SCORE_BATCH):  # posed in batches: bounded memory
             verts = self.model.forward(poses[start:start + SCORE_BATCH], betas, trans, vertex_ids=self.sub.ids).vertices
-            for k, v in enumerate(verts, start):
-                vis = v[visible_vertex_mask(v, self.sub.faces, vertex_normals(v, self.sub.faces))]
-                if len(vis):
-                    seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
-                    back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
+            masks = visible_vertex_masks(verts, self.sub.faces, vertex_normals_batch(verts, self.sub.faces))
+            # the points' nearest visible vertex (fit_residual): the nearer of the nearest among
+            # the vertices every pose of the batch shows in the same place (one query) and the
+            # nearest among the pose's others
+            common = np.all(verts == verts[:1], axis=(0, 2)) & masks.all(axis=0)
+            to_common = KDTree(verts[0][common]).query(self.points, k=1)[0] if common.any() else None
+            for k, (v, mask) in enumerate(zip(verts, masks), start):
+                vis = v[mask]
+                if not len(vis):
+                    continue
+                seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
+                back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
+                extra = mask & ~common
+                if to_common is None:
                     out[k] = fit_residual(self.points, vis) + back
+                    continue
+                d = to_common
+                if extra.any():
+                    d = np.minimum(d, KDTree(v[extra]).query(self.points, k=1, distance_upper_bound=0.5)[0])
+                out[k] = float(np.mean(np.minimum(d, 0.5))) + back  # fit_residual's cap
         return out
 
 

@@ -88,6 +88,99 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
     return n
 
 
+def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """:func:`vertex_normals` of K poses of one mesh at once, bit for bit the same.
+
+    Parameters
+    ----------
+    vertices : (K, N, 3) float, metres, camera frame
+    faces : (F, 3) int
+
+    Returns
+    -------
+    (K, N, 3) float64, unit (a vertex in no face: the unit vector toward the camera)
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise ValueError(f"vertices must be (K, N, 3), got {v.shape}")
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    K, N = v.shape[:2]
+    cross = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (K, F, 3)
+    norm = np.linalg.norm(cross, axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fn = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)
+    weighted = fn * (0.5 * norm)[..., None]
+    # one bincount over the batch: pose k's entries keep their order, so each sum is the same
+    idx = (f.ravel()[None, :] + N * np.arange(K)[:, None]).ravel()
+    acc = np.stack([np.bincount(idx, np.repeat(weighted[..., c], 3, axis=1).ravel(), minlength=K * N)
+                    for c in range(3)], axis=1).reshape(K, N, 3)
+    norm_v = np.linalg.norm(acc, axis=2)
+    dist = np.linalg.norm(v, axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        to_cam = np.where(dist[..., None] > 0, -v / dist[..., None], np.array([0.0, 0.0, -1.0]))
+        return np.where(norm_v[..., None] > 0, acc / norm_v[..., None], to_cam)
+
+
+def _first_hits(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """(R,) float32 distance from the camera centre along each unit direction (R, 3) float32
+    to the first face of the mesh (float32 vertices (N, 3), faces (G, 3)); inf for none."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32)))
+    rays = np.zeros((len(directions), 6), np.float32)
+    rays[:, 3:] = directions
+    return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+
+
+def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
+                         occlusion_tol_m: float = 0.01) -> np.ndarray:
+    """:func:`visible_vertex_mask` of K poses of one mesh at once.
+
+    The poses of a search differ in a few joints (one limb re-aimed), so most vertices sit
+    in the same place in every pose. The first hit along a ray is the nearer of the first
+    hits on two sets of faces, so the faces whose vertices do not move over the batch are
+    put in one ray-casting scene, built once, and only the faces that move in a scene per
+    pose: the same test as :func:`visible_vertex_mask` pose by pose, with most of its
+    cost (building the scene) paid once.
+
+    Parameters
+    ----------
+    vertices : (K, N, 3) float, metres, camera frame (the camera at the origin)
+    faces : (F, 3) int
+    normals : (K, N, 3) float, unit vertex normals
+    occlusion_tol_m : float, metres
+
+    Returns
+    -------
+    (K, N) bool
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise ValueError(f"vertices must be (K, N, 3), got {v.shape}")
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    K, N = v.shape[:2]
+    facing = np.einsum("kij,kij->ki", np.asarray(normals, dtype=np.float64), -v) > 0
+    if len(f) == 0 or not facing.any():
+        return facing
+    dist = np.linalg.norm(v, axis=2)
+    ask = facing & (dist > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        direction = (v / dist[..., None]).astype(np.float32)  # as visible_vertex_mask casts its rays
+    v32 = v.astype(np.float32)
+    still = np.all(v == v[:1], axis=(0, 2))  # (N,) the vertices every pose puts in the same place
+    still_faces = still[f].all(axis=1)
+    t_hit = np.full((K, N), np.inf, np.float32)
+    if still_faces.any():  # the faces that do not move: one scene, all poses' rays in one cast
+        kk, ii = np.nonzero(ask)
+        t_hit[kk, ii] = _first_hits(v32[0], f[still_faces], direction[kk, ii])
+    if not still_faces.all():
+        moving = f[~still_faces]
+        for k in range(K):
+            ii = np.flatnonzero(ask[k])
+            if len(ii):
+                t_hit[k, ii] = np.minimum(t_hit[k, ii], _first_hits(v32[k], moving, direction[k, ii]))
+    return ask & (t_hit >= dist - occlusion_tol_m)
+
+
 def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """(3F,) int64 keys i * base + j (i < j) of every face edge, and the base."""
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)

@@ -1,0 +1,49 @@
+"""meshops' batched normals and visibility: the same answers as pose by pose, bit for bit."""
+
+import numpy as np
+import trimesh
+
+from stages.track.meshops import vertex_normals, vertex_normals_batch, visible_vertex_mask, visible_vertex_masks
+
+
+def two_spheres(rng, k):
+    """K poses of one mesh (camera frame, metres): a big sphere 2 m away that stays put and a
+    small one in front of it, moved about from pose to pose (over and off the big one)."""
+    big = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    small = trimesh.creation.icosphere(subdivisions=2, radius=0.08)
+    faces = np.r_[big.faces, small.faces + len(big.vertices)]
+    poses = []
+    for i in range(k):
+        at = [rng.uniform(-0.45, 0.45), rng.uniform(-0.3, 0.3), 1.5] if i else [0.0, 0.0, 1.5]
+        poses.append(np.r_[big.vertices + [0.0, 0.0, 2.0], small.vertices + at])
+    return np.stack(poses), faces, len(big.vertices)
+
+
+def test_batched_normals_and_visibility_equal_the_single_pose_ones():
+    rng = np.random.default_rng(0)
+    v, f, n_big = two_spheres(rng, 12)
+    normals = vertex_normals_batch(v, f)
+    single = np.stack([vertex_normals(p, f) for p in v])
+    assert np.array_equal(normals, single)
+    masks = visible_vertex_masks(v, f, normals)
+    assert np.array_equal(masks, np.stack([visible_vertex_mask(p, f, n) for p, n in zip(v, single)]))
+    # pose 0 puts the small sphere on the camera's axis, in front of the big one: the big
+    # sphere's vertices behind it are hidden, and the ones beside it are not
+    big = v[0, :n_big]
+    behind = np.abs(big[:, :2]).max(axis=1) < 0.03
+    beside = (np.abs(big[:, 0]) > 0.15) & (big[:, 2] < 2.0 - 0.2)
+    assert behind.any() and beside.any()
+    assert not masks[0, :n_big][behind].any()
+    assert masks[0, :n_big][beside].all()
+    assert 0 < masks[1:, :n_big].sum() and len({m.tobytes() for m in masks[:, :n_big]}) > 1  # it hid different parts
+
+
+def test_batched_visibility_with_nothing_or_everything_moving():
+    rng = np.random.default_rng(1)
+    v, f, _ = two_spheres(rng, 3)
+    same = np.repeat(v[:1], 4, axis=0)  # every pose alike: one scene for all
+    masks = visible_vertex_masks(same, f, vertex_normals_batch(same, f))
+    assert np.array_equal(masks, np.repeat(visible_vertex_mask(v[0], f, vertex_normals(v[0], f))[None], 4, axis=0))
+    moved = v + rng.normal(0.0, 0.01, size=(len(v), 1, 3))  # every vertex moves: a scene per pose
+    masks = visible_vertex_masks(moved, f, vertex_normals_batch(moved, f))
+    assert np.array_equal(masks, np.stack([visible_vertex_mask(p, f, vertex_normals(p, f)) for p in moved]))
