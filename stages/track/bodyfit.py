@@ -19,6 +19,8 @@ from stages.track.meshops import vertex_normals, visible_vertex_mask
 
 IN_VIEW_MARGIN_PX = 2.0  # in_view: a body vertex this near the image border is taken as cut off
 
+FIT_CAP_M = 0.5  # fit_residual's cap on one point's distance, metres: a point far off counts this much
+
 
 @dataclass(frozen=True)
 class SubBody:
@@ -85,7 +87,7 @@ def in_view(camera, points: np.ndarray, margin_px: float = IN_VIEW_MARGIN_PX) ->
             & (uv[:, 1] >= margin_px) & (uv[:, 1] <= camera.height - 1 - margin_px))
 
 
-def fit_residual(cloud_points: np.ndarray, body_points: np.ndarray, max_m: float = 0.5) -> float:
+def fit_residual(cloud_points: np.ndarray, body_points: np.ndarray, max_m: float = FIT_CAP_M) -> float:
     """Mean distance (metres) from each cloud point to its nearest body point, capped at ``max_m``.
 
     cloud_points : (P, 3) float, body_points : (V, 3) float (the visible body vertices)

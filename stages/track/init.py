@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel
 from stages.seq.camera import Camera
-from stages.track.bodyfit import SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
+from stages.track.bodyfit import FIT_CAP_M, SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
 from stages.track.meshops import face_normals, vertex_normals_batch, visible_vertex_masks
 from stages.track.refine import RefineParams, refine
@@ -133,7 +133,7 @@ def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, ca
     body, _ = posed_mesh(model, pose, betas, trans)
     vis = body.vertices[visible_ids(body)]
     seen = vis if camera is None else vis[in_view(camera, vis)]
-    back = fit_residual(seen, pts) if len(seen) else 0.5  # none in view: the cap, as _SubBodyScore
+    back = fit_residual(seen, pts) if len(seen) else FIT_CAP_M  # none in view: the cap, as _SubBodyScore
     return fit_residual(pts, vis) + back
 
 
@@ -216,15 +216,15 @@ class _SubBodyScore:
                 if not len(vis):
                     continue
                 seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
-                back = float(np.minimum(self.tree.query(seen, k=1)[0], 0.5).mean()) if len(seen) else 0.5
+                back = float(np.minimum(self.tree.query(seen, k=1)[0], FIT_CAP_M).mean()) if len(seen) else FIT_CAP_M
                 extra = mask & ~common
                 if to_common is None:
                     out[k] = fit_residual(self.points, vis) + back
                     continue
                 d = to_common
                 if extra.any():
-                    d = np.minimum(d, KDTree(v[extra]).query(self.points, k=1, distance_upper_bound=0.5)[0])
-                out[k] = float(np.mean(np.minimum(d, 0.5))) + back  # fit_residual's cap
+                    d = np.minimum(d, KDTree(v[extra]).query(self.points, k=1, distance_upper_bound=FIT_CAP_M)[0])
+                out[k] = float(np.mean(np.minimum(d, FIT_CAP_M))) + back  # as fit_residual
         return out
 
 

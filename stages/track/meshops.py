@@ -70,18 +70,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
     vector toward the camera, -p / |p| (or +z... -z when p is the origin: (0, 0, -1)).
     """
     v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    fn, area = face_normals(v, f)
-    weighted = fn * area[:, None]
-    idx = f.ravel()
-    acc = np.stack(
-        [np.bincount(idx, np.repeat(weighted[:, k], 3), minlength=len(v)) for k in range(3)], axis=1
-    )
-    norm = np.linalg.norm(acc, axis=1)
-    dist = np.linalg.norm(v, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        to_cam = np.where(dist[:, None] > 0, -v / dist[:, None], np.array([0.0, 0.0, -1.0]))
-        n = np.where(norm[:, None] > 0, acc / norm[:, None], to_cam)
+    n = vertex_normals_batch(v[None], faces)[0]
     if toward_camera:
         flip = np.einsum("ij,ij->i", n, v) > 0
         n = np.where(flip[:, None], -n, n)
@@ -89,7 +78,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
 
 
 def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """:func:`vertex_normals` of K poses of one mesh at once, bit for bit the same.
+    """:func:`vertex_normals` of K poses of one mesh at once (each pose's sums in the order
+    a single pose's take, so bit for bit the same).
 
     Parameters
     ----------
@@ -296,20 +286,5 @@ def visible_vertex_mask(
     (N,) bool
     """
     v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    facing = np.einsum("ij,ij->i", np.asarray(normals, dtype=np.float64), -v) > 0
-    if len(f) == 0 or not facing.any():
-        return facing
-    dist = np.linalg.norm(v, axis=1)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32))
-    )
-    idx = np.flatnonzero(facing & (dist > 0))
-    rays = np.empty((len(idx), 6), np.float32)
-    rays[:, :3] = 0.0
-    rays[:, 3:] = v[idx] / dist[idx, None]
-    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    visible = np.zeros(len(v), bool)
-    visible[idx] = t_hit >= dist[idx] - occlusion_tol_m
-    return visible
+    return visible_vertex_masks(v[None], faces, np.asarray(normals, dtype=np.float64)[None],
+                                occlusion_tol_m=occlusion_tol_m)[0]
