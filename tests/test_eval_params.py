@@ -24,7 +24,8 @@ def _tracked(model_arrays, T, rng, vary_betas=False):
                       "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t),
                       "heading_margin": np.array(1.25 if t == 0 else np.nan),
                       "leftover_px": np.array(7 * t, np.int64),
-                      **({"init_lookahead_m": np.array([0.016, 0.015, 0.017]), "init_start": np.array(1)}
+                      **({"init_lookahead_m": np.array([0.016, 0.015, 0.017]), "init_start": np.array(1),
+                          "init_lookahead_from": np.array([0, 0, 1]), "init_lookahead_kind": np.array([0, 2, 0])}
                          if t == 0 else {})})
         body.append(Mesh(out.vertices[0], bm.faces))
     return state, body
@@ -51,6 +52,9 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     assert p["heading_margin"].shape == () and float(p["heading_margin"]) == 1.25  # frame 0's
     np.testing.assert_array_equal(p["init_lookahead_m"], [0.016, 0.015, 0.017])
     assert p["init_start"].shape == () and int(p["init_start"]) == 1
+    np.testing.assert_array_equal(p["init_lookahead_from"], [0, 0, 1])
+    np.testing.assert_array_equal(p["init_lookahead_kind"], [0, 2, 0])
+    assert p["init_lookahead_from"].dtype == np.int64 and p["init_lookahead_kind"].dtype == np.int64
     assert ("frame_betas" in p) == vary_betas
     betas = p["frame_betas"] if vary_betas else p["betas"]
     out = BodyModel.from_arrays(model).forward(p["poses"], betas, p["trans"])
@@ -63,9 +67,11 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
 def test_params_without_a_judged_start_say_so():
     model = make_toy_model()
     state, _ = _tracked(model, 2, np.random.default_rng(3), False)
-    del state[0]["init_lookahead_m"], state[0]["init_start"]  # markers.json, or a one-frame slice
+    for key in ("init_lookahead_m", "init_start", "init_lookahead_from", "init_lookahead_kind"):
+        del state[0][key]  # markers.json, or a one-frame slice
     p = params.run(params.ExportParamsParams(), state=state, meta={"fps": 30.0}, model=model)["params"]
     assert p["init_lookahead_m"].shape == (0,) and int(p["init_start"]) == -1
+    assert p["init_lookahead_from"].shape == (0,) and p["init_lookahead_kind"].shape == (0,)
 
 
 def test_model_tag_names_the_model_and_hashes_its_content():

@@ -168,10 +168,16 @@ def test_report_names_unreadable_exports_instead_of_failing(tmp_path):
     assert page.count("unreadable export") == 3 and "render.png: not a PNG file (6 bytes)" in page
 
 
-def test_start_line_names_the_kept_start_and_the_others():
+def test_start_line_names_the_kept_candidate_and_the_others():
+    page = report.start_html({"params": {"init_lookahead_m": np.array([0.01612, 0.01549, 0.01694, 0.0152]),
+                                         "init_lookahead_from": np.array([0, 0, 1, 2]),
+                                         "init_lookahead_kind": np.array([0, 2, 0, 0]), "init_start": np.array(1)}})
+    assert "4 candidates from 3 starts" in page
+    assert "kept candidate 1, start 0's limb runner-up (mean residual 15.49 mm; the others 16.12, 16.94, 15.20 mm)" in page
+    # a params.npz from before the rivals: one candidate per start
     page = report.start_html({"params": {"init_lookahead_m": np.array([0.01612, 0.01549, 0.01694]),
                                          "init_start": np.array(1)}})
-    assert "3 starts" in page and "kept start 1 (mean residual 15.49 mm; the others 16.12, 16.94 mm)" in page
+    assert "3 candidates from 3 starts" in page and "kept candidate 1, start 1's fit (mean residual 15.49 mm" in page
     assert report.start_html({"params": {"init_lookahead_m": np.zeros(0), "init_start": np.array(-1)}}) == ""
     assert report.start_html({"params": {}}) == "" and report.start_html({}) == ""
 

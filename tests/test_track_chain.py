@@ -162,39 +162,54 @@ def test_start_clouds_sample_frame_0_several_ways(default_model_arrays):
     assert chain.start_clouds(tri["mesh_sub"], None, (2400, 1700)) == [tri["mesh_sub"]]
 
 
-def test_frame_0_keeps_the_start_whose_next_frames_fit_best(default_model_arrays, monkeypatch):
-    """The choice itself, with stand-ins for the fits: start 1 tracks best; start 2 ends in
-    start 0's fit (tracked once, scored alike); the kept residual is measured on frame 0's cloud."""
+def test_frame_0_keeps_the_candidate_whose_next_frames_fit_best(default_model_arrays, monkeypatch):
+    """The choice itself, with stand-ins for the fits: start 0 offers its fit and a limb
+    runner-up, which tracks best; start 2 ends in start 0's fit (tracked once, scored alike);
+    the kept residual is measured on frame 0's cloud."""
     bm = BodyModel.from_arrays(default_model_arrays)
     rng = np.random.default_rng(0)
     clouds = [Mesh(rng.normal(size=(50, 3)) * 0.2 + [0, 0, 2.5], np.zeros((0, 3), np.int32)) for _ in range(4)]
     starts = [clouds[0], Mesh(clouds[0].vertices + 0.001, clouds[0].faces), Mesh(clouds[0].vertices - 0.001, clouds[0].faces)]
-    fit_of = {id(starts[0]): 0.0, id(starts[1]): 0.2, id(starts[2]): 0.0}
+    fits_of = {id(starts[0]): ((chain.KEPT, 0.0), (chain.LIMB_RUNNER_UP, 0.3)), id(starts[1]): ((chain.KEPT, 0.2),),
+               id(starts[2]): ((chain.KEPT, 0.0),)}
     tracked = []
 
-    def fake_initial(model, cloud, markers, frame, params, view=None, camera=None):
-        pose = np.zeros(72)
-        pose[3] = fit_of[id(cloud)]
-        return chain._state(pose, np.zeros(10), np.array([0, 0, 2.5]), np.zeros((24, 3)), 0.05, [0.05], False,
-                            len(cloud.vertices), heading_margin=1.3)
+    def fake_candidates(model, cloud, frame, params, view=None, camera=None, rivals=False):
+        out = []
+        for kind, a in fits_of[id(cloud)][:None if rivals else 1]:
+            pose = np.zeros(72)
+            pose[3] = a
+            out.append((kind, chain._state(pose, np.zeros(10), np.array([0, 0, 2.5]), np.zeros((24, 3)), 0.05,
+                                           [0.05], False, len(cloud.vertices), heading_margin=1.3 + a)))
+        return out
 
     def fake_track(model, prev, cloud_prev, cloud, aligned, params=None, view=None):
         tracked.append((float(prev["pose"][3]), aligned))
-        r = 0.02 - 0.05 * float(prev["pose"][3]) + 0.001 * len(tracked)  # start 1 (pose 0.2) fits best
+        r = 0.02 - 0.05 * float(prev["pose"][3]) + 0.001 * len(tracked)  # the larger pose[3], the better
         return chain._state(prev["pose"], prev["betas"], prev["trans"], prev["joints"], r, [r], False, 50)
 
-    monkeypatch.setattr(chain, "initial_frame", fake_initial)
+    monkeypatch.setattr(chain, "automatic_candidates", fake_candidates)
     monkeypatch.setattr(chain, "track_frame", fake_track)
     state = chain.initial_frame_ahead(bm, starts, clouds, ["a0", "a1", "a2", "a3"], [None] * 4, 0, chain.TrackParams())
-    assert len(tracked) == 6 and [a for _, a in tracked] == ["a1", "a2", "a3"] * 2  # two distinct fits, 3 frames each
+    assert len(tracked) == 9 and [a for _, a in tracked] == ["a1", "a2", "a3"] * 3  # three distinct fits, 3 frames each
     r = state["init_lookahead_m"]
-    assert r.shape == (3,) and r[0] == r[2] and int(state["init_start"]) == int(np.argmin(r)) == 1
-    assert state["pose"][3] == 0.2 and float(state["heading_margin"]) == 1.3
+    assert r.shape == (4,) and r[0] == r[3] and int(state["init_start"]) == int(np.argmin(r)) == 1
+    np.testing.assert_array_equal(state["init_lookahead_from"], [0, 0, 1, 2])
+    np.testing.assert_array_equal(state["init_lookahead_kind"], [chain.KEPT, chain.LIMB_RUNNER_UP, chain.KEPT, chain.KEPT])
+    assert state["pose"][3] == 0.3 and float(state["heading_margin"]) == 1.6  # the runner-up's own margin
+    # without rivals: one candidate per start, start 1 fits best
+    tracked.clear()
+    plain = chain.initial_frame_ahead(bm, starts, clouds, ["a0", "a1", "a2", "a3"], [None] * 4, 0,
+                                      replace(chain.TrackParams(), init_lookahead_rivals=False))
+    assert len(tracked) == 6 and int(plain["init_start"]) == 1 and plain["pose"][3] == 0.2
+    np.testing.assert_array_equal(plain["init_lookahead_from"], [0, 1, 2])
     # better by less than the gain: a tie, frame 0's own cloud keeps it
+    rp = plain["init_lookahead_m"]
     tracked.clear()
     tie = chain.initial_frame_ahead(bm, starts, clouds, ["a0", "a1", "a2", "a3"], [None] * 4, 0,
-                                    replace(chain.TrackParams(), init_lookahead_gain=1 - 1.01 * (1 - r[1] / r[0])))
-    assert int(tie["init_start"]) == 0 and tie["pose"][3] == 0.0 and np.array_equal(tie["init_lookahead_m"], r)
+                                    replace(chain.TrackParams(), init_lookahead_rivals=False,
+                                            init_lookahead_gain=1 - 1.01 * (1 - rp[1] / rp[0])))
+    assert int(tie["init_start"]) == 0 and tie["pose"][3] == 0.0 and np.array_equal(tie["init_lookahead_m"], rp)
     body = bm.forward(state["pose"], state["betas"], state["trans"])
     from stages.track.bodyfit import fit_residual, posed_mesh, visible_ids
     b, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
@@ -225,15 +240,16 @@ def test_automatic_first_frame_through_run_is_judged_by_the_frames_after_it(defa
                          aligned=aligned[0], state_prev=None, frame=0, depth=tris[0]["depth"], meta=meta, **kw)["state"]
 
     state = first(None, **heads)
-    r = state["init_lookahead_m"]
+    r, froms, kinds = state["init_lookahead_m"], state["init_lookahead_from"], state["init_lookahead_kind"]
     k = int(state["init_start"])
-    assert r.shape == (3,) and np.all(r > 0) and np.all(r < 0.03)
+    assert len(r) >= 3 and len(froms) == len(kinds) == len(r) and set(froms.tolist()) == {0, 1, 2}
+    assert np.all(r > 0) and np.all(r < 0.05) and int(kinds[0]) == chain.KEPT and int(froms[0]) == 0
     assert k == (int(np.argmin(r)) if r.min() < params.init_lookahead_gain * r[0] else 0)
     bm = BodyModel.from_arrays(default_model_arrays)
-    kept = chain.start_clouds(tris[0]["mesh_sub"], tris[0]["mesh"], params.init_start_vertices)[int(state["init_start"])]
+    kept = chain.start_clouds(tris[0]["mesh_sub"], tris[0]["mesh"], params.init_start_vertices)[int(froms[k])]
     view = depth_view(tris[0]["depth"]["depth_mm"], meta["camera"])
-    own = chain.initial_frame(bm, kept, None, 0, params, view, Camera.from_meta(meta["camera"]))
-    np.testing.assert_array_equal(state["pose"], own["pose"])
+    own = dict(chain.automatic_candidates(bm, kept, 0, params, view, Camera.from_meta(meta["camera"]), rivals=True))
+    np.testing.assert_array_equal(state["pose"], own[int(kinds[k])]["pose"])  # (own[KEPT] is initial_frame's)
     err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
     assert err < 0.08
     with_markers = first(seq["markers"], **heads)

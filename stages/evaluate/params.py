@@ -86,9 +86,12 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
      "joints": (T, 24, 3) float64, "mocap_framerate": () float64, "model": () str,
      "flagged": (T,) bool, "residual_m": (T,) float64, "heading_margin": () float64,
      "leftover_px": (T,) int64 (the segmentation leftovers triangulate dropped; 0 when the
-     state does not say), "init_lookahead_m": (S,) float64 (an automatic frame 0 judged by
-     the frames after it: each start's mean residual over them, metres; (0,) otherwise),
-     "init_start": () int64 (the kept start; -1 without), ["frame_betas": (T, 10) float64]}
+     state does not say), "init_lookahead_m": (C,) float64 (an automatic frame 0 judged by
+     the frames after it: each candidate's mean residual over them, metres; (0,) otherwise),
+     "init_lookahead_from": (C,) int64 (the start each candidate was fitted from),
+     "init_lookahead_kind": (C,) int64 (0 the start's fit, 1 its other told heading, 2 its
+     limb runner-up), "init_start": () int64 (the kept candidate; -1 without),
+     ["frame_betas": (T, 10) float64]}
     """
     if len(state) == 0:
         raise ValueError("export_params: state has 0 frames")
@@ -107,6 +110,8 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
         "heading_margin": np.array(float(np.asarray(state[0].get("heading_margin", np.nan))), np.float64),
         "leftover_px": np.array([int(np.asarray(s.get("leftover_px", 0))) for s in state], np.int64),
         "init_lookahead_m": np.asarray(state[0].get("init_lookahead_m", np.zeros(0)), np.float64).reshape(-1),
+        "init_lookahead_from": np.asarray(state[0].get("init_lookahead_from", np.zeros(0)), np.int64).reshape(-1),
+        "init_lookahead_kind": np.asarray(state[0].get("init_lookahead_kind", np.zeros(0)), np.int64).reshape(-1),
         "init_start": np.array(int(np.asarray(state[0].get("init_start", -1))), np.int64),
     }
     if not np.array_equal(betas, np.broadcast_to(betas[0], betas.shape)):

@@ -30,7 +30,7 @@ import numpy as np
 from runner.codec import atomic_write_bytes
 from stages.evaluate.svgplot import Series, line_plot
 from stages.evaluate.style import PAGE_CSS, PAGE_SCRIPT
-from stages.track.chain import HEADING_WARN_MARGIN, heading_words
+from stages.track.chain import CANDIDATE_WORDS, HEADING_WARN_MARGIN, heading_words
 
 KEYS = ("95", "75", "50")
 COLORS = {"95": "#d62728", "75": "#1f4fd6", "50": "#c000c0", "drift": "#222222"}
@@ -241,8 +241,9 @@ def leftovers_html(export: Mapping[str, Any]) -> str:
 
 def start_html(export: Mapping[str, Any]) -> str:
     """Frame 0's automatic start judged by the frames after it (params.npz's
-    ``init_lookahead_m`` and ``init_start``): which start was kept and how the others
-    fitted; nothing without it (markers.json, a one-frame slice, or turned off)."""
+    ``init_lookahead_m``, ``init_lookahead_from``, ``init_lookahead_kind`` and
+    ``init_start``): which candidate was kept and how the others fitted; nothing without it
+    (markers.json, a one-frame slice, or turned off)."""
     p = export.get("params")
     if p is None or "init_lookahead_m" not in p:
         return ""
@@ -250,9 +251,16 @@ def start_html(export: Mapping[str, Any]) -> str:
     if len(r) < 2:
         return ""
     k = int(np.asarray(p.get("init_start", np.argmin(r))))
+    froms = np.asarray(p.get("init_lookahead_from", np.arange(len(r))), np.int64).reshape(-1)
+    kinds = np.asarray(p.get("init_lookahead_kind", np.zeros(len(r))), np.int64).reshape(-1)
+    if len(froms) != len(r) or len(kinds) != len(r):  # an older params.npz: one candidate per start
+        froms, kinds = np.arange(len(r)), np.zeros(len(r), np.int64)
+    starts = len(set(froms.tolist()))
+    what = CANDIDATE_WORDS.get(int(kinds[k]), "candidate")
     others = ", ".join(f"{1e3 * x:.2f}" for i, x in enumerate(r) if i != k)
-    return (f"<p>frame 0: {len(r)} starts (the cloud sampled {len(r)} ways) tracked over the next frames; kept "
-            f"start {k} (mean residual {1e3 * r[k]:.2f} mm; the others {html.escape(others)} mm)</p>")
+    return (f"<p>frame 0: {len(r)} candidates from {starts} starts (the cloud sampled {starts} ways) tracked over "
+            f"the next frames; kept candidate {k}, start {int(froms[k])}'s {html.escape(what)} (mean residual "
+            f"{1e3 * r[k]:.2f} mm; the others {html.escape(others)} mm)</p>")
 
 
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:

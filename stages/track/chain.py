@@ -135,6 +135,12 @@ class TrackParams:
         the cloud, and neither residual of frame 0 itself tells the better start; the frames
         after it do (docs/tracking.md, "Frame 0 judged by the frames after it"). 0 frames or
         no other decimation turns it off; the wires bound how far it can look
+    init_lookahead_rivals : with the look ahead, each start also offers its other told
+        heading's fit and the limb search's runner-up (the best refined limb hypothesis it
+        did not keep), each after the shape restarts; all are tracked ahead and judged
+        alike (a rival of start 0 too needs ``init_lookahead_gain``). The runner-up often
+        ends in a basin the kept fit's frame-0 residual cannot tell from its own
+        (docs/tracking.md)
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
@@ -186,6 +192,7 @@ class TrackParams:
     init_lookahead_frames: int = 5
     init_start_vertices: tuple[int, ...] = (2400, 1700)
     init_lookahead_gain: float = 0.98
+    init_lookahead_rivals: bool = True
 
     def __post_init__(self) -> None:
         if self.init_lookahead_frames < 0:
@@ -453,6 +460,16 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     say nothing).
 
     Returns pose (72,), betas (10,), trans (3,) and the two-sided residual (m)."""
+    return _initial_limbs_and_runner_up(model, pts, pose, betas, trans, params, view, fs_ids, camera)[0]
+
+
+def _initial_limbs_and_runner_up(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
+                                 view: DepthView | None = None, fs_ids: np.ndarray | None = None,
+                                 camera: Camera | None = None) -> tuple:
+    """:func:`_initial_limbs`' fit, and its runner-up: the refined limb hypothesis ranked
+    second in the last round that re-aimed a limb, or the best one of a round that did not
+    (it fitted, but not clearly better), as (pose, betas, trans, two-sided residual); None
+    without hypotheses."""
     if fs_ids is None:
         fs_ids = _init_fs_ids(model, params, view)
     if camera is None and view is not None:
@@ -466,15 +483,21 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
     # limb where that fits better, refine again, keep it when the two-sided residual falls
     # clearly
     score = track_init.two_sided_residual(model, pts, pose, betas, trans, camera)
+    runner_up = None
     for _ in range(params.init_limb_rounds):
         hyps = track_init.limb_hypotheses(model, pts, pose, betas, trans, params.init_limb_per_limb, camera=camera)
         if not hyps:
             break
         fits = [full(h, betas, trans) for h in hyps]
         scores = [track_init.two_sided_residual(model, pts, *c, camera) for c in fits]
-        k = int(np.argmin(scores))
+        order = np.argsort(scores, kind="stable")
+        k = int(order[0])
         if not scores[k] < params.init_limb_gain * score:
+            if runner_up is None:  # it fitted, but not clearly better than the kept pose
+                runner_up = (*fits[k], scores[k])
             break
+        if len(order) > 1:
+            runner_up = (*fits[int(order[1])], scores[int(order[1])])
         (pose, betas, trans), score = fits[k], scores[k]
     # a limb hidden behind the body (side-on) takes its seen twin's mirror image, kept
     # when the points do not say otherwise (the refined two-sided residual rises by at
@@ -485,7 +508,7 @@ def _initial_limbs(model: BodyModel, pts: np.ndarray, pose, betas, trans, params
         cand_score = track_init.two_sided_residual(model, pts, *cand, camera)
         if cand_score <= params.init_mirror_tolerance * score:
             (pose, betas, trans), score = cand, cand_score
-    return pose, betas, trans, score
+    return (pose, betas, trans, score), runner_up
 
 
 def _shape_restarts(model: BodyModel, pts: np.ndarray, pose, betas, trans, params: TrackParams,
@@ -529,41 +552,71 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     default the view's): the automatic fits are compared without the body parts that fall
     outside its image (a subject standing close, cut off by the image border).
     """
-    if camera is None and view is not None:
-        camera = view.camera
+    if markers is None or int(markers.get("frame", 0)) != frame:
+        return automatic_candidates(model, cloud, frame, params, view, camera)[0][1]
     pts = np.asarray(cloud.vertices, np.float64)
-    from_markers = markers is not None and int(markers.get("frame", 0)) == frame
-    margin = float("nan")
-    if from_markers:
-        pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
-        pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
-                                     iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
-    else:
-        finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
-                                                   max_pair_m=params.init_max_pair_m, heading=params.init_heading,
-                                                   camera=camera)
-        # init_pick_final: the heading whose fit ends lower after the limb search. Without the
-        # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
-        # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading
-        # (docs/tracking.md)
-        fs_ids = _init_fs_ids(model, params, view)
-        fits = [_initial_limbs(model, pts, *f, params, view, fs_ids, camera) for f in finalists]
-        if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][3] < fits[0][3]:
-            fits = fits[::-1]
-        pose, betas, trans, score = fits[0]
-        if len(fits) > 1 and facing(fits[0][0]) @ facing(fits[1][0]) < 0:
-            # the two fits still face opposite ways (they may also end in one basin: no rival)
-            margin = float(fits[1][3] / score) if score > 0 else float("inf")
-            if margin < params.heading_warn_margin:
-                log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
-                            "back may be swapped (track.init_heading 'facing' or 'away', or a markers.json for "
-                            "this frame, settles it)", frame, heading_words(margin))
-        # the heading is decided (and its margin measured) before: restarts of the shape
-        # could make a wrong heading's fit the better one (a back view fitted facing)
-        pose, betas, trans = _shape_restarts(model, pts, pose, betas, trans, params, view, fs_ids)
+    pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
+    pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
+                                 iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
+    return _frame0_state(model, pts, pose, betas, trans, float("nan"))
+
+
+def _frame0_state(model: BodyModel, pts: np.ndarray, pose, betas, trans, margin: float) -> dict:
+    """A first frame's state: the fit's residual on the cloud ``pts`` (P, 3) and ``margin``."""
     body, joints = posed_mesh(model, pose, betas, trans)
     residual = fit_residual(pts, body.vertices[visible_ids(body)])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
+
+
+KEPT, OTHER_HEADING, LIMB_RUNNER_UP = 0, 1, 2  # what a frame-0 candidate is (automatic_candidates)
+CANDIDATE_WORDS = {KEPT: "fit", OTHER_HEADING: "other told heading", LIMB_RUNNER_UP: "limb runner-up"}
+
+
+def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: TrackParams,
+                         view: DepthView | None = None, camera: Camera | None = None,
+                         rivals: bool = False) -> list[tuple[int, dict]]:
+    """Frame 0's automatic fit (:func:`initial_frame` without markers) first, as (KEPT, state);
+    with ``rivals``, then (OTHER_HEADING, state) the other told heading's fit after its limb
+    search, and (LIMB_RUNNER_UP, state) the limb search's runner-up
+    (:func:`_initial_limbs_and_runner_up`), when there are such, each after its own shape
+    restarts. Each state's ``heading_margin`` is the other told heading's two-sided residual
+    over its own (NaN as :func:`initial_frame` says)."""
+    if camera is None and view is not None:
+        camera = view.camera
+    pts = np.asarray(cloud.vertices, np.float64)
+    finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
+                                               max_pair_m=params.init_max_pair_m, heading=params.init_heading,
+                                               camera=camera)
+    # init_pick_final: the heading whose fit ends lower after the limb search. Without the
+    # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
+    # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading
+    # (docs/tracking.md)
+    fs_ids = _init_fs_ids(model, params, view)
+    fits = [_initial_limbs_and_runner_up(model, pts, *f, params, view, fs_ids, camera) for f in finalists]
+    if params.init_pick_final and view is not None and len(fits) > 1 and fits[1][0][3] < fits[0][0][3]:
+        fits = fits[::-1]
+
+    def margin_of(fit: tuple, other: tuple | None) -> float:
+        # the two fits still face opposite ways (they may also end in one basin: no rival)
+        if other is None or facing(fit[0]) @ facing(other[0]) >= 0:
+            return float("nan")
+        return float(other[3] / fit[3]) if fit[3] > 0 else float("inf")
+
+    kept, other = fits[0][0], fits[1][0] if len(fits) > 1 else None
+    margin = margin_of(kept, other)
+    if margin < params.heading_warn_margin:
+        log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
+                    "back may be swapped (track.init_heading 'facing' or 'away', or a markers.json for "
+                    "this frame, settles it)", frame, heading_words(margin))
+    out = [(KEPT, kept, margin)]
+    if rivals and other is not None:
+        out.append((OTHER_HEADING, other, margin_of(other, kept)))
+    if rivals and fits[0][1] is not None:
+        out.append((LIMB_RUNNER_UP, fits[0][1], margin_of(fits[0][1], other)))
+    # the heading is decided (and its margin measured) before: restarts of the shape
+    # could make a wrong heading's fit the better one (a back view fitted facing)
+    return [(kind, _frame0_state(model, pts, *_shape_restarts(model, pts, *fit[:3], params, view, fs_ids), m))
+            for kind, fit, m in out]
 
 
 def start_clouds(cloud: Mesh, full: Mesh | None, counts: tuple[int, ...]) -> list[Mesh]:
@@ -582,12 +635,13 @@ def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh]
     """Frame 0 without markers, judged by the frames after it.
 
     Each of ``starts`` (:func:`start_clouds`: frame 0's cloud first) gets its automatic fit
-    (:func:`initial_frame`); each distinct fit is tracked over ``clouds[1:]`` by
-    :func:`track_frame` (``aligned[t]``, ``views[t]`` as the chain gets them at frame t), and
-    the start whose tracked frames have the lowest mean residual is kept (another than
-    ``starts[0]`` only when under ``init_lookahead_gain`` x its mean residual). A fit that fell
-    in the wrong basin (a limb or the head turned where one view cannot tell) explains
-    frame 0 about as well as the right one, but fits worse as the subject moves.
+    and, with ``init_lookahead_rivals``, its rivals (:func:`automatic_candidates`); each
+    distinct candidate is tracked over ``clouds[1:]`` by :func:`track_frame` (``aligned[t]``,
+    ``views[t]`` as the chain gets them at frame t), and the one whose tracked frames have
+    the lowest mean residual is kept (another than ``starts[0]``'s own fit only when under
+    ``init_lookahead_gain`` x its mean residual). A fit that fell in the wrong basin (a limb
+    or the head turned where one view cannot tell) explains frame 0 about as well as the
+    right one, but fits worse as the subject moves.
 
     Parameters
     ----------
@@ -598,20 +652,25 @@ def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh]
 
     Returns
     -------
-    the kept start's state (:func:`initial_frame`), its residual measured on ``clouds[0]``,
-    plus ``init_lookahead_m`` (len(starts),) each start's mean residual over the frames
-    ahead (metres), and ``init_start`` () the kept start's index
+    the kept candidate's state, its residual measured on ``clouds[0]``, plus
+    ``init_lookahead_m`` (C,) each candidate's mean residual over the frames ahead (metres),
+    ``init_lookahead_from`` (C,) int64 the start it was fitted from, ``init_lookahead_kind``
+    (C,) int64 what it is (KEPT, OTHER_HEADING, LIMB_RUNNER_UP), and ``init_start`` () int64
+    the kept candidate's index (0: start 0's own fit)
     """
-    fits, of_start = [], []
-    for cloud in starts:
-        st = initial_frame(model, cloud, None, frame, params, views[0], camera)
-        same = [i for i, o in enumerate(fits) if np.array_equal(o["pose"], st["pose"])
-                and np.array_equal(o["betas"], st["betas"]) and np.array_equal(o["trans"], st["trans"])]
-        if same:
-            of_start.append(same[0])
-            continue
-        of_start.append(len(fits))
-        fits.append(st)
+    fits, of_cand, froms, kinds = [], [], [], []
+    for i, cloud in enumerate(starts):
+        for kind, st in automatic_candidates(model, cloud, frame, params, views[0], camera,
+                                             rivals=params.init_lookahead_rivals):
+            froms.append(i)
+            kinds.append(kind)
+            same = [j for j, o in enumerate(fits) if np.array_equal(o["pose"], st["pose"])
+                    and np.array_equal(o["betas"], st["betas"]) and np.array_equal(o["trans"], st["trans"])]
+            if same:
+                of_cand.append(same[0])
+                continue
+            of_cand.append(len(fits))
+            fits.append(st)
     ahead = []
     for st in fits:
         prev, res = st, []
@@ -619,20 +678,19 @@ def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh]
             prev = track_frame(model, prev, clouds[t - 1], clouds[t], aligned[t], params, views[t])
             res.append(float(prev["residual_m"]))
         ahead.append(float(np.mean(res)) if res else 0.0)
-    per_start = np.array([ahead[i] for i in of_start], np.float64)
-    k = int(np.argmin(per_start))
-    if not per_start[k] < params.init_lookahead_gain * per_start[0]:
+    per_cand = np.array([ahead[i] for i in of_cand], np.float64)
+    k = int(np.argmin(per_cand))
+    if not per_cand[k] < params.init_lookahead_gain * per_cand[0]:
         k = 0
-    st = fits[of_start[k]]
+    st = fits[of_cand[k]]
     pts = np.asarray(clouds[0].vertices, np.float64)
-    body, joints = posed_mesh(model, st["pose"], st["betas"], st["trans"])
-    residual = fit_residual(pts, body.vertices[visible_ids(body)])
-    state = _state(st["pose"], st["betas"], st["trans"], joints, residual, [residual], False, len(pts),
-                   heading_margin=float(st["heading_margin"]))
-    if len(per_start) > 1:
-        log.info("frame %d: %d starts tracked %d frames ahead, mean residual %s mm; kept start %d", frame,
-                 len(per_start), len(clouds) - 1, " / ".join(f"{1e3 * r:.2f}" for r in per_start), k)
-    return {**state, "init_lookahead_m": per_start, "init_start": np.asarray(k, np.int64)}
+    state = _frame0_state(model, pts, st["pose"], st["betas"], st["trans"], float(st["heading_margin"]))
+    if len(per_cand) > 1:
+        log.info("frame %d: %d candidates from %d starts tracked %d frames ahead, mean residual %s mm; kept %d "
+                 "(start %d's %s)", frame, len(per_cand), len(starts), len(clouds) - 1,
+                 " / ".join(f"{1e3 * r:.2f}" for r in per_cand), k, froms[k], CANDIDATE_WORDS[kinds[k]])
+    return {**state, "init_lookahead_m": per_cand, "init_lookahead_from": np.asarray(froms, np.int64),
+            "init_lookahead_kind": np.asarray(kinds, np.int64), "init_start": np.asarray(k, np.int64)}
 
 
 def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,
