@@ -154,12 +154,17 @@ def test_limb_hypotheses_recover_a_leg_that_the_greedy_search_misses(default_mod
     assert load_joint_limits().contains(np.array(hyps)).all()
     greedy_only = limb_hypotheses(bm, pts, start_pose, np.zeros(10), trans, per_limb=0)
     assert len(greedy_only) == 1 and np.array_equal(greedy_only[0], hyps[0])
-    pose, betas, trans_fit, score = chain._initial_limbs(bm, pts, start_pose, np.zeros(10), trans,
-                                                         chain.TrackParams(init_limb_per_limb=2))
+    (pose, betas, trans_fit, score), runner_up = chain._initial_limbs_and_runner_up(
+        bm, pts, start_pose, np.zeros(10), trans, chain.TrackParams(init_limb_per_limb=2))
     ankle = n.index("right_ankle")
     err = np.linalg.norm(bm.forward(pose, betas, trans_fit).joints[0][ankle] - true_joints[ankle])
     assert err < 0.03, f"right ankle {err * 1000:.0f} mm off"
     assert score < 0.5 * two_sided_residual(bm, pts, start_pose, np.zeros(10), trans)
+    # the runner-up: another refined hypothesis, its two-sided residual its own and no lower
+    # than the kept fit's (nothing was mirrored here)
+    r_pose, r_betas, r_trans, r_score = runner_up
+    assert not np.array_equal(r_pose, pose) and r_score >= score
+    assert r_score == two_sided_residual(bm, pts, r_pose, r_betas, r_trans)
 
 
 @pytest.mark.slow
