@@ -138,9 +138,10 @@ class TrackParams:
     init_lookahead_rivals : with the look ahead, each start also offers its other told
         heading's fit and the limb search's runner-up (the best refined limb hypothesis it
         did not keep), each after the shape restarts; all are tracked ahead and judged
-        alike (a rival of start 0 too needs ``init_lookahead_gain``). The runner-up often
-        ends in a basin the kept fit's frame-0 residual cannot tell from its own
-        (docs/tracking.md)
+        alike (a rival of start 0 too needs ``init_lookahead_gain``). Frame 0's residual
+        hardly tells the runner-up's basin from the kept fit's; the frames after it picked
+        the runner-up in 3 of 9 real cases, each better over 60 frames (docs/tracking.md,
+        "Rivals"). About a third more of frame 0's time
     init_pick_final : automatic frame 0 with the free-space term (a depth view): of the two
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
