@@ -47,3 +47,17 @@ def test_batched_visibility_with_nothing_or_everything_moving():
     moved = v + rng.normal(0.0, 0.01, size=(len(v), 1, 3))  # every vertex moves: a scene per pose
     masks = visible_vertex_masks(moved, f, vertex_normals_batch(moved, f))
     assert np.array_equal(masks, np.stack([visible_vertex_mask(p, f, vertex_normals(p, f)) for p in moved]))
+
+
+def test_vertex_normals_of_a_sphere_point_outwards_and_a_lone_vertex_at_the_camera():
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    centre = np.array([0.1, -0.05, 2.0])
+    v = np.r_[np.asarray(m.vertices) + centre, [[0.3, 0.4, 1.2]]]  # the last vertex is in no face
+    n = vertex_normals(v, m.faces)
+    radial = (v[:-1] - centre) / np.linalg.norm(v[:-1] - centre, axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.einsum("ij,ij->i", n[:-1], radial).min() > 0.99
+    np.testing.assert_allclose(n[-1], -v[-1] / np.linalg.norm(v[-1]))
+    toward = vertex_normals(v, m.faces, toward_camera=True)
+    assert np.all(np.einsum("ij,ij->i", toward, v) <= 0)  # each faces the camera at the origin
+    np.testing.assert_array_equal(np.abs(toward), np.abs(n))
