@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
 from stages.body.model import BodyModel
@@ -11,6 +12,7 @@ from stages.body.limits import load_joint_limits
 from stages.seq.camera import Camera
 from stages.seq.render import depth_to_mm, render_depth
 from stages.track.bodyfit import fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
+from stages.track.meshops import vertex_normals, visible_vertex_mask
 from stages.track.init import (
     BODY_HALF_DEPTH_M,
     LIMBS,
@@ -348,7 +350,18 @@ def test_sub_body_score_of_a_batch_equals_pose_by_pose(default_model_arrays):
     pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
     pose, trans = place(bm, arms_pose(bm, 60.0), r_cam_from_model(0.0), pts.mean(axis=0))
     cand = limb_candidates(bm, pose, np.zeros(10), LIMBS[0], load_joint_limits())[::7]
-    score = _SubBodyScore(bm, pts, make_sub_body(bm, SCORE_VERTICES), Camera.from_meta(seq["meta"]["camera"]))
-    batch = score(cand, np.zeros(10), trans)
-    assert len(set(batch.tolist())) > 1
-    assert np.array_equal(batch, [score(p[None], np.zeros(10), trans)[0] for p in cand])
+    sub, camera = make_sub_body(bm, SCORE_VERTICES), Camera.from_meta(seq["meta"]["camera"])
+    score = _SubBodyScore(bm, pts, sub, camera)
+
+    def alone(p):  # the score's definition, pose by pose
+        v = bm.forward(p, np.zeros(10), trans, vertex_ids=sub.ids).vertices[0]
+        vis = v[visible_vertex_mask(v, sub.faces, vertex_normals(v, sub.faces))]
+        seen = vis[in_view(camera, vis)]
+        return fit_residual(pts, vis) + np.minimum(KDTree(pts).query(seen, k=1)[0], 0.5).mean()
+
+    turned = np.repeat(pose[None], 4, axis=0)  # the root turned: every vertex moves, nothing in common
+    turned[:, 1] += np.deg2rad([0.0, 5.0, 10.0, 15.0])
+    for poses in (cand, turned):
+        batch = score(poses, np.zeros(10), trans)
+        assert len(set(batch.tolist())) > 1
+        assert np.array_equal(batch, [alone(p) for p in poses])

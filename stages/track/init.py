@@ -210,7 +210,8 @@ class _SubBodyScore:
             # the vertices every pose of the batch shows in the same place (one query) and the
             # nearest among the pose's others
             common = np.all(verts == verts[:1], axis=(0, 2)) & masks.all(axis=0)
-            to_common = KDTree(verts[0][common]).query(self.points, k=1)[0] if common.any() else None
+            to_common = (KDTree(verts[0][common]).query(self.points, k=1)[0] if common.any()
+                         else np.full(len(self.points), np.inf))
             for k, (v, mask) in enumerate(zip(verts, masks), start):
                 vis = v[mask]
                 if not len(vis):
@@ -218,13 +219,10 @@ class _SubBodyScore:
                 seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
                 back = float(np.minimum(self.tree.query(seen, k=1)[0], FIT_CAP_M).mean()) if len(seen) else FIT_CAP_M
                 extra = mask & ~common
-                if to_common is None:
-                    out[k] = fit_residual(self.points, vis) + back
-                    continue
                 d = to_common
                 if extra.any():
                     d = np.minimum(d, KDTree(v[extra]).query(self.points, k=1, distance_upper_bound=FIT_CAP_M)[0])
-                out[k] = float(np.mean(np.minimum(d, FIT_CAP_M))) + back  # as fit_residual
+                out[k] = float(np.mean(np.minimum(d, FIT_CAP_M))) + back  # fit_residual(self.points, vis)
         return out
 
 
