@@ -44,12 +44,12 @@ def sequence(model, betas, turns_rad, rng, bare=None):
     return states, clouds
 
 
-def build(arrays, states, clouds, kind):
+def build(arrays, states, clouds, kind, **poisson_params):
     meta = {"s": {"kind": kind, "camera": KINECT_V2.to_json(), "subject": "toy"}}
     r = retrieve.run(retrieve.RetrieveParams(n_frames=3), state={"s": states}, meta=meta)
     fu = fusion.run(fusion.FusionParams(), cloud={"s": clouds}, state={"s": states}, meta=meta,
                     model=arrays, canon=r["canon"], selection=r["selection"])
-    cm = poisson.run(poisson.PoissonParams(depth=7, target_vertices=3000), front=fu["front"],
+    cm = poisson.run(poisson.PoissonParams(**({"depth": 7, "target_vertices": 3000} | poisson_params)), front=fu["front"],
                      back=fu["back"], model=arrays, canon=r["canon"])["cmesh"]
     return r, fu, cm
 
@@ -114,7 +114,7 @@ def test_consensus_mesh_in_the_body_topology_beats_the_body_on_the_figures(defau
     bare = poisson.extremity_mask(model.weights, [model.joint_names.index(j) for j in poisson.EXTREMITY_JOINTS],
                                   0.5)                                  # hands and feet: no clothes
     states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng, bare)
-    r, fu, cm = build(arrays, states, clouds, "turntable")
+    r, fu, cm = build(arrays, states, clouds, "turntable", topology="body")
     assert fu["back"] is not None
     np.testing.assert_array_equal(cm.faces, model.faces)
     assert is_closed_manifold(cm.vertices, cm.faces)
@@ -159,3 +159,31 @@ def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
         assert before > 0.006 and after < 0.3 * before, (t, before, after)
         far = np.einsum("ij,ij->i", n, p.vertices) > 0
         np.testing.assert_allclose(f.vertices[far], p.vertices[far], atol=1e-9)
+
+
+def test_consensus_mesh_beats_the_body_against_ground_truth_with_its_own_vertices(default_model_arrays):
+    """Issue 6's figures with the default (the Poisson surface's own vertices) against a
+    clothed truth remeshed with vertices of its own, as real ground truth has them (the
+    synthesis tools' default, stages/seq/remesh.py): every figure better than the body's,
+    H50 by more than 20 %, reposed to other poses (ground-truth states). (The body's topology
+    scores H75 / H95 24 / 13 % here against the default's 54 / 27 %.)"""
+    from stages.evaluate.evaluate import evaluate_gt
+    from stages.seq.remesh import isotropic_map
+
+    arrays = default_model_arrays
+    model = BodyModel.from_arrays(arrays)
+    rng = np.random.default_rng(3)
+    betas = np.zeros(10)
+    bare = poisson.extremity_mask(model.weights, [model.joint_names.index(j) for j in poisson.EXTREMITY_JOINTS],
+                                  0.5)
+    states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng, bare)
+    r, fu, cm = build(arrays, states, clouds, "turntable", target_vertices=8000)
+    assert is_closed_manifold(cm.vertices, cm.faces) and len(cm.vertices) != model.n_verts
+    smap = isotropic_map(clothed(model, np.zeros(72), betas, np.zeros(3), bare), model.faces, 0.018)
+    frames = [2, 7]
+    posed = [arap.run(arap.ArapParams(), cmesh=cm, canon=r["canon"], state=states[t], model=arrays)
+             ["cmesh_posed"].vertices for t in frames]
+    body = [model.forward(states[t]["pose"], betas, TRANS).vertices[0] for t in frames]
+    truth = [smap.carry(clothed(model, states[t]["pose"], betas, TRANS, bare), model.faces) for t in frames]
+    red = evaluate_gt(body, posed, truth)["reduction_pct"]
+    assert red["50"] > 20 and red["75"] > 40 and red["95"] > 20, red

@@ -5,7 +5,7 @@ Consensus-mesh vertices that lie close to the body model in the canonical pose a
 handles; each handle follows the body's skinning to the frame's pose
 (``skinning.transfer_points``); open3d's ``deform_as_rigid_as_possible`` moves the rest.
 A consensus mesh in the body model's topology (``poisson.PoissonParams.topology="body"``,
-recognised by its vertex count) has vertex i follow body vertex i, and its handles nearer
+recognised by its vertex count and faces) has vertex i follow body vertex i, and its handles nearer
 their body vertex than ``snap_m`` land on it; any other mesh follows the nearest body
 vertices. Camera frame, metres, OpenCV axes.
 """
@@ -124,7 +124,7 @@ def repose(vertices: np.ndarray, faces: np.ndarray, canonical: PosedBody, target
     v = np.asarray(vertices, np.float64)
     # a consensus mesh in the body's topology (poisson.PoissonParams.topology="body"): vertex i
     # follows body vertex i's skinning; any other mesh: each vertex follows its nearest body vertex
-    own = len(v) == len(canonical.vertices)
+    own = len(v) == len(canonical.vertices) and np.array_equal(faces, canonical.faces)
     if own:
         near = np.flatnonzero(np.linalg.norm(v - canonical.vertices, axis=1) <= params.handle_dist_m)
         handles = _spread(near, params.max_handles)

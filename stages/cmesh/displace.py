@@ -9,13 +9,14 @@ are interpolated harmonically over the body mesh from the vertices around them (
 paper's "interpolating vertices of SMPL mesh"), and the hands and feet keep offset 0
 (taken from the body model). Camera frame, metres, OpenCV axes throughout.
 
-Why the body's topology: the evaluation (specs/outputs.md) compares vertex sets, and a
-surface resampled at vertices placed independently of the ground truth's scores about
-1 cm at the 50th percentile even when it lies exactly on the ground-truth surface (measured
-here on the synthetic subjects: H50 10.5 mm for points sampled on the ground truth itself).
-In the body's topology the consensus mesh samples the surface where the body model
-does, so body and consensus mesh are compared on geometry alone; and it reposes exactly
-like the body (each vertex follows its own skinning).
+The offsets do two jobs. They give the Poisson reconstruction the profiles and the
+extremities (the displaced body fills what no fused point covers), and with
+``PoissonParams.topology="body"`` they are the consensus mesh itself: the surface sampled
+where the body model samples it, each vertex following its own skinning. That option
+scores better only against a ground truth with the body model's own vertices (the
+evaluation compares vertex sets); against ground truth with vertices of its own, as real
+ground truth has, the Poisson surface's own vertices (the default) score better:
+docs/cmesh.md, "Which vertices".
 """
 
 from __future__ import annotations

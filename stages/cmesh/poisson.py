@@ -5,9 +5,11 @@ The back surface (already re-posed to the front pose) joins the front surface; t
 model in the front pose, pushed out by offsets interpolated from the fused surfaces, fills
 what neither covers (the left and right profiles) and replaces the hands and feet (which
 the sensor resolves poorly); screened Poisson reconstruction closes the surface, which is
-cleaned to one closed 2-manifold component. By default (``topology="body"``) the consensus
-mesh is that surface sampled at the body model's vertices (``displace.py`` says why);
-``topology="poisson"`` keeps the Poisson surface's own vertices, decimated to a budget.
+cleaned to one closed 2-manifold component. By default (``topology="poisson"``, the
+paper's) the consensus mesh is the Poisson surface with its own vertices, decimated to a
+budget (about uniform, 1.5-2 cm apart); ``topology="body"`` samples that surface at the
+body model's vertices instead (``displace.py``), which scores better only against a
+ground truth that has the body model's own vertices (docs/cmesh.md, "Which vertices").
 Camera frame, metres, OpenCV axes throughout.
 """
 
@@ -37,8 +39,8 @@ class PoissonParams:
     extremity_weight: float = 0.5   # a body vertex whose weight on hand/foot joints exceeds this is taken from the body
     target_vertices: int = 8000     # decimate the result to about this many vertices (0: keep)
     backend: str = "open3d"         # screened Poisson implementation: "open3d" or "pymeshlab"
-    topology: str = "body"          # "body": the Poisson surface sampled at the body model's vertices
-                                    # (displace.py); "poisson": the Poisson surface's own vertices
+    topology: str = "poisson"       # "poisson": the Poisson surface's own vertices (the paper's); "body":
+                                    # that surface sampled at the body model's vertices (displace.py)
     inside_m: float = 0.03          # offsets along the body normal are sought from this far inside ...
     outside_m: float = 0.10         # ... to this far outside the body surface
     min_cos: float = 0.5            # a surface counts only where it faces like the body (cosine of normals)
@@ -346,10 +348,10 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
     3. Screened Poisson of the fused points (not on hands and feet) plus the displaced body
        where no fused point is near (the filled profiles, hands and feet), cleaned to one
        closed 2-manifold component.
-    4. ``topology="body"``: the body model's vertices moved along their normals onto that
-       surface (offsets of step 2 where a ray misses it; 0 on hands and feet): the body's
-       closed topology, vertex i over body vertex i. ``topology="poisson"``: the Poisson
-       surface itself, decimated to ``target_vertices``.
+    4. ``topology="poisson"`` (default): the Poisson surface itself, decimated to
+       ``target_vertices``. ``topology="body"``: the body model's vertices moved along their
+       normals onto that surface (offsets of step 2 where a ray misses it; 0 on hands and
+       feet): the body's closed topology, vertex i over body vertex i.
 
     Parameters
     ----------

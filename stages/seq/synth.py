@@ -30,6 +30,7 @@ from stages.seq.clothing import ClothingParams, animate, dress_rest
 from stages.seq.ingest import OUTPUTS
 from stages.seq.motion import PROCEDURAL, Motion, procedural
 from stages.seq.noise import KinectNoise, floor_bleed, kinect_depth
+from stages.seq.remesh import isotropic_map
 from stages.seq.render import depth_to_mm, render_depth
 
 # Model frame (Y up, X subject's left, Z subject's front) to camera frame (y down, z
@@ -55,6 +56,11 @@ class SynthParams:
     floor_bleed_px : the segmentation's bleed onto the floor around the feet, pixels wide
         (``noise.floor_bleed``; 0 = a clean segmentation); the floor is the lowest point
         of the ground truth over the sequence
+    gt_edge_m : body-model subjects: ``gt`` is the clothed surface remeshed once, uniformly,
+        at this edge length (``stages.seq.remesh``: its own vertices, fixed points of the
+        surface, as a scan's or a registered mesh sequence's; 1.8 cm is pdance's spacing);
+        0 = the clothed body model's own vertices (which the body model then matches
+        vertex for vertex where there is no cloth). Mesh sequences keep their own vertices.
     """
 
     motion: str = "demo"
@@ -70,6 +76,7 @@ class SynthParams:
     noise: bool = True
     markers_noise_m: float = 0.02
     floor_bleed_px: int = 0
+    gt_edge_m: float = 0.018
     betas: tuple[float, ...] = ()
     meshseq: Path | None = None
     meshseq_start: int = 0
@@ -98,6 +105,8 @@ class SynthParams:
             raise ValueError(f"distance_m must exceed the sensor's 0.5 m minimum, got {self.distance_m}")
         if self.floor_bleed_px < 0:
             raise ValueError(f"floor_bleed_px must be >= 0, got {self.floor_bleed_px}")
+        if not self.gt_edge_m >= 0:
+            raise ValueError(f"gt_edge_m must be >= 0 (0: the body model's own vertices), got {self.gt_edge_m}")
         if len(self.betas) not in (0, 10):
             raise ValueError(f"betas must have 10 values (or none), got {len(self.betas)}")
 
@@ -178,7 +187,12 @@ def synth_body(bm: BodyModel, params: SynthParams, clothing: ClothingParams | No
     rng = np.random.default_rng([params.seed, 1_000_003])
     noisy = out.joints[0] + rng.normal(scale=params.markers_noise_m, size=(24, 3))
     markers = {"frame": 0, "joints": {name: [round(float(x), 4) for x in p] for name, p in zip(SMPL_JOINTS, noisy)}}
-    gt = [Mesh(vertices=s.astype(np.float32), faces=bm.faces) for s in surfaces]
+    if params.gt_edge_m > 0:
+        # made on the rest pose, where no pose presses two surfaces together
+        smap = isotropic_map(garment.rest, bm.faces, params.gt_edge_m)
+        gt = [Mesh(vertices=smap.carry(s, bm.faces).astype(np.float32), faces=smap.faces) for s in surfaces]
+    else:
+        gt = [Mesh(vertices=s.astype(np.float32), faces=bm.faces) for s in surfaces]
     true = {"pose": pose, "betas": betas, "trans": trans, "joints": out.joints}
     return Synthesis(render_frames(surfaces, bm.faces, params), gt, markers, true)
 
@@ -245,7 +259,7 @@ def run(params: SynthParams, *, model, sequence: str) -> dict:
 
 STAGE = StageDef(
     name="synth", fn=run, scope="sequence", inputs=("model",), outputs=OUTPUTS, params=SynthParams,
-    libraries=("numpy", "scipy", "open3d", "trimesh"),
+    libraries=("numpy", "scipy", "open3d", "trimesh", "pymeshlab"),
     doc="Synthesise a clothed Kinect v2 depth sequence with ground truth (body model or meshseq).",
 )
 

@@ -1,0 +1,96 @@
+"""Ground truth with its own vertices, as a scan or a registered mesh sequence has them.
+
+A synthetic body-model subject's clothed surface has the body model's vertices. Scored
+against that vertex set (specs/outputs.md compares *vertex sets*), the body model gets an
+advantage no real ground truth gives it: where there is no cloth its vertices coincide
+with the ground truth's, and the true body scores a 50-percentile Hausdorff of 0, while
+any other mesh of the same surface (the consensus mesh) pays for sampling it elsewhere.
+Real ground truth (``../shared/data/meshseq``: pdance's 7061 vertices, about 1.8 cm
+apart, nearly uniform) has no such relation to the body model, which puts 70 % of its
+vertices on the head, hands and feet.
+
+``isotropic_map`` remeshes a surface once, uniformly (pymeshlab's isotropic explicit
+remeshing, vertices reprojected onto the surface), and records each new vertex as a fixed
+point of the old surface: a face and barycentric coordinates. ``SurfaceMap.carry`` puts
+those points on any posed copy of the old mesh, so vertex i is the same point of the body
+in every frame (what the drift figure needs) and lies on that frame's surface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.o3d import o3d
+
+
+@dataclass(frozen=True)
+class SurfaceMap:
+    """New vertices as fixed points of an old triangle mesh.
+
+    faces : (F', 3) int32, the new mesh's faces
+    source_face : (V',) int64, the old face each new vertex lies on
+    bary : (V', 3) float64, its barycentric coordinates on that face (rows sum to 1)
+    """
+
+    faces: np.ndarray
+    source_face: np.ndarray
+    bary: np.ndarray
+
+    def carry(self, vertices: np.ndarray, source_faces: np.ndarray) -> np.ndarray:
+        """The new vertices on a copy of the old mesh.
+
+        Parameters
+        ----------
+        vertices : (V, 3) float, the old mesh's vertices in any pose and frame (metres)
+        source_faces : (F, 3) int, the old mesh's faces (the ones the map was made on)
+
+        Returns
+        -------
+        (V', 3) float64, same frame as ``vertices``
+        """
+        tri = np.asarray(vertices, np.float64)[np.asarray(source_faces)[self.source_face]]  # (V', 3, 3)
+        return np.einsum("vk,vkd->vd", self.bary, tri)
+
+
+def isotropic_map(vertices: np.ndarray, faces: np.ndarray, edge_m: float, iterations: int = 5) -> SurfaceMap:
+    """Remesh a surface uniformly and map the new vertices onto the old faces.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, metres (any frame; a rest pose keeps apart what a pose
+        might press together)
+    faces : (F, 3) int
+    edge_m : target edge length, metres (> 0)
+    iterations : rounds of pymeshlab's split / collapse / flip / relax, reprojected onto the
+        input surface
+
+    Returns
+    -------
+    SurfaceMap: deterministic given its inputs
+    """
+    if not edge_m > 0:
+        raise ValueError(f"edge_m must be > 0, got {edge_m}")
+    import pymeshlab  # the remesher; imported here as only synthesis needs it
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int32)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(v, f))
+    ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge_m),
+                                            reprojectflag=True)
+    m = ms.current_mesh()
+    nv = np.array(m.vertex_matrix(), np.float64)   # copies: the MeshSet owns its buffers
+    nf = np.array(m.face_matrix(), np.int64)
+    used, inv = np.unique(nf.ravel(), return_inverse=True)
+    nv, nf = nv[used], inv.reshape(-1, 3).astype(np.int32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    hit = scene.compute_closest_points(o3d.core.Tensor(nv.astype(np.float32)))
+    face = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = np.clip(hit["primitive_uvs"].numpy().astype(np.float64), 0.0, 1.0)
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return SurfaceMap(nf, face, bary)
