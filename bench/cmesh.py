@@ -24,7 +24,12 @@ mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with 
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
 Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front] [--states true tracked]
-       [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1]
+       [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1] [--topology poisson|body]
+       [--gt-edge 0.018]
+
+The body-model subjects' ground truth is their clothed surface remeshed with vertices of its
+own (``SynthParams.gt_edge_m``, as real ground truth has them; ``--gt-edge 0``: the body
+model's own vertices, the figures before 21 Dec, fourteenth).
 
 Each consensus-mesh row comes twice: reposed by ARAP alone (``cmesh``) and then fitted to
 each frame's depth along its normals by the ``surface`` stage (``fitN``, its offsets
@@ -64,15 +69,16 @@ MESHSEQ = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 
 
-def subjects(n_frames: int) -> dict[str, dict[str, SynthParams]]:
-    """{subject: {sequence name: SynthParams}}: the turntable first, then the motion."""
+def subjects(n_frames: int, gt_edge_m: float = SynthParams().gt_edge_m) -> dict[str, dict[str, SynthParams]]:
+    """{subject: {sequence name: SynthParams}}: the turntable first, then the motion
+    (``gt_edge_m``: the body-model subjects' ground truth, ``SynthParams.gt_edge_m``)."""
     out = {}
     for subject, garment in (("demo", "shirt_trousers"), ("dress", "dress")):
         out[subject] = {
             f"{subject}_turntable": SynthParams(motion="turntable", n_frames=36, seed=1, subject=subject,
-                                                kind="turntable", garment=garment),
+                                                kind="turntable", garment=garment, gt_edge_m=gt_edge_m),
             f"{subject}_motion": SynthParams(motion="demo", n_frames=n_frames, seed=0, subject=subject,
-                                             garment=garment)}
+                                             garment=garment, gt_edge_m=gt_edge_m)}
     pdance = MESHSEQ / "pdance.npz"
     if pdance.is_file():
         out["pdance"] = {
@@ -132,8 +138,8 @@ def tracked_states(bm: BodyModel, seq: dict, model: dict) -> tuple[list[dict], f
     return smooth.run(smooth.SmoothParams(), state=states, model=model)["state"], float(np.median(secs))
 
 
-def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fusion.FusionParams
-          ) -> tuple[dict, dict, object, dict]:
+def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fusion.FusionParams,
+          poisson_params: poisson.PoissonParams = poisson.PoissonParams()) -> tuple[dict, dict, object, dict]:
     """retrieve, fusion, poisson for one subject; (retrieve out, fusion out, cmesh, times)."""
     meta = {k: s["meta"] for k, s in seqs.items()}
     cloud = {k: s["cloud"] for k, s in seqs.items()}
@@ -142,7 +148,7 @@ def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fu
         r = retrieve.run(retrieve.RetrieveParams(), state=states, meta=meta)
         fu = fusion.run(fusion_params, cloud=cloud, state=states, meta=meta, model=model,
                         canon=r["canon"], selection=r["selection"])
-        cm = poisson.run(poisson.PoissonParams(), front=fu["front"], back=fu["back"], model=model,
+        cm = poisson.run(poisson_params, front=fu["front"], back=fu["back"], model=model,
                          canon=r["canon"])["cmesh"]
         return r, fu, cm
 
@@ -191,11 +197,16 @@ def main() -> None:
                          "(none: ARAP alone)")
     ap.add_argument("--icp", type=float, default=fusion.FusionParams().icp_max_m,
                     help="FusionParams.icp_max_m (metres; 0: off)")
+    ap.add_argument("--topology", choices=["poisson", "body"], default=poisson.PoissonParams().topology,
+                    help="PoissonParams.topology: the Poisson surface's own vertices or the body model's")
+    ap.add_argument("--gt-edge", type=float, default=SynthParams().gt_edge_m, metavar="M",
+                    help="body-model subjects' ground truth remeshed at this edge (metres; 0: the body model's "
+                         "own vertices)")
     args = ap.parse_args()
     MODEL_CACHE.parent.mkdir(parents=True, exist_ok=True)
     model = load_or_build_default(MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
-    specs = subjects(args.frames)
+    specs = subjects(args.frames, args.gt_edge)
     rows = []
     for subject in args.subjects:
         if subject not in specs:
@@ -213,7 +224,8 @@ def main() -> None:
                 tracked = {n: tracked_states(bm, s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
-            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp))
+            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp),
+                                     poisson.PoissonParams(topology=args.topology))
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
             for snap in args.snap:

@@ -157,10 +157,12 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
 
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
-               seed: int = 0, floor_bleed_px: int = 0) -> dict | None:
+               seed: int = 0, floor_bleed_px: int = 0, gt_edge_m: float | None = None) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
     (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's); ``floor_bleed_px``
-    bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``)."""
+    bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``);
+    ``gt_edge_m``: body-model subjects' ground truth remeshed at this edge (``SynthParams.gt_edge_m``;
+    None: its default; 0: the body model's own vertices)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
@@ -182,7 +184,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
-    return synth_run(replace(p, floor_bleed_px=floor_bleed_px), model=model, sequence=name)
+    p = replace(p, floor_bleed_px=floor_bleed_px, **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}))
+    return synth_run(p, model=model, sequence=name)
 
 
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
@@ -368,6 +371,9 @@ def main() -> None:
                     help="override TriangulateParams fields, e.g. leftover_gap_px=0 floor_tol_m=0 (no leftover removal)")
     ap.add_argument("--floor-bleed", type=int, default=0, metavar="PX",
                     help="bleed the segmentation onto the floor around the feet, PX pixels wide (noise.floor_bleed)")
+    ap.add_argument("--gt-edge", type=float, default=None, metavar="M",
+                    help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
+                         "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
     ap.add_argument("--rss", action="store_true")
     ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -388,7 +394,8 @@ def main() -> None:
     summary = []
     for name in args.sequences:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed)
+            seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed,
+                             gt_edge_m=args.gt_edge)
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
