@@ -15,9 +15,11 @@ sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.
 
 The body states that drive retrieve/fusion/poisson/arap are either the true parameters
 (``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
-(``tracked``: stages/track/chain.py frame by frame, initialised from markers.json when the
-sequence has one, without the SIHKS ``align`` step the pipeline runs before each frame,
-then smoothed over time by the ``smooth`` stage, as the pipeline does).
+(``tracked``: the pipeline's tracking path, bench/track.py's ``track_sequence``: triangulate,
+sihks, align and track per frame, frame 0 from markers.json when the sequence has one, else
+automatic and judged by the frames after it; then smoothed over time by the ``smooth``
+stage, as the pipeline does. Until 21 Dec (fourteenth) this was the chain alone, without
+the ``align`` step and the look ahead).
 Quality is the figures of specs/outputs.md as the evaluate stage computes them
 (stages.evaluate.evaluate.evaluate_gt) for the tracked body versus the reposed consensus
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
@@ -60,8 +62,7 @@ from stages.cmesh import arap, fusion, poisson, retrieve, surface  # noqa: E402
 from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
-from stages.track import chain, smooth  # noqa: E402
-from stages.track.freespace import depth_view  # noqa: E402
+from stages.track import smooth  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 import track as bench_track  # noqa: E402
 
@@ -123,19 +124,14 @@ def true_states(seq: dict) -> list[dict]:
 
 
 def tracked_states(bm: BodyModel, seq: dict, model: dict) -> tuple[list[dict], float]:
-    """The tracking chain frame by frame (no SIHKS align step; the free-space term on each
-    frame's depth), then the ``smooth`` stage, as the pipeline runs them; (states, median s
-    per frame of the chain)."""
-    params, states, secs = chain.TrackParams(), [], []
-    for t, cloud in enumerate(seq["cloud_sub"]):
-        w = time.perf_counter()
-        view = depth_view(seq["depth"][t]["depth_mm"], seq["meta"]["camera"])
-        if t == 0:
-            states.append(chain.initial_frame(bm, cloud, seq["markers"], 0, params, view))
-        else:
-            states.append(chain.track_frame(bm, states[-1], seq["cloud_sub"][t - 1], cloud, None, params, view))
-        secs.append(time.perf_counter() - w)
-    return smooth.run(smooth.SmoothParams(), state=states, model=model)["state"], float(np.median(secs))
+    """The tracked states as the pipeline makes them (bench/track.py's ``track_sequence``:
+    triangulate, sihks, align and track per frame, frame 0 from markers.json when the
+    sequence has one, else automatic and judged by the frames after it), then the ``smooth``
+    stage; (states, median CPU s per frame of the chain, frames >= 1)."""
+    clock = bench_track.StageClock()
+    states, _ = bench_track.track_sequence(model, seq, seq["markers"] is not None, clock, keep_bodies=False)
+    out = smooth.run(smooth.SmoothParams(), state=states, model=model)["state"]
+    return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 
 
 def build(model: dict, seqs: dict, states: dict, repeats: int, fusion_params: fusion.FusionParams,
