@@ -11,7 +11,9 @@ sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.
   the motion every 2nd frame;
 - ``pdance_front``: the same mesh sequence as bench/track.py's ``pdance_front`` (scaled to
   1.75 m, from its frame 24, the dancer facing the camera), the turntable made from that
-  frame, the motion every frame from there.
+  frame, the motion every frame from there;
+- ``pjump``: ../shared/data/meshseq/pjump.npz as bench/track.py's ``pjump`` (from its frame
+  96, side-on, 3 m away; its head is cut off), the turntable made from that frame.
 
 The body states that drive retrieve/fusion/poisson/arap are either the true parameters
 (``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
@@ -96,6 +98,16 @@ def subjects(n_frames: int, gt_edge_m: float = SynthParams().gt_edge_m) -> dict[
                                                   subject="pdance_front", kind="turntable", **opts),
             "pdance_front_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0,
                                                subject="pdance_front", **opts)}
+    pjump = MESHSEQ / "pjump.npz"
+    if pjump.is_file():
+        # bench/track.py's pjump (from its frame 96, side-on, 3 m away); the turntable spins that frame
+        opts = dict(bench_track.MESHSEQ["pjump"])
+        scaled = bench_track.scaled_meshseq(pjump, bench_track.MESHSEQ_HEIGHT_M["pjump"])
+        out["pjump"] = {
+            "pjump_turntable": SynthParams(meshseq=scaled, motion="turntable", n_frames=36, seed=1,
+                                           subject="pjump", kind="turntable", **opts),
+            "pjump_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0,
+                                        subject="pjump", **opts)}
     return out
 
 
