@@ -29,7 +29,7 @@ class ArapParams:
     handle_dist_m: float = 0.02   # a consensus vertex within this of the body surface (body topology:
                                   # of its own body vertex) is a handle
     max_handles: int = 0          # keep at most this many handles, evenly spread (0: all)
-    iterations: int = 10          # ARAP local/global iterations
+    iterations: int = 5           # ARAP local/global iterations (10 gave the same figures, docs/cmesh.md)
     snap_m: float = 0.01          # consensus mesh in the body's topology: a handle whose offset from its
                                   # body vertex is shorter than this goes to that body vertex (the paper's
                                   # "highly aligned" vertices); a longer offset is kept (0: all kept)
