@@ -91,24 +91,23 @@ def subjects(n_frames: int, gt_edge_m: float = SynthParams().gt_edge_m) -> dict[
                                          subject="pdance")}
         # the frames and view of bench/track.py's pdance_front: scaled to 1.75 m, from its
         # frame 24, the dancer facing the camera 2.4 m away; the turntable spins that frame
-        opts = dict(bench_track.MESHSEQ["pdance_front"])
-        scaled = bench_track.scaled_meshseq(pdance, bench_track.MESHSEQ_HEIGHT_M["pdance"])
-        out["pdance_front"] = {
-            "pdance_front_turntable": SynthParams(meshseq=scaled, motion="turntable", n_frames=36, seed=1,
-                                                  subject="pdance_front", kind="turntable", **opts),
-            "pdance_front_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0,
-                                               subject="pdance_front", **opts)}
-    pjump = MESHSEQ / "pjump.npz"
-    if pjump.is_file():
-        # bench/track.py's pjump (from its frame 96, side-on, 3 m away); the turntable spins that frame
-        opts = dict(bench_track.MESHSEQ["pjump"])
-        scaled = bench_track.scaled_meshseq(pjump, bench_track.MESHSEQ_HEIGHT_M["pjump"])
-        out["pjump"] = {
-            "pjump_turntable": SynthParams(meshseq=scaled, motion="turntable", n_frames=36, seed=1,
-                                           subject="pjump", kind="turntable", **opts),
-            "pjump_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0,
-                                        subject="pjump", **opts)}
+        out["pdance_front"] = track_view("pdance_front", n_frames)
+    if (MESHSEQ / "pjump.npz").is_file():
+        # bench/track.py's pjump (from its frame 96, side-on, 3 m away; the head cut off)
+        out["pjump"] = track_view("pjump", n_frames)
     return out
+
+
+def track_view(name: str, n_frames: int) -> dict[str, SynthParams]:
+    """A subject seen as bench/track.py's mesh sequence ``name`` is (its scale, first frame,
+    view): a turntable spun from that frame, then the motion from it."""
+    opts = dict(bench_track.MESHSEQ[name])
+    file = bench_track.MESHSEQ_FILE[name]
+    scaled = bench_track.scaled_meshseq(MESHSEQ / f"{file}.npz", bench_track.MESHSEQ_HEIGHT_M[file])
+    return {f"{name}_turntable": SynthParams(meshseq=scaled, motion="turntable", n_frames=36, seed=1, subject=name,
+                                             kind="turntable", **opts),
+            f"{name}_motion": SynthParams(meshseq=scaled, motion="demo", n_frames=n_frames, seed=0, subject=name,
+                                          **opts)}
 
 
 def timed(fn, repeats: int):
