@@ -49,8 +49,8 @@ def build(arrays, states, clouds, kind, **poisson_params):
     r = retrieve.run(retrieve.RetrieveParams(n_frames=3), state={"s": states}, meta=meta)
     fu = fusion.run(fusion.FusionParams(), cloud={"s": clouds}, state={"s": states}, meta=meta,
                     model=arrays, canon=r["canon"], selection=r["selection"])
-    cm = poisson.run(poisson.PoissonParams(**({"depth": 7, "target_vertices": 3000} | poisson_params)), front=fu["front"],
-                     back=fu["back"], model=arrays, canon=r["canon"])["cmesh"]
+    params = poisson.PoissonParams(**({"depth": 7, "target_vertices": 3000} | poisson_params))
+    cm = poisson.run(params, front=fu["front"], back=fu["back"], model=arrays, canon=r["canon"])["cmesh"]
     return r, fu, cm
 
 

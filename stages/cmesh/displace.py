@@ -1,4 +1,5 @@
-"""A clothed surface as per-vertex offsets along the body normal (the fill of the Poisson input; the body-topology consensus mesh).
+"""A clothed surface as per-vertex offsets along the body normal (the Poisson input's fill;
+the body-topology consensus mesh).
 
 A clothed surface near the body is described by one signed offset per body-model vertex:
 vertex i of the clothed mesh is ``V[i] + d[i] * n[i]`` (V the posed body, n its outward
