@@ -13,11 +13,11 @@ paper's "interpolating vertices of SMPL mesh"), and the hands and feet keep offs
 The offsets do two jobs. They give the Poisson reconstruction the profiles and the
 extremities (the displaced body fills what no fused point covers), and with
 ``PoissonParams.topology="body"`` they are the consensus mesh itself: the surface sampled
-where the body model samples it, each vertex following its own skinning. That option
-scores better only against a ground truth with the body model's own vertices (the
-evaluation compares vertex sets); against ground truth with vertices of its own, as real
-ground truth has, the Poisson surface's own vertices (the default) score better:
-docs/cmesh.md, "Which vertices".
+where the body model samples it, each vertex following its own skinning. The evaluation
+compares vertex sets: that option scores better against ground truth laid out like a body
+model (dense on head and hands), the Poisson surface's own vertices (the default) against
+ground truth sampled by area, as the real mesh sequences are: docs/cmesh.md, "Which
+vertices".
 """
 
 from __future__ import annotations

@@ -8,8 +8,9 @@ the sensor resolves poorly); screened Poisson reconstruction closes the surface,
 cleaned to one closed 2-manifold component. By default (``topology="poisson"``, the
 paper's) the consensus mesh is the Poisson surface with its own vertices, decimated to a
 budget (about uniform, 1.5-2 cm apart); ``topology="body"`` samples that surface at the
-body model's vertices instead (``displace.py``), which scores better only against a
-ground truth that has the body model's own vertices (docs/cmesh.md, "Which vertices").
+body model's vertices instead (``displace.py``), which scores better against ground
+truth laid out like a body model (its own vertices, or a registration in a body model's
+layout); docs/cmesh.md, "Which vertices".
 Camera frame, metres, OpenCV axes throughout.
 """
 
