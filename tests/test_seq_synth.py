@@ -150,6 +150,12 @@ def test_cli_writes_an_ingestible_sequence(tmp_path, capsys):
     for a, b in zip(back["depth"], bled["depth"]):
         a, b = a["depth_mm"], b["depth_mm"]
         assert np.array_equal(b[a > 0], a[a > 0]) and ((b > 0) & (a == 0)).sum() > 50
+    # --gt-edge 0: gt/ has the body model's own vertices (the toy's), the default its own remesh
+    main([str(tmp_path / "kick3_own"), "--toy-model", "--motion", "kick", "--frames", "3", "--garment", "dress",
+          "--gt-edge", "0"])
+    own = ingest(IngestParams(), source=tmp_path / "kick3_own")
+    n_toy = len(make_toy_model(n_around=16, n_rings=8)["v_template"])   # the CLI's toy
+    assert len(own["gt"][0].vertices) == n_toy and len(back["gt"][0].vertices) != n_toy
 
 
 def test_outputs_survive_the_runner_codec(demo):

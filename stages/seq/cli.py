@@ -71,6 +71,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-noise", action="store_true", help="render without Kinect v2 noise")
     ap.add_argument("--floor-bleed", type=int, default=d.floor_bleed_px, metavar="PX",
                     help="bleed the segmentation onto the floor around the feet, PX pixels wide")
+    ap.add_argument("--gt-edge", type=float, default=d.gt_edge_m, metavar="M",
+                    help="body model: gt/ is the clothed surface remeshed at this edge length, metres "
+                         "(0: the body model's own vertices)")
     ap.add_argument("--betas", type=float, nargs=10, help="body shape (10 values)")
     ap.add_argument("--meshseq", type=Path, help="meshseq npz to render instead of the body model")
     ap.add_argument("--meshseq-start", type=int, default=0)
@@ -94,7 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     params = SynthParams(
         motion=args.motion, n_frames=args.frames, fps=args.fps, seed=args.seed, subject=args.subject,
         kind=args.kind, garment=args.garment, cloth_seed=args.cloth_seed, distance_m=args.distance,
-        yaw_deg=args.yaw, noise=not args.no_noise, floor_bleed_px=args.floor_bleed, betas=tuple(args.betas or ()), meshseq=args.meshseq,
+        yaw_deg=args.yaw, noise=not args.no_noise, floor_bleed_px=args.floor_bleed, gt_edge_m=args.gt_edge,
+        betas=tuple(args.betas or ()), meshseq=args.meshseq,
         meshseq_start=args.meshseq_start, meshseq_step=args.meshseq_step, bvh=args.bvh,
         bvh_start=args.bvh_start, bvh_step=args.bvh_step, bvh_skip_reference=not args.bvh_keep_reference)
     path = write_synthesised(args.out, params, model, args.overwrite)
