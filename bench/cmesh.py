@@ -134,7 +134,7 @@ def true_states(seq: dict) -> list[dict]:
              "flagged": np.array(False)} for t in range(len(seq["cloud"]))]
 
 
-def tracked_states(bm: BodyModel, seq: dict, model: dict) -> tuple[list[dict], float]:
+def tracked_states(seq: dict, model: dict) -> tuple[list[dict], float]:
     """The tracked states as the pipeline makes them (bench/track.py's ``track_sequence``:
     triangulate, sihks, align and track per frame, frame 0 from markers.json when the
     sequence has one, else automatic and judged by the frames after it), then the ``smooth``
@@ -228,7 +228,7 @@ def main() -> None:
                 states = {n: true_states(s) for n, s in seqs.items()}
                 track_s = None
             else:
-                tracked = {n: tracked_states(bm, s, model) for n, s in seqs.items()}
+                tracked = {n: tracked_states(s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
             r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp),

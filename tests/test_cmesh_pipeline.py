@@ -184,6 +184,6 @@ def test_consensus_mesh_beats_the_body_against_ground_truth_with_its_own_vertice
     posed = [arap.run(arap.ArapParams(), cmesh=cm, canon=r["canon"], state=states[t], model=arrays)
              ["cmesh_posed"].vertices for t in frames]
     body = [model.forward(states[t]["pose"], betas, TRANS).vertices[0] for t in frames]
-    truth = [smap.carry(clothed(model, states[t]["pose"], betas, TRANS, bare), model.faces) for t in frames]
+    truth = [smap.carry(clothed(model, states[t]["pose"], betas, TRANS, bare)) for t in frames]
     red = evaluate_gt(body, posed, truth)["reduction_pct"]
     assert red["50"] > 20 and red["75"] > 40 and red["95"] > 20, red

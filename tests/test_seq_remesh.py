@@ -30,13 +30,16 @@ def edge_lengths(v, f):
 def test_the_remesh_has_its_own_uniform_vertices_on_the_surface(sphere):
     v, f = sphere
     smap = isotropic_map(v, f, 0.02)
-    new = smap.carry(v, f)
+    new = smap.carry(v)
     # its own vertex set, about the count a 2 cm edge gives a sphere of radius 10 cm
     # (area 4 pi r^2 over sqrt(3)/2 e^2 per vertex: about 363)
     assert 200 < len(new) < 550 and len(new) != len(v)
     assert np.median(edge_lengths(new, smap.faces)) == pytest.approx(0.02, rel=0.3)
     np.testing.assert_allclose(np.linalg.norm(new, axis=1), 0.1, atol=2e-3)   # on the (faceted) sphere
-    assert np.allclose(smap.bary.sum(axis=1), 1.0) and smap.bary.min() >= 0.0
+    w = smap.weights
+    assert w.shape == (len(new), len(v)) and np.all(np.diff(w.indptr) == 3)
+    np.testing.assert_allclose(np.asarray(w.sum(axis=1)).ravel(), 1.0)
+    assert w.data.min() >= -1e-6
     tm = trimesh.Trimesh(new, smap.faces, process=False)
     assert tm.is_watertight and tm.is_winding_consistent
     assert np.all(np.ptp(new, axis=0) > 0.19)                                 # covers the whole sphere
@@ -49,9 +52,9 @@ def test_carried_vertices_are_fixed_points_of_the_moving_surface(sphere):
     smap = isotropic_map(v, f, 0.02)
     R = Rotation.from_rotvec([0.3, -1.1, 0.4]).as_matrix()
     t = np.array([0.2, -0.1, 2.4])
-    np.testing.assert_allclose(smap.carry(v @ R.T + t, f), smap.carry(v, f) @ R.T + t, atol=1e-12)
+    np.testing.assert_allclose(smap.carry(v @ R.T + t), smap.carry(v) @ R.T + t, atol=1e-12)
     bent = v * [1.0, 1.6, 1.0] + 0.05 * np.sin(8.0 * v[:, [1]])     # stretched and rippled
-    d = cloud_to_surface(smap.carry(bent, f), Mesh(bent, f))
+    d = cloud_to_surface(smap.carry(bent), Mesh(bent, f))
     assert d.max() < 1e-6
 
 
@@ -59,7 +62,7 @@ def test_isotropic_map_is_deterministic_and_checks_its_edge(sphere):
     v, f = sphere
     a, b = isotropic_map(v, f, 0.02), isotropic_map(v, f, 0.02)
     np.testing.assert_array_equal(a.faces, b.faces)
-    np.testing.assert_array_equal(a.bary, b.bary)
+    assert (a.weights != b.weights).nnz == 0
     with pytest.raises(ValueError, match="edge_m"):
         isotropic_map(v, f, 0.0)
 

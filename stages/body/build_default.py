@@ -33,7 +33,6 @@ from pathlib import Path
 
 import fast_simplification
 import numpy as np
-import scipy.sparse
 from scipy.optimize import nnls
 
 from runner.hashing import blake, canonical_params, code_closure, code_digest, dumps, library_versions
@@ -41,7 +40,7 @@ from runner.types import Output, StageDef
 from stages.body import makehuman as mh
 from stages.body.model import BodyModel
 from stages.body.names import JOINT_INDEX, N_BETAS, N_JOINTS, SMPL_JOINTS, SMPL_PARENTS
-from stages.o3d import o3d
+from stages.closest import barycentric_projection
 from stages.rotation import axis_angle_to_matrix
 
 
@@ -60,21 +59,6 @@ class BodyModelParams:
     seed: int = 0
     n_samples: int = 200
     regressor_vertices: int = 48  # candidate body vertices per joint regressor row
-
-
-def _barycentric_projection(V: np.ndarray, F: np.ndarray, points: np.ndarray) -> scipy.sparse.csr_matrix:
-    """(P, V) sparse: barycentric weights of each point's closest point on mesh (V, F)."""
-    scene = o3d.t.geometry.RaycastingScene()
-    mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(V.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(F.astype(np.int32))
-    scene.add_triangles(mesh)
-    ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
-    tri = F[ans["primitive_ids"].numpy().astype(np.int64)]
-    uv = ans["primitive_uvs"].numpy().astype(np.float64)
-    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], -1)
-    rows = np.repeat(np.arange(len(points)), 3)
-    return scipy.sparse.csr_matrix((bary.ravel(), (rows, tri.ravel())), shape=(len(points), len(V)))
 
 
 def _fit_regressor(verts: np.ndarray, joints: np.ndarray, k: int) -> np.ndarray:
@@ -151,7 +135,7 @@ def build_default_model(params: BodyModelParams = BodyModelParams()) -> dict[str
 
     reduction = max(0.0, 1.0 - params.target_vertices / nb)
     Vd, Fd = fast_simplification.simplify(Vb, base.body_faces, target_reduction=reduction, agg=7)
-    P = _barycentric_projection(Vb, base.body_faces, np.asarray(Vd, np.float64))
+    P = barycentric_projection(Vb, base.body_faces, np.asarray(Vd, np.float64))
     n = P.shape[0]
 
     phen = mh.sample_phenotypes(params.n_samples, params.seed)

@@ -11,9 +11,10 @@ vertices on the head, hands and feet.
 
 ``isotropic_map`` remeshes a surface once, uniformly (pymeshlab's isotropic explicit
 remeshing, vertices reprojected onto the surface), and records each new vertex as a fixed
-point of the old surface: a face and barycentric coordinates. ``SurfaceMap.carry`` puts
-those points on any posed copy of the old mesh, so vertex i is the same point of the body
-in every frame (what the drift figure needs) and lies on that frame's surface.
+point of the old surface: barycentric weights of its closest point on the old faces
+(``stages.closest``). ``SurfaceMap.carry`` puts those points on any posed copy of the old
+mesh, so vertex i is the same point of the body in every frame (what the drift figure
+needs) and lies on that frame's surface.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
-from stages.o3d import o3d
+from stages.closest import barycentric_projection
 
 
 @dataclass(frozen=True)
@@ -30,28 +32,25 @@ class SurfaceMap:
     """New vertices as fixed points of an old triangle mesh.
 
     faces : (F', 3) int32, the new mesh's faces
-    source_face : (V',) int64, the old face each new vertex lies on
-    bary : (V', 3) float64, its barycentric coordinates on that face (rows sum to 1)
+    weights : (V', V) sparse CSR, each new vertex's barycentric weights on the old
+        vertices (three per row, summing to 1)
     """
 
     faces: np.ndarray
-    source_face: np.ndarray
-    bary: np.ndarray
+    weights: scipy.sparse.csr_matrix
 
-    def carry(self, vertices: np.ndarray, source_faces: np.ndarray) -> np.ndarray:
+    def carry(self, vertices: np.ndarray) -> np.ndarray:
         """The new vertices on a copy of the old mesh.
 
         Parameters
         ----------
         vertices : (V, 3) float, the old mesh's vertices in any pose and frame (metres)
-        source_faces : (F, 3) int, the old mesh's faces (the ones the map was made on)
 
         Returns
         -------
         (V', 3) float64, same frame as ``vertices``
         """
-        tri = np.asarray(vertices, np.float64)[np.asarray(source_faces)[self.source_face]]  # (V', 3, 3)
-        return np.einsum("vk,vkd->vd", self.bary, tri)
+        return np.asarray(self.weights @ np.asarray(vertices, np.float64))
 
 
 def isotropic_map(vertices: np.ndarray, faces: np.ndarray, edge_m: float, iterations: int = 5) -> SurfaceMap:
@@ -84,13 +83,4 @@ def isotropic_map(vertices: np.ndarray, faces: np.ndarray, edge_m: float, iterat
     nv = np.array(m.vertex_matrix(), np.float64)   # copies: the MeshSet owns its buffers
     nf = np.array(m.face_matrix(), np.int64)
     used, inv = np.unique(nf.ravel(), return_inverse=True)
-    nv, nf = nv[used], inv.reshape(-1, 3).astype(np.int32)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
-    hit = scene.compute_closest_points(o3d.core.Tensor(nv.astype(np.float32)))
-    face = hit["primitive_ids"].numpy().astype(np.int64)
-    uv = np.clip(hit["primitive_uvs"].numpy().astype(np.float64), 0.0, 1.0)
-    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
-    bary = np.clip(bary, 0.0, 1.0)
-    bary /= bary.sum(axis=1, keepdims=True)
-    return SurfaceMap(nf, face, bary)
+    return SurfaceMap(inv.reshape(-1, 3).astype(np.int32), barycentric_projection(v, f, nv[used]))

@@ -190,7 +190,7 @@ def synth_body(bm: BodyModel, params: SynthParams, clothing: ClothingParams | No
     if params.gt_edge_m > 0:
         # made on the rest pose, where no pose presses two surfaces together
         smap = isotropic_map(garment.rest, bm.faces, params.gt_edge_m)
-        gt = [Mesh(vertices=smap.carry(s, bm.faces).astype(np.float32), faces=smap.faces) for s in surfaces]
+        gt = [Mesh(vertices=smap.carry(s).astype(np.float32), faces=smap.faces) for s in surfaces]
     else:
         gt = [Mesh(vertices=s.astype(np.float32), faces=bm.faces) for s in surfaces]
     true = {"pose": pose, "betas": betas, "trans": trans, "joints": out.joints}
