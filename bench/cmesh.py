@@ -7,8 +7,12 @@ sequence (where it is evaluated), rendered as Kinect v2 depth (stages/seq/synth.
   (turntable 36 frames, the ``demo`` motion);
 - ``dress``: the default body model in a dress (turntable 36 frames, the ``demo`` motion);
 - ``pdance``: ../shared/data/meshseq/pdance.npz (a real clothed mesh sequence, its own
-  topology), the turntable made from its first frame as the paper did with its ground truth,
-  the motion every 2nd frame;
+  topology, at its own scale, 1.98 m), the turntable made from its first frame as the paper
+  did with its ground truth, the motion every 2nd frame. Its first frame is a wide dance
+  pose seen side-on, outside what the automatic start is built for (a standing subject):
+  frame 0 is fitted with its 95th percentile 350 mm off, and the motion never recovers;
+- ``pdance_back``: the same mesh sequence as bench/track.py's ``pdance`` (scaled to 1.75 m,
+  from its frame 24, the dancer's back to the camera), the turntable made from that frame;
 - ``pdance_front``: the same mesh sequence as bench/track.py's ``pdance_front`` (scaled to
   1.75 m, from its frame 24, the dancer facing the camera), the turntable made from that
   frame, the motion every frame from there;
@@ -27,7 +31,7 @@ Quality is the figures of specs/outputs.md as the evaluate stage computes them
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
-Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front] [--states true tracked]
+Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump] [--states true tracked]
        [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1] [--topology poisson|body]
        [--gt-edge 0.018]
 
@@ -92,6 +96,8 @@ def subjects(n_frames: int, gt_edge_m: float = SynthParams().gt_edge_m) -> dict[
         # the frames and view of bench/track.py's pdance_front: scaled to 1.75 m, from its
         # frame 24, the dancer facing the camera 2.4 m away; the turntable spins that frame
         out["pdance_front"] = track_view("pdance_front", n_frames)
+        # and bench/track.py's pdance: the same frames with the dancer's back to the camera
+        out["pdance_back"] = track_view("pdance", n_frames)
     if (MESHSEQ / "pjump.npz").is_file():
         # bench/track.py's pjump (from its frame 96, side-on, 3 m away; the head cut off)
         out["pjump"] = track_view("pjump", n_frames)
