@@ -241,6 +241,10 @@ def main() -> None:
                                      poisson.PoissonParams(topology=args.topology))
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
+            al = fu["alignment"]
+            print(f"{subject} {kind}: back shift by the side views (mm) "
+                  f"{np.round(np.asarray(al['shift_m']) * 1000, 1).tolist()}, applied {al['applied']}, "
+                  f"pairs per side (to front, to back) {[row['pairs'] for row in al['sides']]}", flush=True)
             for snap in args.snap:
                 figs, aw, ac, _, _ = evaluate(model, bm, r, cm, seqs[motion], states[motion],
                                               arap.ArapParams(snap_m=snap))

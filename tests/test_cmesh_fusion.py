@@ -86,3 +86,58 @@ def test_icp_align_recovers_a_small_rigid_misalignment():
     assert np.abs(back - ref).max() < 1e-3
     with pytest.raises(ValueError, match="icp"):
         FusionParams(icp_max_m=-0.01)
+
+
+def ellipsoid_points(n, rng, centre=(0.0, 0.0, 2.5), radii=(0.18, 0.30, 0.12)):
+    """(n, 3) points and unit outward normals on an ellipsoid (a torso's proportions), metres."""
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = np.asarray(radii)
+    normals = u / r
+    return np.asarray(centre) + u * r, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_register_translation_recovers_a_known_shift_and_refuses_a_flat_overlap():
+    from stages.cmesh.fusion import register_translation
+    rng = np.random.default_rng(0)
+    ref_p, ref_n = ellipsoid_points(20000, rng)
+    p, n = ellipsoid_points(20000, rng)
+    keep = p[:, 0] > 0  # a part of the surface only
+    t_true = np.array([0.004, -0.006, 0.009])
+    t, pairs = register_translation(p[keep] - t_true, n[keep], ref_p, ref_n, 0.02, 0.8, 100)
+    assert pairs > 1000
+    np.testing.assert_allclose(t, t_true, atol=5e-4)
+    # a plane pins only the translation along its normal: no answer rather than a wrong one
+    xy = rng.uniform(-0.2, 0.2, size=(5000, 2))
+    plane = np.c_[xy, np.full(5000, 2.5)]
+    up = np.tile([0.0, 0.0, -1.0], (5000, 1))
+    t, _ = register_translation(plane + [0.003, 0.0, 0.002], up, plane[::-1].copy(), up, 0.02, 0.8, 100)
+    assert t is None
+
+
+def test_back_shift_places_a_misplaced_back_by_the_side_views():
+    from stages.cmesh.fusion import back_shift
+    rng = np.random.default_rng(1)
+
+    def part(mask_fn, offset=(0.0, 0.0, 0.0)):
+        p, n = ellipsoid_points(30000, rng)
+        keep = mask_fn(n)
+        return p[keep] + np.asarray(offset), n[keep]
+
+    # camera at the origin looking along +z: the front faces -z; the back was fused 12 mm
+    # too near the front (a body too thin), a little off sideways too
+    offset = np.array([0.002, -0.003, -0.012])
+    front = part(lambda n: n[:, 2] < -0.2)
+    back = part(lambda n: n[:, 2] > 0.2, offset)
+    sides = [part(lambda n: n[:, 0] > 0.3), part(lambda n: n[:, 0] < -0.3)]
+    shift, info = back_shift(front, back, sides, FusionParams())
+    assert info["applied"] and len(info["sides"]) == 2
+    np.testing.assert_allclose(shift, -offset, atol=1e-3)
+    # no side view: nothing moves
+    shift, info = back_shift(front, back, [], FusionParams())
+    assert not info["applied"] and np.all(shift == 0)
+    # an estimate beyond the limit is not applied
+    shift, info = back_shift(front, back, sides, FusionParams(side_max_shift_m=0.005))
+    assert not info["applied"] and np.all(shift == 0) and np.linalg.norm(info["shift_m"]) > 0.01
+    with pytest.raises(ValueError, match="side_min_cos"):
+        FusionParams(side_min_cos=2.0)

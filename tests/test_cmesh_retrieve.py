@@ -47,6 +47,20 @@ def test_turntable_retrieves_frames_nearest_front_and_back(model):
     # the back canonical joints are the body model's joints for the back pose
     out = model.forward(canon["back_pose"], canon["betas"], canon["trans"])
     np.testing.assert_allclose(canon["back_joints"], out.joints[0], atol=1e-9)
+    # the two side poses (root turned by +-90 degrees) get the frames a quarter turn away
+    sides = [sorted(f for _, f in side) for side in sel["sides"]]
+    assert sorted(map(tuple, sides)) == [(7, 8, 9, 10, 11), (25, 26, 27, 28, 29)]
+    assert canon["side_poses"].shape == (2, 72) and canon["side_joints"].shape == (2, 24, 3)
+    for pose, joints in zip(canon["side_poses"], canon["side_joints"]):
+        np.testing.assert_allclose(joints, model.forward(pose, canon["betas"], canon["trans"]).joints[0], atol=1e-9)
+
+
+def test_side_poses_can_be_turned_off(model):
+    states = turntable_states(model, 36, np.random.default_rng(0))
+    canon, sel = retrieve({"tt": states}, {"tt": {"kind": "turntable"}}, RetrieveParams(side_angle_deg=0))
+    assert sel["sides"] == [] and "side_poses" not in canon
+    with pytest.raises(ValueError, match="side_angle_deg"):
+        RetrieveParams(side_angle_deg=180)
 
 
 def test_flagged_frames_are_not_retrieved(model):

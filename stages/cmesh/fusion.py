@@ -8,6 +8,18 @@ integrated into a TSDF (open3d's tensor ``VoxelBlockGrid``; DESIGN.md: the legac
 canonical pose, which faces away from the camera, so the camera sees its back: both sets
 are rendered from the input camera. Camera frame, metres, OpenCV axes throughout; pixel
 (u, v) with depth z is ((u - cx) z / fx, (v - cy) z / fy, z), as the TSDF back-projects it.
+
+Beyond the paper, the back is placed by the data (:func:`back_shift`). Each set is carried
+through its own frames' tracked bodies, so front and back lie on the body as the tracker
+placed it in those frames, and the body's depth front to back comes from one view's fit at
+frame 0: a body a centimetre too thin or too thick puts the back surface a centimetre off
+(docs/cmesh.md). The front and back sets barely overlap (each sees its side, the profiles
+only at grazing angles), but a side view sees both halves at about 45 degrees: the frames
+nearest to the two side canonical poses (retrieve's ``sides``) are fused as well, each side
+surface is registered (a translation, point to plane) onto the front and onto the back where
+they overlap, and the back moves by the difference, averaged over the sides that overlap
+both. Nothing moves when no side does (a subject that never turned) or when the shift comes
+out implausibly large.
 """
 
 from __future__ import annotations
@@ -19,7 +31,10 @@ import numpy as np
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
+from pykdtree.kdtree import KDTree
+
 from stages.cmesh.skinning import PosedBody, posed_bodies, transfer_points
+from stages.rotation import rigid_fit
 from stages.o3d import o3d
 from stages.seq.camera import Camera
 from stages.seq.render import render_depth
@@ -35,10 +50,22 @@ class FusionParams:
     min_weight: float = 1.0        # a voxel must be seen this many times to be on the surface
     icp_max_m: float = 0.0         # > 0: each pose-aligned cloud is ICP-aligned onto its set's first
                                    # (correspondences within this distance); 0: off
+    side_align: bool = True        # place the back by the side views (back_shift); False: the paper's
+    side_pair_m: float = 0.02      # side -> front / back pairs: nearer than this ...
+    side_min_cos: float = 0.8      # ... with normals agreeing to this cosine
+    side_min_pairs: int = 100      # a side counts when it has this many pairs with the front and with the back
+    side_max_shift_m: float = 0.04  # a larger estimated shift of the back is not applied
 
     def __post_init__(self) -> None:
         if self.icp_max_m < 0:
             raise ValueError(f"FusionParams.icp_max_m must be >= 0, got {self.icp_max_m}")
+        for name in ("side_pair_m", "side_max_shift_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FusionParams.{name} must be > 0, got {getattr(self, name)}")
+        if not -1.0 <= self.side_min_cos <= 1.0:
+            raise ValueError(f"FusionParams.side_min_cos must be in [-1, 1], got {self.side_min_cos}")
+        if self.side_min_pairs < 3:
+            raise ValueError(f"FusionParams.side_min_pairs must be >= 3, got {self.side_min_pairs}")
         for name in ("voxel_m", "trunc_voxels", "depth_max_m", "max_edge_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FusionParams.{name} must be > 0, got {getattr(self, name)}")
@@ -176,6 +203,82 @@ def icp_align(points: np.ndarray, reference: np.ndarray, max_dist_m: float) -> n
     return np.asarray(reg.transformation, np.float64).copy()
 
 
+def register_translation(points: np.ndarray, normals: np.ndarray, ref_points: np.ndarray,
+                         ref_normals: np.ndarray, pair_m: float, min_cos: float, min_pairs: int,
+                         iterations: int = 20) -> tuple[np.ndarray | None, int]:
+    """The translation that moves a surface onto another where they overlap (point to plane).
+
+    Each round pairs every moved point with its nearest reference point (kept when nearer
+    than ``pair_m`` and their normals agree to ``min_cos``) and solves the least-squares
+    translation along the reference normals; rounds stop when the step falls under 10 um.
+
+    Parameters
+    ----------
+    points, normals : (P, 3) float, metres, camera frame; unit normals
+    ref_points, ref_normals : (R, 3) float, the reference surface, same frame
+
+    Returns
+    -------
+    t : (3,) float64 metres (``points + t`` lies on the reference), or None when fewer than
+        ``min_pairs`` pairs remain or the pairs leave a direction unconstrained
+    pairs : the number of pairs of the last round
+    """
+    p = np.asarray(points, np.float64)
+    n = np.asarray(normals, np.float64)
+    q = np.asarray(ref_points, np.float64)
+    m = np.asarray(ref_normals, np.float64)
+    if len(p) == 0 or len(q) == 0:
+        return None, 0
+    tree = KDTree(q)
+    t = np.zeros(3)
+    count = 0
+    for _ in range(iterations):
+        d, i = tree.query(p + t)
+        ok = (d < pair_m) & (np.einsum("ij,ij->i", n, m[i]) >= min_cos)
+        count = int(ok.sum())
+        if count < min_pairs:
+            return None, count
+        nk = m[i[ok]]
+        r = np.einsum("ij,ij->i", nk, p[ok] + t - q[i[ok]])
+        A = nk.T @ nk
+        if np.linalg.eigvalsh(A)[0] < 1e-3 * count:  # a flat overlap: one direction is free
+            return None, count
+        step = -np.linalg.solve(A, nk.T @ r)
+        t = t + step
+        if np.linalg.norm(step) < 1e-5:
+            break
+    return t, count
+
+
+def back_shift(front: tuple[np.ndarray, np.ndarray], back: tuple[np.ndarray, np.ndarray],
+               sides: list[tuple[np.ndarray, np.ndarray]], params: FusionParams = FusionParams()
+               ) -> tuple[np.ndarray, dict]:
+    """How far to move the back surface so that it agrees with the front through the sides.
+
+    Every surface is (points (P, 3), unit outward normals (P, 3)), metres, camera frame, all
+    in the front canonical pose. A side surface registered onto the front by ``t_f`` and onto
+    the back by ``t_b`` (:func:`register_translation`) says the back lies ``t_f - t_b`` from
+    where it agrees with the front; the estimates of the sides that overlap both are averaged.
+
+    Returns
+    -------
+    shift : (3,) float64 metres, camera frame (zeros when no side overlaps both, or when the
+        estimate exceeds ``side_max_shift_m``)
+    info : json-able dict: shift_m, applied, and per side to_front_m, to_back_m, pairs
+    """
+    estimates, rows = [], []
+    for p, n in sides:
+        t_f, n_f = register_translation(p, n, *front, params.side_pair_m, params.side_min_cos, params.side_min_pairs)
+        t_b, n_b = register_translation(p, n, *back, params.side_pair_m, params.side_min_cos, params.side_min_pairs)
+        rows.append({"to_front_m": None if t_f is None else t_f.tolist(),
+                     "to_back_m": None if t_b is None else t_b.tolist(), "pairs": [n_f, n_b]})
+        if t_f is not None and t_b is not None:
+            estimates.append(t_f - t_b)
+    shift = np.mean(estimates, axis=0) if estimates else np.zeros(3)
+    applied = bool(estimates) and float(np.linalg.norm(shift)) <= params.side_max_shift_m
+    return (shift if applied else np.zeros(3)), {"shift_m": shift.tolist(), "applied": applied, "sides": rows}
+
+
 # ---------------------------------------------------------------------- runner entry point
 def camera_from_meta(meta: dict) -> Camera:
     """The depth camera of a sequence's meta json (``camera``: width, height, fx, fy, cx, cy)."""
@@ -190,45 +293,71 @@ def _frame_bodies(model: BodyModel, state: Mapping[str, list[dict]], picks: list
     return posed_bodies(model, pose, betas, trans)
 
 
+def _fuse_set(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
+              model: BodyModel, picks: list, body: PosedBody, camera: Camera, what: str) -> Mesh:
+    clouds = [(cloud[seq][int(i)].vertices, cloud[seq][int(i)].faces) for seq, i in picks]
+    v, f, n = fuse_clouds(clouds, _frame_bodies(model, state, picks), body, camera, params)
+    if len(f) == 0:
+        raise ValueError(f"fused {what} surface is empty ({len(picks)} frames {picks})")
+    return Mesh(v, f, vertex_normals=n.astype(np.float32))
+
+
+def _in_front_pose(mesh: Mesh, src: PosedBody, front: PosedBody) -> tuple[np.ndarray, np.ndarray]:
+    p, n, _ = transfer_points(np.asarray(mesh.vertices, np.float64), src, front,
+                              normals=np.asarray(mesh.vertex_normals, np.float64))
+    return p, n
+
+
 def fuse_group(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
                meta: Mapping[str, dict], model: BodyModel, canon: Mapping[str, np.ndarray],
-               selection: dict) -> tuple[Mesh, Mesh | None]:
+               selection: dict) -> tuple[Mesh, Mesh | None, dict]:
     """Front and back fused surfaces of one subject.
 
     Returns
     -------
     front : Mesh in the front canonical pose, camera frame, normals out of the body
-    back : Mesh in the back canonical pose (facing away from the camera), camera frame;
-        None when no frame was retrieved for the back (a subject that never turned away)
+    back : Mesh in the back canonical pose (facing away from the camera), camera frame,
+        moved by :func:`back_shift` when ``side_align`` and the side views allow it; None
+        when no frame was retrieved for the back (a subject that never turned away)
+    alignment : json-able dict, :func:`back_shift`'s info plus the side frames (``applied``
+        False and no sides when it did not run)
     """
     camera = camera_from_meta(meta[selection["sequences"][0]])
-    canonical = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
-                             canon["betas"], canon["trans"])
-    out = []
-    for side, body in zip(("front", "back"), canonical):
-        picks = selection[side]
-        if not picks:
-            if side == "front":
-                raise ValueError("no frame retrieved for the front canonical pose")
-            out.append(None)
-            continue
-        clouds = [(cloud[seq][int(i)].vertices, cloud[seq][int(i)].faces) for seq, i in picks]
-        v, f, n = fuse_clouds(clouds, _frame_bodies(model, state, picks), body, camera, params)
-        if len(f) == 0:
-            raise ValueError(f"fused {side} surface is empty ({len(picks)} frames {picks})")
-        out.append(Mesh(v, f, vertex_normals=n.astype(np.float32)))
-    return out[0], out[1]
+    body_front, body_back = posed_bodies(model, np.stack([canon["front_pose"], canon["back_pose"]]),
+                                         canon["betas"], canon["trans"])
+    if not selection["front"]:
+        raise ValueError("no frame retrieved for the front canonical pose")
+    front = _fuse_set(params, cloud, state, model, selection["front"], body_front, camera, "front")
+    alignment = {"shift_m": [0.0, 0.0, 0.0], "applied": False, "sides": []}
+    if not selection["back"]:
+        return front, None, alignment
+    back = _fuse_set(params, cloud, state, model, selection["back"], body_back, camera, "back")
+    side_picks = selection.get("sides", [])
+    if params.side_align and "side_poses" in canon and any(side_picks):
+        side_bodies = posed_bodies(model, np.asarray(canon["side_poses"], np.float64), canon["betas"], canon["trans"])
+        sides = [_in_front_pose(_fuse_set(params, cloud, state, model, picks, body, camera, "side"), body, body_front)
+                 for picks, body in zip(side_picks, side_bodies) if picks]
+        shift, alignment = back_shift(_in_front_pose(front, body_front, body_front),
+                                      _in_front_pose(back, body_back, body_front), sides, params)
+        alignment["side_frames"] = [picks for picks in side_picks if picks]
+        if alignment["applied"]:
+            # the back pose is the front pose turned about the vertical: the same shift, turned back
+            T_front_from_back = rigid_fit(body_back.vertices, body_front.vertices)
+            back = Mesh(np.asarray(back.vertices, np.float64) + T_front_from_back[:3, :3].T @ shift, back.faces,
+                        vertex_normals=back.vertex_normals)
+    return front, back, alignment
 
 
 def run(params: FusionParams, *, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
         meta: Mapping[str, dict], model: dict, canon: dict, selection: dict) -> dict:
-    front, back = fuse_group(params, cloud, state, meta, BodyModel.from_arrays(model), canon, selection)
-    return {"front": front, "back": back}
+    front, back, alignment = fuse_group(params, cloud, state, meta, BodyModel.from_arrays(model), canon, selection)
+    return {"front": front, "back": back, "alignment": alignment}
 
 
 STAGE = StageDef(
     name="fusion", fn=run, scope="group",
     inputs=("cloud", "state", "meta", "model", "canon", "selection"),
-    outputs={"front": Output("mesh"), "back": Output("mesh", optional=True)}, params=FusionParams,
+    outputs={"front": Output("mesh"), "back": Output("mesh", optional=True), "alignment": Output("json")},
+    params=FusionParams,
     libraries=("numpy", "open3d", "pykdtree"),
     doc="pose-aligned TSDF fusion of the retrieved frames, front and back (paper section 5)")

@@ -3,7 +3,10 @@
 The front canonical parameters are the first frame's; the back canonical parameters are
 the same with the root turned 180 degrees about the body's vertical axis. The frames
 whose 3D joint positions are nearest to each canonical pose's are retrieved (5 each in
-the paper).
+the paper). Beyond the paper, two side canonical poses (the root turned by +-90 degrees)
+get their nearest frames too: seen from the side, a subject shows how far its back lies
+behind its front, which the fusion stage uses to place the back surface
+(:func:`stages.cmesh.fusion.back_shift`).
 """
 
 from __future__ import annotations
@@ -144,6 +147,7 @@ def _joints(joints: np.ndarray) -> np.ndarray:
 class RetrieveParams:
     n_frames: int = 5              # frames retrieved per canonical pose (paper: 5)
     back_angle_deg: float = 180.0  # the back canonical pose: root turned by this about the vertical
+    side_angle_deg: float = 90.0   # the two side canonical poses: root turned by +- this (0: no side frames)
     max_facing_deg: float = 60.0   # a retrieved frame faces within this of its canonical pose
     max_residual_factor: float = 1.5  # a retrieved frame's tracking residual is at most this times the
                                       # 25th percentile of the source frames' (0: no such gate)
@@ -153,6 +157,8 @@ class RetrieveParams:
             raise ValueError(f"RetrieveParams.n_frames must be >= 1, got {self.n_frames}")
         if self.max_residual_factor < 0:
             raise ValueError(f"RetrieveParams.max_residual_factor must be >= 0, got {self.max_residual_factor}")
+        if not 0 <= self.side_angle_deg < 180:
+            raise ValueError(f"RetrieveParams.side_angle_deg must be in [0, 180), got {self.side_angle_deg}")
         if not 0 < self.max_facing_deg <= 180:
             raise ValueError(f"RetrieveParams.max_facing_deg must be in (0, 180], got {self.max_facing_deg}")
 
@@ -184,9 +190,12 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     Returns
     -------
     canon : arrays dict: front_pose (72,), back_pose (72,), betas (10,), trans (3,) (the
-        back pose shares the front's betas and trans), front_joints (24, 3), back_joints (24, 3)
+        back pose shares the front's betas and trans), front_joints (24, 3), back_joints (24, 3);
+        with ``side_angle_deg`` > 0 also side_poses (2, 72) and side_joints (2, 24, 3), the root
+        turned by +side_angle_deg and -side_angle_deg
     selection : json dict: {"source": "turntable" | "motion", "sequences": [...],
-        "front": [[sequence, frame], ...], "back": [[sequence, frame], ...]}, nearest first.
+        "front": [[sequence, frame], ...], "back": [[sequence, frame], ...], "sides": [[...],
+        [...]] (the frames of each side pose; [] without side poses)}, nearest first.
         Only frames facing within ``max_facing_deg`` of a canonical pose, and tracked about as
         well as the sequence's better frames (``well_fitted``), are retrieved for it, so
         "back" is empty for a subject that never turned away from the camera (a front-facing
@@ -207,18 +216,26 @@ def retrieve(states: Mapping[str, list[dict]], meta: Mapping[str, dict], params:
     front_joints = joints[0]
     axis = up_axis(front_joints, pelvis, neck)
     back_pose, back_joints = turn_root(front_pose, front_joints, axis, np.deg2rad(params.back_angle_deg), pelvis)
+    sides = [turn_root(front_pose, front_joints, axis, np.deg2rad(sign * params.side_angle_deg), pelvis)
+             for sign in ((1.0, -1.0) if params.side_angle_deg > 0 else ())]
     faces = np.stack([facing(s["pose"]) for s in frames])
     cos_max = np.cos(np.deg2rad(params.max_facing_deg))
-    picks = {}
-    for side, pose, target in (("front", front_pose, front_joints), ("back", back_pose, back_joints)):
+
+    def nearest(pose: np.ndarray, target: np.ndarray) -> list:
         ok = valid & (faces @ facing(pose) >= cos_max)
         idx = nearest_frames(joints, target, params.n_frames, pelvis, ok) if ok.any() else []
-        picks[side] = [[refs[i][0], int(refs[i][1])] for i in idx]
+        return [[refs[i][0], int(refs[i][1])] for i in idx]
+
+    picks = {"front": nearest(front_pose, front_joints), "back": nearest(back_pose, back_joints),
+             "sides": [nearest(pose, target) for pose, target in sides]}
     if not picks["front"]:
         raise ValueError(f"no unflagged frame of {names} faces like the first frame of {names[0]!r}")
     canon = {"front_pose": front_pose, "back_pose": back_pose,
              "betas": np.asarray(first["betas"], np.float64), "trans": np.asarray(first["trans"], np.float64),
              "front_joints": front_joints, "back_joints": back_joints}
+    if sides:
+        canon["side_poses"] = np.stack([pose for pose, _ in sides])
+        canon["side_joints"] = np.stack([target for _, target in sides])
     return canon, {"source": kind, "sequences": names, **picks}
 
 
@@ -231,4 +248,4 @@ STAGE = StageDef(
     name="retrieve", fn=run, scope="group", inputs=("state", "meta"),
     outputs={"canon": Output("arrays"), "selection": Output("json")}, params=RetrieveParams,
     libraries=("numpy", "scipy"),
-    doc="front/back canonical parameters and the frames nearest to each (paper section 5)")
+    doc="front/back (and side) canonical parameters and the frames nearest to each (paper section 5)")
