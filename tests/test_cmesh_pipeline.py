@@ -72,6 +72,12 @@ def test_turntable_consensus_mesh_is_closed_and_fits_the_clothes(toy):
     assert [f for _, f in r["selection"]["back"]][0] == 6
     assert fu["back"] is not None
     assert is_closed_manifold(cm.vertices, cm.faces)
+    # the side views (frames 3 and 9, a quarter turn each way) checked the back's placement;
+    # with the true states and rigid clothes it was already right: the estimate stays within
+    # half a TSDF voxel
+    al = fu["alignment"]
+    assert sorted(side[0][1] for side in al["side_frames"]) == [3, 9] and len(al["sides"]) == 2
+    assert np.linalg.norm(al["shift_m"]) < 0.5 * fusion.FusionParams().voxel_m, al
     c = r["canon"]
     gt = clothed(model, c["front_pose"], c["betas"], c["trans"])
     body = model.forward(c["front_pose"], c["betas"], c["trans"]).vertices[0]
@@ -187,3 +193,26 @@ def test_consensus_mesh_beats_the_body_against_ground_truth_with_its_own_vertice
     truth = [smap.carry(clothed(model, states[t]["pose"], betas, TRANS, bare)) for t in frames]
     red = evaluate_gt(body, posed, truth)["reduction_pct"]
     assert red["50"] > 20 and red["75"] > 40 and red["95"] > 20, red
+
+
+def test_side_frames_with_no_surface_leave_the_back_where_it_is(toy):
+    """A side view that fuses to nothing (here its clouds are emptied) is skipped, not fatal;
+    with side_align off the alignment does not run at all."""
+    arrays, model, betas = toy
+    rng = np.random.default_rng(1)
+    states, clouds = sequence(model, betas, np.linspace(0, 2 * np.pi, 12, endpoint=False), rng)
+    meta = {"s": {"kind": "turntable", "camera": KINECT_V2.to_json(), "subject": "toy"}}
+    r = retrieve.run(retrieve.RetrieveParams(n_frames=3), state={"s": states}, meta=meta)
+    side_frames = {f for side in r["selection"]["sides"] for _, f in side}
+    empty = Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32))
+    holed = [empty if t in side_frames else c for t, c in enumerate(clouds)]
+    args = dict(cloud={"s": holed}, state={"s": states}, meta=meta, model=arrays, canon=r["canon"],
+                selection=r["selection"])
+    fu = fusion.run(fusion.FusionParams(), **args)
+    assert fu["back"] is not None and fu["alignment"]["sides"] == [] and not fu["alignment"]["applied"]
+    off = fusion.run(fusion.FusionParams(side_align=False), **args)
+    # the same surface (the TSDF's extraction may list its vertices in another order)
+    a, b = np.asarray(off["back"].vertices, np.float64), np.asarray(fu["back"].vertices, np.float64)
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(a[np.lexsort(a.T)], b[np.lexsort(b.T)])
+    assert off["alignment"] == {"shift_m": [0.0, 0.0, 0.0], "applied": False, "sides": []}

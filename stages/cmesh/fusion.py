@@ -18,8 +18,8 @@ only at grazing angles), but a side view sees both halves at about 45 degrees: t
 nearest to the two side canonical poses (retrieve's ``sides``) are fused as well, each side
 surface is registered (a translation, point to plane) onto the front and onto the back where
 they overlap, and the back moves by the difference, averaged over the sides that overlap
-both. Nothing moves when no side does (a subject that never turned) or when the shift comes
-out implausibly large.
+both. Nothing moves when no side does (a subject that never turned, a side set that fuses
+to nothing) or when the shift comes out implausibly large.
 """
 
 from __future__ import annotations
@@ -294,10 +294,15 @@ def _frame_bodies(model: BodyModel, state: Mapping[str, list[dict]], picks: list
 
 
 def _fuse_set(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Mapping[str, list[dict]],
-              model: BodyModel, picks: list, body: PosedBody, camera: Camera, what: str) -> Mesh:
+              model: BodyModel, picks: list, body: PosedBody, camera: Camera, what: str,
+              required: bool = True) -> Mesh | None:
+    """One retrieved set fused in ``body``'s pose; an empty result is an error for a
+    ``required`` set (front, back) and None otherwise (a side: the back then stays put)."""
     clouds = [(cloud[seq][int(i)].vertices, cloud[seq][int(i)].faces) for seq, i in picks]
     v, f, n = fuse_clouds(clouds, _frame_bodies(model, state, picks), body, camera, params)
     if len(f) == 0:
+        if not required:
+            return None
         raise ValueError(f"fused {what} surface is empty ({len(picks)} frames {picks})")
     return Mesh(v, f, vertex_normals=n.astype(np.float32))
 
@@ -335,10 +340,11 @@ def fuse_group(params: FusionParams, cloud: Mapping[str, list[Mesh]], state: Map
     side_picks = selection.get("sides", [])
     if params.side_align and "side_poses" in canon and any(side_picks):
         side_bodies = posed_bodies(model, np.asarray(canon["side_poses"], np.float64), canon["betas"], canon["trans"])
-        sides = [_in_front_pose(_fuse_set(params, cloud, state, model, picks, body, camera, "side"), body, body_front)
+        fused = [(_fuse_set(params, cloud, state, model, picks, body, camera, "side", required=False), body)
                  for picks, body in zip(side_picks, side_bodies) if picks]
-        shift, alignment = back_shift(_in_front_pose(front, body_front, body_front),
-                                      _in_front_pose(back, body_back, body_front), sides, params)
+        sides = [_in_front_pose(mesh, body, body_front) for mesh, body in fused if mesh is not None]
+        front_pn = (np.asarray(front.vertices, np.float64), np.asarray(front.vertex_normals, np.float64))
+        shift, alignment = back_shift(front_pn, _in_front_pose(back, body_back, body_front), sides, params)
         alignment["side_frames"] = [picks for picks in side_picks if picks]
         if alignment["applied"]:
             # the back pose is the front pose turned about the vertical: the same shift, turned back
