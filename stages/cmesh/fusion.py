@@ -28,11 +28,10 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
+from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
-from pykdtree.kdtree import KDTree
-
 from stages.cmesh.skinning import PosedBody, posed_bodies, transfer_points
 from stages.rotation import rigid_fit
 from stages.o3d import o3d
