@@ -31,7 +31,7 @@ Quality is the figures of specs/outputs.md as the evaluate stage computes them
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
-Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump] [--states true tracked]
+Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump] [--states true tracked] [--seeds 3]
        [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1] [--topology poisson|body]
        [--gt-edge 0.018]
 
@@ -54,6 +54,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -215,13 +216,23 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=SynthParams().gt_edge_m, metavar="M",
                     help="body-model subjects' ground truth remeshed at this edge (metres; 0: the body model's "
                          "own vertices)")
+    ap.add_argument("--seeds", type=int, default=1, metavar="N",
+                    help="N sensor-noise draws per subject (draw k adds k to the turntable's and the motion's "
+                         "seeds; draw 0 is the default), each a row, then the medians of reduction_pct")
     args = ap.parse_args()
+    if args.seeds < 1:
+        ap.error("--seeds must be >= 1")
     MODEL_CACHE.parent.mkdir(parents=True, exist_ok=True)
     model = load_or_build_default(MODEL_CACHE)
     bm = BodyModel.from_arrays(model)
-    specs = subjects(args.frames, args.gt_edge)
+    base = subjects(args.frames, args.gt_edge)
+    # one entry per draw: "subject" for draw 0 alone, "subject#k" with --seeds
+    specs = {(name if args.seeds == 1 else f"{name}#{k}"): {n: replace(p, seed=p.seed + k) for n, p in seqs.items()}
+             for name, seqs in base.items() for k in range(args.seeds)}
+    wanted = [s for name in args.subjects for s in ([name] if args.seeds == 1 else
+                                                    [f"{name}#{k}" for k in range(args.seeds)])]
     rows = []
-    for subject in args.subjects:
+    for subject in wanted:
         if subject not in specs:
             print(f"{subject}: skipped (no data)")
             continue
@@ -270,6 +281,17 @@ def main() -> None:
         red = figs["reduction_pct"]
         print(f"{subject:12} {kind:7} {snap * 100:4.1f} {'red %':6} " + " ".join(fmt(red[k], "6.1f")
                                                                             for k in ("drift", "50", "75", "95")))
+    if args.seeds > 1:
+        print(f"\nmedians over {args.seeds} noise draws (reduction_pct drift / 50 / 75 / 95; min .. max)")
+        groups: dict = {}
+        for subject, kind, snap, label, figs, *_ in rows:
+            groups.setdefault((subject.split("#")[0], kind, snap, label), []).append(figs["reduction_pct"])
+        for (subject, kind, snap, label), reds in groups.items():
+            cells = []
+            for k in ("drift", "50", "75", "95"):
+                v = np.array([r[k] for r in reds], np.float64)
+                cells.append(f"{np.median(v):+6.1f} ({v.min():+.1f} .. {v.max():+.1f})")
+            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {label:6} " + "  ".join(cells))
     print("\ntimes (s; medians; wall / CPU of this process)")
     print(f"{'subject':12} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
           f"{'arap/frame':>10} {'arap cpu':>8} {'fit cpu':>7} {'track/frame':>11}")

@@ -72,10 +72,13 @@ def test_turntable_consensus_mesh_is_closed_and_fits_the_clothes(toy):
     assert [f for _, f in r["selection"]["back"]][0] == 6
     assert fu["back"] is not None
     assert is_closed_manifold(cm.vertices, cm.faces)
-    # the side views (frames 3 and 9, a quarter turn each way) checked the back's placement;
+    # the side views (frames 3 and 9, a quarter turn each way) check the back's placement;
     # with the true states and rigid clothes it was already right: the estimate stays within
-    # half a TSDF voxel
-    al = fu["alignment"]
+    # half a TSDF voxel (side_align is off by default: the paper's fusion)
+    assert not fu["alignment"]["applied"] and fu["alignment"]["sides"] == []
+    meta = {"s": {"kind": "turntable", "camera": KINECT_V2.to_json(), "subject": "toy"}}
+    al = fusion.run(fusion.FusionParams(side_align=True), cloud={"s": clouds}, state={"s": states}, meta=meta,
+                    model=arrays, canon=r["canon"], selection=r["selection"])["alignment"]
     assert sorted(side[0][1] for side in al["side_frames"]) == [3, 9] and len(al["sides"]) == 2
     assert np.linalg.norm(al["shift_m"]) < 0.5 * fusion.FusionParams().voxel_m, al
     c = r["canon"]
@@ -208,8 +211,9 @@ def test_side_frames_with_no_surface_leave_the_back_where_it_is(toy):
     holed = [empty if t in side_frames else c for t, c in enumerate(clouds)]
     args = dict(cloud={"s": holed}, state={"s": states}, meta=meta, model=arrays, canon=r["canon"],
                 selection=r["selection"])
-    fu = fusion.run(fusion.FusionParams(), **args)
+    fu = fusion.run(fusion.FusionParams(side_align=True), **args)
     assert fu["back"] is not None and fu["alignment"]["sides"] == [] and not fu["alignment"]["applied"]
+    assert fu["alignment"]["side_frames"]  # it ran, and found no side surface
     off = fusion.run(fusion.FusionParams(side_align=False), **args)
     # the same surface (the TSDF's extraction may list its vertices in another order)
     a, b = np.asarray(off["back"].vertices, np.float64), np.asarray(fu["back"].vertices, np.float64)
