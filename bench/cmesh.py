@@ -216,6 +216,8 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=SynthParams().gt_edge_m, metavar="M",
                     help="body-model subjects' ground truth remeshed at this edge (metres; 0: the body model's "
                          "own vertices)")
+    ap.add_argument("--side-align", action="store_true",
+                    help="FusionParams.side_align: place the back by the side views (off by default)")
     ap.add_argument("--seeds", type=int, default=1, metavar="N",
                     help="N sensor-noise draws per subject (draw k adds k to the turntable's and the motion's "
                          "seeds; draw 0 is the default), each a row, then the medians of reduction_pct")
@@ -248,7 +250,7 @@ def main() -> None:
                 tracked = {n: tracked_states(s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
-            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp),
+            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp, side_align=args.side_align),
                                      poisson.PoissonParams(topology=args.topology))
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
