@@ -31,7 +31,8 @@ Quality is the figures of specs/outputs.md as the evaluate stage computes them
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
-Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump] [--states true tracked] [--seeds 3]
+Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump]
+       [--states true tracked] [--seeds 3] [--side-align]
        [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1] [--topology poisson|body]
        [--gt-edge 0.018]
 
@@ -250,7 +251,8 @@ def main() -> None:
                 tracked = {n: tracked_states(s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
-            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion.FusionParams(icp_max_m=args.icp, side_align=args.side_align),
+            fusion_params = fusion.FusionParams(icp_max_m=args.icp, side_align=args.side_align)
+            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion_params,
                                      poisson.PoissonParams(topology=args.topology))
             closed = is_closed_manifold(cm.vertices, cm.faces)
             sel = r["selection"]
