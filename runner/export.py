@@ -35,8 +35,16 @@ class ExportResult:
 
 
 def _place(src: Path, dest: Path) -> None:
-    """Hard-link (else copy) ``src`` to ``dest`` atomically."""
+    """Hard-link (else copy) ``src`` to ``dest`` atomically.
+
+    ``dest`` already a link to ``src`` (a run killed after exporting it, before writing
+    the index) is left as it is: ``rename(2)`` of one hard link onto another of the same
+    file does nothing and would leave the temp link behind.
+    """
     dest.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(OSError):
+        if os.path.samefile(src, dest):
+            return
     tmp = dest.parent / f".tmp-{os.getpid()}-{secrets.token_hex(4)}-{dest.name}"
     try:
         try:
@@ -47,9 +55,35 @@ def _place(src: Path, dest: Path) -> None:
                 fo.flush()
                 os.fsync(fo.fileno())
         os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    finally:
+        tmp.unlink(missing_ok=True)  # gone after a replace, unless a race made tmp and dest one file
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def sweep_temps(out_dir: Path) -> int:
+    """Remove the temp files (``.tmp-<pid>-...``) under ``out_dir`` that a process of this
+    host no longer alive left there (a run killed mid-export); returns how many.
+
+    Temp files of a live process (a concurrent run exporting now) are kept. ``.runner``
+    is included (the index is written the same way).
+    """
+    removed = 0
+    for p in Path(out_dir).rglob(".tmp-*"):
+        pid = p.name.split("-", 2)[1] if p.name.count("-") >= 2 else ""
+        if pid.isdigit() and not _pid_alive(int(pid)) and p.is_file():
+            with contextlib.suppress(OSError):
+                p.unlink()
+                removed += 1
+    return removed
 
 
 def read_index(out_dir: Path) -> dict:
@@ -87,6 +121,8 @@ def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
     ``corrupt`` (the caller recomputes it and exports again).
     """
     out_dir = Path(out_dir)
+    if out_dir.exists():
+        sweep_temps(out_dir)
     old = read_index(out_dir)["files"]
     files: dict[str, dict] = {}
     res = ExportResult(corrupt=[], errors=[])

@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -65,6 +67,29 @@ def test_second_run_executes_nothing_and_exports_are_identical(tmp_path):
     assert code == 0 and statuses(second) == {"cached": 46}
     assert tree_bytes(tmp_path / "o") == files
     assert [s["key"] for s in second["steps"]] == [s["key"] for s in first["steps"]]
+
+
+def test_rerun_after_a_kill_mid_export_leaves_no_temp_files(tmp_path):
+    """A run killed after exporting, before writing the index: the next run finds the exports
+    already linked to their objects (rename(2) of a link onto itself is a no-op), and the
+    killed process's temp files; neither may stay in --out. A live process's temp is kept."""
+    code, _ = run(tmp_path)
+    assert code == 0
+    out = tmp_path / "o"
+    files = tree_bytes(out)
+    (out / ".runner" / "exports.json").unlink()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = out / "alpha" / "mesh" / f".tmp-{dead.pid}-0badf00d-000001.ply"
+    stale.write_bytes(b"half")
+    live = out / f".tmp-{os.getpid()}-0badf00d-report.json"
+    live.write_bytes(b"writing")
+    code, again = run(tmp_path)
+    assert code == 0 and statuses(again) == {"cached": 46}
+    left = sorted(p.relative_to(out).as_posix() for p in out.rglob(".tmp-*"))
+    assert left == [live.name]
+    live.unlink()
+    assert tree_bytes(out) == files
 
 
 def test_param_change_reruns_the_stage_and_its_dependents_only(tmp_path, capsys):
