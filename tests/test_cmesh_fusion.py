@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from stages.cmesh.fusion import FusionParams, camera_from_meta, fuse_clouds, integrate_depths, transfer_mesh
+from stages.cmesh.fusion import (FusionParams, camera_from_meta, canonical_order, fuse_clouds, integrate_depths,
+                                 transfer_mesh)
 from stages.cmesh.skinning import PosedBody
 from stages.o3d import o3d
 from stages.seq.camera import Camera
@@ -141,3 +142,31 @@ def test_back_shift_places_a_misplaced_back_by_the_side_views():
     assert not info["applied"] and np.all(shift == 0) and np.linalg.norm(info["shift_m"]) > 0.01
     with pytest.raises(ValueError, match="side_min_cos"):
         FusionParams(side_min_cos=2.0)
+
+
+def test_canonical_order_is_independent_of_the_input_order_and_keeps_the_surface():
+    v, f = sphere(res=12)
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(len(v))
+    inv = np.argsort(perm)
+    f2 = inv[f][rng.permutation(len(f))]
+    f2 = np.roll(f2, 1, axis=1)  # the same winding, another first vertex
+    a = canonical_order(v, f)
+    b = canonical_order(v[perm], f2)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    # the same triangles, wound the same way: every directed edge of one is an edge of the other
+    def edges(vv, ff):
+        return {(tuple(vv[i]), tuple(vv[j])) for t in ff for i, j in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    assert edges(*a) == edges(v, f)
+
+
+def test_integrate_depths_is_the_same_mesh_every_run():
+    """open3d's hash map lists the extracted vertices in a new order each run; the fused
+    surface, and so everything downstream, must not depend on it."""
+    v, f = sphere()
+    rng = np.random.default_rng(0)
+    depths = [render_depth(v + rng.normal(0, 0.002, v.shape), f, CAMERA).depth_m for _ in range(3)]
+    first = integrate_depths(depths, CAMERA, FusionParams(voxel_m=0.005))
+    for _ in range(3):
+        again = integrate_depths(depths, CAMERA, FusionParams(voxel_m=0.005))
+        assert all(np.array_equal(x, y) for x, y in zip(first, again))

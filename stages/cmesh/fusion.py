@@ -38,6 +38,7 @@ from stages.rotation import rigid_fit
 from stages.o3d import o3d
 from stages.seq.camera import Camera
 from stages.seq.render import render_depth
+from stages.track.meshops import vertex_normals
 
 
 @dataclass(frozen=True)
@@ -146,12 +147,34 @@ def integrate_depths(depths: list[np.ndarray], camera: Camera, params: FusionPar
     f = np.asarray(mesh.triangles, np.int32).copy()
     if len(f) == 0:
         return v, f.reshape(0, 3), np.zeros_like(v)
-    mesh.compute_vertex_normals()
-    n = np.asarray(mesh.vertex_normals, np.float64).copy()
+    v, f = canonical_order(v, f)
+    n = vertex_normals(v, f)
+    n[np.bincount(f.ravel(), minlength=len(v)) == 0] = 0.0  # in no face: no normal (Poisson drops it)
     # orient: the camera sees this surface, so its normals face the camera (-view ray)
     if np.einsum("ij,ij->", n, v) > 0:
         n, f = -n, f[:, ::-1].copy()
     return v, f, n
+
+
+def canonical_order(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same mesh with its vertices sorted by (x, y, z) and its faces by their vertices.
+
+    open3d's VoxelBlockGrid lists the extracted vertices in an order that changes from run
+    to run (its hash map, filled by several threads); Poisson and the decimation downstream
+    depend on that order, so without this a rebuild from the same inputs is not the same
+    mesh. Each face keeps its winding (rotated to start at its smallest index).
+
+    vertices : (V, 3) float; faces : (F, 3) int. Returns new arrays (float64, int32).
+    """
+    v = np.asarray(vertices)
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty(len(v), np.int64)
+    rank[order] = np.arange(len(v))
+    f = rank[np.asarray(faces, np.int64)]
+    shift = np.argmin(f, axis=1)
+    f = np.take_along_axis(f, (shift[:, None] + np.arange(3)[None, :]) % 3, axis=1)
+    f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
+    return np.asarray(v[order], np.float64), f.astype(np.int32)
 
 
 def fuse_clouds(clouds: list[tuple[np.ndarray, np.ndarray]], bodies: list[PosedBody],
