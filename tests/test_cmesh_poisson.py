@@ -91,3 +91,23 @@ def test_decimate_keeps_closed_and_params_validate():
     assert len(v3) == len(v)
     with pytest.raises(ValueError, match="depth"):
         PoissonParams(depth=20)
+
+
+def test_clean_closed_cuts_a_non_manifold_fin_the_same_way_in_any_face_order():
+    """Edges of four faces (marching cubes' ambiguous cells) are cut out and closed, and the
+    result does not depend on the order of the faces (pymeshlab's repair alone did)."""
+    v, f, _ = ellipsoid(res=20)
+    u = (v - CENTRE) / AXES
+    a, b = f[np.argmin(np.abs(u[f, 2]).max(axis=1)), :2]  # an edge on the equator, away from the poles' fans
+    tip = len(v)
+    fin_v = np.concatenate([v, [0.5 * (v[a] + v[b]) + np.array([0.0, 0.0, -0.05])]])
+    fin_f = np.concatenate([f, [[a, b, tip], [b, a, tip]]])  # a flap on edge (a, b): four faces there
+    assert not is_closed_manifold(fin_v, fin_f)
+    results = []
+    for seed in range(4):
+        order = np.random.default_rng(seed).permutation(len(fin_f))
+        cv, cf = clean_closed(fin_v, fin_f[order])
+        assert is_closed_manifold(cv, cf)
+        assert len(v) - 30 <= len(cv) <= len(v)  # a local repair: the fin and its two rings at most
+        results.append(np.sort(cv.round(9), axis=0))
+    assert all(np.array_equal(r, results[0]) for r in results[1:])

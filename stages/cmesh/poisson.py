@@ -215,12 +215,18 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 4) -> tu
     """Clean a Poisson surface to one closed 2-manifold component.
 
     Keeps the largest component; while it is not closed and manifold (a few edges of
-    marching cubes' ambiguous cells are shared by four faces), repairs non-manifold edges
-    and vertices, closes the holes that leaves and re-winds the faces coherently
-    (pymeshlab; measured here: a closed hole was sometimes wound backwards), then keeps the largest
-    component again; from the second round on, the faces within two rings of any edge still
-    defective are cut out first (a hole pinched at a vertex, which hole closing refuses);
-    at most ``rounds`` times.
+    marching cubes' ambiguous cells are shared by four faces), cuts out the faces within
+    two rings of every edge of more than two faces (from the second round on: of every
+    edge still defective), closes the holes, repairs what non-manifold vertices remain and
+    re-winds the faces coherently (pymeshlab; measured here: a closed hole was sometimes
+    wound backwards), then keeps the largest component again; at most ``rounds`` times.
+
+    The cut comes first because pymeshlab's non-manifold edge repair, run on such edges
+    themselves, depends on the order of the faces. On one pdance_back Poisson surface
+    (21 Dec, sixteenth; 15 defective vertices) it left 3 of 6 orders of the same
+    triangles beyond repair, and it had kept the upper body alone in 3 of 4 rebuilds
+    (when the TSDF's vertex order still changed from run to run); cutting first closed
+    all 6 orders into the same surface.
 
     Raises
     ------
@@ -231,8 +237,10 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 4) -> tu
     for r in range(rounds):
         if is_closed_manifold(v, f):
             return v, f
-        if r:  # a previous round left a defect it cannot mend: cut it out (two rings) and close again
-            v, f = largest_component(v, _drop_around(f, _defect_vertices(f), rings=2))
+        # round 0: edges of more than two faces; later: any edge a previous round left defective
+        defects = _defect_vertices(f, nonmanifold_only=r == 0)
+        if len(defects):
+            v, f = largest_component(v, _drop_around(f, defects, rings=2))
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
         ms.set_selection_none(allfaces=True, allverts=True)  # hole closing must not see stray flags
@@ -249,12 +257,17 @@ def clean_closed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 4) -> tu
     return v, f
 
 
-def _defect_vertices(faces: np.ndarray) -> np.ndarray:
-    """(K,) int64: vertices of edges that are not shared by exactly two faces wound oppositely."""
+def _defect_vertices(faces: np.ndarray, nonmanifold_only: bool = False) -> np.ndarray:
+    """(K,) int64: vertices of edges that are not shared by exactly two faces wound oppositely
+    (``nonmanifold_only``: of edges shared by more than two faces; not a hole's rim, not a
+    face wound against its neighbours, which hole closing and re-winding mend in place)."""
     f = np.asarray(faces, np.int64)
     n = int(f.max()) + 1
     a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
     _, inv, cnt = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_inverse=True, return_counts=True)
+    if nonmanifold_only:
+        bad = cnt[inv] > 2
+        return np.unique(np.concatenate([a[bad], b[bad]]))
     _, dinv, dcnt = np.unique(a * n + b, return_inverse=True, return_counts=True)
     bad = (cnt[inv] != 2) | (dcnt[dinv] > 1)
     return np.unique(np.concatenate([a[bad], b[bad]]))
