@@ -32,7 +32,7 @@ mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with 
 process's CPU time beside them (the machine is shared: wall time includes others' load).
 
 Usage: nice -n 5 .venv/bin/python bench/cmesh.py [--subjects demo dress pdance pdance_front pdance_back pjump]
-       [--states true tracked] [--seeds 3] [--side-align]
+       [--states true tracked] [--seeds 3] [--side-align off on]
        [--frames 60] [--repeats 3] [--snap 0.01 ...] [--icp 0.03] [--surface 15 7 1] [--topology poisson|body]
        [--gt-edge 0.018]
 
@@ -217,8 +217,10 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=SynthParams().gt_edge_m, metavar="M",
                     help="body-model subjects' ground truth remeshed at this edge (metres; 0: the body model's "
                          "own vertices)")
-    ap.add_argument("--side-align", action="store_true",
-                    help="FusionParams.side_align: place the back by the side views (off by default)")
+    ap.add_argument("--side-align", nargs="+", choices=["off", "on"], default=["off" if not
+                    fusion.FusionParams().side_align else "on"], metavar="off|on",
+                    help="FusionParams.side_align values to build with (each a row; 'on' rows are labelled "
+                         "subject+side): place the back by the side views")
     ap.add_argument("--seeds", type=int, default=1, metavar="N",
                     help="N sensor-noise draws per subject (draw k adds k to the turntable's and the motion's "
                          "seeds; draw 0 is the default), each a row, then the medians of reduction_pct")
@@ -251,42 +253,61 @@ def main() -> None:
                 tracked = {n: tracked_states(s, model) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
-            fusion_params = fusion.FusionParams(icp_max_m=args.icp, side_align=args.side_align)
-            r, fu, cm, times = build(model, seqs, states, args.repeats, fusion_params,
-                                     poisson.PoissonParams(topology=args.topology))
-            closed = is_closed_manifold(cm.vertices, cm.faces)
-            sel = r["selection"]
-            al = fu["alignment"]
-            print(f"{subject} {kind}: back shift by the side views (mm) "
-                  f"{np.round(np.asarray(al['shift_m']) * 1000, 1).tolist()}, applied {al['applied']}, "
-                  f"pairs per side (to front, to back) {[row['pairs'] for row in al['sides']]}", flush=True)
-            for snap in args.snap:
-                figs, aw, ac, _, _ = evaluate(model, bm, r, cm, seqs[motion], states[motion],
-                                              arap.ArapParams(snap_m=snap))
-                rows.append((subject, kind, snap, "cmesh", figs, times, aw, ac, closed, len(sel["front"]),
-                             len(sel["back"]), track_s, None))
-                for window in args.surface:
-                    _, _, _, fit, fc = evaluate(model, bm, r, cm, seqs[motion], states[motion],
-                                                arap.ArapParams(snap_m=snap), surface.SurfaceParams(window=window))
-                    rows.append((subject, kind, snap, f"fit{window}", fit, times, aw, ac, closed, len(sel["front"]),
-                                 len(sel["back"]), track_s, fc))
-                print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
+            for side in args.side_align:
+                rows += build_and_evaluate(args, model, bm, seqs, states, motion, subject, kind, side == "on",
+                                           track_s)
+    print_tables(rows, args.seeds)
+
+
+def build_and_evaluate(args, model: dict, bm: BodyModel, seqs: dict, states: dict, motion: str, subject: str,
+                       kind: str, side_align: bool, track_s: float | None) -> list[tuple]:
+    """One consensus mesh of ``subject`` from ``states`` (``side_align`` as asked), evaluated
+    on its motion sequence at every ``--snap`` and ``--surface``: the table rows."""
+    rows = []
+    if side_align != fusion.FusionParams().side_align:  # the draw's "#k" stays last
+        name, _, draw = subject.partition("#")
+        subject = f"{name}{'+side' if side_align else '-side'}" + (f"#{draw}" if draw else "")
+    fusion_params = fusion.FusionParams(icp_max_m=args.icp, side_align=side_align)
+    r, fu, cm, times = build(model, seqs, states, args.repeats, fusion_params,
+                             poisson.PoissonParams(topology=args.topology))
+    closed = is_closed_manifold(cm.vertices, cm.faces)
+    sel = r["selection"]
+    al = fu["alignment"]
+    print(f"{subject} {kind}: back shift by the side views (mm) "
+          f"{np.round(np.asarray(al['shift_m']) * 1000, 1).tolist()}, applied {al['applied']}, "
+          f"pairs per side (to front, to back) {[row['pairs'] for row in al['sides']]}; consensus mesh "
+          f"{len(cm.vertices)} vertices, {np.ptp(cm.vertices[:, 1]):.3f} m tall", flush=True)
+    for snap in args.snap:
+        figs, aw, ac, _, _ = evaluate(model, bm, r, cm, seqs[motion], states[motion],
+                                      arap.ArapParams(snap_m=snap))
+        rows.append((subject, kind, snap, "cmesh", figs, times, aw, ac, closed, len(sel["front"]),
+                     len(sel["back"]), track_s, None))
+        for window in args.surface:
+            _, _, _, fit, fc = evaluate(model, bm, r, cm, seqs[motion], states[motion],
+                                        arap.ArapParams(snap_m=snap), surface.SurfaceParams(window=window))
+            rows.append((subject, kind, snap, f"fit{window}", fit, times, aw, ac, closed, len(sel["front"]),
+                         len(sel["back"]), track_s, fc))
+        print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
+    return rows
+
+
+def print_tables(rows: list[tuple], seeds: int) -> None:
     print("figures on the motion sequence (mm; red % = 100 (body - cmesh) / body, outputs.md reduction_pct)")
     print("(mesh: body = the tracked body; cmesh = ARAP alone; fitN = ARAP, then the surface step with a "
           "window of N frames)")
-    print(f"{'subject':12} {'states':7} {'snap':>4} {'mesh':6} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
+    print(f"{'subject':18} {'states':7} {'snap':>4} {'mesh':6} {'drift':>6} {'H50':>6} {'H75':>6} {'H95':>6}")
     for subject, kind, snap, label, figs, *_ in rows:
         for name in (("body", "cmesh") if label == "cmesh" else ("cmesh",)):
             f = figs[name]
             h = f["hausdorff_m"]
-            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {name if name == 'body' else label:6} "
+            print(f"{subject:18} {kind:7} {snap * 100:4.1f} {name if name == 'body' else label:6} "
                   f"{fmt(f['drift_mean_abs_m'] * 1000, '6.2f')} "
                   f"{h['50'] * 1000:6.2f} {h['75'] * 1000:6.2f} {h['95'] * 1000:6.2f}")
         red = figs["reduction_pct"]
-        print(f"{subject:12} {kind:7} {snap * 100:4.1f} {'red %':6} " + " ".join(fmt(red[k], "6.1f")
+        print(f"{subject:18} {kind:7} {snap * 100:4.1f} {'red %':6} " + " ".join(fmt(red[k], "6.1f")
                                                                             for k in ("drift", "50", "75", "95")))
-    if args.seeds > 1:
-        print(f"\nmedians over {args.seeds} noise draws (reduction_pct drift / 50 / 75 / 95; min .. max)")
+    if seeds > 1:
+        print(f"\nmedians over {seeds} noise draws (reduction_pct drift / 50 / 75 / 95; min .. max)")
         groups: dict = {}
         for subject, kind, snap, label, figs, *_ in rows:
             groups.setdefault((subject.split("#")[0], kind, snap, label), []).append(figs["reduction_pct"])
@@ -295,15 +316,15 @@ def main() -> None:
             for k in ("drift", "50", "75", "95"):
                 v = np.array([r[k] for r in reds], np.float64)
                 cells.append(f"{np.median(v):+6.1f} ({v.min():+.1f} .. {v.max():+.1f})")
-            print(f"{subject:12} {kind:7} {snap * 100:4.1f} {label:6} " + "  ".join(cells))
+            print(f"{subject:18} {kind:7} {snap * 100:4.1f} {label:6} " + "  ".join(cells))
     print("\ntimes (s; medians; wall / CPU of this process)")
-    print(f"{'subject':12} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
+    print(f"{'subject':18} {'states':7} {'closed':>6} {'front':>5} {'back':>4} {'build wall':>10} {'build cpu':>9} "
           f"{'arap/frame':>10} {'arap cpu':>8} {'fit cpu':>7} {'track/frame':>11}")
     for subject, kind, snap, label, figs, times, aw, ac, closed, nf, nb, track_s, fc in rows:
         if label != "cmesh":
             continue
         fcs = [r[-1] for r in rows if r[:3] == (subject, kind, snap) and r[-1] is not None]
-        print(f"{subject:12} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
+        print(f"{subject:18} {kind:7} {str(closed):>6} {nf:5d} {nb:4d} {times['wall']:10.2f} {times['cpu']:9.2f} "
               f"{aw:10.3f} {ac:8.3f} {fmt(float(np.median(fcs)) if fcs else None, '7.3f')} {fmt(track_s, '11.2f')}")
 
 

@@ -220,3 +220,36 @@ def test_side_frames_with_no_surface_leave_the_back_where_it_is(toy):
     assert a.shape == b.shape
     np.testing.assert_array_equal(a[np.lexsort(a.T)], b[np.lexsort(b.T)])
     assert off["alignment"] == {"shift_m": [0.0, 0.0, 0.0], "applied": False, "sides": []}
+
+
+def _upper_half_only(v, f):
+    """A cleanup that lost the legs (as a surface split in two once did): the faces above the
+    middle of the surface's height (OpenCV y points down), largest piece."""
+    v, f = poisson.largest_component(v, f)
+    keep = (v[f, 1] < np.median(v[:, 1])).all(axis=1)
+    return poisson.largest_component(v, f[keep])
+
+
+def test_a_cleanup_that_loses_a_body_part_falls_back_to_the_displaced_body(default_model_arrays, monkeypatch,
+                                                                           caplog):
+    arrays = default_model_arrays
+    model = BodyModel.from_arrays(arrays)
+    rng = np.random.default_rng(5)
+    states, clouds = sequence(model, np.zeros(10), np.linspace(0, 2 * np.pi, 8, endpoint=False), rng)
+    monkeypatch.setattr(poisson, "clean_closed", _upper_half_only)
+    with caplog.at_level("WARNING", logger="stages.cmesh.poisson"):
+        r, _, cm = build(arrays, states, clouds, "turntable")
+    assert "does not cover body parts" in caplog.text
+    np.testing.assert_array_equal(cm.faces, model.faces)  # the body model moved onto the fused surfaces
+    assert is_closed_manifold(cm.vertices, cm.faces)
+    c = r["canon"]
+    body = model.forward(c["front_pose"], c["betas"], c["trans"]).vertices[0]
+    assert abs(np.ptp(cm.vertices[:, 1]) - np.ptp(body[:, 1])) < 0.03
+
+
+def test_a_lost_body_part_is_an_error_when_the_body_is_not_closed(toy, monkeypatch):
+    arrays, model, betas = toy
+    states, clouds = sequence(model, betas, np.deg2rad([0, 180, 90, 270]), np.random.default_rng(6))
+    monkeypatch.setattr(poisson, "clean_closed", _upper_half_only)
+    with pytest.raises(poisson.LostPartsError, match="does not cover body parts"):
+        build(arrays, states, clouds, "turntable")

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from stages.cmesh.poisson import (PoissonParams, assemble_points, clean_closed, consensus_surface, decimate_closed,
-                                  is_closed_manifold, largest_component, vertex_normals)
+                                  is_closed_manifold, largest_component, lost_parts, vertex_normals)
 from stages.o3d import o3d
 
 CENTRE = np.array([0.0, 0.0, 2.0])
@@ -111,3 +111,13 @@ def test_clean_closed_cuts_a_non_manifold_fin_the_same_way_in_any_face_order():
         assert len(v) - 30 <= len(cv) <= len(v)  # a local repair: the fin and its two rings at most
         results.append(np.sort(cv.round(9), axis=0))
     assert all(np.array_equal(r, results[0]) for r in results[1:])
+
+
+def test_lost_parts_names_the_parts_the_surface_left_out():
+    v, f, _ = ellipsoid(res=20)
+    parts = (v[:, 1] > CENTRE[1]).astype(np.int64) * 2  # parts 0 and 2 (1 has no vertex)
+    assert lost_parts(v, parts, v, 0.01, 0.2).tolist() == []
+    upper = v[v[:, 1] <= CENTRE[1]]
+    assert lost_parts(v, parts, upper, 0.01, 0.2).tolist() == [2]
+    # a part is kept when enough of it is near: here the surface is 3 cm off, inside the radius
+    assert lost_parts(v, parts, v + [0.0, 0.0, 0.03], 0.05, 0.2).tolist() == []

@@ -16,6 +16,7 @@ Camera frame, metres, OpenCV axes throughout.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 from typing import Mapping
 
@@ -32,6 +33,8 @@ from stages.cmesh.displace import displaced, free_length, harmonic_fill, ray_off
 from stages.cmesh.skinning import posed_bodies, transfer_points
 from stages.o3d import o3d
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class PoissonParams:
@@ -45,6 +48,8 @@ class PoissonParams:
     inside_m: float = 0.03          # offsets along the body normal are sought from this far inside ...
     outside_m: float = 0.10         # ... to this far outside the body surface
     min_cos: float = 0.5            # a surface counts only where it faces like the body (cosine of normals)
+    part_radius_m: float = 0.05     # guard: a body part is kept when a share of its (displaced) vertices ...
+    part_min_share: float = 0.2     # ... at least this large lies this near the cleaned surface
 
     def __post_init__(self) -> None:
         if not 4 <= self.depth <= 12:
@@ -59,6 +64,9 @@ class PoissonParams:
             raise ValueError(f"PoissonParams.inside_m and outside_m must be > 0, got {self.inside_m}, {self.outside_m}")
         if self.target_vertices < 0:
             raise ValueError(f"PoissonParams.target_vertices must be >= 0, got {self.target_vertices}")
+        if not (self.part_radius_m > 0 and 0 <= self.part_min_share <= 1):
+            raise ValueError(f"PoissonParams.part_radius_m must be > 0 and part_min_share in [0, 1], got "
+                             f"{self.part_radius_m}, {self.part_min_share}")
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -321,24 +329,68 @@ def decimate_closed(vertices: np.ndarray, faces: np.ndarray, target_vertices: in
     return v, f
 
 
+class LostPartsError(ValueError):
+    """The cleaned Poisson surface does not cover some body parts (:func:`lost_parts`)."""
+
+
 def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices: np.ndarray,
-                      body_faces: np.ndarray, body_extremity: np.ndarray, params: PoissonParams
-                      ) -> tuple[np.ndarray, np.ndarray]:
+                      body_faces: np.ndarray, body_extremity: np.ndarray, params: PoissonParams,
+                      body_parts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The consensus mesh from fused surfaces and the body model, all in the front pose.
+
+    ``body_parts`` ((N,) int, each body vertex's part): when given, the cleaned surface must
+    cover every part (:func:`lost_parts`), else :class:`LostPartsError`.
 
     Returns
     -------
     vertices : (V, 3) float64, metres, camera frame, front canonical pose
     faces : (F, 3) int32, one closed 2-manifold component, wound outwards
+
+    Raises
+    ------
+    ValueError
+        when the surface cannot be repaired to a closed 2-manifold, or (LostPartsError) loses
+        a body part
     """
     bn = vertex_normals(body_vertices, body_faces)
     P, N = assemble_points(surfaces, body_vertices, bn, body_extremity, params.cover_radius_m)
     v, f = screened_poisson(P, N, params.depth, params.backend)
     v, f = clean_closed(v, f)
+    if body_parts is not None:
+        lost = lost_parts(body_vertices, body_parts, v, params.part_radius_m, params.part_min_share)
+        if len(lost):
+            raise LostPartsError(f"the cleaned Poisson surface ({len(v)} vertices, {np.ptp(v[:, 1]):.2f} m "
+                                 f"tall) does not cover body parts {lost.tolist()}")
     v, f = decimate_closed(v, f, params.target_vertices)
     if trimesh.Trimesh(v, f, process=False).volume < 0:
         f = f[:, ::-1].copy()
     return v, f.astype(np.int32)
+
+
+def lost_parts(body_vertices: np.ndarray, parts: np.ndarray, surface_vertices: np.ndarray, radius_m: float,
+               min_share: float) -> np.ndarray:
+    """Body parts the surface does not cover: the guard after the cleanup, which keeps the
+    largest component (a surface split in two keeps one piece, a whole limb lost).
+
+    Parameters
+    ----------
+    body_vertices : (N, 3) float, metres: the body model displaced onto the fused surfaces
+        (where the consensus mesh should be), front pose, camera frame
+    parts : (N,) int, each vertex's body part (its joint of largest skinning weight)
+    surface_vertices : (V, 3) float, metres: the cleaned surface's vertices (dense: before
+        decimation)
+    radius_m, min_share : a part is covered when at least ``min_share`` of its vertices lie
+        within ``radius_m`` of a surface vertex
+
+    Returns
+    -------
+    (K,) int64, the parts not covered, ascending (empty: all covered)
+    """
+    d, _ = KDTree(np.asarray(surface_vertices, np.float64)).query(np.asarray(body_vertices, np.float64), k=1)
+    parts = np.asarray(parts, np.int64)
+    n = np.bincount(parts)
+    near = np.bincount(parts, weights=(d <= radius_m).astype(np.float64), minlength=len(n))
+    return np.flatnonzero((n > 0) & (near < min_share * np.maximum(n, 1)))
 
 
 def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -401,14 +453,21 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
     hit &= d <= room
     d = np.minimum(harmonic_fill(np.where(ext, 0.0, d), hit | ext, faces), room)
     filled = displaced(bv, bn, d)
-    body_topology = params.topology == "body" and is_closed_manifold(bv, faces)
+    body_closed = is_closed_manifold(bv, faces)
+    body_topology = params.topology == "body" and body_closed
     try:
         v, f = consensus_surface(surfaces, filled, faces, ext,
-                                 replace(params, target_vertices=0 if body_topology else params.target_vertices))
-    except ValueError:
-        if not body_topology:
+                                 replace(params, target_vertices=0 if body_topology else params.target_vertices),
+                                 body_parts=np.argmax(model.weights, axis=1))
+    except ValueError as exc:
+        if not body_closed:
             raise
-        v, f = filled, np.zeros((0, 3), np.int32)  # Poisson surface beyond repair: the step-2 offsets stand
+        # Poisson surface beyond repair or missing a part: the displaced body of step 2 stands
+        log.warning("%s; the consensus mesh is the body model moved onto the fused surfaces instead", exc)
+        if not body_topology:
+            v, f = filled, np.asarray(faces, np.int32)
+            return Mesh(v, f, vertex_normals=vertex_normals(v, f).astype(np.float32))
+        v, f = filled, np.zeros((0, 3), np.int32)
     if body_topology:
         d_s, hit_s = ray_offsets(bv, bn, [(v, f)], params.inside_m, params.outside_m, params.min_cos)
         d = np.where(ext, 0.0, np.minimum(np.where(hit_s, d_s, d), room))
