@@ -82,7 +82,11 @@ def _export_run(out, rng, T=40):
               {"stage": "track", "sequence": "seqC", "frame": 3, "status": "failed", "seconds": 0.4,
                "error": "ValueError: bad <frame> & worse", "key": "t"},
               {"stage": "body_model", "sequence": None, "frame": None, "status": "cached", "seconds": 0.0,
-               "error": None, "key": "b"}]
+               "error": None, "key": "b"},
+              {"stage": "poisson", "sequence": None, "frame": None, "group": "toy", "status": "done", "seconds": 2.0,
+               "error": None, "key": "p", "warnings": ["surface <lost> parts [4]; the body stands"]},
+              {"stage": "track", "sequence": "seqA", "frame": 7, "status": "done", "seconds": 0.5,
+               "error": None, "key": "t7", "warnings": ["few points"]}]
     summary = {"pipeline": "pipeline.yaml", "started": "2026-12-13T04:00:00+00:00",
                "finished": "2026-12-13T04:02:00+00:00", "sequences": ["seqA", "seqB", "seqC"],
                "failed_sequences": ["seqC"], "steps": steps}
@@ -103,6 +107,9 @@ def test_report_content_from_exports_and_summary(tmp_path):
     assert "30/40" in page  # seqA triangulate cache hits
     assert "bad &lt;frame&gt; &amp; worse" in page and "<frame>" not in page
     assert "Run-wide steps" in page and "body_model" in page
+    # step warnings: the group step's among the run-wide steps, a frame's in its sequence
+    assert "<b>poisson [toy]</b>: surface &lt;lost&gt; parts [4]; the body stands" in page
+    assert "<b>track frame 7</b>: few points" in page and page.count("Warnings (1)") == 2
     # nothing the page could fetch: no external src/href, a CSP that forbids it
     assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', page)
     assert "default-src 'none'" in page

@@ -139,6 +139,18 @@ def error_list(steps: Sequence[Mapping[str, Any]]) -> str:
     return "<ul class='errors'>" + "".join(items) + "</ul>"
 
 
+def warning_list(steps: Sequence[Mapping[str, Any]]) -> str:
+    """HTML list of what steps logged as warnings (the runner keeps them in the summary), e.g.
+    a consensus mesh that fell back to the displaced body; empty when there is none."""
+    items = []
+    for s in steps:
+        for message in s.get("warnings") or ():
+            where = html.escape(s["stage"]) + ("" if s.get("group") is None else f" [{html.escape(str(s['group']))}]") \
+                + ("" if s.get("frame") is None else f" frame {int(s['frame'])}")
+            items.append(f"<li><b>{where}</b>: {html.escape(str(message))}</li>")
+    return f"<h3>Warnings ({len(items)})</h3><ul class='warnings'>" + "".join(items) + "</ul>" if items else ""
+
+
 def figure6(metrics: Mapping[str, Any]) -> list[str]:
     """The paper's Figure 6 as two SVG plots (mm): drift per transition, percentile Hausdorff per frame."""
     pf = metrics["per_frame"]
@@ -309,6 +321,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     parts.append(start_html(export))
     parts.append(flagged_html(export))
     parts.append(leftovers_html(export))
+    parts.append(warning_list(steps))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
     parts.append("</section>")
     return "".join(parts)
@@ -343,8 +356,8 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
             + (": " + html.escape(", ".join(failed)) if failed else "") + "</p>")
     secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed)
             for n in names]
-    run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps) + "</section>"
-                if run_steps else "")
+    run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps)
+                + warning_list(run_steps) + "</section>" if run_steps else "")
     csp = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"
     return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
             f"<meta http-equiv='Content-Security-Policy' content=\"{csp}\">"
