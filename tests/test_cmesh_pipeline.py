@@ -240,7 +240,7 @@ def test_a_cleanup_that_loses_a_body_part_falls_back_to_the_displaced_body(defau
     monkeypatch.setattr(poisson, "clean_closed", _upper_half_only)
     with caplog.at_level("WARNING", logger="stages.cmesh.poisson"):
         r, _, cm = build(arrays, states, clouds, "turntable")
-    assert "does not cover body parts" in caplog.text
+    assert "does not cover body parts" in caplog.text and "left_knee" in caplog.text  # a lost part, by name
     np.testing.assert_array_equal(cm.faces, model.faces)  # the body model moved onto the fused surfaces
     assert is_closed_manifold(cm.vertices, cm.faces)
     c = r["canon"]

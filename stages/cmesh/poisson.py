@@ -330,7 +330,12 @@ def decimate_closed(vertices: np.ndarray, faces: np.ndarray, target_vertices: in
 
 
 class LostPartsError(ValueError):
-    """The cleaned Poisson surface does not cover some body parts (:func:`lost_parts`)."""
+    """The cleaned Poisson surface does not cover some body parts (:func:`lost_parts`);
+    ``parts`` lists them (joint indices)."""
+
+    def __init__(self, message: str, parts: list[int]):
+        super().__init__(message)
+        self.parts = parts
 
 
 def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices: np.ndarray,
@@ -360,7 +365,7 @@ def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertic
         lost = lost_parts(body_vertices, body_parts, v, params.part_radius_m, params.part_min_share)
         if len(lost):
             raise LostPartsError(f"the cleaned Poisson surface ({len(v)} vertices, {np.ptp(v[:, 1]):.2f} m "
-                                 f"tall) does not cover body parts {lost.tolist()}")
+                                 f"tall) does not cover body parts {lost.tolist()}", lost.tolist())
     v, f = decimate_closed(v, f, params.target_vertices)
     if trimesh.Trimesh(v, f, process=False).volume < 0:
         f = f[:, ::-1].copy()
@@ -460,8 +465,10 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
                                  replace(params, target_vertices=0 if body_topology else params.target_vertices),
                                  body_parts=np.argmax(model.weights, axis=1))
     except ValueError as exc:
+        if isinstance(exc, LostPartsError):  # name the parts
+            exc = LostPartsError(f"{exc} ({', '.join(model.joint_names[j] for j in exc.parts)})", exc.parts)
         if not body_closed:
-            raise
+            raise exc from None
         # Poisson surface beyond repair or missing a part: the displaced body of step 2 stands
         log.warning("%s; the consensus mesh is the body model moved onto the fused surfaces instead", exc)
         if not body_topology:
