@@ -219,8 +219,9 @@ def main() -> None:
                          "own vertices)")
     ap.add_argument("--side-align", nargs="+", choices=["off", "on"], default=["off" if not
                     fusion.FusionParams().side_align else "on"], metavar="off|on",
-                    help="FusionParams.side_align values to build with (each a row; 'on' rows are labelled "
-                         "subject+side): place the back by the side views")
+                    help="FusionParams.side_align values to build with, each its own rows (place the back by "
+                         "the side views; rows of the value that is not the default are labelled subject+side or "
+                         "subject-side)")
     ap.add_argument("--seeds", type=int, default=1, metavar="N",
                     help="N sensor-noise draws per subject (draw k adds k to the turntable's and the motion's "
                          "seeds; draw 0 is the default), each a row, then the medians of reduction_pct")
