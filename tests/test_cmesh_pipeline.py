@@ -72,16 +72,15 @@ def test_turntable_consensus_mesh_is_closed_and_fits_the_clothes(toy):
     assert [f for _, f in r["selection"]["back"]][0] == 6
     assert fu["back"] is not None
     assert is_closed_manifold(cm.vertices, cm.faces)
-    # the side views (frames 3 and 9, a quarter turn each way) check the back's placement (by
-    # default); with the true states and rigid clothes it was already right: the estimate stays
-    # within half a TSDF voxel
-    al = fu["alignment"]
+    # the side views (frames 3 and 9, a quarter turn each way) check the back's placement (with
+    # side_align; off by default: the paper's fusion); with the true states and rigid clothes it
+    # was already right: the estimate stays within half a TSDF voxel
+    assert not fu["alignment"]["applied"] and fu["alignment"]["sides"] == []
+    meta = {"s": {"kind": "turntable", "camera": KINECT_V2.to_json(), "subject": "toy"}}
+    al = fusion.run(fusion.FusionParams(side_align=True), cloud={"s": clouds}, state={"s": states}, meta=meta,
+                    model=arrays, canon=r["canon"], selection=r["selection"])["alignment"]
     assert sorted(side[0][1] for side in al["side_frames"]) == [3, 9] and len(al["sides"]) == 2
     assert np.linalg.norm(al["shift_m"]) < 0.5 * fusion.FusionParams().voxel_m, al
-    meta = {"s": {"kind": "turntable", "camera": KINECT_V2.to_json(), "subject": "toy"}}
-    off = fusion.run(fusion.FusionParams(side_align=False), cloud={"s": clouds}, state={"s": states}, meta=meta,
-                     model=arrays, canon=r["canon"], selection=r["selection"])["alignment"]
-    assert not off["applied"] and off["sides"] == []  # the paper's fusion
     c = r["canon"]
     gt = clothed(model, c["front_pose"], c["betas"], c["trans"])
     body = model.forward(c["front_pose"], c["betas"], c["trans"]).vertices[0]

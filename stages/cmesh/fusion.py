@@ -9,9 +9,10 @@ canonical pose, which faces away from the camera, so the camera sees its back: b
 are rendered from the input camera. Camera frame, metres, OpenCV axes throughout; pixel
 (u, v) with depth z is ((u - cx) z / fx, (v - cy) z / fy, z), as the TSDF back-projects it.
 
-Beyond the paper (``side_align``, on by default since 21 Dec, sixteenth; off gives the
-paper's fusion), the back is placed by the data (:func:`back_shift`; docs/cmesh.md has the
-figures). Each set is carried
+Beyond the paper and off by default (``side_align``), the back can be placed by the data
+(:func:`back_shift`; docs/cmesh.md has the figures, and why it is off: on one of nine noise
+draws of the real subjects it moved the back 29 mm, mostly upwards, and made it worse). Each
+set is carried
 through its own frames' tracked bodies, so front and back lie on the body as the tracker
 placed it in those frames, and the body's depth front to back comes from one view's fit at
 frame 0: a body a centimetre too thin or too thick puts the back surface a centimetre off
@@ -52,8 +53,8 @@ class FusionParams:
     min_weight: float = 1.0        # a voxel must be seen this many times to be on the surface
     icp_max_m: float = 0.0         # > 0: each pose-aligned cloud is ICP-aligned onto its set's first
                                    # (correspondences within this distance); 0: off
-    side_align: bool = True        # place the back by the side views (back_shift; False: the paper's
-                                   # fusion, the back where the back frames' tracked bodies put it)
+    side_align: bool = False       # True: place the back by the side views (back_shift); False (default):
+                                   # the paper's fusion, the back where the back frames' tracked bodies put it
     side_pair_m: float = 0.02      # side -> front / back pairs: nearer than this ...
     side_min_cos: float = 0.8      # ... with normals agreeing to this cosine
     side_min_pairs: int = 100      # a side counts when it has this many pairs with the front and with the back
