@@ -37,14 +37,11 @@ class ExportResult:
 def _place(src: Path, dest: Path) -> None:
     """Hard-link (else copy) ``src`` to ``dest`` atomically.
 
-    ``dest`` already a link to ``src`` (a run killed after exporting it, before writing
-    the index) is left as it is: ``rename(2)`` of one hard link onto another of the same
-    file does nothing and would leave the temp link behind.
+    The temp file is always removed afterwards: when ``dest`` already is a link to ``src``
+    (a run killed after exporting it, before writing the index), ``rename(2)`` of one hard
+    link onto another of the same file does nothing and leaves the temp link in place.
     """
     dest.parent.mkdir(parents=True, exist_ok=True)
-    with contextlib.suppress(OSError):
-        if os.path.samefile(src, dest):
-            return
     tmp = dest.parent / f".tmp-{os.getpid()}-{secrets.token_hex(4)}-{dest.name}"
     try:
         try:
@@ -56,7 +53,7 @@ def _place(src: Path, dest: Path) -> None:
                 os.fsync(fo.fileno())
         os.replace(tmp, dest)
     finally:
-        tmp.unlink(missing_ok=True)  # gone after a replace, unless a race made tmp and dest one file
+        tmp.unlink(missing_ok=True)  # gone after a replace, unless tmp and dest were one file
 
 
 def _pid_alive(pid: int) -> bool:

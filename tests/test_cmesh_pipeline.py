@@ -215,10 +215,9 @@ def test_side_frames_with_no_surface_leave_the_back_where_it_is(toy):
     assert fu["back"] is not None and fu["alignment"]["sides"] == [] and not fu["alignment"]["applied"]
     assert fu["alignment"]["side_frames"]  # it ran, and found no side surface
     off = fusion.run(fusion.FusionParams(side_align=False), **args)
-    # the same surface (the TSDF's extraction may list its vertices in another order)
-    a, b = np.asarray(off["back"].vertices, np.float64), np.asarray(fu["back"].vertices, np.float64)
-    assert a.shape == b.shape
-    np.testing.assert_array_equal(a[np.lexsort(a.T)], b[np.lexsort(b.T)])
+    # the same surface (the fused mesh comes in a canonical order: the same arrays)
+    np.testing.assert_array_equal(off["back"].vertices, fu["back"].vertices)
+    np.testing.assert_array_equal(off["back"].faces, fu["back"].faces)
     assert off["alignment"] == {"shift_m": [0.0, 0.0, 0.0], "applied": False, "sides": []}
 
 
