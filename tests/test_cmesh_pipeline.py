@@ -145,7 +145,7 @@ def test_consensus_mesh_in_the_body_topology_beats_the_body_on_the_figures(defau
 def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
     """A tracked body 1 cm off in depth carries the reposed consensus mesh 1 cm off; the
     surface step moves its camera-facing side back onto the frame's clothes and leaves the
-    far side where ARAP put it."""
+    far side of every frame (seen in none of them) where ARAP put it."""
     from stages.cmesh import surface
     from stages.track.meshops import vertex_normals as unit_normals
 
@@ -158,6 +158,8 @@ def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
     posed = [arap.run(arap.ArapParams(), cmesh=cm, canon=r["canon"], state=s, model=arrays)["cmesh_posed"]
              for s in off]
     fitted = surface.run(surface.SurfaceParams(), cmesh_posed=posed, cloud=[clouds[t] for t in frames])["cmesh_posed"]
+    far = np.all([np.einsum("ij,ij->i", unit_normals(p.vertices, p.faces), p.vertices) > 0 for p in posed], axis=0)
+    assert far.sum() > 0.2 * len(far)
     for t, p, f in zip(frames, posed, fitted):
         np.testing.assert_array_equal(f.faces, p.faces)
         gt_t = clothed(model, states[t]["pose"], betas, TRANS)
@@ -166,7 +168,6 @@ def test_surface_step_puts_the_posed_mesh_back_on_the_frames_depth(toy):
         before = np.median(distances_to(p.vertices[facing], gt_t, model.faces))
         after = np.median(distances_to(f.vertices[facing], gt_t, model.faces))
         assert before > 0.006 and after < 0.3 * before, (t, before, after)
-        far = np.einsum("ij,ij->i", n, p.vertices) > 0
         np.testing.assert_allclose(f.vertices[far], p.vertices[far], atol=1e-9)
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from runner.types import Mesh
-from stages.cmesh.surface import SurfaceParams, depth_offsets, fit_sequence, run, smooth_offsets
+from stages.cmesh.surface import SurfaceParams, depth_offsets, fill_in_time, fit_sequence, run, smooth_offsets
 from stages.track.meshops import vertex_normals
 from stages.o3d import o3d
 
@@ -102,6 +102,10 @@ def test_fit_sequence_moves_each_frame_onto_its_cloud_and_keeps_the_topology():
         clouds.append(Mesh(np.asarray(c.vertices) + s, c.faces))
     out = run(SurfaceParams(window=1), cmesh_posed=meshes, cloud=clouds)["cmesh_posed"]
     assert len(out) == 3
+    n0 = vertex_normals(v, f)
+    # the far side of every frame (never seen, so nothing is carried to it from another frame)
+    never = np.all([np.einsum("ij,ij->i", n0, m.vertices) >= 0 for m in meshes], axis=0)
+    assert never.sum() > 0.3 * len(v)
     for m, s, src in zip(out, shifts, meshes):
         assert np.array_equal(m.faces, src.faces) and m.vertices.shape == src.vertices.shape
         r = np.linalg.norm(m.vertices - CENTRE - s, axis=1)
@@ -110,12 +114,60 @@ def test_fit_sequence_moves_each_frame_onto_its_cloud_and_keeps_the_topology():
         near = facing & (np.einsum("ij,ij->i", n, -src.vertices / np.linalg.norm(src.vertices, axis=1,
                                                                                     keepdims=True)) > 0.5)
         np.testing.assert_allclose(r[near], 0.21, atol=1e-3)  # squarely seen: on the cloud
-        np.testing.assert_allclose(r[~facing], 0.20, atol=1e-9)  # far side: where ARAP put it
+        np.testing.assert_allclose(r[never], 0.20, atol=1e-9)  # far side: where ARAP put it
     with pytest.raises(ValueError, match="one of each per frame"):
         fit_sequence(meshes, clouds[:2])
     with pytest.raises(ValueError, match="one topology"):
         fit_sequence([meshes[0], Mesh(v[:-1], f[np.all(f < len(v) - 1, axis=1)])], clouds[:2])
     assert fit_sequence([], []) == []
+
+
+def test_fill_in_time_interpolates_between_measured_frames_and_holds_at_the_ends():
+    o = np.array([[0.0, 9.0, 1.0],
+                  [9.0, 9.0, 9.0],
+                  [9.0, 9.0, 3.0],
+                  [4.0, 9.0, 9.0],
+                  [9.0, 9.0, 9.0]])
+    m = np.array([[True, False, False],
+                  [False, False, False],
+                  [False, False, True],
+                  [True, False, False],
+                  [False, False, False]])
+    before = o.copy()
+    out = fill_in_time(o, m)
+    assert np.array_equal(o, before)  # the input is not modified
+    # column 0: measured at frames 0 (0) and 3 (4): 4/3 and 8/3 between, held at 4 after
+    np.testing.assert_allclose(out[:, 0], [0.0, 4 / 3, 8 / 3, 4.0, 4.0])
+    # column 1: never measured: as it was
+    np.testing.assert_array_equal(out[:, 1], o[:, 1])
+    # column 2: measured at frame 2 only: held before and after
+    np.testing.assert_allclose(out[:, 2], [3.0, 3.0, 3.0, 3.0, 3.0])
+    with pytest.raises(ValueError, match="same"):
+        fill_in_time(o, m[:, :2])
+    assert fill_in_time(np.zeros((0, 4)), np.zeros((0, 4), bool)).shape == (0, 4)
+
+
+def test_fit_sequence_keeps_a_vertex_offset_through_frames_where_it_is_not_seen():
+    """Frames 0 and 2 see the template 1 cm inside the subject; frame 1 sees nothing (its
+    cloud is empty): with fill_unseen the seen vertices stay 1 cm out in frame 1 too, without
+    it frame 1 is left where ARAP put it. The far side, never seen, is left in every frame."""
+    v, f = sphere(0.20)
+    meshes = [Mesh(v, f)] * 3
+    c = front_cloud(0.21)
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    clouds = [c, empty, c]
+    n = vertex_normals(v, f)
+    facing = np.einsum("ij,ij->i", n, v) < 0
+    squarely = facing & (np.einsum("ij,ij->i", n, -v / np.linalg.norm(v, axis=1, keepdims=True)) > 0.5)
+    kept = fit_sequence(meshes, clouds, SurfaceParams(window=1))
+    dropped = fit_sequence(meshes, clouds, SurfaceParams(window=1, fill_unseen=False))
+    for t in (0, 2):
+        np.testing.assert_allclose(radial(kept[t].vertices[squarely]), 0.21, atol=1e-3)
+        np.testing.assert_allclose(dropped[t].vertices, kept[t].vertices, atol=1e-12)
+    np.testing.assert_allclose(radial(kept[1].vertices[squarely]), 0.21, atol=1e-3)
+    np.testing.assert_allclose(dropped[1].vertices, v, atol=1e-12)
+    for m in kept:
+        np.testing.assert_allclose(radial(m.vertices[~facing]), 0.20, atol=1e-9)
 
 
 def test_params_are_checked():

@@ -16,6 +16,13 @@ own normal onto the frame's point-cloud mesh, by a signed offset:
   was seen), camera-facing vertices no ray answered (holes, grazing profiles) are
   interpolated harmonically from their neighbours (:func:`displace.harmonic_fill`), so the
   seen patch blends into the unseen part without a step;
+- a vertex keeps what the camera told of it when the camera no longer sees it
+  (``fill_unseen``, on by default): in the frames where no ray answered for it (the far
+  side, holes), its offset is interpolated in time between the frames where one did, and
+  held before the first and after the last. A vertex no ray ever answered keeps the
+  per-frame values above (harmonic on the camera-facing side, 0 on the far side). The
+  offset corrects the template where the tracked body carried it: a part turned away from
+  the camera is still that part, reposed by the same body;
 - the offsets, one per vertex and frame, are smoothed over time per vertex (Savitzky-Golay,
   ``window`` frames, order ``order``) before they are applied: a single frame's offsets
   follow the sensor's noise (about 3 mm), which would add frame-to-frame jitter.
@@ -43,12 +50,16 @@ class SurfaceParams:
     """max_offset_m : farthest a vertex moves (metres; 0: the step is off);
     min_cos : the cloud must face the vertex's way (cosine of the normals);
     window, order : Savitzky-Golay filter of each vertex's offset over frames (window odd;
-    1: no smoothing); a sequence shorter than the window uses the longest odd window it has."""
+    1: no smoothing); a sequence shorter than the window uses the longest odd window it has;
+    fill_unseen : a vertex's offset in the frames where no ray answered for it is
+    interpolated in time from the frames where one did (:func:`fill_in_time`); False: the
+    far side keeps 0 and the unanswered camera-facing vertices their harmonic values."""
 
     max_offset_m: float = 0.03
     min_cos: float = 0.5
     window: int = 31
     order: int = 2
+    fill_unseen: bool = True
 
     def __post_init__(self) -> None:
         if self.max_offset_m < 0:
@@ -116,6 +127,39 @@ def smooth_offsets(offsets: np.ndarray, params: SurfaceParams = SurfaceParams())
     return savgol_filter(o, w, params.order, axis=0, mode="interp")
 
 
+def fill_in_time(offsets: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """(T, N) offsets with every vertex's unmeasured frames filled from its measured ones; a new array.
+
+    Vertex i's offset at an unmeasured frame t is interpolated linearly in time between its
+    nearest measured frames before and after t, or equals the nearest one when t lies before
+    the first or after the last. A vertex measured in no frame keeps its values.
+
+    Parameters
+    ----------
+    offsets : (T, N) float, metres along each vertex's normal, one row per frame
+    measured : (T, N) bool, where the offset was measured (a ray answered)
+    """
+    o = np.array(offsets, np.float64)  # a copy: the input is not modified
+    m = np.asarray(measured, bool)
+    if o.ndim != 2 or m.shape != o.shape:
+        raise ValueError(f"offsets and measured must be the same (T, N) shape, got {o.shape} and {m.shape}")
+    T = len(o)
+    if T == 0:
+        return o
+    t = np.arange(T)[:, None]
+    before = np.maximum.accumulate(np.where(m, t, -1), axis=0)            # last measured frame <= t
+    after = np.minimum.accumulate(np.where(m, t, T)[::-1], axis=0)[::-1]  # first measured frame >= t
+    lo = np.where(before >= 0, before, after)  # before the first: the first; after the last: the last
+    hi = np.where(after < T, after, before)
+    fill = ~m & m.any(axis=0)[None, :]
+    cols = np.broadcast_to(np.arange(o.shape[1]), o.shape)
+    o_lo = o[np.clip(lo, 0, T - 1), cols]
+    o_hi = o[np.clip(hi, 0, T - 1), cols]
+    w = (t - lo) / np.maximum(hi - lo, 1)
+    o[fill] = (o_lo + w * (o_hi - o_lo))[fill]
+    return o
+
+
 def fit_sequence(meshes: list[Mesh], clouds: list[Mesh], params: SurfaceParams = SurfaceParams()) -> list[Mesh]:
     """Every frame's posed consensus mesh moved along its normals onto that frame's cloud.
 
@@ -127,6 +171,7 @@ def fit_sequence(meshes: list[Mesh], clouds: list[Mesh], params: SurfaceParams =
     Returns
     -------
     T meshes, the same faces, vertex i moved by its time-smoothed offset along its normal
+    (with ``fill_unseen``, filled in time where the vertex was not measured)
     """
     if len(meshes) != len(clouds):
         raise ValueError(f"{len(meshes)} posed meshes but {len(clouds)} clouds: one of each per frame")
@@ -135,11 +180,16 @@ def fit_sequence(meshes: list[Mesh], clouds: list[Mesh], params: SurfaceParams =
     sizes = {len(m.vertices) for m in meshes}
     if len(sizes) != 1:
         raise ValueError(f"posed meshes must share one topology, got vertex counts {sorted(sizes)}")
-    rows, normals = [], []
+    rows, seen, normals = [], [], []
     for m, c in zip(meshes, clouds):
         normals.append(vertex_normals(m.vertices, m.faces))
-        rows.append(depth_offsets(m.vertices, m.faces, c, params, normals[-1])[0])
-    offsets = smooth_offsets(np.stack(rows), params)
+        off, hit = depth_offsets(m.vertices, m.faces, c, params, normals[-1])
+        rows.append(off)
+        seen.append(hit)
+    offsets = np.stack(rows)
+    if params.fill_unseen:
+        offsets = fill_in_time(offsets, np.stack(seen))
+    offsets = smooth_offsets(offsets, params)
     return [Mesh(np.asarray(m.vertices, np.float64) + offsets[t][:, None] * normals[t], m.faces)
             for t, m in enumerate(meshes)]
 
