@@ -142,6 +142,14 @@ def test_fill_in_time_interpolates_between_measured_frames_and_holds_at_the_ends
     np.testing.assert_array_equal(out[:, 1], o[:, 1])
     # column 2: measured at frame 2 only: held before and after
     np.testing.assert_allclose(out[:, 2], [3.0, 3.0, 3.0, 3.0, 3.0])
+    np.testing.assert_array_equal(fill_in_time(o, m, block=1), out)  # vertex blocks change nothing
+    # random gaps: np.interp per vertex is the reference
+    rng = np.random.default_rng(2)
+    o2, m2 = rng.normal(size=(25, 40)), rng.random((25, 40)) < 0.3
+    out2 = fill_in_time(o2, m2, block=16)
+    for i in np.where(m2.any(axis=0))[0]:
+        k = np.where(m2[:, i])[0]
+        np.testing.assert_allclose(out2[:, i], np.interp(np.arange(25), k, o2[k, i]))
     with pytest.raises(ValueError, match="same"):
         fill_in_time(o, m[:, :2])
     assert fill_in_time(np.zeros((0, 4)), np.zeros((0, 4), bool)).shape == (0, 4)

@@ -127,7 +127,7 @@ def smooth_offsets(offsets: np.ndarray, params: SurfaceParams = SurfaceParams())
     return savgol_filter(o, w, params.order, axis=0, mode="interp")
 
 
-def fill_in_time(offsets: np.ndarray, measured: np.ndarray) -> np.ndarray:
+def fill_in_time(offsets: np.ndarray, measured: np.ndarray, block: int = 1024) -> np.ndarray:
     """(T, N) offsets with every vertex's unmeasured frames filled from its measured ones; a new array.
 
     Vertex i's offset at an unmeasured frame t is interpolated linearly in time between its
@@ -138,6 +138,7 @@ def fill_in_time(offsets: np.ndarray, measured: np.ndarray) -> np.ndarray:
     ----------
     offsets : (T, N) float, metres along each vertex's normal, one row per frame
     measured : (T, N) bool, where the offset was measured (a ray answered)
+    block : vertices filled at a time (bounds the temporaries' memory on long sequences)
     """
     o = np.array(offsets, np.float64)  # a copy: the input is not modified
     m = np.asarray(measured, bool)
@@ -147,16 +148,18 @@ def fill_in_time(offsets: np.ndarray, measured: np.ndarray) -> np.ndarray:
     if T == 0:
         return o
     t = np.arange(T)[:, None]
-    before = np.maximum.accumulate(np.where(m, t, -1), axis=0)            # last measured frame <= t
-    after = np.minimum.accumulate(np.where(m, t, T)[::-1], axis=0)[::-1]  # first measured frame >= t
-    lo = np.where(before >= 0, before, after)  # before the first: the first; after the last: the last
-    hi = np.where(after < T, after, before)
-    fill = ~m & m.any(axis=0)[None, :]
-    cols = np.broadcast_to(np.arange(o.shape[1]), o.shape)
-    o_lo = o[np.clip(lo, 0, T - 1), cols]
-    o_hi = o[np.clip(hi, 0, T - 1), cols]
-    w = (t - lo) / np.maximum(hi - lo, 1)
-    o[fill] = (o_lo + w * (o_hi - o_lo))[fill]
+    for a in range(0, o.shape[1], block):  # blocks of vertices: temporaries of (T, block), not (T, N)
+        ob, mb = o[:, a:a + block], m[:, a:a + block]
+        before = np.maximum.accumulate(np.where(mb, t, -1), axis=0)            # last measured frame <= t
+        after = np.minimum.accumulate(np.where(mb, t, T)[::-1], axis=0)[::-1]  # first measured frame >= t
+        lo = np.where(before >= 0, before, after)  # before the first: the first; after the last: the last
+        hi = np.where(after < T, after, before)
+        fill = ~mb & mb.any(axis=0)[None, :]
+        cols = np.broadcast_to(np.arange(ob.shape[1]), ob.shape)
+        o_lo = ob[np.clip(lo, 0, T - 1), cols]
+        o_hi = ob[np.clip(hi, 0, T - 1), cols]
+        w = (t - lo) / np.maximum(hi - lo, 1)
+        ob[fill] = (o_lo + w * (o_hi - o_lo))[fill]  # a view: writes into o
     return o
 
 
