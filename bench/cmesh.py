@@ -210,6 +210,9 @@ def main() -> None:
     ap.add_argument("--surface", type=int, nargs="*", default=[surface.SurfaceParams().window],
                     help="also evaluate the surface step after ARAP with these SurfaceParams.window values "
                          "(none: ARAP alone)")
+    ap.add_argument("--fill-unseen", choices=["off", "on"], default="on" if surface.SurfaceParams().fill_unseen
+                    else "off", help="SurfaceParams.fill_unseen: a vertex keeps its offset through the frames "
+                                     "where no ray answered for it")
     ap.add_argument("--icp", type=float, default=fusion.FusionParams().icp_max_m,
                     help="FusionParams.icp_max_m (metres; 0: off)")
     ap.add_argument("--topology", choices=["poisson", "body"], default=poisson.PoissonParams().topology,
@@ -285,7 +288,8 @@ def build_and_evaluate(args, model: dict, bm: BodyModel, seqs: dict, states: dic
                      len(sel["back"]), track_s, None))
         for window in args.surface:
             _, _, _, fit, fc = evaluate(model, bm, r, cm, seqs[motion], states[motion],
-                                        arap.ArapParams(snap_m=snap), surface.SurfaceParams(window=window))
+                                        arap.ArapParams(snap_m=snap),
+                                        surface.SurfaceParams(window=window, fill_unseen=args.fill_unseen == "on"))
             rows.append((subject, kind, snap, f"fit{window}", fit, times, aw, ac, closed, len(sel["front"]),
                          len(sel["back"]), track_s, fc))
         print(f"done {subject} {kind} snap {snap}: {time.strftime('%H:%M:%S')}", file=sys.stderr, flush=True)
