@@ -121,3 +121,45 @@ def test_lost_parts_names_the_parts_the_surface_left_out():
     assert lost_parts(v, parts, upper, 0.01, 0.2).tolist() == [2]
     # a part is kept when enough of it is near: here the surface is 3 cm off, inside the radius
     assert lost_parts(v, parts, v + [0.0, 0.0, 0.03], 0.05, 0.2).tolist() == []
+
+
+@pytest.mark.parametrize("needed, levels, ok", [(1, 0, False), (1, 2, True), (0, 1, False), (0, 2, True)])
+def test_a_lost_part_is_retaken_from_the_body_up_the_kinematic_tree(monkeypatch, caplog, needed, levels, ok):
+    """Parts 0, 1, 2 stacked along y (parents -1, 0, 1). A stand-in for a Poisson surface
+    that leaves the top part an island of its own (as a hand whose fused forearm was tracked
+    off the body's): the real surface, cut apart at the top part's boundary, unless the
+    points of part ``needed`` come from the body. The guard loses part 2; each retry takes
+    the lost parts and one more level of their ancestors from the body, so part 1 is taken
+    at the first retry and part 0 at the second."""
+    from stages.cmesh import poisson
+
+    body, f, n = ellipsoid(res=30)
+    surf_v, _, surf_n = ellipsoid(scale=1.03, res=30)  # the "clothes", 5-18 mm out
+    y = body[:, 1] - CENTRE[1]
+    parts = np.digitize(y, [-0.2, 0.2])  # 0 below, 1 between, 2 above
+    parents = np.array([-1, 0, 1])
+    real = poisson.screened_poisson
+
+    def island(points, normals, depth, backend="open3d"):
+        v, faces = real(points, normals, depth, backend)
+        if np.isclose(points[:, None, :], body[parts == needed][None, :, :]).all(axis=2).any():
+            return v, faces  # the body's own points over part `needed`: the surface holds together
+        band = np.abs(v[:, 1] - CENTRE[1] - 0.2) < 0.03
+        return v, faces[~band[faces].any(axis=1)]
+
+    monkeypatch.setattr(poisson, "screened_poisson", island)
+    params = PoissonParams(depth=7, target_vertices=2000, retake_levels=levels)
+    args = ([(surf_v, surf_n)], body, f, np.zeros(len(body), bool), params)
+    kw = dict(body_parts=parts, parents=parents, part_names=["low", "mid", "top"])
+    if not ok:
+        with pytest.raises(poisson.LostPartsError, match="does not cover body parts") as err:
+            consensus_surface(*args, **kw)
+        assert err.value.parts == [2]
+        return
+    with caplog.at_level("WARNING", logger="stages.cmesh.poisson"):
+        v, faces = consensus_surface(*args, **kw)
+    assert is_closed_manifold(v, faces)
+    assert lost_parts(body, parts, v, params.part_radius_m, params.part_min_share).tolist() == []
+    assert np.ptp(v[:, 1]) > 0.9 * np.ptp(body[:, 1])  # the top is there
+    taken = "mid, top" if needed == 1 else "low, mid, top"
+    assert f"{taken} come from the (displaced) body" in caplog.text

@@ -50,6 +50,8 @@ class PoissonParams:
     min_cos: float = 0.5            # a surface counts only where it faces like the body (cosine of normals)
     part_radius_m: float = 0.05     # guard: a body part is kept when a share of its (displaced) vertices ...
     part_min_share: float = 0.2     # ... at least this large lies this near the cleaned surface
+    retake_levels: int = 2          # a part lost anyway: Poisson again with it and its parent parts from the
+                                    # displaced body, up this many levels of the kinematic tree (0: no retry)
 
     def __post_init__(self) -> None:
         if not 4 <= self.depth <= 12:
@@ -64,6 +66,8 @@ class PoissonParams:
             raise ValueError(f"PoissonParams.inside_m and outside_m must be > 0, got {self.inside_m}, {self.outside_m}")
         if self.target_vertices < 0:
             raise ValueError(f"PoissonParams.target_vertices must be >= 0, got {self.target_vertices}")
+        if self.retake_levels < 0:
+            raise ValueError(f"PoissonParams.retake_levels must be >= 0, got {self.retake_levels}")
         if not (self.part_radius_m > 0 and 0 <= self.part_min_share <= 1):
             raise ValueError(f"PoissonParams.part_radius_m must be > 0 and part_min_share in [0, 1], got "
                              f"{self.part_radius_m}, {self.part_min_share}")
@@ -340,11 +344,18 @@ class LostPartsError(ValueError):
 
 def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertices: np.ndarray,
                       body_faces: np.ndarray, body_extremity: np.ndarray, params: PoissonParams,
-                      body_parts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      body_parts: np.ndarray | None = None, parents: np.ndarray | None = None,
+                      part_names: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The consensus mesh from fused surfaces and the body model, all in the front pose.
 
     ``body_parts`` ((N,) int, each body vertex's part): when given, the cleaned surface must
-    cover every part (:func:`lost_parts`), else :class:`LostPartsError`.
+    cover every part (:func:`lost_parts`), else :class:`LostPartsError`. With ``parents``
+    ((J,) int, the kinematic tree, -1 for the root) a lost part is retaken first: the body
+    takes over the lost parts and their parent parts (the fused points over them dropped, as
+    on the hands and feet) and Poisson runs again, up to ``params.retake_levels`` levels up the
+    tree. A hand the Poisson surface left as an island of its own (the fused forearm tracked
+    a few centimetres off the body's, so the body's hand did not meet it) comes back joined
+    through the body's forearm. ``part_names`` name the parts in the log (else their indices).
 
     Returns
     -------
@@ -358,14 +369,31 @@ def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertic
         a body part
     """
     bn = vertex_normals(body_vertices, body_faces)
-    P, N = assemble_points(surfaces, body_vertices, bn, body_extremity, params.cover_radius_m)
-    v, f = screened_poisson(P, N, params.depth, params.backend)
-    v, f = clean_closed(v, f)
-    if body_parts is not None:
+    taken = np.asarray(body_extremity, bool)
+    retaken: set[int] = set()
+    levels = params.retake_levels if parents is not None else 0
+    for attempt in range(levels + 1):
+        P, N = assemble_points(surfaces, body_vertices, bn, taken, params.cover_radius_m)
+        v, f = screened_poisson(P, N, params.depth, params.backend)
+        v, f = clean_closed(v, f)
+        if body_parts is None:
+            break
         lost = lost_parts(body_vertices, body_parts, v, params.part_radius_m, params.part_min_share)
-        if len(lost):
+        if not len(lost):
+            if retaken:
+                names = [part_names[j] if part_names is not None else str(j) for j in sorted(retaken)]
+                log.warning("the Poisson surface lost body parts until they were taken from the body model: "
+                            "%s come from the (displaced) body", ", ".join(names))
+            break
+        if attempt == levels:
             raise LostPartsError(f"the cleaned Poisson surface ({len(v)} vertices, {np.ptp(v[:, 1]):.2f} m "
-                                 f"tall) does not cover body parts {lost.tolist()}", lost.tolist())
+                                 f"tall) does not cover body parts {lost.tolist()}"
+                                 + (f" (body parts {sorted(retaken)} retaken from the body model)" if retaken
+                                    else ""), lost.tolist())
+        # the lost parts and one level more of their ancestors come from the body model
+        retaken |= {int(j) for j in lost}
+        retaken |= {int(parents[j]) for j in retaken if parents[j] >= 0}
+        taken = taken | np.isin(body_parts, sorted(retaken))
     v, f = decimate_closed(v, f, params.target_vertices)
     if trimesh.Trimesh(v, f, process=False).volume < 0:
         f = f[:, ::-1].copy()
@@ -418,7 +446,10 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
        hands and feet get offset 0 (from the body model).
     3. Screened Poisson of the fused points (not on hands and feet) plus the displaced body
        where no fused point is near (the filled profiles, hands and feet), cleaned to one
-       closed 2-manifold component.
+       closed 2-manifold component. A body part the cleaned surface does not cover (a hand
+       left an island of its own) is taken from the displaced body with its parent parts, and
+       Poisson runs again (``retake_levels``); still lost, the displaced body stands (with a
+       warning) when the body model is closed.
     4. ``topology="poisson"`` (default): the Poisson surface itself, decimated to
        ``target_vertices``. ``topology="body"``: the body model's vertices moved along their
        normals onto that surface (offsets of step 2 where a ray misses it; 0 on hands and
@@ -463,7 +494,8 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
     try:
         v, f = consensus_surface(surfaces, filled, faces, ext,
                                  replace(params, target_vertices=0 if body_topology else params.target_vertices),
-                                 body_parts=np.argmax(model.weights, axis=1))
+                                 body_parts=np.argmax(model.weights, axis=1), parents=model.parents,
+                                 part_names=list(model.joint_names))
     except ValueError as exc:
         if isinstance(exc, LostPartsError):  # name the parts
             exc = LostPartsError(f"{exc} ({', '.join(model.joint_names[j] for j in exc.parts)})", exc.parts)
