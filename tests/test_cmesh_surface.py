@@ -152,6 +152,8 @@ def test_fill_in_time_interpolates_between_measured_frames_and_holds_at_the_ends
         np.testing.assert_allclose(out2[:, i], np.interp(np.arange(25), k, o2[k, i]))
     with pytest.raises(ValueError, match="same"):
         fill_in_time(o, m[:, :2])
+    with pytest.raises(ValueError, match="block"):
+        fill_in_time(o, m, block=0)
     assert fill_in_time(np.zeros((0, 4)), np.zeros((0, 4), bool)).shape == (0, 4)
 
 

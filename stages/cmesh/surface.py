@@ -144,6 +144,8 @@ def fill_in_time(offsets: np.ndarray, measured: np.ndarray, block: int = 1024) -
     m = np.asarray(measured, bool)
     if o.ndim != 2 or m.shape != o.shape:
         raise ValueError(f"offsets and measured must be the same (T, N) shape, got {o.shape} and {m.shape}")
+    if block < 1:
+        raise ValueError(f"block must be >= 1, got {block}")
     T = len(o)
     if T == 0:
         return o
