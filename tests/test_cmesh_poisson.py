@@ -152,7 +152,7 @@ def test_a_lost_part_is_retaken_from_the_body_up_the_kinematic_tree(monkeypatch,
     args = ([(surf_v, surf_n)], body, f, np.zeros(len(body), bool), params)
     kw = dict(body_parts=parts, parents=parents, part_names=["low", "mid", "top"])
     if not ok:
-        with pytest.raises(poisson.LostPartsError, match="does not cover body parts") as err:
+        with pytest.raises(poisson.LostPartsError, match=r"does not cover body parts \[2\] \(top\)") as err:
             consensus_surface(*args, **kw)
         assert err.value.parts == [2]
         return

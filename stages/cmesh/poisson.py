@@ -355,7 +355,8 @@ def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertic
     on the hands and feet) and Poisson runs again, up to ``params.retake_levels`` levels up the
     tree. A hand the Poisson surface left as an island of its own (the fused forearm tracked
     a few centimetres off the body's, so the body's hand did not meet it) comes back joined
-    through the body's forearm. ``part_names`` name the parts in the log (else their indices).
+    through the body's forearm. ``part_names`` name the parts in the log and the error (else
+    their indices).
 
     Returns
     -------
@@ -369,6 +370,10 @@ def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertic
         a body part
     """
     bn = vertex_normals(body_vertices, body_faces)
+
+    def named(parts) -> str:
+        return ", ".join(part_names[j] if part_names is not None else str(j) for j in sorted(parts))
+
     taken = np.asarray(body_extremity, bool)
     retaken: set[int] = set()
     levels = params.retake_levels if parents is not None else 0
@@ -381,15 +386,14 @@ def consensus_surface(surfaces: list[tuple[np.ndarray, np.ndarray]], body_vertic
         lost = lost_parts(body_vertices, body_parts, v, params.part_radius_m, params.part_min_share)
         if not len(lost):
             if retaken:
-                names = [part_names[j] if part_names is not None else str(j) for j in sorted(retaken)]
                 log.warning("the Poisson surface lost body parts until they were taken from the body model: "
-                            "%s come from the (displaced) body", ", ".join(names))
+                            "%s come from the (displaced) body", named(retaken))
             break
         if attempt == levels:
             raise LostPartsError(f"the cleaned Poisson surface ({len(v)} vertices, {np.ptp(v[:, 1]):.2f} m "
-                                 f"tall) does not cover body parts {lost.tolist()}"
-                                 + (f" (body parts {sorted(retaken)} retaken from the body model)" if retaken
-                                    else ""), lost.tolist())
+                                 f"tall) does not cover body parts {lost.tolist()} ({named(lost)})"
+                                 + (f"; {named(retaken)} retaken from the body model" if retaken else ""),
+                                 lost.tolist())
         # the lost parts and one level more of their ancestors come from the body model
         retaken |= {int(j) for j in lost}
         retaken |= {int(parents[j]) for j in retaken if parents[j] >= 0}
@@ -497,8 +501,6 @@ def consensus_mesh(params: PoissonParams, front: Mesh, back: Mesh | None, model:
                                  body_parts=np.argmax(model.weights, axis=1), parents=model.parents,
                                  part_names=list(model.joint_names))
     except ValueError as exc:
-        if isinstance(exc, LostPartsError):  # name the parts
-            exc = LostPartsError(f"{exc} ({', '.join(model.joint_names[j] for j in exc.parts)})", exc.parts)
         if not body_closed:
             raise exc from None
         # Poisson surface beyond repair or missing a part: the displaced body of step 2 stands

@@ -157,9 +157,8 @@ def fill_in_time(offsets: np.ndarray, measured: np.ndarray, block: int = 1024) -
         lo = np.where(before >= 0, before, after)  # before the first: the first; after the last: the last
         hi = np.where(after < T, after, before)
         fill = ~mb & mb.any(axis=0)[None, :]
-        cols = np.broadcast_to(np.arange(ob.shape[1]), ob.shape)
-        o_lo = ob[np.clip(lo, 0, T - 1), cols]
-        o_hi = ob[np.clip(hi, 0, T - 1), cols]
+        o_lo = np.take_along_axis(ob, np.clip(lo, 0, T - 1), axis=0)
+        o_hi = np.take_along_axis(ob, np.clip(hi, 0, T - 1), axis=0)
         w = (t - lo) / np.maximum(hi - lo, 1)
         ob[fill] = (o_lo + w * (o_hi - o_lo))[fill]  # a view: writes into o
     return o
