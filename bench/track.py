@@ -34,6 +34,9 @@ the input's own size is the same for both).
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
 
+``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
+0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
+
 ``--floor-bleed PX`` bleeds each frame's segmentation onto the floor around the feet (PX
 pixels wide, ``stages/seq/noise.py floor_bleed``), and ``--triangulate-set
 leftover_gap_px=0 floor_tol_m=0`` turns the triangulate stage's leftover removal off: the
@@ -157,12 +160,14 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
 
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
-               seed: int = 0, floor_bleed_px: int = 0, gt_edge_m: float | None = None) -> dict | None:
+               seed: int = 0, floor_bleed_px: int = 0, gt_edge_m: float | None = None,
+               distance_m: float | None = None) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
     (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's); ``floor_bleed_px``
     bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``);
     ``gt_edge_m``: body-model subjects' ground truth remeshed at this edge (``SynthParams.gt_edge_m``;
-    None: its default; 0: the body model's own vertices)."""
+    None: its default; 0: the body model's own vertices); ``distance_m``: the subject's distance from
+    the camera (``SynthParams.distance_m``; None: the sequence's own)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
@@ -184,7 +189,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
-    p = replace(p, floor_bleed_px=floor_bleed_px, **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}))
+    p = replace(p, floor_bleed_px=floor_bleed_px, **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}),
+                **({} if distance_m is None else {"distance_m": distance_m}))
     return synth_run(p, model=model, sequence=name)
 
 
@@ -359,6 +365,9 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
     ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
     ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
+    ap.add_argument("--distance", type=float, default=None, metavar="M",
+                    help="every sequence: the subject's distance from the camera (metres; default: each sequence's "
+                         "own, 2.4 m, pjump 3.0, cmu_walk 1.7)")
     ap.add_argument("--markers", choices=["both", "yes", "no"], default="both")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. refine_iters=8 (values parsed as Python literals)")
@@ -389,13 +398,15 @@ def main() -> None:
     if overrides:
         print(f"TrackParams overrides: {overrides}")
     tri_params = replace(TriangulateParams(), **parse_overrides(args.triangulate_set))
+    if args.distance is not None:
+        print(f"every subject {args.distance} m from the camera")
     if args.triangulate_set or args.floor_bleed:
         print(f"{tri_params}; floor bleed {args.floor_bleed} px")
     summary = []
     for name in args.sequences:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed,
-                             gt_edge_m=args.gt_edge)
+                             gt_edge_m=args.gt_edge, distance_m=args.distance)
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
