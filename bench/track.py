@@ -34,6 +34,10 @@ the input's own size is the same for both).
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
 
+``--backward`` also runs the chain backward in time, from the forward pass's last state, and
+prints the figures of that pass and of the two fused frame by frame (stages/track/passes.py:
+each joint's rotation half way between the passes'), each smoothed as the pipeline smooths.
+
 ``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
 0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
 
@@ -66,11 +70,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
+from stages.body.model import BodyModel  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
 from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
+from stages.track.passes import fuse_passes  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
@@ -196,12 +202,15 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
 
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
-                   tri_params: TriangulateParams = TriangulateParams(), head: int = 6) -> tuple[list, list]:
+                   tri_params: TriangulateParams = TriangulateParams(), head: int = 6,
+                   start: dict | None = None) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
 
     As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
     frames' meshes, clouds, alignments and depth images (``@head:6``), so those frames'
-    triangulate, sihks and align run before it; each frame's time counts its own steps."""
+    triangulate, sihks and align run before it; each frame's time counts its own steps.
+    ``start``: the state of the first frame of ``order``, taken as it is (no
+    initialisation; a backward pass starts from the forward pass's last state)."""
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
     order = list(range(len(seq["depth"])) if order is None else order)
@@ -230,6 +239,13 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
         for i in range(len(order)):
             tri, _, aligned = prepare(i)
             heads = {}
+            if i == 0 and start is not None:
+                prev = start
+                states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
+                if keep_bodies:
+                    bodies.append(np.asarray(BodyModel.from_arrays(model).forward(
+                        prev["pose"], prev["betas"], prev["trans"]).vertices[0], np.float64))
+                continue
             if i == 0 and head > 0:
                 ahead = [prepare(j) for j in range(min(head, len(order)))]
                 heads = {"mesh_head": [ahead[0][0]["mesh"]], "cloud_head": [a[0]["mesh_sub"] for a in ahead],
@@ -317,10 +333,27 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
+def backward_pass(model: dict, seq: dict, forward: list[dict], params: chain.TrackParams,
+                  tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
+    """The chain run backward in time from the forward pass's last state (``forward``: its
+    states in time order): (states in time order, median CPU s per frame, frames after
+    the start)."""
+    clock = StageClock()
+    last = forward[-1]
+    start = {**last, "residual_history": np.asarray([float(last["residual_m"])], np.float64)}
+    states, _ = track_sequence(model, seq, False, clock, order=list(range(len(forward)))[::-1], keep_bodies=False,
+                               params=params, tri_params=tri_params, start=start)
+    cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
+    return states[::-1], float(np.median(cpu))
+
+
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
-            params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams()) -> tuple:
+            params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
+            backward: bool = False) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
-    smoothed figures, floor figures) for the summary (``group``: the label without the seed)."""
+    smoothed figures, floor figures) for the summary (``group``: the label without the seed).
+    ``backward``: also run the chain backward from the last frame and print the figures of
+    that pass and of the two fused (stages/track/passes.py), each smoothed."""
     clock = StageClock()
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params)
     raw = accuracy(seq, states, bodies)
@@ -335,6 +368,15 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
               f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
               f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
+    if backward:
+        back, back_cpu = backward_pass(model, seq, states, params, tri_params)
+        fused = fuse_passes(states, back, BodyModel.from_arrays(model))
+        for what, st in (("backward", back), ("fused", fused)):
+            a = accuracy(seq, *smoothed(model, st)[:2])
+            print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
+                  f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
+                  f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']} (smoothed)", flush=True)
+        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median)")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
@@ -365,6 +407,9 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
     ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
     ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
+    ap.add_argument("--backward", action="store_true",
+                    help="also track each sequence backward from its last frame and fuse the two passes "
+                         "(stages/track/passes.py; not in the pipeline yet)")
     ap.add_argument("--distance", type=float, default=None, metavar="M",
                     help="every sequence: the subject's distance from the camera (metres; default: each sequence's "
                          "own, 2.4 m, pjump 3.0, cmu_walk 1.7)")
@@ -412,7 +457,7 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params))
+                                       params, tri_params, backward=args.backward))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
           "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
