@@ -158,7 +158,7 @@ class Plan:
 
     def _wire(self, steps: list[Step]) -> list[Step]:
         """Resolve the selectors and dependencies of newly made steps (after all exist,
-        so ``@prev`` wires between chain nodes find each other in any order)."""
+        so ``@prev`` and ``@next`` wires between chain nodes find each other in any order)."""
         for step in steps:
             missing = None
             try:
@@ -235,6 +235,9 @@ class Plan:
             elif w.prev:
                 first = self.frames[seq].start
                 out[port] = ("none",) if frame <= first else ("one", self._sid(w.node, seq, frame - 1, None), w.port)
+            elif w.next:
+                last = self.frames[seq][-1]
+                out[port] = ("none",) if frame >= last else ("one", self._sid(w.node, seq, frame + 1, None), w.port)
             elif w.head:
                 r = self.frames[seq]
                 out[port] = ("none",) if frame != r.start else (

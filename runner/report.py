@@ -97,7 +97,7 @@ def status_lines(plan: Plan, unexpanded: list[str]) -> list[str]:
 
 
 def dag_text(pipeline: Pipeline, fmt: str) -> str:
-    """The node graph as Graphviz DOT or a Mermaid flowchart (dashed: ``@prev`` and ``@head:K``)."""
+    """The node graph as Graphviz DOT or a Mermaid flowchart (dashed: ``@prev``, ``@next`` and ``@head:K``)."""
     nodes = pipeline.nodes
     if fmt == "dot":
         out = ["digraph pipeline {", "  rankdir=LR;", "  node [shape=box];"]
@@ -106,7 +106,7 @@ def dag_text(pipeline: Pipeline, fmt: str) -> str:
             out.append(f'  "{n}" [label="{n}\\n{spec.stage} ({spec.scope})"];')
         for n in pipeline.order:
             for port, w in nodes[n].inputs.items():
-                style = ", style=dashed" if w.prev or w.head else ""
+                style = ", style=dashed" if w.across_frames or w.head else ""
                 label = f"{w.port}@head:{w.head}" if w.head else w.port
                 out.append(f'  "{w.node}" -> "{n}" [label="{label}->{port}"{style}];')
         out.append("}")
@@ -118,7 +118,7 @@ def dag_text(pipeline: Pipeline, fmt: str) -> str:
             out.append(f'  {n}["{n}<br/>{spec.stage} ({spec.scope})"]')
         for n in pipeline.order:
             for port, w in nodes[n].inputs.items():
-                arrow = "-.->" if w.prev or w.head else "-->"
+                arrow = "-.->" if w.across_frames or w.head else "-->"
                 label = f"{w.port}@head:{w.head}" if w.head else w.port
                 out.append(f"  {w.node} {arrow}|{label}->{port}| {n}")
         return "\n".join(out) + "\n"

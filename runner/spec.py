@@ -24,7 +24,7 @@ _TOP_KEYS = {"stages", "source", "sequences", "exports"}
 _STAGE_KEYS = {"stage", "inputs", "params", "group_by"}
 _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
 _SEQ_KEYS = {"name", "generator", "params", "inputs"}
-_WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|@head:([1-9]\d*))?$")
+_WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|(@next)|@head:([1-9]\d*))?$")
 _NAME = re.compile(r"^[A-Za-z_][\w-]*$")
 _SEQ_NAME = re.compile(r"^[\w.-]+$")
 
@@ -46,10 +46,10 @@ def _unknown_keys(d: dict, allowed: set[str], where: str, problems: list[str]) -
 def _parse_wire(text: Any, where: str, problems: list[str]) -> Wire | None:
     m = _WIRE.match(text) if isinstance(text, str) else None
     if m is None:
-        problems.append(f"{where}: expected 'stage.port', 'stage.port@prev' or 'stage.port@head:K' (K >= 1), "
-                        f"got {text!r}")
+        problems.append(f"{where}: expected 'stage.port', 'stage.port@prev', 'stage.port@next' or "
+                        f"'stage.port@head:K' (K >= 1), got {text!r}")
         return None
-    return Wire(m.group(1), m.group(2), bool(m.group(3)), int(m.group(4) or 0))
+    return Wire(m.group(1), m.group(2), bool(m.group(3)), int(m.group(5) or 0), bool(m.group(4)))
 
 
 def _check_signature(sd: StageDef, where: str, problems: list[str]) -> None:
@@ -142,12 +142,17 @@ def _check_edge(nodes: dict[str, NodeSpec], registry: Registry, consumer: NodeSp
         problems.append(f"{where}: no stage produces {w} (stage {prod.stage!r} outputs {sorted(outputs)})")
         return
     ps, cs = prod.scope, consumer.scope
-    if w.prev and (cs not in ("frame", "chain") or ps not in ("frame", "chain")):
-        problems.append(f"{where}: '@prev' needs a frame or chain consumer and a frame or chain producer, "
+    tag = "@prev" if w.prev else "@next"
+    if w.across_frames and (cs not in ("frame", "chain") or ps not in ("frame", "chain")):
+        problems.append(f"{where}: '{tag}' needs a frame or chain consumer and a frame or chain producer, "
                         f"got {ps} -> {cs}")
-    elif w.prev and w.node == consumer.name and cs != "chain":
-        problems.append(f"{where}: a stage that reads its own previous result must have scope chain, "
-                        f"{consumer.name!r} has scope {cs}")
+    elif w.across_frames and w.node == consumer.name and cs != "chain":
+        problems.append(f"{where}: a stage that reads its own {'previous' if w.prev else 'next'} result must have "
+                        f"scope chain, {consumer.name!r} has scope {cs}")
+    elif w.across_frames and w.node == consumer.name and any(
+            o.node == consumer.name and (o.prev if w.next else o.next) for o in consumer.inputs.values()):
+        problems.append(f"{where}: a chain cannot read both its own previous and its own next result "
+                        f"({consumer.name!r})")
     fanout = outputs[w.port].fanout
     if w.head and (cs not in ("frame", "chain") or not (ps in ("frame", "chain") or (ps == "sequence" and fanout))):
         problems.append(f"{where}: '@head:{w.head}' needs a frame or chain consumer and a frame, chain or "
@@ -164,7 +169,7 @@ def _exports(raw: Any, nodes: dict[str, NodeSpec], registry: Registry, problems:
         w = _parse_wire(target, where, problems)
         if w is None:
             continue
-        if w.prev or w.head or w.node not in nodes or w.port not in registry.stages[nodes[w.node].stage].outputs:
+        if w.across_frames or w.head or w.node not in nodes or w.port not in registry.stages[nodes[w.node].stage].outputs:
             problems.append(f"{where}: no stage produces {target!r}")
             continue
         try:
@@ -310,7 +315,8 @@ def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = No
             if p is None or out is None or p.scope != "sequence" or out.kind != "json" or out.fanout:
                 problems.append(f"stages.{node.name}.group_by: {gb.node}.{gb.port} must be a sequence-scope, "
                                 f"non-fanout json output of a stage in pipeline.yaml")
-    edges = {n.name: {w.node for w in n.inputs.values() if not w.prev and w.node in nodes} for n in nodes.values()}
+    edges = {n.name: {w.node for w in n.inputs.values() if not w.across_frames and w.node in nodes}
+             for n in nodes.values()}
     cycle = _find_cycle(edges)
     if cycle:
         problems.append("stages: a cycle: " + " -> ".join(reversed(cycle)))
@@ -334,7 +340,7 @@ def _depends_on_group(name: str, nodes: dict[str, NodeSpec], seen: set[str] | No
         return False
     seen.add(name)
     node = nodes[name]
-    return node.scope == "group" or any(_depends_on_group(w.node, nodes, seen) for w in node.inputs.values() if not w.prev)
+    return node.scope == "group" or any(_depends_on_group(w.node, nodes, seen) for w in node.inputs.values() if not w.across_frames)
 
 
 def _topo(edges: dict[str, set[str]]) -> list[str]:

@@ -20,17 +20,25 @@ class SpecError(Exception):
 
 @dataclass(frozen=True)
 class Wire:
-    """An input's source: ``node.port``, ``node.port@prev`` (previous frame) or
-    ``node.port@head:K`` (``head`` K: at the slice's first frame, the list of the first K
-    frames' values; None at the others)."""
+    """An input's source: ``node.port``, ``node.port@prev`` (previous frame),
+    ``node.port@next`` (next frame: a chain that reads its own ``@next`` runs backward in
+    time) or ``node.port@head:K`` (``head`` K: at the slice's first frame, the list of the
+    first K frames' values; None at the others)."""
 
     node: str
     port: str
     prev: bool = False
     head: int = 0
+    next: bool = False
 
     def __str__(self) -> str:
-        return f"{self.node}.{self.port}" + ("@prev" if self.prev else f"@head:{self.head}" if self.head else "")
+        return f"{self.node}.{self.port}" + ("@prev" if self.prev else "@next" if self.next else
+                                             f"@head:{self.head}" if self.head else "")
+
+    @property
+    def across_frames(self) -> bool:
+        """The wire reads another frame's step (``@prev`` or ``@next``): not an edge of the node graph."""
+        return self.prev or self.next
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from runner.cli import main
@@ -283,3 +284,29 @@ def test_frame_stage_reads_the_previous_frame_and_group_results_export_per_seque
     ref = tree_bytes(tmp_path / "o2")
     assert files["alpha/mesh/000000.ply"] != ref["alpha/mesh/000000.ply"]
     assert files["alpha/mesh/000001.ply"] == ref["alpha/mesh/000000.ply"]
+
+
+def test_a_chain_reading_its_own_next_result_runs_backward_in_time(tmp_path):
+    """``@next``: a second node of the ``accum`` stage wired to its own next frame's state
+    starts at the slice's last frame (None there) and carries its sums back to frame 0;
+    with ``--frames`` the last frame of the slice is the start. A rerun is cached."""
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["accum_back"] = {"stage": "accum", "inputs": {"x": "double.x", "prev": "accum_back.state@next"}}
+    doc["stages"]["ends"] = {"stage": "first_last", "inputs": {"states": "accum_back.state"}}
+    doc["stages"]["ends_fwd"] = {"stage": "first_last", "inputs": {"states": "accum.state"}}
+    doc["exports"]["{sequence}/ends.json"] = "ends.summary"
+    doc["exports"]["{sequence}/ends_fwd.json"] = "ends_fwd.summary"
+    text = yaml.safe_dump(doc)
+    code, first = run(tmp_path, text)
+    assert code == 0 and set(statuses(first)) == {"done"}
+    for seq, n in (("alpha", 4), ("beta", 3), ("gamma", 5)):
+        back = json.loads((tmp_path / "o" / seq / "ends.json").read_text())
+        fwd = json.loads((tmp_path / "o" / seq / "ends_fwd.json").read_text())
+        assert back["counts"] == list(range(n))[::-1] and fwd["counts"] == list(range(n))
+        assert back["first"] == pytest.approx(fwd["last"], rel=1e-12)  # both the sum over every frame
+        assert back["last"] != pytest.approx(fwd["last"])  # the last frame's own value: the backward start
+    code, again = run(tmp_path, text)
+    assert code == 0 and set(statuses(again)) == {"cached"}
+    code, sliced = run(tmp_path, text, "--frames", "0:2", out="o2")
+    assert code == 0
+    assert json.loads((tmp_path / "o2" / "alpha" / "ends.json").read_text())["counts"] == [1, 0]

@@ -116,6 +116,12 @@ def total(params: DoubleParams, *, states: list, meta: dict, sequence: str) -> d
                         "last": float(states[-1]["total"]) if states else 0.0}}
 
 
+def first_last(params: DoubleParams, *, states: list) -> dict:
+    """The first and last frame's totals of a chain, and every frame's count (a chain's order)."""
+    return {"summary": {"first": float(states[0]["total"]), "last": float(states[-1]["total"]),
+                        "counts": [int(s["count"]) for s in states]}}
+
+
 @dataclass(frozen=True)
 class ShapeParams:
     offset: float = 0.0
@@ -159,6 +165,8 @@ STAGES = (
     StageDef(name="accum", fn=accum, scope="chain", inputs=("x", "prev"), params=DoubleParams,
              outputs={"state": Output("arrays")}),
     StageDef(name="total", fn=total, scope="sequence", inputs=("states", "meta"), params=DoubleParams,
+             outputs={"summary": Output("json")}),
+    StageDef(name="first_last", fn=first_last, scope="sequence", inputs=("states",), params=DoubleParams,
              outputs={"summary": Output("json")}),
     StageDef(name="subject_shape", fn=subject_shape, scope="group", inputs=("summaries",), params=ShapeParams,
              outputs={"mesh": Output("mesh")}),
