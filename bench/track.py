@@ -364,18 +364,17 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     print(f"{label}:")
     print_times(clock)
     print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
-    for what, a in (("chain", raw), ("smoothed", acc)):
-        print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
-              f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
-              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}", flush=True)
+    rows = [("chain", raw), ("smoothed", acc)]
     if backward:
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
         fused = fuse_passes(states, back, BodyModel.from_arrays(model))
-        for what, st in (("backward", back), ("fused", fused)):
-            a = accuracy(seq, *smoothed(model, st)[:2])
-            print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
-                  f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
-                  f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']} (smoothed)", flush=True)
+        rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
+    for what, a in rows:
+        print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
+              f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
+              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'fused') else ''}",
+              flush=True)
+    if backward:
         print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median)")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
