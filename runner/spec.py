@@ -104,6 +104,34 @@ def _wires(raw: Any, declared: tuple[str, ...], where: str, problems: list[str],
     return out
 
 
+def _mixed_time_loop(nodes: dict[str, NodeSpec]) -> tuple[str, str] | None:
+    """An ``@prev`` and an ``@next`` wire (``"node.port (wire)"`` each) on one loop of the
+    node graph (across-frame wires counted), or None. Such a loop can lead a step
+    back to itself (frame t needs t+1, which needs t), so it is refused; a loop through
+    ``@prev`` wires alone only reaches earlier frames, one through ``@next`` alone later
+    ones. (Conservative: two such wires in one strongly connected part are refused.)"""
+    succ: dict[str, set[str]] = {n: set() for n in nodes}
+    for n in nodes.values():
+        for w in n.inputs.values():
+            if w.node in nodes:
+                succ[w.node].add(n.name)
+    reach = {}
+    for start in nodes:  # every node reachable from start, start included
+        seen, todo = {start}, [start]
+        while todo:
+            for m in succ[todo.pop()] - seen:
+                seen.add(m)
+                todo.append(m)
+        reach[start] = seen
+    looped = [(n.name, f"{n.name}.{port} ({w})", w.prev) for n in nodes.values() for port, w in n.inputs.items()
+              if w.across_frames and w.node in nodes and w.node in reach[n.name]]
+    for a, a_text, a_prev in looped:
+        for b, b_text, b_prev in looped:
+            if a_prev and not b_prev and b in reach[a] and a in reach[b]:
+                return a_text, b_text
+    return None
+
+
 def _find_cycle(edges: dict[str, set[str]]) -> list[str] | None:
     state: dict[str, int] = {}
     stack: list[str] = []
@@ -149,10 +177,6 @@ def _check_edge(nodes: dict[str, NodeSpec], registry: Registry, consumer: NodeSp
     elif w.across_frames and w.node == consumer.name and cs != "chain":
         problems.append(f"{where}: a stage that reads its own {'previous' if w.prev else 'next'} result must have "
                         f"scope chain, {consumer.name!r} has scope {cs}")
-    elif w.across_frames and w.node == consumer.name and any(
-            o.node == consumer.name and (o.prev if w.next else o.next) for o in consumer.inputs.values()):
-        problems.append(f"{where}: a chain cannot read both its own previous and its own next result "
-                        f"({consumer.name!r})")
     fanout = outputs[w.port].fanout
     if w.head and (cs not in ("frame", "chain") or not (ps in ("frame", "chain") or (ps == "sequence" and fanout))):
         problems.append(f"{where}: '@head:{w.head}' needs a frame or chain consumer and a frame, chain or "
@@ -320,6 +344,10 @@ def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = No
     cycle = _find_cycle(edges)
     if cycle:
         problems.append("stages: a cycle: " + " -> ".join(reversed(cycle)))
+    mixed = _mixed_time_loop(nodes)
+    if mixed:
+        problems.append(f"stages: {mixed[0]} and {mixed[1]} lie on one loop: through both an '@prev' and an "
+                        f"'@next' wire a frame's step would wait on itself")
     for node in nodes.values():
         gb = node.group_by
         if gb is not None and gb.node in nodes and not cycle and _depends_on_group(gb.node, nodes):

@@ -60,7 +60,11 @@ CASES = [
     ("own next on frame stage", lambda d: d["stages"]["frame_mesh"]["inputs"].update(shape="frame_mesh.mesh@next"),
      "a stage that reads its own next result must have scope chain"),
     ("own prev and next", lambda d: d["stages"]["accum"]["inputs"].update(x="accum.state@next"),
-     "a chain cannot read both its own previous and its own next result ('accum')"),
+     "accum.prev (accum.state@prev) and accum.x (accum.state@next) lie on one loop"),
+    ("prev and next on a loop of two", lambda d: (
+        d["stages"].update(back={"stage": "accum", "inputs": {"x": "accum.state", "prev": "back.state@prev"}}),
+        d["stages"]["accum"]["inputs"].update(x="back.state@next")),
+     "accum.prev (accum.state@prev) and accum.x (back.state@next) lie on one loop"),
     ("next export", lambda d: d["exports"].update({"{sequence}/n/{frame}.mcap": "double.x@next"}),
      "no stage produces 'double.x@next'"),
     ("own head is a cycle", lambda d: d["stages"]["accum"]["inputs"].update(x="accum.state@head:2"),
