@@ -336,8 +336,8 @@ def rss_report(model_path: Path) -> None:
 def backward_pass(model: dict, seq: dict, forward: list[dict], params: chain.TrackParams,
                   tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
     """The chain run backward in time from the forward pass's last state (``forward``: its
-    states in time order): (states in time order, median CPU s per frame, frames after
-    the start)."""
+    states in time order): (the backward pass's states in time order, its median CPU
+    seconds per tracked frame)."""
     clock = StageClock()
     last = forward[-1]
     start = {**last, "residual_history": np.asarray([float(last["residual_m"])], np.float64)}

@@ -12,9 +12,9 @@ rotations that differ by a few degrees this is the rotation half way between the
 and every other key come from the forward pass, so frame 0's initialisation record
 stays with it.
 
-The pipeline does not run a backward pass yet: it needs the runner to wire a chain
-backward in time (an ``@next`` input). ``bench/track.py --backward`` measures it
-(docs/tracking.md, "Forward and backward").
+The pipeline does not run a backward pass yet: the runner can wire a chain backward in
+time (``@next``), and the nodes that would use it are not in pipeline.yaml.
+``bench/track.py --backward`` measures it (docs/tracking.md, "Forward and backward").
 
 All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per frame.
 """
@@ -52,13 +52,12 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, wei
         return []
     lost_f = np.array([bool(np.asarray(s["flagged"])) for s in forward])
     lost_b = np.array([bool(np.asarray(s["flagged"])) for s in backward])
-    w = np.where(lost_f & ~lost_b, 1.0, np.where(lost_b & ~lost_f, 0.0, weight))  # (T,) backward's weight
-    w = np.where(lost_f & lost_b, 0.0, w)
+    w = np.full(len(forward), float(weight))  # (T,) the backward pass's weight
+    w[lost_f] = 1.0
+    w[lost_b] = 0.0  # lost in both: the forward pass's, flagged
     t = len(forward)
-    qf = Rotation.from_rotvec(np.stack([np.asarray(s["pose"], np.float64).reshape(N_JOINTS, 3)
-                                        for s in forward]).reshape(-1, 3)).as_quat().reshape(t, N_JOINTS, 4)
-    qb = Rotation.from_rotvec(np.stack([np.asarray(s["pose"], np.float64).reshape(N_JOINTS, 3)
-                                        for s in backward]).reshape(-1, 3)).as_quat().reshape(t, N_JOINTS, 4)
+    qf, qb = (Rotation.from_rotvec(np.stack([np.asarray(s["pose"], np.float64) for s in states]).reshape(-1, 3))
+              .as_quat().reshape(t, N_JOINTS, 4) for states in (forward, backward))
     qb = np.where((np.einsum("tjc,tjc->tj", qf, qb) < 0)[..., None], -qb, qb)  # the same hemisphere
     q = (1.0 - w)[:, None, None] * qf + w[:, None, None] * qb
     q /= np.linalg.norm(q, axis=2, keepdims=True)
