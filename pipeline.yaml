@@ -4,7 +4,7 @@
 #
 # With no --input, the sequences below run: the embedded synthetic demo (a clothed subject
 # "demo": a motion sequence and its turntable sequence, generated deterministically).
-# Every name on the right of an input is `stage.port` (or `stage.port@prev`: the previous
+# Every name on the right of an input is `stage.port` (or `stage.port@prev` / `@next`: the previous / next
 # frame's value); `source.port` is the sequence itself (ingest or the generator).
 
 source:
@@ -52,8 +52,20 @@ stages:
       cloud_head: triangulate.mesh_sub@head:6
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
-  smooth:                # zero-phase smoothing of the tracked pose and translation over time
-    inputs: {state: track.state, model: body_model.model}
+  track_back:            # optional (--set track_back.enabled=true): the chain again, backward in time from
+    inputs:              # track's last frame (it reads its own @next, so it runs last frame to first)
+      model: body_model.model
+      mesh: triangulate.mesh
+      cloud: triangulate.mesh_sub
+      sihks: sihks.sihks
+      cloud_next: triangulate.mesh_sub@next
+      sihks_next: sihks.sihks@next
+      state_next: track_back.state@next
+      forward: track.state
+      depth: triangulate.depth
+      meta: source.meta
+  smooth:                # the two passes fused (when track_back runs), then zero-phase smoothing over time
+    inputs: {state: track.state, backward: track_back.state, model: body_model.model}
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames
     group_by: source.meta.subject

@@ -76,7 +76,7 @@ from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: 
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
-from stages.track.passes import fuse_passes  # noqa: E402
+from stages.track.passes import backward_start, fuse_passes  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
@@ -339,21 +339,32 @@ def backward_pass(model: dict, seq: dict, forward: list[dict], params: chain.Tra
     states in time order): (the backward pass's states in time order, its median CPU
     seconds per tracked frame)."""
     clock = StageClock()
-    last = forward[-1]
-    start = {**last, "residual_history": np.asarray([float(last["residual_m"])], np.float64)}
+    start = backward_start(forward[-1])  # as the pipeline's track_back starts
     states, _ = track_sequence(model, seq, False, clock, order=list(range(len(forward)))[::-1], keep_bodies=False,
                                params=params, tri_params=tri_params, start=start)
     cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
     return states[::-1], float(np.median(cpu))
 
 
+def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
+    """``passes`` {name: T states} -> one npz: ``<name>_<key>`` (T, ...) for pose, betas,
+    trans, flagged and residual_m (a temporary file renamed into place)."""
+    arrays = {f"{name}_{k}": np.stack([np.asarray(s[k]) for s in states])
+              for name, states in passes.items() for k in ("pose", "betas", "trans", "flagged", "residual_m")}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
-            backward: bool = False) -> tuple:
+            backward: bool = False, save: Path | None = None) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     smoothed figures, floor figures) for the summary (``group``: the label without the seed).
     ``backward``: also run the chain backward from the last frame and print the figures of
-    that pass and of the two fused (stages/track/passes.py), each smoothed."""
+    that pass and of the two fused (stages/track/passes.py), each smoothed. ``save``: a
+    folder for the states (:func:`save_states`)."""
     clock = StageClock()
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params)
     raw = accuracy(seq, states, bodies)
@@ -369,6 +380,9 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
         fused = fuse_passes(states, back, BodyModel.from_arrays(model))
         rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
+    if save is not None:
+        init = "markers" if use_markers else "auto"
+        save_states(save / f"{name}_s{seed or 0}_{init}.npz", {"forward": states, **({"backward": back} if backward else {})})
     for what, a in rows:
         print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
               f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
@@ -408,7 +422,10 @@ def main() -> None:
     ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
     ap.add_argument("--backward", action="store_true",
                     help="also track each sequence backward from its last frame and fuse the two passes "
-                         "(stages/track/passes.py; not in the pipeline yet)")
+                         "(stages/track/passes.py; the pipeline's --set track_back.enabled=true)")
+    ap.add_argument("--save", type=Path, default=None, metavar="DIR",
+                    help="write each run's tracked states (the chain's, before smoothing; with --backward the backward "
+                         "pass's too) to DIR/<sequence>_s<seed>_<init>.npz, for offline study")
     ap.add_argument("--distance", type=float, default=None, metavar="M",
                     help="every sequence: the subject's distance from the camera (metres; default: each sequence's "
                          "own, 2.4 m, pjump 3.0, cmu_walk 1.7)")
@@ -456,7 +473,7 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params, backward=args.backward))
+                                       params, tri_params, backward=args.backward, save=args.save))
     print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
           "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")

@@ -1,12 +1,20 @@
 """Forward and backward tracking passes fused frame by frame (stages/track/passes.py)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from stages.body.model import BodyModel
 from stages.body.toy import make_toy_model
-from stages.track.passes import fuse_passes
+from stages.seq.synth import SynthParams, run as synth_run
+from stages.track import chain
+from stages.track.nricp import AlignParams, run_align
+from stages.track.passes import BackwardParams, backward_start, fuse_passes, run_backward
+from stages.track.sihks import SihksParams, run as sihks_run
+from stages.track.smooth import SmoothParams, run as smooth_run
+from stages.track.triangulate import TriangulateParams, run as tri_run
 
 
 @pytest.fixture(scope="module")
@@ -84,3 +92,87 @@ def test_bad_arguments(toy):
     with pytest.raises(ValueError, match="weight"):
         fuse_passes(_states(rng, 2), _states(rng, 2), toy, weight=1.5)
     assert fuse_passes([], [], toy) == []
+
+
+def test_backward_start_restarts_the_history_and_turns_the_velocity_round():
+    last = {"pose": np.full(72, 0.1), "residual_m": np.asarray(0.004), "residual_history": np.array([0.01, 0.02]),
+            "velocity": np.arange(75, dtype=np.float64)}
+    start = backward_start(last)
+    np.testing.assert_array_equal(start["residual_history"], [0.004])
+    np.testing.assert_array_equal(start["velocity"], -np.arange(75))
+    np.testing.assert_array_equal(start["pose"], last["pose"])
+    np.testing.assert_array_equal(last["velocity"], np.arange(75))  # the input is not modified
+    np.testing.assert_array_equal(last["residual_history"], [0.01, 0.02])
+
+
+def _track_states(rng, t):
+    return [{**s, "residual_history": np.asarray([0.01]), "velocity": np.zeros(75), "n_points": np.asarray(100)}
+            for s in _states(rng, t)]
+
+
+def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off(toy):
+    """track_back off: each frame's state is None, and smooth's output is the forward-only one."""
+    model = make_toy_model()
+    off = run_backward(BackwardParams(), model=model, mesh=None, cloud=None, sihks=None, cloud_next=None,
+                       sihks_next=None, state_next=None, forward={}, frame=0)
+    assert off == {"state": None}
+    fwd = _track_states(np.random.default_rng(1), 9)
+    alone = smooth_run(SmoothParams(), state=fwd, model=model)
+    with_off = smooth_run(SmoothParams(), state=fwd, model=model, backward=[None] * 9)
+    for a, b in zip(alone["state"], with_off["state"]):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_smooth_fuses_the_backward_pass_before_smoothing(toy):
+    model = make_toy_model()
+    rng = np.random.default_rng(2)
+    fwd, back = _track_states(rng, 9), _track_states(rng, 9)
+    raw = SmoothParams(window=1)  # no smoothing: the fused states themselves
+    fused = fuse_passes(fwd, back, toy, 0.25)
+    got = smooth_run(replace(raw, backward_weight=0.25), state=fwd, model=model, backward=back)["state"]
+    for g, f in zip(got, fused):
+        np.testing.assert_allclose(g["pose"], f["pose"], atol=1e-12)
+        np.testing.assert_allclose(g["trans"], f["trans"], atol=1e-12)
+    alone = smooth_run(raw, state=fwd, model=model)["state"]
+    assert not np.allclose(got[3]["trans"], alone[3]["trans"])
+    weight0 = smooth_run(replace(raw, backward_weight=0.0), state=fwd, model=model, backward=back)["state"]
+    np.testing.assert_allclose(weight0[3]["trans"], alone[3]["trans"], atol=1e-15)
+    with pytest.raises(ValueError, match="no state for 1 of 9 frames"):
+        smooth_run(raw, state=fwd, model=model, backward=back[:4] + [None] + back[5:])
+    with pytest.raises(ValueError, match="backward_weight"):
+        SmoothParams(backward_weight=1.5)
+
+
+@pytest.mark.slow
+def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_model_arrays):
+    """The forward chain over 4 frames of a synthetic clothed motion, then track_back from its
+    last frame to its first: the last frame is the forward fit, every frame stays on track."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=4, seed=0), model=default_model_arrays, sequence="t")
+    meta, truth = seq["meta"], seq["gt_params"]["joints"]
+    tri = [tri_run(TriangulateParams(), depth=d, meta=meta) for d in seq["depth"]]
+    sih = [sihks_run(SihksParams(), mesh=t["mesh_sub"])["sihks"] for t in tri]
+    fwd, prev = [], None
+    for i in range(4):
+        aligned = None if i == 0 else run_align(AlignParams(), mesh=tri[i]["mesh"], mesh_sub=tri[i]["mesh_sub"],
+                                                sihks=sih[i], mesh_sub_prev=tri[i - 1]["mesh_sub"],
+                                                sihks_prev=sih[i - 1])["aligned"]
+        prev = chain.run(chain.TrackParams(), model=default_model_arrays, markers=seq["markers"],
+                         cloud=tri[i]["mesh_sub"], cloud_prev=None if i == 0 else tri[i - 1]["mesh_sub"],
+                         aligned=aligned, state_prev=prev, frame=i, depth=tri[i]["depth"], meta=meta)["state"]
+        fwd.append(prev)
+    back, nxt = [None] * 4, None
+    for i in (3, 2, 1, 0):
+        nxt = run_backward(BackwardParams(enabled=True), model=default_model_arrays, mesh=tri[i]["mesh"],
+                           cloud=tri[i]["mesh_sub"], sihks=sih[i],
+                           cloud_next=None if i == 3 else tri[i + 1]["mesh_sub"],
+                           sihks_next=None if i == 3 else sih[i + 1], state_next=nxt, forward=fwd[i], frame=i,
+                           depth=tri[i]["depth"], meta=meta)["state"]
+        back[i] = nxt
+    np.testing.assert_array_equal(back[3]["pose"], fwd[3]["pose"])
+    assert not any(bool(s["flagged"]) for s in back)
+    for i in range(3):  # fitted anew, from the frame after
+        assert not np.array_equal(back[i]["pose"], fwd[i]["pose"])
+        err = np.linalg.norm(back[i]["joints"] - truth[i], axis=1).mean()
+        assert err < 0.08, f"frame {i}: mean joint error {err * 1000:.0f} mm"
+        assert float(back[i]["residual_m"]) < 0.03

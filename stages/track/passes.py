@@ -12,8 +12,11 @@ rotations that differ by a few degrees this is the rotation half way between the
 and every other key come from the forward pass, so frame 0's initialisation record
 stays with it.
 
-The pipeline does not run a backward pass yet: the runner can wire a chain backward in
-time (``@next``), and the nodes that would use it are not in pipeline.yaml.
+In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backward`) is
+the backward pass: a chain reading its own ``@next``, so the runner runs it from the
+slice's last frame to its first, after the forward ``track`` chain. It is off unless
+``track_back.enabled`` is set (it costs as much as the forward chain: about 0.75 s CPU per
+frame); ``smooth`` fuses the two (:func:`fuse_passes`) before it smooths.
 ``bench/track.py --backward`` measures it (docs/tracking.md, "Forward and backward").
 
 All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per frame.
@@ -21,11 +24,17 @@ All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per fram
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.body.names import N_JOINTS
+from stages.track.chain import TrackParams, track_frame
+from stages.track.freespace import depth_view
+from stages.track.nricp import AlignParams, run_align
 
 
 def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, weight: float = 0.5) -> list[dict]:
@@ -70,3 +79,63 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, wei
         out.append({**s, "pose": poses[k], "trans": trans[k], "joints": np.asarray(joints, np.float64),
                     "flagged": np.asarray(bool(lost_f[k] and lost_b[k]))})
     return out
+
+
+def backward_start(last: dict) -> dict:
+    """The backward pass's first state (the recording's last frame): the forward pass's
+    state ``last`` of that frame, a new dict, with its residual history restarted at its own
+    residual and its velocity (``velocity`` (75,): pose and translation change per frame)
+    turned round, since the backward pass's next frame is the previous one in time."""
+    out = {**last, "residual_history": np.asarray([float(np.asarray(last["residual_m"]))], np.float64)}
+    if "velocity" in last:
+        out["velocity"] = -np.asarray(last["velocity"], np.float64)
+    return out
+
+
+@dataclass(frozen=True)
+class BackwardParams(TrackParams):
+    """The backward pass: ``enabled`` (off: every frame's state is None and ``smooth`` keeps
+    the forward pass as it is), and the chain's knobs (:class:`TrackParams`; set them as
+    the ``track`` node's are set: ``--set track.x=...`` does not reach this node). Its
+    frame-to-frame alignment uses :class:`AlignParams`' defaults, as the ``align`` node does."""
+
+    enabled: bool = False
+
+
+def run_backward(params: BackwardParams, *, model: dict, mesh: Mesh, cloud: Mesh, sihks: dict,
+                 cloud_next: Mesh | None, sihks_next: dict | None, state_next: dict | None, forward: dict,
+                 frame: int, depth: dict | None = None, meta: dict | None = None) -> dict:
+    """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
+    to its first): this frame's state in the backward pass, None when not ``enabled``.
+
+    ``mesh`` and ``cloud`` are this frame's full and subsampled point-cloud meshes (camera
+    frame, metres), ``sihks`` the subsample's descriptors; ``cloud_next``, ``sihks_next`` and
+    ``state_next`` are the next frame's (None at the slice's last frame); ``forward`` is
+    this frame's state in the forward pass (``track.state``), taken at the last frame
+    (:func:`backward_start`); ``depth`` and ``meta`` give the free-space term its image, as
+    the forward chain's. At every other frame the next frame's cloud is aligned onto this
+    one (NRICP with SIHKS landmarks, as ``align`` does forward) and the chain's step
+    (:func:`stages.track.chain.track_frame`) fits this frame from the next one's state.
+    """
+    if not params.enabled:
+        return {"state": None}
+    if state_next is None or cloud_next is None:
+        return {"state": backward_start(forward)}
+    aligned = run_align(AlignParams(), mesh=mesh, mesh_sub=cloud, sihks=sihks, mesh_sub_prev=cloud_next,
+                        sihks_prev=sihks_next)["aligned"]
+    view = None
+    if params.free_space_weight > 0 and depth is not None and meta is not None:
+        view = depth_view(depth["depth_mm"], meta["camera"])
+    return {"state": track_frame(BodyModel.from_arrays(model), state_next, cloud_next, cloud, aligned, params, view)}
+
+
+STAGE = StageDef(
+    name="track_back",
+    fn=run_backward,
+    scope="chain",
+    inputs=("model", "mesh", "cloud", "sihks", "cloud_next", "sihks_next", "state_next", "forward", "depth", "meta"),
+    outputs={"state": Output("arrays", optional=True)},
+    params=BackwardParams,
+    libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
+    doc="optional backward tracking pass (track_back.enabled): the chain from the last frame to the first",
+)

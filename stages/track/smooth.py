@@ -20,6 +20,9 @@ neighbours. Joints and the posed body are recomputed from the filtered parameter
 
 Measured with bench/track.py (docs/tracking.md): mean |drift| about halves on the
 synthetic sequences; the Hausdorff figures and joint errors stay within a few percent.
+
+When the pipeline runs the optional backward pass (``track_back``, :mod:`stages.track.passes`),
+this stage first fuses it with the forward pass, frame by frame, and smooths the result.
 """
 
 from __future__ import annotations
@@ -33,19 +36,25 @@ from scipy.spatial.transform import Rotation
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.track.bodyfit import posed_mesh
+from stages.track.passes import fuse_passes
 
 
 @dataclass(frozen=True)
 class SmoothParams:
-    """window : frames (odd; 1 or less: off); order : polynomial order (< window)."""
+    """window : frames (odd; 1 or less: off); order : polynomial order (< window);
+    backward_weight : the backward pass's weight in [0, 1] where there is one
+    (:func:`stages.track.passes.fuse_passes`; 0: the forward pass as it is)."""
 
     window: int = 7
     order: int = 2
+    backward_weight: float = 0.5
 
     def __post_init__(self) -> None:
         if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
             raise ValueError(f"smooth: window must be odd and greater than order, got window {self.window}, "
                              f"order {self.order}")
+        if not 0.0 <= self.backward_weight <= 1.0:
+            raise ValueError(f"smooth: backward_weight must be in [0, 1], got {self.backward_weight}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -107,9 +116,21 @@ def smooth_states(states: list[dict], params: SmoothParams = SmoothParams()) -> 
     return out
 
 
-def run(params: SmoothParams, *, state: list[dict], model: dict) -> dict:
-    """Runner entry point (sequence scope): per frame, the smoothed state and posed body."""
+def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None) -> dict:
+    """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
+
+    ``state``: the forward pass's T states (``track.state``); ``backward``: the backward
+    pass's (``track_back.state``, in time order), every one None when that pass is off.
+    With a backward pass the two are fused first (:func:`stages.track.passes.fuse_passes`,
+    ``backward_weight``), then smoothed; without, the forward pass is smoothed as it is.
+    """
     bm = BodyModel.from_arrays(model)
+    back = [] if backward is None else list(backward)
+    if any(b is not None for b in back):
+        if len(back) != len(state) or any(b is None for b in back):
+            missing = sum(b is None for b in back) + max(0, len(state) - len(back))
+            raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
+        state = fuse_passes(state, back, bm, params.backward_weight)
     states = smooth_states(state, params)
     bodies = []
     for s in states:
@@ -123,9 +144,10 @@ STAGE = StageDef(
     name="smooth",
     fn=run,
     scope="sequence",
-    inputs=("state", "model"),
+    inputs=("state", "model", "backward"),
     outputs={"state": Output("arrays", fanout=True), "body": Output("mesh", fanout=True)},
     params=SmoothParams,
     libraries=("numpy", "scipy"),
-    doc="zero-phase Savitzky-Golay smoothing of the tracked pose and translation over time",
+    doc="the forward and backward passes fused (when there is a backward pass), then zero-phase "
+        "Savitzky-Golay smoothing of the tracked pose and translation over time",
 )
