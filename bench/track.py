@@ -76,7 +76,7 @@ from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: 
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
-from stages.track.passes import backward_start, fuse_passes  # noqa: E402
+from stages.track.passes import backward_start, fuse_passes, pass_weights  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
@@ -378,7 +378,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     rows = [("chain", raw), ("smoothed", acc)]
     if backward:
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
-        fused = fuse_passes(states, back, BodyModel.from_arrays(model))
+        sp = SmoothParams()
+        weights, ratio = pass_weights(states, back, sp.backward_weight, sp.start_check_frames, sp.start_check_ratio,
+                                      sp.start_decay_frames)
+        fused = fuse_passes(states, back, BodyModel.from_arrays(model), weights)  # as the pipeline's smooth fuses
         rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
     if save is not None:
         init = "markers" if use_markers else "auto"
@@ -389,7 +392,9 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
               f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'fused') else ''}",
               flush=True)
     if backward:
-        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median)")
+        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median); start ratio {ratio:.3f} (the backward "
+              f"pass's mean residual over the first {sp.start_check_frames} frames / the forward's; under "
+              f"{sp.start_check_ratio}: a poor start, the early frames lean on the backward pass)")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")

@@ -11,7 +11,7 @@ from stages.body.toy import make_toy_model
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.track.nricp import AlignParams, run_align
-from stages.track.passes import BackwardParams, backward_start, fuse_passes, run_backward
+from stages.track.passes import BackwardParams, backward_start, fuse_passes, pass_weights, run_backward
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -176,3 +176,54 @@ def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_m
         err = np.linalg.norm(back[i]["joints"] - truth[i], axis=1).mean()
         assert err < 0.08, f"frame {i}: mean joint error {err * 1000:.0f} mm"
         assert float(back[i]["residual_m"]) < 0.03
+
+
+def test_per_frame_weights(toy):
+    rng = np.random.default_rng(3)
+    fwd, back = _states(rng, 4, flagged=(3,)), _states(rng, 4)
+    w = np.array([0.0, 0.5, 1.0, 0.0])
+    fused = fuse_passes(fwd, back, toy, w)
+    np.testing.assert_allclose(fused[0]["trans"], fwd[0]["trans"], atol=1e-15)
+    np.testing.assert_allclose(fused[3]["trans"], back[3]["trans"], atol=1e-15)  # lost forward: the other pass
+    np.testing.assert_allclose(fused[1]["trans"], 0.5 * (fwd[1]["trans"] + back[1]["trans"]), atol=1e-15)
+    np.testing.assert_allclose(fused[2]["trans"], back[2]["trans"], atol=1e-15)
+    half = fuse_passes(fwd, back, toy, 0.5)[1]
+    np.testing.assert_allclose(fused[1]["pose"], half["pose"], atol=1e-15)
+    np.testing.assert_array_equal(w, [0.0, 0.5, 1.0, 0.0])  # the caller's weights are not modified
+    with pytest.raises(ValueError, match="one per frame"):
+        fuse_passes(fwd, back, toy, np.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        fuse_passes(fwd, back, toy, np.array([0.5, np.nan, 0.5, 0.5]))
+
+
+def _with_residuals(states, residuals):
+    return [{**s, "residual_m": np.asarray(r)} for s, r in zip(states, residuals)]
+
+
+def test_a_poor_start_leans_the_early_frames_on_the_backward_pass():
+    rng = np.random.default_rng(4)
+    fwd = _with_residuals(_states(rng, 40), np.r_[np.full(10, 0.020), np.full(30, 0.012)])
+    back = _with_residuals(_states(rng, 40), np.full(40, 0.015))  # the first 10 frames: 0.75 x the forward's
+    w, ratio = pass_weights(fwd, back, weight=0.5, check_frames=10, check_ratio=0.95, decay_frames=30.0)
+    assert ratio == pytest.approx(0.75)
+    np.testing.assert_allclose(w[[0, 30]], [1.0, 0.5 + 0.5 * np.exp(-1.0)])
+    assert np.all(np.diff(w) < 0) and np.all(w > 0.5)
+    good = _with_residuals(back, np.r_[np.full(10, 0.0199), np.full(30, 0.015)])  # ratio 0.995: a good start
+    w, ratio = pass_weights(fwd, good)
+    assert ratio == pytest.approx(0.995) and np.all(w == 0.5)
+    w, _ = pass_weights(fwd, back, weight=0.3, check_ratio=0.0)  # the check off
+    assert np.all(w == 0.3)
+    w, ratio = pass_weights(fwd, back, check_frames=100)  # a sequence shorter than the check: all its frames
+    assert ratio == pytest.approx(0.015 / np.mean(np.r_[np.full(10, 0.020), np.full(30, 0.012)]))
+
+
+def test_smooth_records_the_weights_it_fused_with():
+    model = make_toy_model()
+    rng = np.random.default_rng(5)
+    fwd = _with_residuals(_track_states(rng, 12), np.full(12, 0.02))
+    back = _with_residuals(_track_states(rng, 12), np.full(12, 0.01))
+    got = smooth_run(SmoothParams(), state=fwd, model=model, backward=back)["state"]
+    assert float(got[0]["backward_weight"]) == 1.0 and float(got[0]["start_ratio"]) == pytest.approx(0.5)
+    np.testing.assert_allclose(float(got[11]["backward_weight"]), 0.5 + 0.5 * np.exp(-11 / 30))
+    alone = smooth_run(SmoothParams(), state=fwd, model=model)["state"]
+    assert np.isnan(float(alone[0]["backward_weight"])) and np.isnan(float(alone[0]["start_ratio"]))

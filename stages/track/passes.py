@@ -37,7 +37,8 @@ from stages.track.freespace import depth_view
 from stages.track.nricp import AlignParams, run_align
 
 
-def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, weight: float = 0.5) -> list[dict]:
+def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
+                weight: float | np.ndarray = 0.5) -> list[dict]:
     """The two passes' states fused frame by frame.
 
     Parameters
@@ -46,7 +47,8 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, wei
         ``flagged`` ()), frame t of both the same frame in time (the backward pass already
         put back in time order)
     model : BodyModel, for the fused joints
-    weight : the backward pass's weight in [0, 1] (0: the forward pass as it is)
+    weight : the backward pass's weight in [0, 1] (0: the forward pass as it is), one for
+        every frame or (T,) one per frame
 
     Returns
     -------
@@ -55,14 +57,18 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, wei
     """
     if len(forward) != len(backward):
         raise ValueError(f"the passes differ in length: {len(forward)} forward, {len(backward)} backward frames")
-    if not 0.0 <= weight <= 1.0:
+    w = np.array(weight, np.float64)  # a copy: the lost frames' weights are set below
+    if w.ndim == 0:
+        w = np.full(len(forward), float(w))
+    if w.shape != (len(forward),):
+        raise ValueError(f"weight must be a number or one per frame ({len(forward)}), got shape {w.shape}")
+    if not np.all((w >= 0.0) & (w <= 1.0)):
         raise ValueError(f"weight must be in [0, 1], got {weight}")
     if not forward:
         return []
     lost_f = np.array([bool(np.asarray(s["flagged"])) for s in forward])
     lost_b = np.array([bool(np.asarray(s["flagged"])) for s in backward])
-    w = np.full(len(forward), float(weight))  # (T,) the backward pass's weight
-    w[lost_f] = 1.0
+    w[lost_f] = 1.0  # (T,) the backward pass's weight
     w[lost_b] = 0.0  # lost in both: the forward pass's, flagged
     t = len(forward)
     qf, qb = (Rotation.from_rotvec(np.stack([np.asarray(s["pose"], np.float64) for s in states]).reshape(-1, 3))
@@ -79,6 +85,44 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel, wei
         out.append({**s, "pose": poses[k], "trans": trans[k], "joints": np.asarray(joints, np.float64),
                     "flagged": np.asarray(bool(lost_f[k] and lost_b[k]))})
     return out
+
+
+def pass_weights(forward: list[dict], backward: list[dict], weight: float = 0.5, check_frames: int = 10,
+                 check_ratio: float = 0.95, decay_frames: float = 30.0) -> tuple[np.ndarray, float]:
+    """The backward pass's weight per frame, for :func:`fuse_passes`, and the start's ratio.
+
+    The forward pass starts from frame 0's initialisation; the backward pass starts from
+    the forward pass's last frame, after the chain has had the whole recording to recover
+    from a poor start, and it never goes through frame 0's fit. When the backward pass
+    explains the first ``check_frames`` frames clearly better (its mean fit residual under
+    ``check_ratio`` x the forward pass's), the start is taken as poor, and the early frames
+    lean on the backward pass: w(t) = weight + (1 - weight) exp(-t / ``decay_frames``) (1 at
+    frame 0, half way back to ``weight`` by 0.7 x ``decay_frames``). Otherwise w(t) =
+    ``weight`` at every frame. The weights are smooth in t, so the fused motion has no jump.
+
+    Measured (docs/tracking.md, "Which pass, where"): the ratio is 0.99-1.03 on the starts
+    that were right and 0.86-0.92 on the real dance's poor ones.
+
+    Parameters
+    ----------
+    forward, backward : T states each, in time order (``residual_m`` () metres)
+    weight : in [0, 1]; check_frames : >= 1; check_ratio : >= 0 (0: never); decay_frames : > 0
+
+    Returns
+    -------
+    (T,) float64 weights in [0, 1]; the ratio (NaN when the forward residual is not positive)
+    """
+    t = len(forward)
+    if len(backward) != t:
+        raise ValueError(f"the passes differ in length: {t} forward, {len(backward)} backward frames")
+    k = min(int(check_frames), t)
+    rf = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in forward[:k]])) if k else float("nan")
+    rb = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in backward[:k]])) if k else float("nan")
+    ratio = rb / rf if rf > 0 else float("nan")
+    w = np.full(t, float(weight))
+    if ratio < check_ratio:
+        w = weight + (1.0 - weight) * np.exp(-np.arange(t, dtype=np.float64) / float(decay_frames))
+    return w, ratio
 
 
 def backward_start(last: dict) -> dict:

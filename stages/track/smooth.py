@@ -27,6 +27,7 @@ this stage first fuses it with the forward pass, frame by frame, and smooths the
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,18 +37,28 @@ from scipy.spatial.transform import Rotation
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.track.bodyfit import posed_mesh
-from stages.track.passes import fuse_passes
+from stages.track.passes import fuse_passes, pass_weights
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class SmoothParams:
     """window : frames (odd; 1 or less: off); order : polynomial order (< window);
-    backward_weight : the backward pass's weight in [0, 1] where there is one
-    (:func:`stages.track.passes.fuse_passes`; 0: the forward pass as it is)."""
+    where there is a backward pass (:func:`stages.track.passes.pass_weights`):
+    backward_weight : its weight in [0, 1] (0: the forward pass as it is);
+    start_check_frames, start_check_ratio : the start is judged poor when the backward pass's
+    mean fit residual over the first ``start_check_frames`` frames is under
+    ``start_check_ratio`` x the forward pass's (0: never);
+    start_decay_frames : then its weight is 1 at frame 0, decaying to ``backward_weight``
+    with this time constant (frames)."""
 
     window: int = 7
     order: int = 2
     backward_weight: float = 0.5
+    start_check_frames: int = 10
+    start_check_ratio: float = 0.95
+    start_decay_frames: float = 30.0
 
     def __post_init__(self) -> None:
         if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
@@ -55,6 +66,10 @@ class SmoothParams:
                              f"order {self.order}")
         if not 0.0 <= self.backward_weight <= 1.0:
             raise ValueError(f"smooth: backward_weight must be in [0, 1], got {self.backward_weight}")
+        if self.start_check_frames < 1 or not self.start_check_ratio >= 0 or not self.start_decay_frames > 0:
+            raise ValueError(f"smooth: start_check_frames must be >= 1, start_check_ratio >= 0 and "
+                             f"start_decay_frames > 0, got {self.start_check_frames}, {self.start_check_ratio}, "
+                             f"{self.start_decay_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -122,20 +137,32 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     ``state``: the forward pass's T states (``track.state``); ``backward``: the backward
     pass's (``track_back.state``, in time order), every one None when that pass is off.
     With a backward pass the two are fused first (:func:`stages.track.passes.fuse_passes`,
-    ``backward_weight``), then smoothed; without, the forward pass is smoothed as it is.
+    with :func:`stages.track.passes.pass_weights`' weights), then smoothed; without, the
+    forward pass is smoothed as it is. Each state then carries ``backward_weight`` () (NaN
+    without a backward pass) and ``start_ratio`` () (the backward pass's mean residual over
+    the first frames / the forward pass's; NaN without).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
+    w, ratio = np.full(len(state), np.nan), float("nan")
     if any(b is not None for b in back):
         if len(back) != len(state) or any(b is None for b in back):
             missing = sum(b is None for b in back) + max(0, len(state) - len(back))
             raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
-        state = fuse_passes(state, back, bm, params.backward_weight)
+        w, ratio = pass_weights(state, back, params.backward_weight, params.start_check_frames,
+                                params.start_check_ratio, params.start_decay_frames)
+        if ratio < params.start_check_ratio:
+            log.info("the backward pass fits the first %d frames better (mean residual %.3f x the forward pass's): "
+                     "frame 0's start taken as poor, the early frames lean on the backward pass",
+                     min(params.start_check_frames, len(state)), ratio)
+        state = fuse_passes(state, back, bm, w)
     states = smooth_states(state, params)
     bodies = []
-    for s in states:
+    for t, s in enumerate(states):
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
+        s["backward_weight"] = np.asarray(w[t], np.float64)
+        s["start_ratio"] = np.asarray(ratio, np.float64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
 
