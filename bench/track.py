@@ -379,8 +379,8 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     if backward:
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
         sp = SmoothParams()
-        weights, ratio = pass_weights(states, back, sp.backward_weight, sp.start_check_frames, sp.start_check_ratio,
-                                      sp.start_decay_frames)
+        weights, ratio = pass_weights(states, back, sp.backward_weight, sp.start_check_frames, sp.start_ratio_none,
+                                      sp.start_ratio_full, sp.start_decay_frames)
         fused = fuse_passes(states, back, BodyModel.from_arrays(model), weights)  # as the pipeline's smooth fuses
         rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
     if save is not None:
@@ -394,7 +394,8 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     if backward:
         print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median); start ratio {ratio:.3f} (the backward "
               f"pass's mean residual over the first {sp.start_check_frames} frames / the forward's; under "
-              f"{sp.start_check_ratio}: a poor start, the early frames lean on the backward pass)")
+              f"{sp.start_ratio_none}: a poor start, the early frames lean on the backward pass; frame 0's weight "
+              f"{weights[0]:.2f})")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")

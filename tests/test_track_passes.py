@@ -204,17 +204,24 @@ def test_a_poor_start_leans_the_early_frames_on_the_backward_pass():
     rng = np.random.default_rng(4)
     fwd = _with_residuals(_states(rng, 40), np.r_[np.full(10, 0.020), np.full(30, 0.012)])
     back = _with_residuals(_states(rng, 40), np.full(40, 0.015))  # the first 10 frames: 0.75 x the forward's
-    w, ratio = pass_weights(fwd, back, weight=0.5, check_frames=10, check_ratio=0.95, decay_frames=30.0)
+    w, ratio = pass_weights(fwd, back, weight=0.5, check_frames=10, ratio_none=0.98, ratio_full=0.90,
+                            decay_frames=30.0)
     assert ratio == pytest.approx(0.75)
     np.testing.assert_allclose(w[[0, 30]], [1.0, 0.5 + 0.5 * np.exp(-1.0)])
     assert np.all(np.diff(w) < 0) and np.all(w > 0.5)
+    between = _with_residuals(back, np.r_[np.full(10, 0.0188), np.full(30, 0.015)])  # ratio 0.94: half way
+    w, ratio = pass_weights(fwd, between)
+    assert ratio == pytest.approx(0.94)
+    np.testing.assert_allclose(w[[0, 30]], [0.75, 0.5 + 0.25 * np.exp(-1.0)])
     good = _with_residuals(back, np.r_[np.full(10, 0.0199), np.full(30, 0.015)])  # ratio 0.995: a good start
     w, ratio = pass_weights(fwd, good)
     assert ratio == pytest.approx(0.995) and np.all(w == 0.5)
-    w, _ = pass_weights(fwd, back, weight=0.3, check_ratio=0.0)  # the check off
-    assert np.all(w == 0.3)
+    w, ratio = pass_weights(fwd, back, weight=0.3, check_frames=0)  # the comparison off
+    assert np.all(w == 0.3) and np.isnan(ratio)
     w, ratio = pass_weights(fwd, back, check_frames=100)  # a sequence shorter than the check: all its frames
     assert ratio == pytest.approx(0.015 / np.mean(np.r_[np.full(10, 0.020), np.full(30, 0.012)]))
+    with pytest.raises(ValueError, match="ratio_full < ratio_none"):
+        pass_weights(fwd, back, ratio_none=0.9, ratio_full=0.9)
 
 
 def test_smooth_records_the_weights_it_fused_with():

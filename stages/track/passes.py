@@ -88,40 +88,51 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
 
 
 def pass_weights(forward: list[dict], backward: list[dict], weight: float = 0.5, check_frames: int = 10,
-                 check_ratio: float = 0.95, decay_frames: float = 30.0) -> tuple[np.ndarray, float]:
+                 ratio_none: float = 0.98, ratio_full: float = 0.90,
+                 decay_frames: float = 30.0) -> tuple[np.ndarray, float]:
     """The backward pass's weight per frame, for :func:`fuse_passes`, and the start's ratio.
 
     The forward pass starts from frame 0's initialisation; the backward pass starts from
     the forward pass's last frame, after the chain has had the whole recording to recover
-    from a poor start, and it never goes through frame 0's fit. When the backward pass
-    explains the first ``check_frames`` frames clearly better (its mean fit residual under
-    ``check_ratio`` x the forward pass's), the start is taken as poor, and the early frames
-    lean on the backward pass: w(t) = weight + (1 - weight) exp(-t / ``decay_frames``) (1 at
-    frame 0, half way back to ``weight`` by 0.7 x ``decay_frames``). Otherwise w(t) =
-    ``weight`` at every frame. The weights are smooth in t, so the fused motion has no jump.
+    from a poor start, and it never goes through frame 0's fit. The ratio r is the backward
+    pass's mean fit residual over the first ``check_frames`` frames over the forward
+    pass's. The lower r, the poorer frame 0's start looks, and the more the early frames
+    lean on the backward pass:
 
-    Measured (docs/tracking.md, "Which pass, where"): the ratio is 0.99-1.03 on the starts
-    that were right and 0.86-0.92 on the real dance's poor ones.
+        w(t) = weight + (1 - weight) a exp(-t / decay_frames),
+        a = clip((ratio_none - r) / (ratio_none - ratio_full), 0, 1),
+
+    so w(t) = ``weight`` at every frame when r >= ``ratio_none``, and w(0) = 1 when r <=
+    ``ratio_full``, decaying half way back to ``weight`` by 0.7 x ``decay_frames``. The
+    weights are smooth in t and in r, so the fused motion has no jump, and a ratio near a
+    threshold changes the result a little, not all at once.
+
+    Measured (docs/tracking.md, "Which pass, where"): r is 0.99-1.03 on the starts that
+    were right and 0.86-0.92 on the real dance's poor ones.
 
     Parameters
     ----------
     forward, backward : T states each, in time order (``residual_m`` () metres)
-    weight : in [0, 1]; check_frames : >= 1; check_ratio : >= 0 (0: never); decay_frames : > 0
+    weight : in [0, 1]; check_frames : >= 0 (0: no lean); 0 <= ratio_full < ratio_none;
+    decay_frames : > 0
 
     Returns
     -------
-    (T,) float64 weights in [0, 1]; the ratio (NaN when the forward residual is not positive)
+    (T,) float64 weights in [0, 1]; r (NaN when there is nothing to compare)
     """
     t = len(forward)
     if len(backward) != t:
         raise ValueError(f"the passes differ in length: {t} forward, {len(backward)} backward frames")
+    if not 0.0 <= ratio_full < ratio_none:
+        raise ValueError(f"need 0 <= ratio_full < ratio_none, got {ratio_full}, {ratio_none}")
     k = min(int(check_frames), t)
-    rf = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in forward[:k]])) if k else float("nan")
-    rb = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in backward[:k]])) if k else float("nan")
-    ratio = rb / rf if rf > 0 else float("nan")
-    w = np.full(t, float(weight))
-    if ratio < check_ratio:
-        w = weight + (1.0 - weight) * np.exp(-np.arange(t, dtype=np.float64) / float(decay_frames))
+    ratio = float("nan")
+    if k > 0:
+        rf = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in forward[:k]]))
+        rb = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in backward[:k]]))
+        ratio = rb / rf if rf > 0 else float("nan")
+    a = float(np.clip((ratio_none - ratio) / (ratio_none - ratio_full), 0.0, 1.0)) if np.isfinite(ratio) else 0.0
+    w = weight + (1.0 - weight) * a * np.exp(-np.arange(t, dtype=np.float64) / float(decay_frames))
     return w, ratio
 
 

@@ -47,17 +47,19 @@ class SmoothParams:
     """window : frames (odd; 1 or less: off); order : polynomial order (< window);
     where there is a backward pass (:func:`stages.track.passes.pass_weights`):
     backward_weight : its weight in [0, 1] (0: the forward pass as it is);
-    start_check_frames, start_check_ratio : the start is judged poor when the backward pass's
-    mean fit residual over the first ``start_check_frames`` frames is under
-    ``start_check_ratio`` x the forward pass's (0: never);
-    start_decay_frames : then its weight is 1 at frame 0, decaying to ``backward_weight``
-    with this time constant (frames)."""
+    start_check_frames : the first frames whose mean fit residuals the two passes compare
+    (0: no comparison, ``backward_weight`` everywhere);
+    start_ratio_none, start_ratio_full : the backward pass's over the forward pass's at or
+    above which the early frames do not lean on the backward pass, and at or under which
+    frame 0 takes it alone;
+    start_decay_frames : the lean's time constant (frames)."""
 
     window: int = 7
     order: int = 2
     backward_weight: float = 0.5
     start_check_frames: int = 10
-    start_check_ratio: float = 0.95
+    start_ratio_none: float = 0.98
+    start_ratio_full: float = 0.90
     start_decay_frames: float = 30.0
 
     def __post_init__(self) -> None:
@@ -66,10 +68,11 @@ class SmoothParams:
                              f"order {self.order}")
         if not 0.0 <= self.backward_weight <= 1.0:
             raise ValueError(f"smooth: backward_weight must be in [0, 1], got {self.backward_weight}")
-        if self.start_check_frames < 1 or not self.start_check_ratio >= 0 or not self.start_decay_frames > 0:
-            raise ValueError(f"smooth: start_check_frames must be >= 1, start_check_ratio >= 0 and "
-                             f"start_decay_frames > 0, got {self.start_check_frames}, {self.start_check_ratio}, "
-                             f"{self.start_decay_frames}")
+        if self.start_check_frames < 0 or not 0 <= self.start_ratio_full < self.start_ratio_none \
+                or not self.start_decay_frames > 0:
+            raise ValueError(f"smooth: need start_check_frames >= 0, 0 <= start_ratio_full < start_ratio_none and "
+                             f"start_decay_frames > 0, got {self.start_check_frames}, {self.start_ratio_full}, "
+                             f"{self.start_ratio_none}, {self.start_decay_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -150,11 +153,11 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             missing = sum(b is None for b in back) + max(0, len(state) - len(back))
             raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
         w, ratio = pass_weights(state, back, params.backward_weight, params.start_check_frames,
-                                params.start_check_ratio, params.start_decay_frames)
-        if ratio < params.start_check_ratio:
+                                params.start_ratio_none, params.start_ratio_full, params.start_decay_frames)
+        if ratio < params.start_ratio_none:
             log.info("the backward pass fits the first %d frames better (mean residual %.3f x the forward pass's): "
-                     "frame 0's start taken as poor, the early frames lean on the backward pass",
-                     min(params.start_check_frames, len(state)), ratio)
+                     "frame 0's start looks poor, and frame 0 takes the backward pass at weight %.2f",
+                     min(params.start_check_frames, len(state)), ratio, w[0])
         state = fuse_passes(state, back, bm, w)
     states = smooth_states(state, params)
     bodies = []
