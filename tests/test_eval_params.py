@@ -74,6 +74,18 @@ def test_params_without_a_judged_start_say_so():
     assert p["init_lookahead_from"].shape == (0,) and p["init_lookahead_kind"].shape == (0,)
 
 
+def test_params_carry_the_backward_pass_weights():
+    model = make_toy_model()
+    state, _ = _tracked(model, 3, np.random.default_rng(4), False)
+    p = params.run(params.ExportParamsParams(), state=state, meta={"fps": 30.0}, model=model)["params"]
+    assert p["backward_weight"].shape == (3,) and np.all(np.isnan(p["backward_weight"]))  # no backward pass
+    assert np.isnan(float(p["start_ratio"]))
+    fused = [{**s, "backward_weight": np.asarray(w), "start_ratio": np.asarray(0.93)} for s, w in zip(state, (0.8, 0.7, 0.6))]
+    p = params.run(params.ExportParamsParams(), state=fused, meta={"fps": 30.0}, model=model)["params"]
+    np.testing.assert_array_equal(p["backward_weight"], [0.8, 0.7, 0.6])
+    assert float(p["start_ratio"]) == 0.93
+
+
 def test_model_tag_names_the_model_and_hashes_its_content():
     model = make_toy_model()
     tag = params.model_tag(model, "toy")

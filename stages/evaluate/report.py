@@ -235,6 +235,24 @@ def flagged_html(export: Mapping[str, Any]) -> str:
     return f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}</p>"
 
 
+def passes_html(export: Mapping[str, Any]) -> str:
+    """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
+    (NaN: no backward pass) and ``start_ratio`` ()."""
+    p = export.get("params")
+    if p is None or "backward_weight" not in p:
+        return ""
+    w = np.asarray(p["backward_weight"], np.float64)
+    if not len(w) or not np.all(np.isfinite(w)):
+        return ("<p>tracking: one pass, forward in time (<code>--set track_back.enabled=true</code> adds a "
+                "backward pass, fused with it)</p>")
+    ratio = float(np.asarray(p.get("start_ratio", np.nan)))
+    text = (f"tracking: forward and backward passes, fused (the backward pass's weight {w.min():.2f}-{w.max():.2f}; "
+            f"over the first frames it fits {ratio:.3f} x the forward pass's residual")
+    lean = w[0] > w[-1] + 1e-9
+    text += ", so frame 0's start looked poor and the early frames lean on it)" if lean else ")"
+    return f"<p{' class=warn' if lean else ''}>{html.escape(text)}</p>"
+
+
 def leftovers_html(export: Mapping[str, Any]) -> str:
     """Segmentation leftovers from params.npz's ``leftover_px`` (T,) int: how many frames
     had pixels dropped by triangulate (pieces apart from the subject, the floor), and the
@@ -320,6 +338,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     parts.append(heading_html(export))
     parts.append(start_html(export))
     parts.append(flagged_html(export))
+    parts.append(passes_html(export))
     parts.append(leftovers_html(export))
     parts.append(warning_list(steps))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
