@@ -52,8 +52,8 @@ stages:
       cloud_head: triangulate.mesh_sub@head:6
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
-  track_back:            # optional (--set track_back.enabled=true): the chain again, backward in time from
-    inputs:              # track's last frame (it reads its own @next, so it runs last frame to first)
+  track_back:            # the chain again, backward in time from track's last frame (it reads its own @next,
+    inputs:              # so it runs last frame to first); --set track_back.enabled=false: forward only
       model: body_model.model
       mesh: triangulate.mesh
       cloud: triangulate.mesh_sub
@@ -64,7 +64,7 @@ stages:
       forward: track.state
       depth: triangulate.depth
       meta: source.meta
-  smooth:                # the two passes fused (when track_back runs), then zero-phase smoothing over time
+  smooth:                # the two passes fused (unless track_back is off), then zero-phase smoothing over time
     inputs: {state: track.state, backward: track_back.state, model: body_model.model}
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames

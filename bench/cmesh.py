@@ -23,9 +23,10 @@ The body states that drive retrieve/fusion/poisson/arap are either the true para
 (``true``, body-model subjects only: isolates the consensus-mesh stages) or tracked
 (``tracked``: the pipeline's tracking path, bench/track.py's ``track_sequence``: triangulate,
 sihks, align and track per frame, frame 0 from markers.json when the sequence has one, else
-automatic and judged by the frames after it; then smoothed over time by the ``smooth``
-stage, as the pipeline does. Until 21 Dec (fourteenth) this was the chain alone, without
-the ``align`` step and the look ahead).
+automatic and judged by the frames after it; then, as the pipeline's default since 23 Dec
+(nineteenth), the backward pass from the last frame (``--forward-only``: not); then fused
+and smoothed over time by the ``smooth`` stage, as the pipeline does. Until 21 Dec
+(fourteenth) this was the chain alone, without the ``align`` step and the look ahead).
 Quality is the figures of specs/outputs.md as the evaluate stage computes them
 (stages.evaluate.evaluate.evaluate_gt) for the tracked body versus the reposed consensus
 mesh, on the motion sequence. Times: wall-clock medians over ``--repeats`` with this
@@ -70,7 +71,7 @@ from stages.cmesh import arap, fusion, poisson, retrieve, surface  # noqa: E402
 from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
-from stages.track import smooth  # noqa: E402
+from stages.track import chain, smooth  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 import track as bench_track  # noqa: E402
 
@@ -142,14 +143,17 @@ def true_states(seq: dict) -> list[dict]:
              "flagged": np.array(False)} for t in range(len(seq["cloud"]))]
 
 
-def tracked_states(seq: dict, model: dict) -> tuple[list[dict], float]:
+def tracked_states(seq: dict, model: dict, backward: bool = True) -> tuple[list[dict], float]:
     """The tracked states as the pipeline makes them (bench/track.py's ``track_sequence``:
     triangulate, sihks, align and track per frame, frame 0 from markers.json when the
-    sequence has one, else automatic and judged by the frames after it), then the ``smooth``
-    stage; (states, median CPU s per frame of the chain, frames >= 1)."""
+    sequence has one, else automatic and judged by the frames after it; with ``backward``,
+    as the pipeline's default, also the backward pass, ``track_back``), then the ``smooth``
+    stage (which fuses the two passes); (states, median CPU s per frame of the forward
+    chain, frames >= 1)."""
     clock = bench_track.StageClock()
     states, _ = bench_track.track_sequence(model, seq, seq["markers"] is not None, clock, keep_bodies=False)
-    out = smooth.run(smooth.SmoothParams(), state=states, model=model)["state"]
+    back = bench_track.backward_pass(model, seq, states, chain.TrackParams())[0] if backward else None
+    out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back)["state"]
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 
 
@@ -204,6 +208,9 @@ def main() -> None:
     ap.add_argument("--subjects", nargs="+", default=["demo", "dress", "pdance"])
     ap.add_argument("--states", nargs="+", default=["true", "tracked"], choices=["true", "tracked"])
     ap.add_argument("--frames", type=int, default=60, help="frames of each motion sequence")
+    ap.add_argument("--forward-only", action="store_true",
+                    help="track forward only (the pipeline's --set track_back.enabled=false); by default both "
+                         "passes, fused, as the pipeline does")
     ap.add_argument("--repeats", type=int, default=3, help="repeats of the build (median)")
     ap.add_argument("--snap", type=float, nargs="+", default=[arap.ArapParams().snap_m],
                     help="ArapParams.snap_m values to evaluate (metres)")
@@ -254,7 +261,7 @@ def main() -> None:
                 states = {n: true_states(s) for n, s in seqs.items()}
                 track_s = None
             else:
-                tracked = {n: tracked_states(s, model) for n, s in seqs.items()}
+                tracked = {n: tracked_states(s, model, backward=not args.forward_only) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
             for side in args.side_align:

@@ -34,9 +34,13 @@ the input's own size is the same for both).
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
 
-``--backward`` also runs the chain backward in time, from the forward pass's last state, and
-prints the figures of that pass and of the two fused frame by frame (stages/track/passes.py:
-each joint's rotation half way between the passes'), each smoothed as the pipeline smooths.
+As the pipeline does by default (``track_back``), the chain also runs backward in time,
+from the forward pass's last state, and the two passes are fused frame by frame
+(stages/track/passes.py: each joint's rotation between the passes', the early frames
+leaning on the backward pass) and smoothed: the figures of each pass alone (smoothed) and
+of the fusion are printed, and the summary's are the fusion's, the pipeline's output.
+``--forward-only`` runs the forward pass alone (the pipeline's ``--set
+track_back.enabled=false``); the summary's figures are then the forward pass's, smoothed.
 
 ``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
 0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
@@ -361,7 +365,9 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
             backward: bool = False, save: Path | None = None) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
-    smoothed figures, floor figures) for the summary (``group``: the label without the seed).
+    output figures, floor figures) for the summary (``group``: the label without the seed;
+    the output: the fused passes smoothed, or with ``backward`` false the forward pass
+    smoothed).
     ``backward``: also run the chain backward from the last frame and print the figures of
     that pass and of the two fused (stages/track/passes.py), each smoothed. ``save``: a
     folder for the states (:func:`save_states`)."""
@@ -379,8 +385,7 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     if backward:
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
         sp = SmoothParams()
-        weights, ratio = pass_weights(states, back, sp.backward_weight, sp.start_check_frames, sp.start_ratio_none,
-                                      sp.start_ratio_full, sp.start_decay_frames)
+        weights = pass_weights(len(states), sp.backward_weight, sp.start_decay_frames)
         fused = fuse_passes(states, back, BodyModel.from_arrays(model), weights)  # as the pipeline's smooth fuses
         rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
     if save is not None:
@@ -392,15 +397,13 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
               f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'fused') else ''}",
               flush=True)
     if backward:
-        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median); start ratio {ratio:.3f} (the backward "
-              f"pass's mean residual over the first {sp.start_check_frames} frames / the forward's; under "
-              f"{sp.start_ratio_none}: a poor start, the early frames lean on the backward pass; frame 0's weight "
-              f"{weights[0]:.2f})")
+        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median)")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
     chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
-    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, acc, floor
+    out = dict(rows)["fused"] if backward else acc
+    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor
 
 
 def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict) -> None:
@@ -426,12 +429,13 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
     ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
     ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
-    ap.add_argument("--backward", action="store_true",
-                    help="also track each sequence backward from its last frame and fuse the two passes "
-                         "(stages/track/passes.py; the pipeline's --set track_back.enabled=true)")
+    ap.add_argument("--forward-only", action="store_true",
+                    help="track forward only (the pipeline's --set track_back.enabled=false); by default each "
+                         "sequence is also tracked backward from its last frame and the two passes fused, as the "
+                         "pipeline does")
     ap.add_argument("--save", type=Path, default=None, metavar="DIR",
-                    help="write each run's tracked states (the chain's, before smoothing; with --backward the backward "
-                         "pass's too) to DIR/<sequence>_s<seed>_<init>.npz, for offline study")
+                    help="write each run's tracked states (each pass's, before fusion and smoothing) to "
+                         "DIR/<sequence>_s<seed>_<init>.npz, for offline study")
     ap.add_argument("--distance", type=float, default=None, metavar="M",
                     help="every sequence: the subject's distance from the camera (metres; default: each sequence's "
                          "own, 2.4 m, pjump 3.0, cmu_walk 1.7)")
@@ -479,9 +483,11 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params, backward=args.backward, save=args.save))
-    print("\nsummary (time: median per frame, frames >= 1, whole chain; accuracy of the pipeline's output, the "
-          "smoothed trajectory, with the chain's own drift beside it, and the floor's: frame 0's body moved by the "
+                                       params, tri_params, backward=not args.forward_only, save=args.save))
+    output = "the forward pass's" if args.forward_only else "the fused passes'"
+    print("\nsummary (time: median per frame, frames >= 1, whole forward chain; accuracy of the pipeline's output, "
+          f"{output} smoothed trajectory, with the forward chain's own "
+          "drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
     header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
               f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")

@@ -79,11 +79,9 @@ def test_params_carry_the_backward_pass_weights():
     state, _ = _tracked(model, 3, np.random.default_rng(4), False)
     p = params.run(params.ExportParamsParams(), state=state, meta={"fps": 30.0}, model=model)["params"]
     assert p["backward_weight"].shape == (3,) and np.all(np.isnan(p["backward_weight"]))  # no backward pass
-    assert np.isnan(float(p["start_ratio"]))
-    fused = [{**s, "backward_weight": np.asarray(w), "start_ratio": np.asarray(0.93)} for s, w in zip(state, (0.8, 0.7, 0.6))]
+    fused = [{**s, "backward_weight": np.asarray(w)} for s, w in zip(state, (0.8, 0.7, 0.6))]
     p = params.run(params.ExportParamsParams(), state=fused, meta={"fps": 30.0}, model=model)["params"]
     np.testing.assert_array_equal(p["backward_weight"], [0.8, 0.7, 0.6])
-    assert float(p["start_ratio"]) == 0.93
 
 
 def test_model_tag_names_the_model_and_hashes_its_content():

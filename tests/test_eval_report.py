@@ -204,11 +204,8 @@ def test_heading_warning_only_when_front_and_back_fit_alike():
 
 
 def test_passes_line_says_which_passes_made_the_motion():
-    one = report.passes_html({"params": {"backward_weight": np.full(5, np.nan), "start_ratio": np.array(np.nan)}})
-    assert "one pass, forward in time" in one and "track_back.enabled=true" in one
-    even = report.passes_html({"params": {"backward_weight": np.full(5, 0.5), "start_ratio": np.array(0.995)}})
-    assert "forward and backward passes, fused" in even and "0.50-0.50" in even and "0.995" in even
-    assert "class=warn" not in even and "looked poor" not in even
-    lean = report.passes_html({"params": {"backward_weight": np.array([0.9, 0.8, 0.7]), "start_ratio": np.array(0.91)}})
-    assert "class=warn" in lean and "looked poor" in lean and "0.70-0.90" in lean
+    one = report.passes_html({"params": {"backward_weight": np.full(5, np.nan)}})
+    assert "one pass, forward in time" in one and "track_back.enabled" in one
+    two = report.passes_html({"params": {"backward_weight": np.array([1.0, 0.9, 0.8])}})
+    assert "forward and backward passes, fused" in two and "1.00 at the first frame, 0.80 at the last" in two
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""

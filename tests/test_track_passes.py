@@ -113,7 +113,7 @@ def _track_states(rng, t):
 def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off(toy):
     """track_back off: each frame's state is None, and smooth's output is the forward-only one."""
     model = make_toy_model()
-    off = run_backward(BackwardParams(), model=model, mesh=None, cloud=None, sihks=None, cloud_next=None,
+    off = run_backward(BackwardParams(enabled=False), model=model, mesh=None, cloud=None, sihks=None, cloud_next=None,
                        sihks_next=None, state_next=None, forward={}, frame=0)
     assert off == {"state": None}
     fwd = _track_states(np.random.default_rng(1), 9)
@@ -128,7 +128,7 @@ def test_smooth_fuses_the_backward_pass_before_smoothing(toy):
     model = make_toy_model()
     rng = np.random.default_rng(2)
     fwd, back = _track_states(rng, 9), _track_states(rng, 9)
-    raw = SmoothParams(window=1)  # no smoothing: the fused states themselves
+    raw = SmoothParams(window=1, start_decay_frames=0.0)  # no smoothing, no lean: the fused states themselves
     fused = fuse_passes(fwd, back, toy, 0.25)
     got = smooth_run(replace(raw, backward_weight=0.25), state=fwd, model=model, backward=back)["state"]
     for g, f in zip(got, fused):
@@ -196,41 +196,24 @@ def test_per_frame_weights(toy):
         fuse_passes(fwd, back, toy, np.array([0.5, np.nan, 0.5, 0.5]))
 
 
-def _with_residuals(states, residuals):
-    return [{**s, "residual_m": np.asarray(r)} for s, r in zip(states, residuals)]
-
-
-def test_a_poor_start_leans_the_early_frames_on_the_backward_pass():
-    rng = np.random.default_rng(4)
-    fwd = _with_residuals(_states(rng, 40), np.r_[np.full(10, 0.020), np.full(30, 0.012)])
-    back = _with_residuals(_states(rng, 40), np.full(40, 0.015))  # the first 10 frames: 0.75 x the forward's
-    w, ratio = pass_weights(fwd, back, weight=0.5, check_frames=10, ratio_none=0.98, ratio_full=0.90,
-                            decay_frames=30.0)
-    assert ratio == pytest.approx(0.75)
-    np.testing.assert_allclose(w[[0, 30]], [1.0, 0.5 + 0.5 * np.exp(-1.0)])
+def test_the_early_frames_lean_on_the_backward_pass():
+    w = pass_weights(61, weight=0.5, decay_frames=30.0)
+    np.testing.assert_allclose(w[[0, 30, 60]], [1.0, 0.5 + 0.5 * np.exp(-1.0), 0.5 + 0.5 * np.exp(-2.0)])
     assert np.all(np.diff(w) < 0) and np.all(w > 0.5)
-    between = _with_residuals(back, np.r_[np.full(10, 0.0188), np.full(30, 0.015)])  # ratio 0.94: half way
-    w, ratio = pass_weights(fwd, between)
-    assert ratio == pytest.approx(0.94)
-    np.testing.assert_allclose(w[[0, 30]], [0.75, 0.5 + 0.25 * np.exp(-1.0)])
-    good = _with_residuals(back, np.r_[np.full(10, 0.0199), np.full(30, 0.015)])  # ratio 0.995: a good start
-    w, ratio = pass_weights(fwd, good)
-    assert ratio == pytest.approx(0.995) and np.all(w == 0.5)
-    w, ratio = pass_weights(fwd, back, weight=0.3, check_frames=0)  # the comparison off
-    assert np.all(w == 0.3) and np.isnan(ratio)
-    w, ratio = pass_weights(fwd, back, check_frames=100)  # a sequence shorter than the check: all its frames
-    assert ratio == pytest.approx(0.015 / np.mean(np.r_[np.full(10, 0.020), np.full(30, 0.012)]))
-    with pytest.raises(ValueError, match="ratio_full < ratio_none"):
-        pass_weights(fwd, back, ratio_none=0.9, ratio_full=0.9)
+    np.testing.assert_array_equal(pass_weights(5, weight=0.3, decay_frames=0.0), np.full(5, 0.3))  # no lean
+    np.testing.assert_allclose(pass_weights(3, weight=0.0, decay_frames=1.0), np.exp(-np.arange(3.0)))
+    with pytest.raises(ValueError, match="decay_frames"):
+        pass_weights(5, decay_frames=-1.0)
+    with pytest.raises(ValueError, match="weight"):
+        pass_weights(5, weight=1.2)
 
 
 def test_smooth_records_the_weights_it_fused_with():
     model = make_toy_model()
     rng = np.random.default_rng(5)
-    fwd = _with_residuals(_track_states(rng, 12), np.full(12, 0.02))
-    back = _with_residuals(_track_states(rng, 12), np.full(12, 0.01))
+    fwd, back = _track_states(rng, 12), _track_states(rng, 12)
     got = smooth_run(SmoothParams(), state=fwd, model=model, backward=back)["state"]
-    assert float(got[0]["backward_weight"]) == 1.0 and float(got[0]["start_ratio"]) == pytest.approx(0.5)
+    assert float(got[0]["backward_weight"]) == 1.0
     np.testing.assert_allclose(float(got[11]["backward_weight"]), 0.5 + 0.5 * np.exp(-11 / 30))
     alone = smooth_run(SmoothParams(), state=fwd, model=model)["state"]
-    assert np.isnan(float(alone[0]["backward_weight"])) and np.isnan(float(alone[0]["start_ratio"]))
+    assert np.isnan(float(alone[0]["backward_weight"]))

@@ -237,20 +237,17 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
-    (NaN: no backward pass) and ``start_ratio`` ()."""
+    (NaN: no backward pass)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
     w = np.asarray(p["backward_weight"], np.float64)
     if not len(w) or not np.all(np.isfinite(w)):
-        return ("<p>tracking: one pass, forward in time (<code>--set track_back.enabled=true</code> adds a "
-                "backward pass, fused with it)</p>")
-    ratio = float(np.asarray(p.get("start_ratio", np.nan)))
-    text = (f"tracking: forward and backward passes, fused (the backward pass's weight {w.min():.2f}-{w.max():.2f}; "
-            f"over the first frames it fits {ratio:.3f} x the forward pass's residual")
-    lean = w[0] > w[-1] + 1e-9
-    text += ", so frame 0's start looked poor and the early frames lean on it)" if lean else ")"
-    return f"<p{' class=warn' if lean else ''}>{html.escape(text)}</p>"
+        return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
+                "backward pass is fused with it)</p>")
+    text = f"tracking: forward and backward passes, fused; the backward pass's weight {w[0]:.2f} at the first frame"
+    text += f", {w[-1]:.2f} at the last" if len(w) > 1 else ""
+    return f"<p>{html.escape(text)}</p>"
 
 
 def leftovers_html(export: Mapping[str, Any]) -> str:

@@ -14,9 +14,10 @@ stays with it.
 
 In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backward`) is
 the backward pass: a chain reading its own ``@next``, so the runner runs it from the
-slice's last frame to its first, after the forward ``track`` chain. It is off unless
-``track_back.enabled`` is set (it costs as much as the forward chain: about 0.75 s CPU per
-frame); ``smooth`` fuses the two (:func:`fuse_passes`) before it smooths.
+slice's last frame to its first, after the forward ``track`` chain. It is on by default
+(``--set track_back.enabled=false`` turns it off: it costs about what the forward chain
+does, 0.8 s CPU per frame); ``smooth`` fuses the two (:func:`fuse_passes`, with
+:func:`pass_weights`) before it smooths.
 ``bench/track.py --backward`` measures it (docs/tracking.md, "Forward and backward").
 
 All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per frame.
@@ -87,53 +88,33 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
     return out
 
 
-def pass_weights(forward: list[dict], backward: list[dict], weight: float = 0.5, check_frames: int = 10,
-                 ratio_none: float = 0.98, ratio_full: float = 0.90,
-                 decay_frames: float = 30.0) -> tuple[np.ndarray, float]:
-    """The backward pass's weight per frame, for :func:`fuse_passes`, and the start's ratio.
+def pass_weights(n_frames: int, weight: float = 0.5, decay_frames: float = 30.0) -> np.ndarray:
+    """The backward pass's weight per frame, for :func:`fuse_passes`: (T,) float64.
 
-    The forward pass starts from frame 0's initialisation; the backward pass starts from
-    the forward pass's last frame, after the chain has had the whole recording to recover
-    from a poor start, and it never goes through frame 0's fit. The ratio r is the backward
-    pass's mean fit residual over the first ``check_frames`` frames over the forward
-    pass's. The lower r, the poorer frame 0's start looks, and the more the early frames
-    lean on the backward pass:
+    The forward pass starts from frame 0's initialisation, and its first frames carry that
+    fit's error until the chain recovers from it. The backward pass reaches those frames
+    last, after the whole recording, and it never goes through frame 0's fit. So the early
+    frames lean on the backward pass:
 
-        w(t) = weight + (1 - weight) a exp(-t / decay_frames),
-        a = clip((ratio_none - r) / (ratio_none - ratio_full), 0, 1),
+        w(t) = weight + (1 - weight) exp(-t / decay_frames),
 
-    so w(t) = ``weight`` at every frame when r >= ``ratio_none``, and w(0) = 1 when r <=
-    ``ratio_full``, decaying half way back to ``weight`` by 0.7 x ``decay_frames``. The
-    weights are smooth in t and in r, so the fused motion has no jump, and a ratio near a
-    threshold changes the result a little, not all at once.
-
-    Measured (docs/tracking.md, "Which pass, where"): r is 0.99-1.03 on the starts that
-    were right and 0.86-0.92 on the real dance's poor ones.
-
-    Parameters
-    ----------
-    forward, backward : T states each, in time order (``residual_m`` () metres)
-    weight : in [0, 1]; check_frames : >= 0 (0: no lean); 0 <= ratio_full < ratio_none;
-    decay_frames : > 0
-
-    Returns
-    -------
-    (T,) float64 weights in [0, 1]; r (NaN when there is nothing to compare)
+    1 at frame 0 (the backward pass alone), half way back to ``weight`` by 0.7 x
+    ``decay_frames``; ``decay_frames`` 0 gives ``weight`` at every frame. Smooth in t, so
+    the fused motion has no jump. Measured on 14 renderings (docs/tracking.md, "Which
+    pass, where"): with 30 frames, better than the plain mean where frame 0's automatic fit
+    was poor (by up to 31 mm of H95), a little worse where it was right (up to 2 mm).
+    A fit residual does not tell the two cases apart: the backward pass's residual over the
+    first 10 frames over the forward pass's was 0.96 and 1.05 on two poor starts, 0.95 on
+    a right one.
     """
-    t = len(forward)
-    if len(backward) != t:
-        raise ValueError(f"the passes differ in length: {t} forward, {len(backward)} backward frames")
-    if not 0.0 <= ratio_full < ratio_none:
-        raise ValueError(f"need 0 <= ratio_full < ratio_none, got {ratio_full}, {ratio_none}")
-    k = min(int(check_frames), t)
-    ratio = float("nan")
-    if k > 0:
-        rf = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in forward[:k]]))
-        rb = float(np.nanmean([float(np.asarray(s["residual_m"])) for s in backward[:k]]))
-        ratio = rb / rf if rf > 0 else float("nan")
-    a = float(np.clip((ratio_none - ratio) / (ratio_none - ratio_full), 0.0, 1.0)) if np.isfinite(ratio) else 0.0
-    w = weight + (1.0 - weight) * a * np.exp(-np.arange(t, dtype=np.float64) / float(decay_frames))
-    return w, ratio
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"weight must be in [0, 1], got {weight}")
+    if not decay_frames >= 0:
+        raise ValueError(f"decay_frames must be >= 0, got {decay_frames}")
+    w = np.full(int(n_frames), float(weight))
+    if decay_frames > 0:
+        w += (1.0 - weight) * np.exp(-np.arange(int(n_frames), dtype=np.float64) / float(decay_frames))
+    return w
 
 
 def backward_start(last: dict) -> dict:
@@ -149,12 +130,12 @@ def backward_start(last: dict) -> dict:
 
 @dataclass(frozen=True)
 class BackwardParams(TrackParams):
-    """The backward pass: ``enabled`` (off: every frame's state is None and ``smooth`` keeps
+    """The backward pass: ``enabled`` (false: every frame's state is None and ``smooth`` keeps
     the forward pass as it is), and the chain's knobs (:class:`TrackParams`; set them as
     the ``track`` node's are set: ``--set track.x=...`` does not reach this node). Its
     frame-to-frame alignment uses :class:`AlignParams`' defaults, as the ``align`` node does."""
 
-    enabled: bool = False
+    enabled: bool = True
 
 
 def run_backward(params: BackwardParams, *, model: dict, mesh: Mesh, cloud: Mesh, sihks: dict,
@@ -192,5 +173,5 @@ STAGE = StageDef(
     outputs={"state": Output("arrays", optional=True)},
     params=BackwardParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
-    doc="optional backward tracking pass (track_back.enabled): the chain from the last frame to the first",
+    doc="the backward tracking pass (track_back.enabled, on by default): the chain from the last frame to the first",
 )

@@ -27,7 +27,6 @@ this stage first fuses it with the forward pass, frame by frame, and smooths the
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,27 +38,18 @@ from stages.body.model import BodyModel
 from stages.track.bodyfit import posed_mesh
 from stages.track.passes import fuse_passes, pass_weights
 
-log = logging.getLogger(__name__)
-
 
 @dataclass(frozen=True)
 class SmoothParams:
     """window : frames (odd; 1 or less: off); order : polynomial order (< window);
     where there is a backward pass (:func:`stages.track.passes.pass_weights`):
     backward_weight : its weight in [0, 1] (0: the forward pass as it is);
-    start_check_frames : the first frames whose mean fit residuals the two passes compare
-    (0: no comparison, ``backward_weight`` everywhere);
-    start_ratio_none, start_ratio_full : the backward pass's over the forward pass's at or
-    above which the early frames do not lean on the backward pass, and at or under which
-    frame 0 takes it alone;
-    start_decay_frames : the lean's time constant (frames)."""
+    start_decay_frames : the early frames lean on the backward pass: its weight is 1 at
+    frame 0, falling to ``backward_weight`` with this time constant (frames; 0: no lean)."""
 
     window: int = 7
     order: int = 2
     backward_weight: float = 0.5
-    start_check_frames: int = 10
-    start_ratio_none: float = 0.98
-    start_ratio_full: float = 0.90
     start_decay_frames: float = 30.0
 
     def __post_init__(self) -> None:
@@ -68,11 +58,8 @@ class SmoothParams:
                              f"order {self.order}")
         if not 0.0 <= self.backward_weight <= 1.0:
             raise ValueError(f"smooth: backward_weight must be in [0, 1], got {self.backward_weight}")
-        if self.start_check_frames < 0 or not 0 <= self.start_ratio_full < self.start_ratio_none \
-                or not self.start_decay_frames > 0:
-            raise ValueError(f"smooth: need start_check_frames >= 0, 0 <= start_ratio_full < start_ratio_none and "
-                             f"start_decay_frames > 0, got {self.start_check_frames}, {self.start_ratio_full}, "
-                             f"{self.start_ratio_none}, {self.start_decay_frames}")
+        if not self.start_decay_frames >= 0:
+            raise ValueError(f"smooth: start_decay_frames must be >= 0, got {self.start_decay_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -142,22 +129,16 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     With a backward pass the two are fused first (:func:`stages.track.passes.fuse_passes`,
     with :func:`stages.track.passes.pass_weights`' weights), then smoothed; without, the
     forward pass is smoothed as it is. Each state then carries ``backward_weight`` () (NaN
-    without a backward pass) and ``start_ratio`` () (the backward pass's mean residual over
-    the first frames / the forward pass's; NaN without).
+    without a backward pass).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
-    w, ratio = np.full(len(state), np.nan), float("nan")
+    w = np.full(len(state), np.nan)
     if any(b is not None for b in back):
         if len(back) != len(state) or any(b is None for b in back):
             missing = sum(b is None for b in back) + max(0, len(state) - len(back))
             raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
-        w, ratio = pass_weights(state, back, params.backward_weight, params.start_check_frames,
-                                params.start_ratio_none, params.start_ratio_full, params.start_decay_frames)
-        if ratio < params.start_ratio_none:
-            log.info("the backward pass fits the first %d frames better (mean residual %.3f x the forward pass's): "
-                     "frame 0's start looks poor, and frame 0 takes the backward pass at weight %.2f",
-                     min(params.start_check_frames, len(state)), ratio, w[0])
+        w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
         state = fuse_passes(state, back, bm, w)
     states = smooth_states(state, params)
     bodies = []
@@ -165,7 +146,6 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
-        s["start_ratio"] = np.asarray(ratio, np.float64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
 
