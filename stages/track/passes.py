@@ -100,9 +100,9 @@ def pass_weights(n_frames: int, weight: float = 0.5, decay_frames: float = 30.0)
 
     1 at frame 0 (the backward pass alone), half way back to ``weight`` by 0.7 x
     ``decay_frames``; ``decay_frames`` 0 gives ``weight`` at every frame. Smooth in t, so
-    the fused motion has no jump. Measured on 14 renderings (docs/tracking.md, "Which
+    the fused motion has no jump. Measured on 20 renderings (docs/tracking.md, "Which
     pass, where"): with 30 frames, better than the plain mean where frame 0's automatic fit
-    was poor (by up to 31 mm of H95), a little worse where it was right (up to 2 mm).
+    was poor (by up to 21 mm of H95), a little worse where it was right (up to 2.2 mm).
     A fit residual does not tell the two cases apart: the backward pass's residual over the
     first 10 frames over the forward pass's was 0.96 and 1.05 on two poor starts, 0.95 on
     a right one.
