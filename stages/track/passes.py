@@ -18,7 +18,8 @@ slice's last frame to its first, after the forward ``track`` chain. It is on by 
 (``--set track_back.enabled=false`` turns it off: it costs about what the forward chain
 does, 0.8 s CPU per frame); ``smooth`` fuses the two (:func:`fuse_passes`, with
 :func:`pass_weights`) before it smooths.
-``bench/track.py --backward`` measures it (docs/tracking.md, "Forward and backward").
+``bench/track.py`` measures it (both passes by default; docs/tracking.md, "Forward and backward" and
+"Which pass, where").
 
 All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per frame.
 """

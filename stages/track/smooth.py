@@ -21,7 +21,7 @@ neighbours. Joints and the posed body are recomputed from the filtered parameter
 Measured with bench/track.py (docs/tracking.md): mean |drift| about halves on the
 synthetic sequences; the Hausdorff figures and joint errors stay within a few percent.
 
-When the pipeline runs the optional backward pass (``track_back``, :mod:`stages.track.passes`),
+When the pipeline runs the backward pass (``track_back``, on by default, :mod:`stages.track.passes`),
 this stage first fuses it with the forward pass, frame by frame, and smooths the result.
 """
 
