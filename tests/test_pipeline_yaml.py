@@ -1,7 +1,11 @@
 """The project's own pipeline.yaml: valid against the registry, and wired as docs/tracking.md says."""
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from runner.spec import SpecError, load_pipeline
@@ -27,3 +31,33 @@ def test_the_backward_pass_is_switched_off_from_the_command_line():
     assert pipe.nodes["smooth"].params.backward_weight == 0.3
     with pytest.raises(SpecError, match="backward_weight"):
         load_pipeline(PIPELINE, REGISTRY, overrides=["smooth.backward_weight=2"])
+
+
+@pytest.mark.slow
+def test_the_project_pipeline_runs_end_to_end_with_both_passes_and_without(tmp_path):
+    """pipeline.yaml itself over the embedded demo's first 3 frames (markers.json starts):
+    every export is written, the motion is the two passes fused (the backward pass alone at
+    the first frame), and the report says so; with the backward pass off, the forward
+    chain's steps are reused from the cache and the motion is the forward pass's."""
+    def run(out, *extra):
+        res = subprocess.run([sys.executable, "-m", "runner", "run", str(PIPELINE), "--frames", "0:3", "--out",
+                              str(tmp_path / out), "--cache", str(tmp_path / "cache"), "--jobs", "2", *extra],
+                             cwd=PIPELINE.parent, capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+        return res.stderr
+
+    run("both")
+    for seq in ("demo_motion", "demo_turntable"):
+        d = tmp_path / "both" / seq
+        for name in ("params.npz", "metrics.json", "track.mcap", "render.png", "cmesh.ply", "body/000002.ply",
+                     "cmesh_posed/000002.ply"):
+            assert (d / name).is_file(), f"{seq}/{name} not exported"
+        with np.load(d / "params.npz", allow_pickle=False) as p:
+            w = p["backward_weight"]
+        np.testing.assert_allclose(w, 0.5 + 0.5 * np.exp(-np.arange(3) / 30.0))
+    assert "forward and backward passes, fused" in (tmp_path / "both" / "report.html").read_text()
+    log = run("forward", "--set", "track_back.enabled=false")
+    assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
+    with np.load(tmp_path / "forward" / "demo_motion" / "params.npz", allow_pickle=False) as p:
+        assert np.all(np.isnan(p["backward_weight"]))
+    assert "one pass, forward in time" in (tmp_path / "forward" / "report.html").read_text()
