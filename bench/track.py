@@ -386,7 +386,7 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         back, back_cpu = backward_pass(model, seq, states, params, tri_params)
         sp = SmoothParams()
         weights = pass_weights(len(states), sp.backward_weight, sp.start_decay_frames)
-        fused = fuse_passes(states, back, BodyModel.from_arrays(model), weights)  # as the pipeline's smooth fuses
+        fused = fuse_passes(states, back, weights)  # as the pipeline's smooth fuses
         rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
     if save is not None:
         init = "markers" if use_markers else "auto"

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages.body.model import BodyModel
 from stages.body.toy import make_toy_model
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
@@ -17,11 +16,6 @@ from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
 
 
-@pytest.fixture(scope="module")
-def toy():
-    return BodyModel.from_arrays(make_toy_model())
-
-
 def _states(rng, t, flagged=()):
     out = []
     for k in range(t):
@@ -30,22 +24,22 @@ def _states(rng, t, flagged=()):
     return out
 
 
-def test_a_pass_fused_with_itself_is_itself(toy):
+def test_a_pass_fused_with_itself_is_itself():
     rng = np.random.default_rng(0)
     fwd = _states(rng, 4)
     copies = [{k: np.array(v, copy=True) for k, v in s.items()} for s in fwd]
-    fused = fuse_passes(fwd, fwd, toy)
+    fused = fuse_passes(fwd, fwd)
     for f, s, c in zip(fused, fwd, copies):
         np.testing.assert_allclose(Rotation.from_rotvec(f["pose"].reshape(24, 3)).as_matrix(),
                                    Rotation.from_rotvec(s["pose"].reshape(24, 3)).as_matrix(), atol=1e-12)
         np.testing.assert_allclose(f["trans"], s["trans"], atol=1e-15)
-        np.testing.assert_allclose(f["joints"], toy.forward(f["pose"], f["betas"], f["trans"]).joints[0], atol=1e-12)
+        assert "joints" not in f  # the caller recomputes them from the fused pose
         assert float(f["residual_m"]) == float(s["residual_m"])  # other keys: the forward pass's
         for k in c:  # inputs not modified
             np.testing.assert_array_equal(s[k], c[k])
 
 
-def test_the_fused_turn_lies_half_way(toy):
+def test_the_fused_turn_lies_half_way():
     """Known answer: the same joint turned 10 and 30 degrees about one axis -> 20 degrees
     at weight 0.5; weight 0 and 1 give either pass; translations average."""
     axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
@@ -55,29 +49,29 @@ def test_the_fused_turn_lies_half_way(toy):
         pose[3 * 5:3 * 6] = np.deg2rad(a) * axis
         (fwd if a == 10.0 else back).append({"pose": pose, "betas": np.zeros(10), "trans": np.array(tr),
                                             "flagged": np.asarray(False)})
-    half = fuse_passes(fwd, back, toy)[0]
+    half = fuse_passes(fwd, back)[0]
     np.testing.assert_allclose(half["pose"][15:18], np.deg2rad(20.0) * axis, atol=1e-12)
     np.testing.assert_allclose(np.delete(half["pose"], range(15, 18)), 0.0, atol=1e-15)
     np.testing.assert_allclose(half["trans"], [0.1, 0.0, 2.5], atol=1e-15)
-    np.testing.assert_allclose(fuse_passes(fwd, back, toy, weight=0.0)[0]["pose"], fwd[0]["pose"], atol=1e-12)
-    np.testing.assert_allclose(fuse_passes(fwd, back, toy, weight=1.0)[0]["pose"], back[0]["pose"], atol=1e-12)
+    np.testing.assert_allclose(fuse_passes(fwd, back, weight=0.0)[0]["pose"], fwd[0]["pose"], atol=1e-12)
+    np.testing.assert_allclose(fuse_passes(fwd, back, weight=1.0)[0]["pose"], back[0]["pose"], atol=1e-12)
 
 
-def test_one_rotation_written_two_ways_fuses_to_itself(toy):
+def test_one_rotation_written_two_ways_fuses_to_itself():
     """A turn of 3 rad and of 3 - 2 pi rad about the same axis are one rotation (their
     quaternions are q and -q): the fused rotation is that one, not the identity."""
     p, q = np.zeros(72), np.zeros(72)
     p[5], q[5] = 3.0, 3.0 - 2 * np.pi
     st = {"betas": np.zeros(10), "trans": np.zeros(3), "flagged": np.asarray(False)}
-    fused = fuse_passes([{**st, "pose": p}], [{**st, "pose": q}], toy)[0]
+    fused = fuse_passes([{**st, "pose": p}], [{**st, "pose": q}])[0]
     np.testing.assert_allclose(Rotation.from_rotvec(fused["pose"][3:6]).as_matrix(),
                                Rotation.from_rotvec(p[3:6]).as_matrix(), atol=1e-12)
 
 
-def test_a_frame_lost_in_one_pass_takes_the_other(toy):
+def test_a_frame_lost_in_one_pass_takes_the_other():
     rng = np.random.default_rng(1)
     fwd, back = _states(rng, 4, flagged=(1, 3)), _states(rng, 4, flagged=(2, 3))
-    fused = fuse_passes(fwd, back, toy)
+    fused = fuse_passes(fwd, back)
     np.testing.assert_allclose(fused[1]["trans"], back[1]["trans"], atol=1e-15)  # forward lost: backward's
     np.testing.assert_allclose(fused[2]["trans"], fwd[2]["trans"], atol=1e-15)  # backward lost: forward's
     np.testing.assert_allclose(fused[3]["trans"], fwd[3]["trans"], atol=1e-15)  # both lost: forward's, flagged
@@ -85,13 +79,13 @@ def test_a_frame_lost_in_one_pass_takes_the_other(toy):
     assert [bool(f["flagged"]) for f in fused] == [False, False, False, True]
 
 
-def test_bad_arguments(toy):
+def test_bad_arguments():
     rng = np.random.default_rng(2)
     with pytest.raises(ValueError, match="differ in length"):
-        fuse_passes(_states(rng, 3), _states(rng, 2), toy)
+        fuse_passes(_states(rng, 3), _states(rng, 2))
     with pytest.raises(ValueError, match="weight"):
-        fuse_passes(_states(rng, 2), _states(rng, 2), toy, weight=1.5)
-    assert fuse_passes([], [], toy) == []
+        fuse_passes(_states(rng, 2), _states(rng, 2), weight=1.5)
+    assert fuse_passes([], []) == []
 
 
 def test_backward_start_restarts_the_history_and_turns_the_velocity_round():
@@ -110,11 +104,11 @@ def _track_states(rng, t):
             for s in _states(rng, t)]
 
 
-def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off(toy):
+def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off():
     """track_back off: each frame's state is None, and smooth's output is the forward-only one."""
     model = make_toy_model()
     off = run_backward(BackwardParams(enabled=False), model=model, mesh=None, cloud=None, sihks=None, cloud_next=None,
-                       sihks_next=None, state_next=None, forward={}, frame=0)
+                       sihks_next=None, state_next=None, forward={})
     assert off == {"state": None}
     fwd = _track_states(np.random.default_rng(1), 9)
     alone = smooth_run(SmoothParams(), state=fwd, model=model)
@@ -124,12 +118,12 @@ def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off(toy):
             np.testing.assert_array_equal(a[k], b[k])
 
 
-def test_smooth_fuses_the_backward_pass_before_smoothing(toy):
+def test_smooth_fuses_the_backward_pass_before_smoothing():
     model = make_toy_model()
     rng = np.random.default_rng(2)
     fwd, back = _track_states(rng, 9), _track_states(rng, 9)
     raw = SmoothParams(window=1, start_decay_frames=0.0)  # no smoothing, no lean: the fused states themselves
-    fused = fuse_passes(fwd, back, toy, 0.25)
+    fused = fuse_passes(fwd, back, 0.25)
     got = smooth_run(replace(raw, backward_weight=0.25), state=fwd, model=model, backward=back)["state"]
     for g, f in zip(got, fused):
         np.testing.assert_allclose(g["pose"], f["pose"], atol=1e-12)
@@ -166,7 +160,7 @@ def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_m
         nxt = run_backward(BackwardParams(enabled=True), model=default_model_arrays, mesh=tri[i]["mesh"],
                            cloud=tri[i]["mesh_sub"], sihks=sih[i],
                            cloud_next=None if i == 3 else tri[i + 1]["mesh_sub"],
-                           sihks_next=None if i == 3 else sih[i + 1], state_next=nxt, forward=fwd[i], frame=i,
+                           sihks_next=None if i == 3 else sih[i + 1], state_next=nxt, forward=fwd[i],
                            depth=tri[i]["depth"], meta=meta)["state"]
         back[i] = nxt
     np.testing.assert_array_equal(back[3]["pose"], fwd[3]["pose"])
@@ -178,22 +172,22 @@ def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_m
         assert float(back[i]["residual_m"]) < 0.03
 
 
-def test_per_frame_weights(toy):
+def test_per_frame_weights():
     rng = np.random.default_rng(3)
     fwd, back = _states(rng, 4, flagged=(3,)), _states(rng, 4)
     w = np.array([0.0, 0.5, 1.0, 0.0])
-    fused = fuse_passes(fwd, back, toy, w)
+    fused = fuse_passes(fwd, back, w)
     np.testing.assert_allclose(fused[0]["trans"], fwd[0]["trans"], atol=1e-15)
     np.testing.assert_allclose(fused[3]["trans"], back[3]["trans"], atol=1e-15)  # lost forward: the other pass
     np.testing.assert_allclose(fused[1]["trans"], 0.5 * (fwd[1]["trans"] + back[1]["trans"]), atol=1e-15)
     np.testing.assert_allclose(fused[2]["trans"], back[2]["trans"], atol=1e-15)
-    half = fuse_passes(fwd, back, toy, 0.5)[1]
+    half = fuse_passes(fwd, back, 0.5)[1]
     np.testing.assert_allclose(fused[1]["pose"], half["pose"], atol=1e-15)
     np.testing.assert_array_equal(w, [0.0, 0.5, 1.0, 0.0])  # the caller's weights are not modified
     with pytest.raises(ValueError, match="one per frame"):
-        fuse_passes(fwd, back, toy, np.array([0.5, 0.5]))
+        fuse_passes(fwd, back, np.array([0.5, 0.5]))
     with pytest.raises(ValueError, match=r"in \[0, 1\]"):
-        fuse_passes(fwd, back, toy, np.array([0.5, np.nan, 0.5, 0.5]))
+        fuse_passes(fwd, back, np.array([0.5, np.nan, 0.5, 0.5]))
 
 
 def test_the_early_frames_lean_on_the_backward_pass():

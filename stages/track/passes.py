@@ -39,8 +39,7 @@ from stages.track.freespace import depth_view
 from stages.track.nricp import AlignParams, run_align
 
 
-def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
-                weight: float | np.ndarray = 0.5) -> list[dict]:
+def fuse_passes(forward: list[dict], backward: list[dict], weight: float | np.ndarray = 0.5) -> list[dict]:
     """The two passes' states fused frame by frame.
 
     Parameters
@@ -48,14 +47,14 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
     forward, backward : T states each (``pose`` (72,), ``betas`` (10,), ``trans`` (3,),
         ``flagged`` ()), frame t of both the same frame in time (the backward pass already
         put back in time order)
-    model : BodyModel, for the fused joints
     weight : the backward pass's weight in [0, 1] (0: the forward pass as it is), one for
         every frame or (T,) one per frame
 
     Returns
     -------
-    T new states: the forward state's keys, with ``pose``, ``trans``, ``joints`` (24, 3) and
-    ``flagged`` (lost in both passes) replaced; the inputs are not modified
+    T new states: the forward state's keys but ``joints``, left for the caller to recompute
+    from the fused pose (as ``smooth`` does), with ``pose``, ``trans`` and ``flagged`` (lost
+    in both passes) replaced; the inputs are not modified
     """
     if len(forward) != len(backward):
         raise ValueError(f"the passes differ in length: {len(forward)} forward, {len(backward)} backward frames")
@@ -81,12 +80,8 @@ def fuse_passes(forward: list[dict], backward: list[dict], model: BodyModel,
     poses = Rotation.from_quat(q.reshape(-1, 4)).as_rotvec().reshape(t, 3 * N_JOINTS)
     trans = ((1.0 - w)[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in forward])
              + w[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in backward]))
-    out = []
-    for k, s in enumerate(forward):
-        joints = model.forward(poses[k], s["betas"], trans[k]).joints[0]
-        out.append({**s, "pose": poses[k], "trans": trans[k], "joints": np.asarray(joints, np.float64),
-                    "flagged": np.asarray(bool(lost_f[k] and lost_b[k]))})
-    return out
+    return [{**{k: v for k, v in s.items() if k != "joints"}, "pose": poses[i], "trans": trans[i],
+             "flagged": np.asarray(bool(lost_f[i] and lost_b[i]))} for i, s in enumerate(forward)]
 
 
 def pass_weights(n_frames: int, weight: float = 0.5, decay_frames: float = 30.0) -> np.ndarray:
@@ -141,7 +136,7 @@ class BackwardParams(TrackParams):
 
 def run_backward(params: BackwardParams, *, model: dict, mesh: Mesh, cloud: Mesh, sihks: dict,
                  cloud_next: Mesh | None, sihks_next: dict | None, state_next: dict | None, forward: dict,
-                 frame: int, depth: dict | None = None, meta: dict | None = None) -> dict:
+                 depth: dict | None = None, meta: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
     to its first): this frame's state in the backward pass, None when not ``enabled``.
 

@@ -139,7 +139,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             missing = sum(b is None for b in back) + max(0, len(state) - len(back))
             raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
         w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
-        state = fuse_passes(state, back, bm, w)
+        state = fuse_passes(state, back, w)
     states = smooth_states(state, params)
     bodies = []
     for t, s in enumerate(states):
