@@ -232,13 +232,39 @@ class _FreeSpaceScore:
     params: TrackParams
 
 
-def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpaceScore | None = None) -> float:
+class _Posed:
+    """The posed body and its visible vertex ids, for one shape, computed once per (pose,
+    translation): one frame's fit poses the same candidates several times (to score them,
+    to pick their markers, to test what they see), and ray-casting the body's visibility is
+    the costly part. Keys are the exact bytes of pose (72,) and translation (3,), so a hit
+    is the same computation's result, bit for bit. Lives for one call of
+    :func:`track_frame`."""
+
+    def __init__(self, model: BodyModel, betas: np.ndarray) -> None:
+        self.model, self.betas = model, betas
+        self._memo: dict[tuple[bytes, bytes], tuple[Mesh, np.ndarray]] = {}
+
+    def __call__(self, pose, trans) -> tuple[Mesh, np.ndarray]:
+        """(the posed body, with vertex normals; (V,) int64 ids of its vertices the camera sees)."""
+        key = (np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes())
+        if key not in self._memo:
+            body, _ = posed_mesh(self.model, pose, self.betas, trans)
+            self._memo[key] = (body, visible_ids(body))
+        return self._memo[key]
+
+
+def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpaceScore | None = None,
+           posed: _Posed | None = None) -> float:
     """Score of a candidate (metres, lower is better): the mean distance of the points (P, 3)
     to the visible body; with ``fs``, plus the free-space term as the refinement weighs it
     (each tested vertex in seen free space adds ``free_space_weight`` x its distance to its
-    target, per point)."""
-    body, _ = posed_mesh(model, pose, betas, trans)
-    score = fit_residual(pts, body.vertices[visible_ids(body)])
+    target, per point). ``posed``: the frame's :class:`_Posed` for ``betas``, reused."""
+    if posed is None:
+        body, _ = posed_mesh(model, pose, betas, trans)
+        seen = visible_ids(body)
+    else:
+        body, seen = posed(pose, trans)
+    score = fit_residual(pts, body.vertices[seen])
     if fs is not None and fs.params.free_space_weight > 0 and len(pts):
         p = fs.params
         v = body.vertices[fs.ids]
@@ -361,11 +387,12 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
         cands.append((pose0 + vel[:72], trans0 + vel[72:]))
     # the previous pose moved so that its visible surface's centroid meets the cloud's (recovers
     # from a wrong translation, e.g. after a lost frame's prediction)
-    body_p, _ = posed_mesh(model, pose0, betas, trans0)
-    seen = body_p.vertices[visible_ids(body_p)]
+    posed = _Posed(model, betas)
+    body_prev, seen_prev = posed(pose0, trans0)
+    seen = body_prev.vertices[seen_prev]
     if len(seen):
         cands.append((pose0, trans0 + pts.mean(axis=0) - seen.mean(axis=0)))
-    scores = [_score(model, score_pts, p, betas, t, fs) for p, t in cands]
+    scores = [_score(model, score_pts, p, betas, t, fs, posed) for p, t in cands]
     start_pose, start_trans = cands[int(np.argmin(scores))]
 
     # 1. mesh alignment M_{t-1} -> M'_{t-1}: the align stage's displacement field
@@ -377,20 +404,19 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
 
     # 2. coarse IK: markers of S_{t-1} follow their nearest visible cloud points
     markers = select_markers(model, params.markers_per_bone)
-    body_prev, _ = posed_mesh(model, pose0, betas, trans0)
     vis = np.zeros(model.n_verts, bool)
-    vis[visible_ids(body_prev)] = True
+    vis[seen_prev] = True
     m_vis = markers[vis[markers]]
     nn, ok = nearest_within(body_prev.vertices[m_vis], prev_pts, params.max_corr_m)
     pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], start_pose, betas,
                         start_trans, params)
     cands.append((pose1, trans1))
-    scores.append(_score(model, score_pts, pose1, betas, trans1, fs))
+    scores.append(_score(model, score_pts, pose1, betas, trans1, fs, posed))
     best = int(np.argmin(scores))
     pose1, trans1 = cands[best]
 
     # 3. fine NRICP of the posed sub-body onto M_t (no landmarks)
-    body1, _ = posed_mesh(model, pose1, betas, trans1)
+    body1, seen1 = posed(pose1, trans1)
     sub_mesh = Mesh(body1.vertices[sub.ids], sub.faces, vertex_normals=body1.vertex_normals[sub.ids])
     fitted, _ = nricp(sub_mesh, cloud, None,
                       NricpParams(n_steps=params.fine_steps, iters_per_step=params.fine_iters,
@@ -398,10 +424,10 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
 
     # 4. IK again: visible sub-body vertices to their NRICP positions
     vis1 = np.zeros(model.n_verts, bool)
-    vis1[visible_ids(body1)] = True
+    vis1[seen1] = True
     keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
     pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params)
-    score2 = _score(model, score_pts, pose2, betas, trans2, fs)
+    score2 = _score(model, score_pts, pose2, betas, trans2, fs, posed)
     if score2 > scores[best]:
         pose2, trans2 = pose1, trans1
 
