@@ -1,7 +1,10 @@
 """``python -m runner run|status|dag|show|gc`` (see docs/runner.md).
 
 Exit codes: 0 every sequence succeeded, 1 a step, export or finalizer failed (the rest
-still finished and was exported), 2 a usage or pipeline.yaml error, 130 interrupted.
+still finished and was exported), 2 a usage or pipeline.yaml error, 130 interrupted
+(SIGINT, Ctrl-C), 143 terminated (SIGTERM: a batch scheduler's or a container's stop, a
+plain ``kill``). Both stop the running steps and their worker processes; nothing partial
+is in the cache, and the next run resumes.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import tomllib
 from datetime import datetime, timezone
@@ -26,6 +30,16 @@ log = logging.getLogger("runner")
 
 class UsageError(Exception):
     """A command-line problem (exit code 2)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that a run stops as an interrupted one does: the
+    scheduler cancels what is in flight and the executor stops its workers (left to the
+    default action, the runner would die at once and its workers run on)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
 
 
 def project_root(pipeline: Path) -> Path:
@@ -114,6 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     executor = (DaskExecutor(cfg.jobs, args.scheduler) if args.executor == "dask"
                 else LocalExecutor(cfg.jobs, spec, list(cfg.sys_path)))
     extra: list[str] = []
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         with Progress() as progress:
             sched = Scheduler(plan, store, cfg, executor, on_change=progress.change, on_new=progress.new)
@@ -127,13 +142,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                     reset_for_recompute(sched, res.corrupt)
                     sched.run_more()
                     sched.save_index()
-            except KeyboardInterrupt:
-                print("interrupted: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
-                return 130
+            except KeyboardInterrupt as exc:
+                what, code = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+                print(f"{what}: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
+                return code
         extra.extend(res.errors)
         extra.extend(f"export: {s.label()} failed its digest check again" for s in res.corrupt)
         extra.extend(sched.group_errors)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         executor.close()
     summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
                "finished": datetime.now(timezone.utc).isoformat(),

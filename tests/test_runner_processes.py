@@ -63,6 +63,57 @@ def _log_lines(path: Path) -> list[tuple]:
     return [tuple(line.split()) for line in path.read_text().splitlines()]
 
 
+def _descendants(pid: int) -> set[int]:
+    """The pids of a process's children, their children and so on (Linux /proc)."""
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = [int(c) for t in Path(f"/proc/{p}/task").iterdir()
+                    for c in (t / "children").read_text().split()]
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        out.update(kids)
+        todo.extend(kids)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie left for its parent to reap)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_sigterm_to_the_runner_alone_stops_its_workers(tmp_path):
+    """SIGTERM (a batch scheduler's stop, ``kill PID``) sent to the runner process only, not
+    its process group: the run stops as an interrupted one does (exit 143, a message), its
+    worker processes do not run on, and the next run finishes from the cache."""
+    pipe = _pipeline(tmp_path, sleep_s=0.5)
+    proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    steps = tmp_path / "cache" / "steps"
+    deadline = time.monotonic() + 60
+    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:  # mid-run, not before or after
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the run ended before it could be terminated"
+    workers = _descendants(proc.pid)
+    assert workers, "the run has no worker processes to check"
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "terminated (SIGTERM)" in err
+    deadline = time.monotonic() + 20
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in workers if _alive(p)], "worker processes ran on after the runner stopped"
+    done = cli(tmp_path, pipe, "out", "cache")
+    assert done.returncode == 0, done.stderr
+
+
 def test_sigkill_at_random_points_then_rerun_is_byte_identical(tmp_path):
     pipe = _pipeline(tmp_path, sleep_s=0.02, pad_bytes=1_000_000)
     ref = cli(tmp_path, pipe, "ref_out", "ref_cache")
