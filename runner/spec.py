@@ -7,6 +7,7 @@ import. The format is documented in docs/runner.md.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import re
 import string
@@ -21,7 +22,7 @@ from runner.spec_model import (CONTEXT_KEYWORDS, SOURCE, ExportSpec, GroupBy, No
 from runner.types import Registry, StageDef
 
 _TOP_KEYS = {"stages", "source", "sequences", "exports"}
-_STAGE_KEYS = {"stage", "inputs", "params", "group_by"}
+_STAGE_KEYS = {"stage", "inputs", "params", "params_from", "group_by"}
 _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
 _SEQ_KEYS = {"name", "generator", "params", "inputs"}
 _WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|(@next)|@head:([1-9]\d*))?$")
@@ -259,6 +260,45 @@ def apply_overrides(raw: dict, overrides: list[str], problems: list[str]) -> dic
     return out
 
 
+def inherit_params(raw: dict, registry: Registry, problems: list[str]) -> dict:
+    """A copy of the parsed pipeline.yaml (``--set`` already applied) in which each stage entry
+    with ``params_from: OTHER`` starts its parameters from OTHER's.
+
+    OTHER is another entry under ``stages:``, without a ``params_from`` of its own (one
+    level, so what a node takes is read off the two entries). The entry takes OTHER's
+    parameters, as pipeline.yaml and ``--set`` give them, that its own stage's params
+    dataclass also has; its own ``params:`` (and ``--set`` on it) override them. So two
+    nodes that must run with the same settings (one stage run twice, or a stage and its
+    variant) are set in one place, and ``--set OTHER.x=...`` reaches both.
+    """
+    stages = raw.get("stages")
+    if not isinstance(stages, dict):
+        return raw
+    out = dict(stages)
+    for name, entry in stages.items():
+        if not isinstance(entry, dict) or "params_from" not in entry:
+            continue
+        where = f"stages.{name}.params_from"
+        src = entry["params_from"]
+        other = stages.get(src) if isinstance(src, str) else None
+        if not isinstance(src, str) or src not in stages or src == name:
+            problems.append(f"{where}: must name another entry under stages:, got {src!r}")
+            continue
+        other = other if isinstance(other, dict) else {}
+        if "params_from" in other:
+            problems.append(f"{where}: {src!r} takes its own parameters from {other['params_from']!r}; "
+                            f"name the entry that holds them")
+            continue
+        sd = registry.stages.get(entry.get("stage", name))
+        if sd is None or not dataclasses.is_dataclass(sd.params):
+            continue  # the unknown stage is reported where the entry is read
+        fields = {f.name for f in dataclasses.fields(sd.params)}
+        theirs = other.get("params") if isinstance(other.get("params"), dict) else {}
+        own = entry.get("params") if isinstance(entry.get("params"), dict) else {}
+        out[name] = {**entry, "params": {**{k: v for k, v in theirs.items() if k in fields}, **own}}
+    return {**raw, "stages": out}
+
+
 def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = None,
                   overrides: list[str] | None = None) -> Pipeline:
     """Read and validate pipeline.yaml (and the --input paths) against ``registry``.
@@ -281,6 +321,7 @@ def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = No
     raw = _mapping(raw, str(path), problems)
     if overrides:
         raw = apply_overrides(raw, list(overrides), problems)
+    raw = inherit_params(raw, registry, problems)
     _unknown_keys(raw, _TOP_KEYS, "pipeline.yaml", problems)
 
     nodes: dict[str, NodeSpec] = {}

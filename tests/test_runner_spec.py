@@ -76,6 +76,13 @@ CASES = [
     ("bad export", lambda d: d["exports"].update({"{sequence}/a.mcap": "double.x"}),
      "needs exactly the fields ['frame', 'sequence']"),
     ("group_by missing", lambda d: d["stages"]["subject_shape"].pop("group_by"), "group_by is required"),
+    ("params_from nothing", lambda d: d["stages"]["accum"].update(params_from="ghost"),
+     "stages.accum.params_from: must name another entry under stages:, got 'ghost'"),
+    ("params_from itself", lambda d: d["stages"]["accum"].update(params_from="accum"),
+     "stages.accum.params_from: must name another entry under stages:, got 'accum'"),
+    ("params_from a taker", lambda d: (d["stages"]["accum"].update(params_from="double"),
+                                       d["stages"]["total"].update(params_from="accum")),
+     "stages.total.params_from: 'accum' takes its own parameters from 'double'; name the entry that holds them"),
 ]
 
 
@@ -210,3 +217,25 @@ def test_set_gives_a_text_parameter_its_text(tmp_path):
         p = load_pipeline(path, REGISTRY, overrides=[f"double.only_sequence={text}", "double.scale=3"])
         assert p.nodes["double"].params.only_sequence == text
         assert p.nodes["double"].params.scale == 3.0
+
+
+def test_params_from_takes_the_other_nodes_parameters(tmp_path):
+    """``params_from: double``: accum (the same params class) starts from double's
+    parameters, file and ``--set`` alike; its own override them; a stage whose params class
+    lacks them (frame_mesh) takes none and is not refused."""
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(_edit(lambda d: (d["stages"]["double"]["params"].update(scale=3.0, sleep_s=0.25),
+                                     d["stages"]["accum"].update(params_from="double", params={"sleep_s": 0.5}),
+                                     d["stages"]["frame_mesh"].update(params_from="double"))))
+    p = load_pipeline(path, REGISTRY)
+    assert p.nodes["accum"].params.scale == 3.0  # double's
+    assert p.nodes["accum"].params.sleep_s == 0.5  # its own
+    assert p.nodes["frame_mesh"].params.offset == 0.0
+    over = load_pipeline(path, REGISTRY, overrides=["double.scale=7", "accum.log=x"])
+    assert over.nodes["accum"].params.scale == 7.0 and over.nodes["double"].params.scale == 7.0
+    assert over.nodes["accum"].params.log == "x" and over.nodes["double"].params.log == ""
+    own = load_pipeline(path, REGISTRY, overrides=["double.scale=7", "accum.scale=5"])
+    assert own.nodes["accum"].params.scale == 5.0 and own.nodes["double"].params.scale == 7.0
+    (tmp_path / "plain.yaml").write_text(PIPELINE)
+    plain = load_pipeline(tmp_path / "plain.yaml", REGISTRY, overrides=["double.scale=7"])
+    assert plain.nodes["accum"].params.scale == 2.0  # without params_from, nothing is shared
