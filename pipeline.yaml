@@ -53,13 +53,12 @@ stages:
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
   track_back:            # the chain again, backward in time from track's last frame (it reads its own @next,
-    inputs:              # so it runs last frame to first); --set track_back.enabled=false: forward only
+    params_from: track   # so it runs last frame to first), with track's parameters (--set track.x reaches it);
+    inputs:              # --set track_back.enabled=false: forward only
       model: body_model.model
-      mesh: triangulate.mesh
       cloud: triangulate.mesh_sub
-      sihks: sihks.sihks
       cloud_next: triangulate.mesh_sub@next
-      sihks_next: sihks.sihks@next
+      aligned_next: align.aligned@next   # the forward alignment into the next frame, turned round
       state_next: track_back.state@next
       forward: track.state
       depth: triangulate.depth

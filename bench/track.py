@@ -35,7 +35,10 @@ the input's own size is the same for both).
 figures say little (docs/tracking.md).
 
 As the pipeline does by default (``track_back``), the chain also runs backward in time,
-from the forward pass's last state, and the two passes are fused frame by frame
+from the forward pass's last state, each frame moved from the next one by the forward
+pass's alignment turned round (its "backward chain" time counts that and the chain's step,
+what ``track_back`` runs; the summary's "both s" adds the forward chain's), and the two
+passes are fused frame by frame
 (stages/track/passes.py: each joint's rotation between the passes', the early frames
 leaning on the backward pass) and smoothed: the figures of each pass alone (smoothed) and
 of the fusion are printed, and the summary's are the fusion's, the pipeline's output.
@@ -80,7 +83,7 @@ from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: 
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
-from stages.track.passes import backward_start, fuse_passes, pass_weights  # noqa: E402
+from stages.track.passes import backward_start, fuse_passes, inverted_alignment, pass_weights  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
@@ -207,20 +210,26 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
                    tri_params: TriangulateParams = TriangulateParams(), head: int = 6,
-                   start: dict | None = None) -> tuple[list, list]:
+                   start: dict | None = None, alignments: dict | None = None) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
 
     As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
     frames' meshes, clouds, alignments and depth images (``@head:6``), so those frames'
     triangulate, sihks and align run before it; each frame's time counts its own steps.
     ``start``: the state of the first frame of ``order``, taken as it is (no
-    initialisation; a backward pass starts from the forward pass's last state)."""
+    initialisation; a backward pass starts from the forward pass's last state).
+    ``alignments``: a dict, filled with each frame's ``align`` result {frame: aligned} when
+    ``order`` is time order; for a backward pass (``order`` reversed), the forward pass's,
+    turned round as the pipeline's ``track_back`` does (:func:`inverted_alignment`):
+    then neither sihks nor align runs, and a frame's time counts the inversion and the
+    chain's step (the pipeline reads triangulate's result from its cache)."""
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
     order = list(range(len(seq["depth"])) if order is None else order)
+    backward = alignments is not None and len(order) > 1 and order[1] < order[0]
     states, bodies = [], []
     prep: dict[int, tuple] = {}  # position in order -> (tri, sihks, aligned), kept while needed
-    spent = {}  # position -> [wall, cpu] of its triangulate, sihks and align
+    spent = {}  # position -> [wall, cpu] of its triangulate, sihks and align (backward: the inversion)
 
     def prepare(i: int) -> tuple:
         if i not in prep:
@@ -228,6 +237,15 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             w, c = time.perf_counter(), time.process_time()
             with clock.time("triangulate"):
                 tri = tri_run(tri_params, depth=seq["depth"][order[i]], meta=meta)
+            tri_spent = [time.perf_counter() - w, time.process_time() - c]
+            w, c = time.perf_counter(), time.process_time()
+            if backward:
+                with clock.time("align (the forward one, turned round)"):
+                    aligned = None if before is None else inverted_alignment(
+                        tri["mesh_sub"], before[0]["mesh_sub"], alignments[order[i - 1]])
+                prep[i] = (tri, None, aligned)
+                spent[i] = [time.perf_counter() - w, time.process_time() - c]
+                return prep[i]
             with clock.time("sihks"):
                 s = sihks_run(SihksParams(), mesh=tri["mesh_sub"])["sihks"]
             with clock.time("align"):
@@ -235,7 +253,9 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                                     mesh_sub_prev=None if before is None else before[0]["mesh_sub"],
                                     sihks_prev=None if before is None else before[1])["aligned"]
             prep[i] = (tri, s, aligned)
-            spent[i] = [time.perf_counter() - w, time.process_time() - c]
+            if alignments is not None:
+                alignments[order[i]] = aligned
+            spent[i] = [time.perf_counter() - w + tri_spent[0], time.process_time() - c + tri_spent[1]]
         return prep[i]
 
     prev = None
@@ -337,15 +357,16 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
-def backward_pass(model: dict, seq: dict, forward: list[dict], params: chain.TrackParams,
+def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict, params: chain.TrackParams,
                   tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
     """The chain run backward in time from the forward pass's last state (``forward``: its
-    states in time order): (the backward pass's states in time order, its median CPU
-    seconds per tracked frame)."""
+    states in time order; ``alignments``: its ``align`` results per frame, turned round as
+    the pipeline's ``track_back`` does): (the backward pass's states in time order, its
+    median CPU seconds per tracked frame, the inversion and the chain's step)."""
     clock = StageClock()
     start = backward_start(forward[-1])  # as the pipeline's track_back starts
     states, _ = track_sequence(model, seq, False, clock, order=list(range(len(forward)))[::-1], keep_bodies=False,
-                               params=params, tri_params=tri_params, start=start)
+                               params=params, tri_params=tri_params, start=start, alignments=alignments)
     cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
     return states[::-1], float(np.median(cpu))
 
@@ -372,7 +393,9 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     that pass and of the two fused (stages/track/passes.py), each smoothed. ``save``: a
     folder for the states (:func:`save_states`)."""
     clock = StageClock()
-    states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params)
+    alignments: dict = {}
+    states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params,
+                                    alignments=alignments)
     raw = accuracy(seq, states, bodies)
     s_states, s_bodies, s_cpu = smoothed(model, states)
     acc = accuracy(seq, s_states, s_bodies)
@@ -383,7 +406,7 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
     rows = [("chain", raw), ("smoothed", acc)]
     if backward:
-        back, back_cpu = backward_pass(model, seq, states, params, tri_params)
+        back, back_cpu = backward_pass(model, seq, states, alignments, params, tri_params)
         sp = SmoothParams()
         weights = pass_weights(len(states), sp.backward_weight, sp.start_decay_frames)
         fused = fuse_passes(states, back, weights)  # as the pipeline's smooth fuses
@@ -403,11 +426,12 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
     chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
     out = dict(rows)["fused"] if backward else acc
-    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor
+    both = np.median(chain_rows[:, 1]) + back_cpu if backward else float("nan")
+    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor, both
 
 
-def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict) -> None:
-    print(f"  {label:54s} {w:7.3f} {c:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
+def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict, both: float) -> None:
+    print(f"  {label:54s} {w:7.3f} {c:7.3f} {both:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
           f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f} "
           f"{f['drift'] * 1e3:11.2f}")
 
@@ -485,15 +509,16 @@ def main() -> None:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
                                        params, tri_params, backward=not args.forward_only, save=args.save))
     output = "the forward pass's" if args.forward_only else "the fused passes'"
-    print("\nsummary (time: median per frame, frames >= 1, whole forward chain; accuracy of the pipeline's output, "
+    print("\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of both passes (the forward "
+          "chain's median plus the backward pass's); accuracy of the pipeline's output, "
           f"{output} smoothed trajectory, with the forward chain's own "
           "drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
-    header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
+    header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'both s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
               f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")
     print(header)
-    for label, _, w, c, r, a, f in summary:
-        print_summary_row(label, w, c, r, a, f)
+    for label, _, w, c, r, a, f, both in summary:
+        print_summary_row(label, w, c, r, a, f, both)
     if args.seeds > 1:
         print(f"\nmedian over the {args.seeds} noise seeds, per sequence (each figure's own median)")
         print(header)
@@ -502,7 +527,7 @@ def main() -> None:
             med = [{k: float(np.median([row[i][k] for row in rows])) for k in rows[0][i]} for i in (4, 5, 6)]
             med[1]["flagged"] = int(np.median([row[5]["flagged"] for row in rows]))
             print_summary_row(group, float(np.median([row[2] for row in rows])), float(np.median([row[3] for row in rows])),
-                              *med)
+                              *med, float(np.median([row[7] for row in rows])))
 
 
 if __name__ == "__main__":

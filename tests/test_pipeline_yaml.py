@@ -22,7 +22,18 @@ def test_the_project_pipeline_is_valid_and_its_backward_pass_is_on_by_default():
     assert (wire.node, wire.port, wire.next) == ("track_back", "state", True)  # it runs last frame to first
     assert str(back.inputs["forward"]) == "track.state"
     assert str(pipe.nodes["smooth"].inputs["backward"]) == "track_back.state"
+    assert str(back.inputs["aligned_next"]) == "align.aligned@next"  # the forward alignment, turned round
     assert pipe.order.index("track") < pipe.order.index("track_back") < pipe.order.index("smooth")
+
+
+def test_both_passes_take_the_chains_parameters_from_track():
+    """--set track.x reaches the backward pass too (params_from: track); track_back.x is its own."""
+    pipe = load_pipeline(PIPELINE, REGISTRY, overrides=["track.refine_iters=20"])
+    assert pipe.nodes["track"].params.refine_iters == 20 and pipe.nodes["track_back"].params.refine_iters == 20
+    own = load_pipeline(PIPELINE, REGISTRY, overrides=["track.refine_iters=20", "track_back.refine_iters=9"])
+    assert own.nodes["track"].params.refine_iters == 20 and own.nodes["track_back"].params.refine_iters == 9
+    plain = load_pipeline(PIPELINE, REGISTRY)
+    assert plain.nodes["track"].params.refine_iters != 20
 
 
 def test_the_backward_pass_is_switched_off_from_the_command_line():

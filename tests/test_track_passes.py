@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from runner.types import Mesh
 from stages.body.toy import make_toy_model
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.track.nricp import AlignParams, run_align
-from stages.track.passes import BackwardParams, backward_start, fuse_passes, pass_weights, run_backward
+from stages.track.passes import (BackwardParams, backward_start, fuse_passes, inverted_alignment, pass_weights,
+                                 run_backward)
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -107,8 +109,8 @@ def _track_states(rng, t):
 def test_smooth_keeps_the_forward_pass_when_the_backward_one_is_off():
     """track_back off: each frame's state is None, and smooth's output is the forward-only one."""
     model = make_toy_model()
-    off = run_backward(BackwardParams(enabled=False), model=model, mesh=None, cloud=None, sihks=None, cloud_next=None,
-                       sihks_next=None, state_next=None, forward={})
+    off = run_backward(BackwardParams(enabled=False), model=model, cloud=None, cloud_next=None, aligned_next=None,
+                       state_next=None, forward={})
     assert off == {"state": None}
     fwd = _track_states(np.random.default_rng(1), 9)
     alone = smooth_run(SmoothParams(), state=fwd, model=model)
@@ -146,21 +148,21 @@ def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_m
     meta, truth = seq["meta"], seq["gt_params"]["joints"]
     tri = [tri_run(TriangulateParams(), depth=d, meta=meta) for d in seq["depth"]]
     sih = [sihks_run(SihksParams(), mesh=t["mesh_sub"])["sihks"] for t in tri]
-    fwd, prev = [], None
+    fwd, prev, aligned_at = [], None, []
     for i in range(4):
         aligned = None if i == 0 else run_align(AlignParams(), mesh=tri[i]["mesh"], mesh_sub=tri[i]["mesh_sub"],
                                                 sihks=sih[i], mesh_sub_prev=tri[i - 1]["mesh_sub"],
                                                 sihks_prev=sih[i - 1])["aligned"]
+        aligned_at.append(aligned)
         prev = chain.run(chain.TrackParams(), model=default_model_arrays, markers=seq["markers"],
                          cloud=tri[i]["mesh_sub"], cloud_prev=None if i == 0 else tri[i - 1]["mesh_sub"],
                          aligned=aligned, state_prev=prev, frame=i, depth=tri[i]["depth"], meta=meta)["state"]
         fwd.append(prev)
     back, nxt = [None] * 4, None
     for i in (3, 2, 1, 0):
-        nxt = run_backward(BackwardParams(enabled=True), model=default_model_arrays, mesh=tri[i]["mesh"],
-                           cloud=tri[i]["mesh_sub"], sihks=sih[i],
+        nxt = run_backward(BackwardParams(enabled=True), model=default_model_arrays, cloud=tri[i]["mesh_sub"],
                            cloud_next=None if i == 3 else tri[i + 1]["mesh_sub"],
-                           sihks_next=None if i == 3 else sih[i + 1], state_next=nxt, forward=fwd[i],
+                           aligned_next=None if i == 3 else aligned_at[i + 1], state_next=nxt, forward=fwd[i],
                            depth=tri[i]["depth"], meta=meta)["state"]
         back[i] = nxt
     np.testing.assert_array_equal(back[3]["pose"], fwd[3]["pose"])
@@ -211,3 +213,43 @@ def test_smooth_records_the_weights_it_fused_with():
     np.testing.assert_allclose(float(got[11]["backward_weight"]), 0.5 + 0.5 * np.exp(-11 / 30))
     alone = smooth_run(SmoothParams(), state=fwd, model=model)["state"]
     assert np.isnan(float(alone[0]["backward_weight"]))
+
+
+def _grid_cloud(n: int = 12, spacing: float = 0.02, z: float = 2.0) -> Mesh:
+    """An n x n grid of points 2 cm apart on the plane Z = ``z`` (camera frame, metres)."""
+    u, v = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
+    pts = np.stack([u.ravel(), v.ravel(), np.full(n * n, z)], axis=1)
+    return Mesh(pts, np.array([[0, 1, n]], np.int32))
+
+
+def test_inverted_alignment_turns_a_known_motion_round():
+    """M_t moved by a known smooth field onto frame t+1, and M_t+1 sampled elsewhere on the
+    moved surface: turned round, each M_t+1 vertex goes back by its nearest moved vertex's
+    motion (the field is smooth, so within the field's change over one grid step)."""
+    cloud = _grid_cloud()
+    x = cloud.vertices
+    motion = np.stack([0.03 + 0.1 * x[:, 1], 0.01 * np.ones(len(x)), 0.02 * x[:, 0]], axis=1)
+    moved = x + motion
+    rng = np.random.default_rng(4)
+    nxt_pts = moved[rng.choice(len(x), 60, replace=False)] + rng.normal(0, 0.003, (60, 3))
+    nxt = Mesh(nxt_pts, np.array([[0, 1, 2]], np.int32))
+    out = inverted_alignment(cloud, nxt, {"vertices": moved.astype(np.float32)})
+    got = out["vertices"]
+    assert got.shape == (60, 3) and got.dtype == np.float32
+    # the inverse motion at each point, from the field at its nearest moved vertex
+    nn = np.argmin(np.linalg.norm(nxt_pts[:, None] - moved[None], axis=2), axis=1)
+    np.testing.assert_allclose(got, nxt_pts - motion[nn], atol=1e-6)
+    # and that is the true inverse within the field's change over a grid step (0.1 x 2 cm)
+    true_back = nxt_pts - np.stack([0.03 + 0.1 * (nxt_pts[:, 1] - 0.01), np.full(60, 0.01),
+                                    0.02 * (nxt_pts[:, 0] - 0.03)], axis=1)
+    assert np.abs(got - true_back).max() < 0.004
+    assert not np.shares_memory(got, nxt.vertices)
+
+
+def test_inverted_alignment_without_an_alignment_of_this_cloud():
+    cloud, nxt = _grid_cloud(), _grid_cloud(z=2.1)
+    assert inverted_alignment(cloud, nxt, None) is None
+    wrong = {"vertices": np.zeros((5, 3), np.float32)}  # not this cloud's vertices moved
+    assert inverted_alignment(cloud, nxt, wrong) is None
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    assert inverted_alignment(cloud, empty, {"vertices": cloud.vertices.astype(np.float32)}) is None

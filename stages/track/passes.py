@@ -14,12 +14,13 @@ stays with it.
 
 In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backward`) is
 the backward pass: a chain reading its own ``@next``, so the runner runs it from the
-slice's last frame to its first, after the forward ``track`` chain. It is on by default
-(``--set track_back.enabled=false`` turns it off: it costs about what the forward chain
-does, 0.8 s CPU per frame); ``smooth`` fuses the two (:func:`fuse_passes`, with
-:func:`pass_weights`) before it smooths.
-``bench/track.py`` measures it (both passes by default; docs/tracking.md, "Forward and backward" and
-"Which pass, where").
+slice's last frame to its first, after the forward ``track`` chain. Its move from the
+next frame onto this one is ``align``'s forward alignment turned round
+(:func:`inverted_alignment`), so its step is the chain's ``track_frame`` alone, about 0.4 s
+CPU per frame. It is on by default (``--set track_back.enabled=false`` turns it off);
+``smooth`` fuses the two (:func:`fuse_passes`, with :func:`pass_weights`) before it smooths.
+``bench/track.py`` measures it (both passes by default; docs/tracking.md, "Forward and
+backward", "Which pass, where" and "The backward pass turns the forward alignment round").
 
 All geometry in the camera frame, metres; pose as SMPL axis-angle (72,) per frame.
 """
@@ -29,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
 from runner.types import Mesh, Output, StageDef
@@ -36,7 +38,6 @@ from stages.body.model import BodyModel
 from stages.body.names import N_JOINTS
 from stages.track.chain import TrackParams, track_frame
 from stages.track.freespace import depth_view
-from stages.track.nricp import AlignParams, run_align
 
 
 def fuse_passes(forward: list[dict], backward: list[dict], weight: float | np.ndarray = 0.5) -> list[dict]:
@@ -124,37 +125,74 @@ def backward_start(last: dict) -> dict:
     return out
 
 
+def inverted_alignment(cloud: Mesh, cloud_next: Mesh, aligned_next: dict | None) -> dict | None:
+    """The forward alignment into the next frame turned round: the next frame's cloud moved
+    onto this frame, for the backward pass's coarse IK, at the cost of one nearest-neighbour
+    query instead of an NRICP of its own.
+
+    ``align`` at frame t+1 moves M_t's vertices x_i (``cloud``) to y_i on frame t+1
+    (``aligned_next["vertices"]``). Each vertex z_j of M_t+1 (``cloud_next``) is moved by
+    the motion of its nearest y_i turned round: z_j + (x_i - y_i). Where M_t+1 shows what
+    M_t did not (a surface turning into view), that is the nearest seen part's motion, as
+    the NRICP's stiffness would carry it.
+
+    Parameters
+    ----------
+    cloud, cloud_next : subsampled point-cloud meshes of frames t and t+1 (camera frame,
+        metres)
+    aligned_next : the ``align`` stage's result at frame t+1 ({"vertices": (N, 3)}, N =
+        ``cloud``'s vertex count), or None
+
+    Returns
+    -------
+    {"vertices": (M, 3) float32}: M_t+1's vertices on frame t (M = ``cloud_next``'s vertex
+    count), as :func:`stages.track.chain.track_frame` reads ``aligned``; None when there is
+    no alignment to turn round (no alignment, or not of this cloud, or an empty cloud)
+    """
+    if aligned_next is None:
+        return None
+    src = np.asarray(cloud.vertices, np.float64)
+    moved = np.asarray(aligned_next["vertices"], np.float64)
+    dst = np.asarray(cloud_next.vertices, np.float64)
+    if moved.shape != src.shape or len(src) == 0 or len(dst) == 0:
+        return None
+    _, nn = KDTree(moved).query(dst, k=1)
+    nn = np.asarray(nn, np.int64).reshape(-1)
+    return {"vertices": (dst + (src[nn] - moved[nn])).astype(np.float32)}
+
+
 @dataclass(frozen=True)
 class BackwardParams(TrackParams):
     """The backward pass: ``enabled`` (false: every frame's state is None and ``smooth`` keeps
-    the forward pass as it is), and the chain's knobs (:class:`TrackParams`; set them as
-    the ``track`` node's are set: ``--set track.x=...`` does not reach this node). Its
-    frame-to-frame alignment uses :class:`AlignParams`' defaults, as the ``align`` node does."""
+    the forward pass as it is), and the chain's knobs (:class:`TrackParams`). pipeline.yaml
+    gives the ``track_back`` node ``params_from: track``, so the two passes run with the
+    same knobs and ``--set track.x=...`` reaches both (``--set track_back.x=...`` sets this
+    pass's own)."""
 
     enabled: bool = True
 
 
-def run_backward(params: BackwardParams, *, model: dict, mesh: Mesh, cloud: Mesh, sihks: dict,
-                 cloud_next: Mesh | None, sihks_next: dict | None, state_next: dict | None, forward: dict,
+def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next: Mesh | None,
+                 aligned_next: dict | None, state_next: dict | None, forward: dict,
                  depth: dict | None = None, meta: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
     to its first): this frame's state in the backward pass, None when not ``enabled``.
 
-    ``mesh`` and ``cloud`` are this frame's full and subsampled point-cloud meshes (camera
-    frame, metres), ``sihks`` the subsample's descriptors; ``cloud_next``, ``sihks_next`` and
-    ``state_next`` are the next frame's (None at the slice's last frame); ``forward`` is
-    this frame's state in the forward pass (``track.state``), taken at the last frame
-    (:func:`backward_start`); ``depth`` and ``meta`` give the free-space term its image, as
-    the forward chain's. At every other frame the next frame's cloud is aligned onto this
-    one (NRICP with SIHKS landmarks, as ``align`` does forward) and the chain's step
-    (:func:`stages.track.chain.track_frame`) fits this frame from the next one's state.
+    ``cloud`` is this frame's subsampled point-cloud mesh (camera frame, metres);
+    ``cloud_next``, ``aligned_next`` (the ``align`` stage's result at the next frame: this
+    cloud moved onto the next frame) and ``state_next`` are the next frame's (None at the
+    slice's last frame); ``forward`` is this frame's state in the forward pass
+    (``track.state``), taken at the last frame (:func:`backward_start`); ``depth`` and
+    ``meta`` give the free-space term its image, as the forward chain's. At every other
+    frame the forward alignment is turned round (:func:`inverted_alignment`) and the
+    chain's step (:func:`stages.track.chain.track_frame`) fits this frame from the next
+    one's state.
     """
     if not params.enabled:
         return {"state": None}
     if state_next is None or cloud_next is None:
         return {"state": backward_start(forward)}
-    aligned = run_align(AlignParams(), mesh=mesh, mesh_sub=cloud, sihks=sihks, mesh_sub_prev=cloud_next,
-                        sihks_prev=sihks_next)["aligned"]
+    aligned = inverted_alignment(cloud, cloud_next, aligned_next)
     view = None
     if params.free_space_weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
@@ -165,7 +203,7 @@ STAGE = StageDef(
     name="track_back",
     fn=run_backward,
     scope="chain",
-    inputs=("model", "mesh", "cloud", "sihks", "cloud_next", "sihks_next", "state_next", "forward", "depth", "meta"),
+    inputs=("model", "cloud", "cloud_next", "aligned_next", "state_next", "forward", "depth", "meta"),
     outputs={"state": Output("arrays", optional=True)},
     params=BackwardParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
