@@ -151,8 +151,10 @@ def tracked_states(seq: dict, model: dict, backward: bool = True) -> tuple[list[
     stage (which fuses the two passes); (states, median CPU s per frame of the forward
     chain, frames >= 1)."""
     clock = bench_track.StageClock()
-    states, _ = bench_track.track_sequence(model, seq, seq["markers"] is not None, clock, keep_bodies=False)
-    back = bench_track.backward_pass(model, seq, states, chain.TrackParams())[0] if backward else None
+    alignments: dict = {}
+    states, _ = bench_track.track_sequence(model, seq, seq["markers"] is not None, clock, keep_bodies=False,
+                                           alignments=alignments)
+    back = bench_track.backward_pass(model, seq, states, alignments, chain.TrackParams())[0] if backward else None
     out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back)["state"]
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 
