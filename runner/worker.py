@@ -26,6 +26,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from runner.codec import ArtifactError, decode, encode, file_digest
 from runner.paramtypes import build_params
 from runner.store import Store, artifact_entry
@@ -71,7 +73,66 @@ def init_worker(spec: str, sys_path: list[str]) -> None:
     load_registry(spec, sys_path)
 
 
-def _resolve(ref: Any, store: Store, memo: dict) -> Any:
+class DecodedCache:
+    """Large decoded array artifacts kept in a worker process across batches, by digest.
+
+    A chain's steps reach a worker one per batch (each waits for the step before it), so
+    the batch's own memo never sees an input twice, and every frame's step would read,
+    verify and decode the same large input again: the tracker's body model is a 40 MB
+    ``npz``, 130 ms of CPU per step, about a third of a tracking step. An artifact is named
+    by its content's digest, so its value never changes: the copy decoded (and verified)
+    once serves every later step of this process.
+
+    Kept: ``npz`` and ``arrays`` artifacts (dicts of arrays) of at least ``min_bytes`` on
+    disk; the least recently used go first beyond ``max_bytes`` (decoded sizes). The arrays
+    are made read-only, so a stage that writes into its input fails at once instead of
+    changing what the next step reads, and each use gets a dict of its own. Thread-safe (a
+    Dask worker runs steps on several threads).
+    """
+
+    KINDS = ("npz", "arrays")
+
+    def __init__(self, max_bytes: int = 512 << 20, min_bytes: int = 4 << 20) -> None:
+        self.max_bytes, self.min_bytes = max_bytes, min_bytes
+        self._values: dict[str, tuple[dict, int]] = {}  # digest -> (value, bytes), oldest use first
+        self._lock = threading.Lock()
+        self.hits = 0
+
+    def wants(self, kind: str, size_on_disk: int) -> bool:
+        return kind in self.KINDS and size_on_disk >= self.min_bytes
+
+    def get(self, digest: str) -> dict | None:
+        with self._lock:
+            hit = self._values.pop(digest, None)
+            if hit is None:
+                return None
+            self._values[digest] = hit  # now the most recently used
+            self.hits += 1
+        return dict(hit[0])
+
+    def put(self, digest: str, value: dict) -> dict:
+        """Keep ``value`` (its arrays made read-only); returns a dict of its own for this use."""
+        if not isinstance(value, dict):
+            return value
+        for a in value.values():
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
+        size = sum(a.nbytes for a in value.values() if isinstance(a, np.ndarray))
+        if size <= self.max_bytes:
+            with self._lock:
+                self._values[digest] = (value, size)
+                total = sum(n for _, n in self._values.values())
+                while total > self.max_bytes:
+                    old = next(iter(self._values))
+                    total -= self._values.pop(old)[1]
+        return dict(value)
+
+
+_DECODED = DecodedCache()  # this worker process's; see DecodedCache
+
+
+def _resolve(ref: Any, store: Store, memo: dict, cache: DecodedCache | None = None) -> Any:
+    cache = _DECODED if cache is None else cache
     if ref is None:
         return None
     tag = ref[0]
@@ -79,17 +140,22 @@ def _resolve(ref: Any, store: Store, memo: dict) -> Any:
         _, kind, ext, digest = ref
         if digest not in memo:
             path = store.object_path(digest, ext)
+            kept = cache.get(digest) if kind in cache.KINDS else None
+            if kept is not None:
+                memo[digest] = kept
+                return kept
             try:
-                memo[digest] = decode(Output(kind, ext=ext if kind == "file" else ""), path, digest)
+                value = decode(Output(kind, ext=ext if kind == "file" else ""), path, digest)
+                memo[digest] = cache.put(digest, value) if cache.wants(kind, path.stat().st_size) else value
             except ArtifactError as exc:
                 raise InputCorrupt(str(exc)) from None
         return memo[digest]
     if tag == "path":
         return Path(ref[1])
     if tag == "list":
-        return [_resolve(r, store, memo) for r in ref[1]]
+        return [_resolve(r, store, memo, cache) for r in ref[1]]
     if tag == "dict":
-        return {k: _resolve(r, store, memo) for k, r in ref[1].items()}
+        return {k: _resolve(r, store, memo, cache) for k, r in ref[1].items()}
     raise ValueError(f"unknown input ref tag {tag!r}")
 
 

@@ -119,3 +119,50 @@ def test_progress_counts_and_table(plan):
     assert prog.counts[("alpha", "source")]["done"] == 1
     table = prog._table()
     assert table.row_count == 4 and [c.header for c in table.columns] == ["sequence", "const", "source"]
+
+
+def _npz_ref(store: Store, arrays: dict) -> list:
+    store.objects.mkdir(parents=True, exist_ok=True)
+    path, digest = encode(Output("npz"), arrays, store.objects)
+    return ["a", "npz", ".npz", digest]
+
+
+def test_decoded_cache_serves_a_large_input_to_later_batches_read_only(tmp_path, monkeypatch):
+    """A large npz input is read and decoded once per worker process, not once per batch (a
+    chain's steps come one per batch); each use gets its own dict of read-only arrays; a
+    small input is decoded each time, as before."""
+    from runner import worker
+
+    store = Store(tmp_path / "cache")
+    rng = np.random.default_rng(0)
+    big = _npz_ref(store, {"w": rng.standard_normal((600, 1000))})  # 4.8 MB
+    small = _npz_ref(store, {"w": rng.standard_normal((10, 10))})
+    calls = []
+    real = worker.decode
+    monkeypatch.setattr(worker, "decode", lambda *a, **k: calls.append(a[1].name) or real(*a, **k))
+    cache = worker.DecodedCache(max_bytes=64 << 20, min_bytes=1 << 20)
+    first = worker._resolve(big, store, {}, cache)
+    second = worker._resolve(big, store, {}, cache)  # a later batch: a memo of its own
+    assert len(calls) == 1 and cache.hits == 1
+    assert first is not second and first["w"] is second["w"]
+    with pytest.raises(ValueError, match="read-only"):
+        second["w"][0, 0] = 1.0
+    second["extra"] = np.zeros(1)  # a stage's own dict: the next use does not see it
+    assert "extra" not in worker._resolve(big, store, {}, cache)
+    worker._resolve(small, store, {}, cache)
+    worker._resolve(small, store, {}, cache)
+    assert len(calls) == 3  # the small one twice
+    assert worker._resolve(small, store, {}, cache)["w"].flags.writeable
+
+
+def test_decoded_cache_drops_the_least_recently_used_beyond_its_budget():
+    from runner.worker import DecodedCache
+
+    cache = DecodedCache(max_bytes=3 * 800, min_bytes=0)
+    for name in "abc":
+        cache.put(name, {"x": np.zeros(100)})  # 800 bytes each
+    assert cache.get("a") is not None  # a is now the most recently used
+    cache.put("d", {"x": np.zeros(100)})
+    assert cache.get("b") is None and cache.get("a") is not None and cache.get("d") is not None
+    cache.put("huge", {"x": np.zeros(1000)})  # over the whole budget: not kept, nothing dropped
+    assert cache.get("huge") is None and cache.get("c") is not None
