@@ -149,9 +149,8 @@ class TrackParams:
     occluder : per frame, what the candidates' visibility rays are cast against: "body" (the
         posed body's own triangles) or "sub_body" (the ``sub_body_vertices`` decimation's,
         about a fifth of them: 3.0 ms against 8.7 ms CPU a test, an approximate surface).
-        Both passes about 7 % faster, but one real draw in four much worse (frame 0's look
-        ahead kept another start): off (docs/tracking.md, "The backward pass turns the
-        forward alignment round")
+        Both passes about 7 % faster, but one real draw in four tracked much worse: off
+        (docs/tracking.md, "The backward pass turns the forward alignment round")
     """
 
     markers_per_bone: int = 8
