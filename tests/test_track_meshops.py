@@ -38,28 +38,6 @@ def test_batched_normals_and_visibility_equal_the_single_pose_ones():
     assert 0 < masks[1:, :n_big].sum() and len({m.tobytes() for m in masks[:, :n_big]}) > 1  # it hid different parts
 
 
-def test_visibility_against_other_occluding_triangles():
-    """``occluder_faces``: the rays are cast against those triangles. Without the small
-    sphere's triangles nothing hides the big sphere's vertices behind it; with the small
-    sphere's alone they stay hidden; and the mesh's own faces given as occluders are the
-    default test."""
-    v, f, n_big = two_spheres(np.random.default_rng(0), 1)
-    n = vertex_normals_batch(v, f)
-    facing = np.einsum("ij,ij->i", n[0], -v[0]) > 0
-    behind = (np.abs(v[0, :n_big, :2]).max(axis=1) < 0.03) & facing[:n_big]  # the big one's front, on the axis
-    n_big_faces = len(trimesh.creation.icosphere(subdivisions=3).faces)
-    own = visible_vertex_masks(v, f, n)
-    np.testing.assert_array_equal(visible_vertex_masks(v, f, n, occluder_faces=f), own)
-    no_small = visible_vertex_masks(v, f, n, occluder_faces=f[:n_big_faces])
-    only_small = visible_vertex_masks(v, f, n, occluder_faces=f[n_big_faces:])
-    assert behind.any() and not own[0, :n_big][behind].any()
-    assert no_small[0, :n_big][behind].all()  # nothing in front of them now
-    assert not only_small[0, :n_big][behind].any()
-    # the small sphere's vertices that face the camera are seen with either occluder
-    facing_small = facing[n_big:]
-    assert only_small[0, n_big:][facing_small].all() and no_small[0, n_big:][facing_small].all()
-
-
 def test_batched_visibility_with_nothing_or_everything_moving():
     rng = np.random.default_rng(1)
     v, f, _ = two_spheres(rng, 3)

@@ -15,7 +15,7 @@ from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh
 from stages.body.model import BodyModel
-from stages.track.meshops import vertex_normals, visible_vertex_masks
+from stages.track.meshops import vertex_normals, visible_vertex_mask
 
 IN_VIEW_MARGIN_PX = 2.0  # in_view: a body vertex this near the image border is taken as cut off
 
@@ -67,13 +67,10 @@ def posed_mesh(model: BodyModel, pose: np.ndarray, betas: np.ndarray, trans: np.
     return Mesh(v, model.faces, vertex_normals=vertex_normals(v, model.faces).astype(np.float32)), out.joints[0]
 
 
-def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01, occluder_faces: np.ndarray | None = None) -> np.ndarray:
-    """(V,) int64 ids of the mesh's vertices that the camera at the origin sees
-    (``occluder_faces``: cast the rays against these triangles of the same vertices instead
-    of the mesh's own, :func:`stages.track.meshops.visible_vertex_masks`)."""
-    return np.flatnonzero(visible_vertex_masks(np.asarray(mesh.vertices, np.float64)[None], mesh.faces,
-                                               np.asarray(mesh.vertex_normals, np.float64)[None],
-                                               occlusion_tol_m=occlusion_tol_m, occluder_faces=occluder_faces)[0])
+def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01) -> np.ndarray:
+    """(V,) int64 ids of the mesh's vertices that the camera at the origin sees."""
+    return np.flatnonzero(visible_vertex_mask(mesh.vertices, mesh.faces, mesh.vertex_normals,
+                                              occlusion_tol_m=occlusion_tol_m))
 
 
 def in_view(camera, points: np.ndarray, margin_px: float = IN_VIEW_MARGIN_PX) -> np.ndarray:

@@ -146,11 +146,6 @@ class TrackParams:
         told headings' fits, keep the one with the lower two-sided residual after its limb
         search and mirror (else, and always without the term, the better finalist before
         them: without it this rule fitted pjump turned away; docs/tracking.md)
-    occluder : per frame, what the candidates' visibility rays are cast against: "body" (the
-        posed body's own triangles) or "sub_body" (the ``sub_body_vertices`` decimation's,
-        about a fifth of them: 3.0 ms against 8.7 ms CPU a test, an approximate surface).
-        Both passes about 7 % faster, but one real draw in four tracked much worse: off
-        (docs/tracking.md, "The backward pass turns the forward alignment round")
     """
 
     markers_per_bone: int = 8
@@ -192,7 +187,6 @@ class TrackParams:
     free_space_init_skip: tuple[str, ...] = ("left_hand", "right_hand", "left_foot", "right_foot")
     init_pick_final: bool = True
     score_free_space: bool = True
-    occluder: Literal["body", "sub_body"] = "body"
     init_shape_restarts: int = 4
     init_shape_restart_sd: float = 1.0
     init_shape_seed: int = 0
@@ -246,8 +240,8 @@ class _Posed:
     is the same computation's result, bit for bit. Lives for one call of
     :func:`track_frame`."""
 
-    def __init__(self, model: BodyModel, betas: np.ndarray, occluder_faces: np.ndarray | None = None) -> None:
-        self.model, self.betas, self.occluder_faces = model, betas, occluder_faces
+    def __init__(self, model: BodyModel, betas: np.ndarray) -> None:
+        self.model, self.betas = model, betas
         self._memo: dict[tuple[bytes, bytes], tuple[Mesh, np.ndarray]] = {}
 
     def __call__(self, pose, trans) -> tuple[Mesh, np.ndarray]:
@@ -255,7 +249,7 @@ class _Posed:
         key = (np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes())
         if key not in self._memo:
             body, _ = posed_mesh(self.model, pose, self.betas, trans)
-            self._memo[key] = (body, visible_ids(body, occluder_faces=self.occluder_faces))
+            self._memo[key] = (body, visible_ids(body))
         return self._memo[key]
 
 
@@ -393,7 +387,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
         cands.append((pose0 + vel[:72], trans0 + vel[72:]))
     # the previous pose moved so that its visible surface's centroid meets the cloud's (recovers
     # from a wrong translation, e.g. after a lost frame's prediction)
-    posed = _Posed(model, betas, sub.ids[sub.faces] if params.occluder == "sub_body" else None)
+    posed = _Posed(model, betas)
     body_prev, seen_prev = posed(pose0, trans0)
     seen = body_prev.vertices[seen_prev]
     if len(seen):

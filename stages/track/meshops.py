@@ -122,7 +122,7 @@ def _first_hits(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray)
 
 
 def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
-                         occlusion_tol_m: float = 0.01, occluder_faces: np.ndarray | None = None) -> np.ndarray:
+                         occlusion_tol_m: float = 0.01) -> np.ndarray:
     """:func:`visible_vertex_mask` of K poses of one mesh at once.
 
     The poses of a search differ in a few joints (one limb re-aimed), so most vertices sit
@@ -138,10 +138,6 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     faces : (F, 3) int
     normals : (K, N, 3) float, unit vertex normals
     occlusion_tol_m : float, metres
-    occluder_faces : (G, 3) int over the same vertices, or None (``faces``): the triangles
-        the rays are cast against, e.g. a decimation's (fewer triangles to build the scene
-        of, an approximate surface: its distance from the true one must stay under
-        ``occlusion_tol_m``)
 
     Returns
     -------
@@ -150,7 +146,7 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 3 or v.shape[2] != 3:
         raise ValueError(f"vertices must be (K, N, 3), got {v.shape}")
-    f = np.asarray(faces if occluder_faces is None else occluder_faces, dtype=np.int64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     K, N = v.shape[:2]
     facing = np.einsum("kij,kij->ki", np.asarray(normals, dtype=np.float64), -v) > 0
     if len(f) == 0 or not facing.any():

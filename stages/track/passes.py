@@ -30,12 +30,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.body.names import N_JOINTS
+from stages.track.bodyfit import nearest_within
 from stages.track.chain import TrackParams, track_frame
 from stages.track.freespace import depth_view
 
@@ -156,8 +156,7 @@ def inverted_alignment(cloud: Mesh, cloud_next: Mesh, aligned_next: dict | None)
     dst = np.asarray(cloud_next.vertices, np.float64)
     if moved.shape != src.shape or len(src) == 0 or len(dst) == 0:
         return None
-    _, nn = KDTree(moved).query(dst, k=1)
-    nn = np.asarray(nn, np.int64).reshape(-1)
+    nn, _ = nearest_within(dst, moved, np.inf)
     return {"vertices": (dst + (src[nn] - moved[nn])).astype(np.float32)}
 
 
