@@ -29,6 +29,9 @@ stages:
     inputs: {depth: source.depth, meta: source.meta}
   sihks:                 # scale-invariant heat kernel signatures of the subsample
     inputs: {mesh: triangulate.mesh_sub}
+  rig:                   # the body model's NRICP sub-body and IK markers, made once for the chain's steps
+    params_from: track
+    inputs: {model: body_model.model}
   align:                 # NRICP of M_t-1 onto M_t with SIHKS landmarks
     inputs:
       mesh: triangulate.mesh
@@ -52,6 +55,7 @@ stages:
       cloud_head: triangulate.mesh_sub@head:6
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
+      rig: rig.rig
   track_back:            # the chain again, backward in time from track's last frame (it reads its own @next,
     params_from: track   # so it runs last frame to first), with track's parameters (--set track.x reaches it);
     inputs:              # --set track_back.enabled=false: forward only
@@ -63,6 +67,7 @@ stages:
       forward: track.state
       depth: triangulate.depth
       meta: source.meta
+      rig: rig.rig
   smooth:                # the two passes fused (unless track_back is off), then zero-phase smoothing over time
     inputs: {state: track.state, backward: track_back.state, model: body_model.model}
 

@@ -84,12 +84,24 @@ from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
 from stages.track.passes import backward_start, fuse_passes, inverted_alignment, pass_weights  # noqa: E402
+from stages.track.rig import RigParams, run as rig_run  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
+
+
+def frozen(arrays: dict) -> dict:
+    """The model's arrays read-only, as the runner hands a cached artifact to a step (the
+    body model then takes them without a copy: ``BodyModel.from_arrays``)."""
+    out = {}
+    for k, a in arrays.items():
+        a = np.array(a)
+        a.setflags(write=False)
+        out[k] = a
+    return out
 # Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
 # frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to the camera's
 # axis (pjump faces the camera; at pdance's frame 24 the dancer has its back to it, arms
@@ -226,6 +238,8 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
     order = list(range(len(seq["depth"])) if order is None else order)
+    # made once, as the pipeline's rig stage does (scope global)
+    rig = rig_run(RigParams(params.sub_body_vertices, params.markers_per_bone), model=model)["rig"]
     backward = alignments is not None and len(order) > 1 and order[1] < order[0]
     states, bodies = [], []
     prep: dict[int, tuple] = {}  # position in order -> (tri, sihks, aligned), kept while needed
@@ -278,7 +292,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             with clock.time("track (frame 0: init)" if i == 0 else "track"):
                 out = chain.run(params, model=model, markers=markers, cloud=tri["mesh_sub"],
                                 cloud_prev=None if i == 0 else prep[i - 1][0]["mesh_sub"], aligned=aligned,
-                                state_prev=prev, frame=i, depth=tri["depth"], meta=meta, **heads)
+                                state_prev=prev, frame=i, depth=tri["depth"], meta=meta, rig=rig, **heads)
             if i:
                 clock.rows.setdefault("chain, frames >= 1", []).append(
                     (time.perf_counter() - w + spent[i][0], time.process_time() - c + spent[i][1]))
@@ -487,7 +501,7 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared: wall times are upper bounds)")
     if args.rss:
         return rss_report(MODEL_CACHE)
-    model = load_or_build_default(MODEL_CACHE)
+    model = frozen(load_or_build_default(MODEL_CACHE))
     overrides = parse_overrides(args.set)
     params = replace(chain.TrackParams(), **overrides)
     if overrides:

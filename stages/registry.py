@@ -9,7 +9,7 @@ from stages.body import build_default
 from stages.cmesh import arap, fusion, poisson, retrieve, surface
 from stages.evaluate import evaluate, foxglove, params, render, report
 from stages.seq import ingest, synth
-from stages.track import chain, nricp, passes, sihks, smooth, triangulate
+from stages.track import chain, nricp, passes, rig, sihks, smooth, triangulate
 
 REGISTRY = Registry.of(
     build_default.STAGE,
@@ -18,6 +18,7 @@ REGISTRY = Registry.of(
     triangulate.STAGE,
     sihks.STAGE,
     nricp.STAGE,
+    rig.STAGE,
     chain.STAGE,
     passes.STAGE,
     smooth.STAGE,

@@ -236,3 +236,26 @@ def test_normal_equations_bad_inputs_raise(toy):
     with pytest.raises(ValueError, match="finite"):
         toy.normal_equations(np.zeros(72), None, None, [0], np.zeros((1, 3)), joint_targets=jt,
                              joint_weights=np.ones(24))
+
+
+def test_read_only_arrays_are_shared_and_writable_ones_copied(rng):
+    """A cached artifact's arrays (read-only) are taken without a copy; a caller's writable
+    arrays are copied, so changing them afterwards cannot change the model."""
+    arrays = make_toy_model(with_posedirs=True)
+    frozen = {}
+    for k, a in arrays.items():
+        a = np.array(a)
+        a.setflags(write=False)
+        frozen[k] = a
+    shared = BodyModel.from_arrays(frozen)
+    assert np.shares_memory(shared.posedirs, frozen["posedirs"])
+    assert np.shares_memory(shared.v_template, frozen["v_template"])
+    writable = {k: np.array(a) for k, a in arrays.items()}
+    own = BodyModel.from_arrays(writable)
+    assert not np.shares_memory(own.posedirs, writable["posedirs"])
+    pose, betas, trans = _random_theta(rng)
+    before = own.forward(pose, betas, trans).vertices
+    writable["posedirs"] += 1.0
+    writable["v_template"] += 1.0
+    np.testing.assert_array_equal(own.forward(pose, betas, trans).vertices, before)
+    np.testing.assert_array_equal(shared.forward(pose, betas, trans).vertices, before)

@@ -75,7 +75,7 @@ def test_run_gives_the_chain_the_frames_depth_view(toy, monkeypatch):
     state = {"pose": None, "betas": None, "trans": None}
     # initial_frame(model, cloud, markers, frame, params, view, camera)
     monkeypatch.setattr(chain, "initial_frame", lambda *a: cams.append(a[6]) or seen.append(("init", a[5])) or state)
-    monkeypatch.setattr(chain, "track_frame", lambda *a: seen.append(("track", a[-1])) or state)
+    monkeypatch.setattr(chain, "track_frame", lambda *a, **k: seen.append(("track", a[6])) or state)
     monkeypatch.setattr(chain, "posed_mesh", lambda *a: (Mesh(np.zeros((1, 3)), np.zeros((0, 3), np.int32)), None))
     monkeypatch.setattr(chain.BodyModel, "from_arrays", staticmethod(lambda m: toy))
     cloud = Mesh(np.zeros((1, 3)), np.zeros((0, 3), np.int32))

@@ -132,6 +132,48 @@ def test_a_wrong_flow_cannot_pull_the_fit_off(default_model_arrays):
     assert errs[0] < 0.03
 
 
+def test_a_state_carries_its_bodys_visible_vertices_to_the_next_step(default_model_arrays, monkeypatch):
+    """Each fit keeps the ids of its body's visible vertices with the state; the next frame's
+    step takes them instead of ray-casting that body again, with the same result to the bit,
+    and only while the state's pose, shape and translation are the ones they belong to."""
+    from stages.track.bodyfit import posed_mesh, visible_ids
+
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="kick", n_frames=7, seed=2), model=default_model_arrays, sequence="t")
+    tris = [tri_run(TriangulateParams(), depth=seq["depth"][i], meta=seq["meta"]) for i in (5, 6)]
+    truth = seq["gt_params"]
+    pts = np.asarray(tris[0]["mesh_sub"].vertices, np.float64)
+    s0 = chain._frame0_state(bm, pts, truth["pose"][5], truth["betas"], truth["trans"][5], float("nan"))
+    body, _ = posed_mesh(bm, s0["pose"], s0["betas"], s0["trans"])
+    assert np.array_equal(s0["visible_ids"], visible_ids(body))
+    assert np.array_equal(s0["visible_key"], chain.visibility_key(s0["pose"], s0["betas"], s0["trans"]))
+    casts = []
+
+    def counted(mesh, *a, **k):
+        casts.append(1)
+        return visible_ids(mesh, *a, **k)
+
+    monkeypatch.setattr(chain, "visible_ids", counted)
+
+    def step(prev):
+        casts.clear()
+        out = chain.track_frame(bm, prev, tris[0]["mesh_sub"], tris[1]["mesh_sub"], None, chain.TrackParams())
+        return out, len(casts)
+
+    carried, n_carried = step(s0)
+    bare, n_bare = step({k: v for k, v in s0.items() if not k.startswith("visible_")})
+    assert n_carried == n_bare - 1
+    for k in ("pose", "betas", "trans", "residual_m", "visible_ids", "visible_key"):
+        assert np.array_equal(carried[k], bare[k]), k
+    assert np.array_equal(carried["visible_key"], chain.visibility_key(carried["pose"], carried["betas"],
+                                                                       carried["trans"]))
+    # the state moved (as fusing the passes moves it) while it keeps the old ids: they are not taken
+    moved = {**s0, "trans": s0["trans"] + np.array([0.03, 0.0, 0.0])}
+    stale, n_stale = step(moved)
+    fresh, _ = step({k: v for k, v in moved.items() if not k.startswith("visible_")})
+    assert n_stale == n_bare and np.array_equal(stale["pose"], fresh["pose"])
+
+
 def test_pose_prior_weights_name_their_joints_and_axes():
     """The chain's pose prior: none by default; the hand prior on all three components of
     the wrists and hands; the twist prior on the neck's and head's vertical axis and the
@@ -183,7 +225,7 @@ def test_frame_0_keeps_the_candidate_whose_next_frames_fit_best(default_model_ar
                                            [0.05], False, len(cloud.vertices), heading_margin=1.3 + a)))
         return out
 
-    def fake_track(model, prev, cloud_prev, cloud, aligned, params=None, view=None):
+    def fake_track(model, prev, cloud_prev, cloud, aligned, params=None, view=None, rig=None):
         tracked.append((float(prev["pose"][3]), aligned))
         r = 0.02 - 0.05 * float(prev["pose"][3]) + 0.001 * len(tracked)  # the larger pose[3], the better
         return chain._state(prev["pose"], prev["betas"], prev["trans"], prev["joints"], r, [r], False, 50)

@@ -125,3 +125,21 @@ def test_real_kinect_v1_frames():
         desc, ok = sihks_descriptors(vs, fs)
         assert desc.shape == (len(vs), 19) and np.isfinite(desc).all()
         assert ok.mean() > 0.9
+
+
+def test_eigenpairs_solve_the_generalised_problem(ellipsoid):
+    """laplacian_eigenpairs (solved in the standard form D L D, D = M^-1/2) gives the lowest
+    eigenpairs of L phi = lambda M phi, as a dense generalised solver does, M-orthonormal."""
+    import scipy.linalg
+
+    from stages.track.meshops import cotangent_laplacian
+    from stages.track.sihks import laplacian_eigenpairs
+
+    v, f = ellipsoid[:2]
+    evals, evecs = laplacian_eigenpairs(v, f, 30)
+    L, mass = cotangent_laplacian(v, f)
+    dense = scipy.linalg.eigh(L.toarray(), np.diag(mass), eigvals_only=True, subset_by_index=[0, 29])
+    np.testing.assert_allclose(evals, np.maximum(dense, 0.0), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(evecs.T @ (mass[:, None] * evecs), np.eye(30), atol=1e-8)
+    residual = L @ evecs - mass[:, None] * evecs * evals
+    assert np.abs(residual).max() < 1e-6 * max(1.0, evals.max())

@@ -71,6 +71,13 @@ class BodyJacobian:
     joint_positions: np.ndarray
 
 
+def _frozen(a) -> np.ndarray:
+    """``a`` as a read-only float64 array: itself when it already is one (no copy), else a copy."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and not a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64)
+
+
 def _as_batch(a, width: int, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if a.ndim == 1:
@@ -174,13 +181,16 @@ class BodyModel:
             (or ``parents`` (24,)), f (F,3). ``shapedirs`` with B > 10 keeps the first 10
             directions; B < 10 is padded with zero directions. ``posedirs`` may be absent (zeros).
             Optional ``joint_names`` (24,) str.
+            Read-only float64 arrays (as the runner hands a cached artifact over) are taken
+            as they are, not copied: they cannot change through this model, and the 35 MB
+            of ``posedirs`` cost a copy per step otherwise. Writable ones are copied.
         """
         missing = [k for k in ("v_template", "shapedirs", "J_regressor", "weights", "f") if k not in arrays]
         if "kintree_table" not in arrays and "parents" not in arrays:
             missing.append("kintree_table")
         if missing:
             raise ValueError(f"SMPL-layout arrays lack {missing}; got keys {sorted(arrays)}")
-        v = np.array(arrays["v_template"], dtype=np.float64)
+        v = _frozen(arrays["v_template"])
         n = v.shape[0]
         sd = np.asarray(arrays["shapedirs"], dtype=np.float64)
         if sd.ndim != 3 or sd.shape[:2] != (n, 3):
@@ -190,7 +200,7 @@ class BodyModel:
         else:
             sd = np.concatenate([sd, np.zeros((n, 3, N_BETAS - sd.shape[2]))], axis=2)
         pd = arrays.get("posedirs")
-        pd = np.zeros((n, 3, 207)) if pd is None else np.array(pd, dtype=np.float64)
+        pd = np.zeros((n, 3, 207)) if pd is None else _frozen(pd)
         jr = arrays["J_regressor"]
         jr = np.array(jr.toarray() if hasattr(jr, "toarray") else jr, dtype=np.float64)
         if "kintree_table" in arrays:
@@ -209,7 +219,7 @@ class BodyModel:
             shapedirs=sd,
             posedirs=pd,
             J_regressor=jr,
-            weights=np.array(arrays["weights"], dtype=np.float64),
+            weights=_frozen(arrays["weights"]),
             parents=parents,
             faces=np.asarray(arrays["f"]).astype(np.int32),
             joint_names=names,

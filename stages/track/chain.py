@@ -39,6 +39,7 @@ All geometry in the camera frame, metres, OpenCV axes.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -52,9 +53,10 @@ from stages.seq.camera import Camera
 from stages.track import init as track_init
 from stages.track.bodyfit import fit_residual, make_sub_body, nearest_within, posed_mesh, visible_ids
 from stages.track.freespace import DepthView, depth_view, free_space_targets
-from stages.track.ik import IKParams, select_markers, solve_ik
+from stages.track.ik import IKParams, solve_ik
 from stages.track.nricp import NricpParams, nricp
 from stages.track.refine import RefineParams, refine
+from stages.track.rig import Rig, rig_for
 from stages.track.triangulate import subsample_mesh
 
 log = logging.getLogger(__name__)
@@ -204,11 +206,28 @@ class TrackParams:
             raise ValueError(f"init_lookahead_gain must be in (0, 1], got {self.init_lookahead_gain}")
 
 
+def visibility_key(pose, betas, trans) -> np.ndarray:
+    """(16,) uint8: a digest of the exact float64 bytes of pose (72,), betas (10,) and
+    trans (3,), naming the posed body a state's ``visible_ids`` belong to."""
+    h = hashlib.blake2b(digest_size=16)
+    for a, n in ((pose, 72), (betas, 10), (trans, 3)):
+        h.update(np.asarray(a, np.float64).reshape(n).tobytes())
+    return np.frombuffer(h.digest(), np.uint8).copy()
+
+
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
-           heading_margin: float = float("nan")) -> dict:
+           heading_margin: float = float("nan"), visible: np.ndarray | None = None) -> dict:
     """The chain's state port; ``velocity`` (75,) is pose (72) and trans (3) change per frame;
-    ``heading_margin`` is frame 0's (``initial_frame``), NaN at every other frame."""
-    return {
+    ``heading_margin`` is frame 0's (``initial_frame``), NaN at every other frame.
+    ``visible``: the ids of the vertices the camera sees on the body posed by this state,
+    when the fit computed them; they are kept as ``visible_ids`` (int32) with
+    ``visible_key`` (:func:`visibility_key` of this state's pose, betas and trans), so that
+    the next frame's step reuses them instead of ray-casting the same body again, and only
+    while the state's parameters are the ones they were computed for (a fused or edited
+    state's key no longer matches)."""
+    extra = {} if visible is None else {"visible_ids": np.asarray(visible, np.int32),
+                                        "visible_key": visibility_key(pose, betas, trans)}
+    return {**extra,
         "heading_margin": np.asarray(float(heading_margin), np.float64),
         "pose": np.asarray(pose, np.float64).reshape(72),
         "betas": np.asarray(betas, np.float64).reshape(10),
@@ -251,6 +270,15 @@ class _Posed:
             body, _ = posed_mesh(self.model, pose, self.betas, trans)
             self._memo[key] = (body, visible_ids(body))
         return self._memo[key]
+
+    def seen(self, pose, trans, ids: np.ndarray) -> None:
+        """Take ``ids`` as the visible vertex ids of the body at (pose, translation), with this
+        shape: the result of :func:`visible_ids` on it, computed before (a state's
+        ``visible_ids``; the caller checks its ``visible_key``)."""
+        key = (np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes())
+        if key not in self._memo:
+            body, _ = posed_mesh(self.model, pose, self.betas, trans)
+            self._memo[key] = (body, np.asarray(ids, np.int64))
 
 
 def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpaceScore | None = None,
@@ -350,7 +378,7 @@ def _free_space_ids(model: BodyModel, params: TrackParams, sub_ids: np.ndarray |
 
 
 def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, aligned: dict | None,
-                params: TrackParams = TrackParams(), view: DepthView | None = None) -> dict:
+                params: TrackParams = TrackParams(), view: DepthView | None = None, rig: Rig | None = None) -> dict:
     """One step of the chain: the fit of frame t from the state of frame t-1.
 
     Parameters
@@ -363,6 +391,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
         alignment had nothing to work with (the markers then stay where they are)
     view : frame t's segmented depth (:func:`stages.track.freespace.depth_view`) for the
         refinement's free-space term (``free_space_weight``), or None
+    rig : the model's sub-body and markers (:mod:`stages.track.rig`), made once for the
+        chain; None (or one made for other parameters) makes them here
 
     Returns
     -------
@@ -375,7 +405,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     if len(pts) < params.min_points or len(cloud.faces) == 0:
         return _predicted(model, prev, cloud_prev, cloud, history)
     score_pts = pts[np.linspace(0, len(pts) - 1, min(len(pts), params.refine_points)).astype(np.int64)]
-    sub = make_sub_body(model, params.sub_body_vertices)
+    rig = rig_for(model, params.sub_body_vertices, params.markers_per_bone, rig)
+    sub = rig.sub
     fs_ids = None if view is None else _free_space_ids(model, params, sub.ids)
     fs = _FreeSpaceScore(view, fs_ids, params) if view is not None and params.score_free_space else None
     # candidates for the refinement's start, each scored by its data residual (with the frame's
@@ -388,6 +419,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     # the previous pose moved so that its visible surface's centroid meets the cloud's (recovers
     # from a wrong translation, e.g. after a lost frame's prediction)
     posed = _Posed(model, betas)
+    if "visible_ids" in prev and np.array_equal(prev.get("visible_key"), visibility_key(pose0, betas, trans0)):
+        posed.seen(pose0, trans0, prev["visible_ids"])  # frame t-1's fit ray-cast this body already
     body_prev, seen_prev = posed(pose0, trans0)
     seen = body_prev.vertices[seen_prev]
     if len(seen):
@@ -403,7 +436,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
         flow = np.zeros_like(prev_pts)
 
     # 2. coarse IK: markers of S_{t-1} follow their nearest visible cloud points
-    markers = select_markers(model, params.markers_per_bone)
+    markers = rig.markers
     vis = np.zeros(model.n_verts, bool)
     vis[seen_prev] = True
     m_vis = markers[vis[markers]]
@@ -436,13 +469,14 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
                                     iters=params.refine_iters, shape=params.refine_shape,
                                     max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids)
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
-    residual = fit_residual(pts, body3.vertices[visible_ids(body3)])
+    seen3 = visible_ids(body3)
+    residual = fit_residual(pts, body3.vertices[seen3])
     typical = float(np.median(history)) if len(history) else residual
     if residual > max(params.flag_factor * typical, params.flag_floor_m):
         return _predicted(model, prev, cloud_prev, cloud, history, residual)
     history = np.r_[history, residual][-HISTORY:]
     velocity = np.r_[pose3 - pose0, trans3 - trans0]
-    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts), velocity)
+    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts), velocity, visible=seen3)
 
 
 def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, history: np.ndarray,
@@ -591,8 +625,10 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
 def _frame0_state(model: BodyModel, pts: np.ndarray, pose, betas, trans, margin: float) -> dict:
     """A first frame's state: the fit's residual on the cloud ``pts`` (P, 3) and ``margin``."""
     body, joints = posed_mesh(model, pose, betas, trans)
-    residual = fit_residual(pts, body.vertices[visible_ids(body)])
-    return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin)
+    seen = visible_ids(body)
+    residual = fit_residual(pts, body.vertices[seen])
+    return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin,
+                  visible=seen)
 
 
 KEPT, OTHER_HEADING, LIMB_RUNNER_UP = 0, 1, 2  # what a frame-0 candidate is (automatic_candidates)
@@ -658,7 +694,8 @@ def start_clouds(cloud: Mesh, full: Mesh | None, counts: tuple[int, ...]) -> lis
 
 
 def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh], aligned: list,
-                        views: list, frame: int, params: TrackParams, camera: Camera | None = None) -> dict:
+                        views: list, frame: int, params: TrackParams, camera: Camera | None = None,
+                        rig: Rig | None = None) -> dict:
     """Frame 0 without markers, judged by the frames after it.
 
     Each of ``starts`` (:func:`start_clouds`: frame 0's cloud first) gets its automatic fit
@@ -698,11 +735,12 @@ def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh]
                 continue
             of_cand.append(len(fits))
             fits.append(st)
+    rig = rig_for(model, params.sub_body_vertices, params.markers_per_bone, rig)  # once for all look-aheads
     ahead = []
     for st in fits:
         prev, res = st, []
         for t in range(1, len(clouds)):
-            prev = track_frame(model, prev, clouds[t - 1], clouds[t], aligned[t], params, views[t])
+            prev = track_frame(model, prev, clouds[t - 1], clouds[t], aligned[t], params, views[t], rig=rig)
             res.append(float(prev["residual_m"]))
         ahead.append(float(np.mean(res)) if res else 0.0)
     per_cand = np.array([ahead[i] for i in of_cand], np.float64)
@@ -723,7 +761,7 @@ def initial_frame_ahead(model: BodyModel, starts: list[Mesh], clouds: list[Mesh]
 def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, cloud_prev: Mesh | None,
         aligned: dict | None, state_prev: dict | None, frame: int, depth: dict | None = None,
         meta: dict | None = None, mesh_head: list | None = None, cloud_head: list | None = None,
-        aligned_head: list | None = None, depth_head: list | None = None) -> dict:
+        aligned_head: list | None = None, depth_head: list | None = None, rig: dict | None = None) -> dict:
     """Runner entry point (scope chain): the state and posed body of this frame.
 
     ``cloud`` is this frame's subsampled point-cloud mesh, ``cloud_prev`` and ``state_prev``
@@ -734,9 +772,11 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
     ``mesh_head``, ``cloud_head``, ``aligned_head``, ``depth_head`` (wired ``@head:K``: at the
     first frame the first frames' full meshes, clouds, alignments and depth images; None
     at the others): an automatic first frame is judged by the frames after it
-    (:func:`initial_frame_ahead`, ``init_lookahead_frames``).
+    (:func:`initial_frame_ahead`, ``init_lookahead_frames``). ``rig``: the ``rig`` stage's
+    arrays (:class:`stages.track.rig.Rig`), or None to make them here.
     """
     bm = BodyModel.from_arrays(model)
+    made = None if rig is None else Rig.from_arrays(rig)
     view = None
     first = state_prev is None or cloud_prev is None
     weight = params.free_space_init_weight if first else params.free_space_weight
@@ -752,11 +792,11 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
                               for t in range(1, k + 1)]
             starts = start_clouds(cloud, mesh_head[0], params.init_start_vertices)
             state = initial_frame_ahead(bm, starts, [cloud, *cloud_head[1:k + 1]], [aligned, *aligned_head[1:k + 1]],
-                                        views, frame, params, camera)
+                                        views, frame, params, camera, made)
         else:
             state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
-        state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view)
+        state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view, rig=made)
     if depth is not None and "leftover_px" in depth:  # what triangulate dropped (for the report)
         state = {**state, "leftover_px": np.asarray(int(np.asarray(depth["leftover_px"])), np.int64)}
     body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
@@ -768,7 +808,7 @@ STAGE = StageDef(
     fn=run,
     scope="chain",
     inputs=("model", "markers", "cloud", "cloud_prev", "aligned", "state_prev", "depth", "meta", "mesh_head",
-            "cloud_head", "aligned_head", "depth_head"),
+            "cloud_head", "aligned_head", "depth_head", "rig"),
     outputs={"state": Output("arrays"), "body": Output("mesh")},
     params=TrackParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),

@@ -38,6 +38,7 @@ from stages.body.names import N_JOINTS
 from stages.track.bodyfit import nearest_within
 from stages.track.chain import TrackParams, track_frame
 from stages.track.freespace import depth_view
+from stages.track.rig import Rig
 
 
 def fuse_passes(forward: list[dict], backward: list[dict], weight: float | np.ndarray = 0.5) -> list[dict]:
@@ -173,7 +174,7 @@ class BackwardParams(TrackParams):
 
 def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next: Mesh | None,
                  aligned_next: dict | None, state_next: dict | None, forward: dict,
-                 depth: dict | None = None, meta: dict | None = None) -> dict:
+                 depth: dict | None = None, meta: dict | None = None, rig: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
     to its first): this frame's state in the backward pass, None when not ``enabled``.
 
@@ -185,7 +186,7 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     ``meta`` give the free-space term its image, as the forward chain's. At every other
     frame the forward alignment is turned round (:func:`inverted_alignment`) and the
     chain's step (:func:`stages.track.chain.track_frame`) fits this frame from the next
-    one's state.
+    one's state. ``rig``: the ``rig`` stage's arrays, or None to make them here.
     """
     if not params.enabled:
         return {"state": None}
@@ -195,14 +196,16 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     view = None
     if params.free_space_weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
-    return {"state": track_frame(BodyModel.from_arrays(model), state_next, cloud_next, cloud, aligned, params, view)}
+    made = None if rig is None else Rig.from_arrays(rig)
+    return {"state": track_frame(BodyModel.from_arrays(model), state_next, cloud_next, cloud, aligned, params, view,
+                                 rig=made)}
 
 
 STAGE = StageDef(
     name="track_back",
     fn=run_backward,
     scope="chain",
-    inputs=("model", "cloud", "cloud_next", "aligned_next", "state_next", "forward", "depth", "meta"),
+    inputs=("model", "cloud", "cloud_next", "aligned_next", "state_next", "forward", "depth", "meta", "rig"),
     outputs={"state": Output("arrays", optional=True)},
     params=BackwardParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),

@@ -94,9 +94,14 @@ def laplacian_eigenpairs(
     n = L.shape[0]
     k = min(k, n - 1)
     v0 = np.random.default_rng(seed).standard_normal(n)
-    evals, evecs = eigsh(L.tocsc(), k=k, M=sp.diags(mass).tocsc(), sigma=-1e-8, which="LM", v0=v0)
+    # the lumped mass is diagonal: with D = M^-1/2 the problem is the standard one
+    # (D L D) y = lambda y, phi = D y, which ARPACK's shift-invert mode solves with a quarter
+    # of the generalised mode's reverse-communication calls (no products with M)
+    d = 1.0 / np.sqrt(mass)
+    a = sp.diags(d) @ L @ sp.diags(d)
+    evals, y = eigsh(a.tocsc(), k=k, sigma=-1e-8, which="LM", v0=v0)
     order = np.argsort(evals)
-    return np.maximum(evals[order], 0.0), evecs[:, order]
+    return np.maximum(evals[order], 0.0), d[:, None] * y[:, order]
 
 
 def sihks_from_eigenpairs(evals: np.ndarray, evecs: np.ndarray, params: SihksParams) -> np.ndarray:
