@@ -1,6 +1,7 @@
 """meshops' batched normals and visibility: the same answers as pose by pose, bit for bit."""
 
 import numpy as np
+import pytest
 import trimesh
 
 from stages.track.meshops import vertex_normals, vertex_normals_batch, visible_vertex_mask, visible_vertex_masks
@@ -61,3 +62,27 @@ def test_vertex_normals_of_a_sphere_point_outwards_and_a_lone_vertex_at_the_came
     toward = vertex_normals(v, m.faces, toward_camera=True)
     assert np.all(np.einsum("ij,ij->i", toward, v) <= 0)  # each faces the camera at the origin
     np.testing.assert_array_equal(np.abs(toward), np.abs(n))
+
+
+def test_normals_through_the_incidence_are_the_same_to_the_bit():
+    """A fixed connectivity's incidence (stages.incidence) sums each vertex's faces in the
+    order bincount does: the same normals from meshops, refine and the body model's own."""
+    from stages.body.model import BodyModel
+    from stages.body.toy import make_toy_model
+    from stages.incidence import face_incidence
+    from stages.track import refine
+
+    rng = np.random.default_rng(1)
+    v, f, _ = two_spheres(rng, 3)
+    inc = face_incidence(f, v.shape[1])
+    assert inc.shape == (v.shape[1], len(f)) and inc.nnz == 3 * len(f)
+    assert np.array_equal(vertex_normals_batch(v, f, incidence=inc), vertex_normals_batch(v, f))
+    assert np.array_equal(vertex_normals(v[1], f, incidence=inc), vertex_normals(v[1], f))
+    assert np.array_equal(refine.vertex_normals(v[2], f, inc), refine.vertex_normals(v[2], f))
+    toy = BodyModel.from_arrays(make_toy_model())
+    posed = toy.forward(rng.normal(size=72) * 0.3, np.zeros(10), np.array([0.0, 0.0, 2.0])).vertices[0]
+    assert toy.face_incidence is toy.face_incidence  # made once per model
+    assert np.array_equal(vertex_normals(posed, toy.faces, incidence=toy.face_incidence),
+                          vertex_normals(posed, toy.faces))
+    with pytest.raises(ValueError, match="incidence must be"):  # another mesh's
+        vertex_normals(posed, toy.faces, incidence=inc)

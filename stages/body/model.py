@@ -16,6 +16,7 @@ columns follow this order.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Mapping
 
@@ -23,6 +24,7 @@ import numpy as np
 import scipy.sparse
 
 from stages.body.names import N_BETAS, N_JOINTS, N_POSE, SMPL_JOINTS
+from stages.incidence import face_incidence
 from stages.body.derivatives import NormalEquations, jacobian_from_terms, normal_equations_from_terms, skinning_terms
 from stages.rotation import axis_angle_to_matrix
 
@@ -255,6 +257,12 @@ class BodyModel:
     def n_joints(self) -> int:
         return N_JOINTS
 
+    @cached_property
+    def face_incidence(self) -> scipy.sparse.csr_matrix:
+        """(N, F) vertex-face incidence of ``faces`` (:func:`stages.incidence.face_incidence`):
+        made on first use, for the vertex normals of every posed body."""
+        return face_incidence(self.faces, self.n_verts)
+
     def rest_joints(self, betas) -> np.ndarray:
         """(B, 24, 3) float64 rest-pose joints (model frame) for betas (10,) | (B, 10)."""
         b = _as_batch(betas, N_BETAS, "betas")
@@ -318,7 +326,9 @@ class BodyModel:
         weights, posedirs = self._weights_csr, self.posedirs
         if vertex_ids is not None:
             ids = np.asarray(vertex_ids, np.int64)
-            v_shaped, weights, posedirs = v_shaped[:, ids], weights[ids], posedirs[ids]
+            v_shaped, weights = v_shaped[:, ids], weights[ids]
+            if self._has_posedirs:  # (the default model has none: no 35 MB gather of zeros)
+                posedirs = posedirs[ids]
         n = v_shaped.shape[1]
         v_shaped, J = np.broadcast_to(v_shaped, (B, n, 3)), np.broadcast_to(J, (B, N_JOINTS, 3))
         pose, betas, trans = (np.broadcast_to(a, (B, a.shape[1])) for a in (pose, betas, trans))

@@ -22,6 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from stages.body.names import JOINT_INDEX
+from stages.incidence import face_incidence as incidence
 
 GARMENTS = ("none", "shirt_trousers", "dress")
 
@@ -218,13 +219,6 @@ def skin_garment(garment: Garment, T_world_from_rest: np.ndarray) -> np.ndarray:
     """
     M = _blend(garment, T_world_from_rest)
     return (M[..., :3] @ garment.rest[..., None])[..., 0] + M[..., 3]
-
-
-def incidence(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """(N, F) sparse vertex-face incidence (1 where the vertex is a corner of the face)."""
-    f = np.asarray(faces)
-    n_f = len(f)
-    return sp.csr_matrix((np.ones(3 * n_f), (f.T.ravel(), np.tile(np.arange(n_f), 3))), shape=(n_vertices, n_f))
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, inc: sp.csr_matrix | None = None) -> np.ndarray:

@@ -64,7 +64,8 @@ def posed_mesh(model: BodyModel, pose: np.ndarray, betas: np.ndarray, trans: np.
     """
     out = model.forward(pose, betas, trans)
     v = out.vertices[0]
-    return Mesh(v, model.faces, vertex_normals=vertex_normals(v, model.faces).astype(np.float32)), out.joints[0]
+    normals = vertex_normals(v, model.faces, incidence=model.face_incidence)
+    return Mesh(v, model.faces, vertex_normals=normals.astype(np.float32)), out.joints[0]
 
 
 def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01) -> np.ndarray:

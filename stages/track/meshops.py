@@ -53,7 +53,8 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     return normals, 0.5 * norm
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bool = False) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bool = False,
+                   incidence: sp.csr_matrix | None = None) -> np.ndarray:
     """Area-weighted vertex normals.
 
     Parameters
@@ -63,6 +64,8 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
     toward_camera : bool
         Flip each normal to face the camera centre (the origin): n . (0 - p) >= 0. Used
         for depth meshes, whose every point was seen from the camera.
+    incidence : optional (N, F) :func:`stages.incidence.face_incidence` of ``faces``, made
+        once for a fixed connectivity (the body model's): the same normals, faster
 
     Returns
     -------
@@ -70,14 +73,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, *, toward_camera: bo
     vector toward the camera, -p / |p| (or +z... -z when p is the origin: (0, 0, -1)).
     """
     v = np.asarray(vertices, dtype=np.float64)
-    n = vertex_normals_batch(v[None], faces)[0]
+    n = vertex_normals_batch(v[None], faces, incidence=incidence)[0]
     if toward_camera:
         flip = np.einsum("ij,ij->i", n, v) > 0
         n = np.where(flip[:, None], -n, n)
     return n
 
 
-def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray,
+                         incidence: sp.csr_matrix | None = None) -> np.ndarray:
     """:func:`vertex_normals` of K poses of one mesh at once (each pose's sums in the order
     a single pose's take, so bit for bit the same).
 
@@ -85,6 +89,8 @@ def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     ----------
     vertices : (K, N, 3) float, metres, camera frame
     faces : (F, 3) int
+    incidence : optional (N, F) :func:`stages.incidence.face_incidence` of ``faces``
+        (the sums by one sparse product, in the same order: the same normals)
 
     Returns
     -------
@@ -100,10 +106,14 @@ def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         fn = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)
     weighted = fn * (0.5 * norm)[..., None]
-    # one bincount over the batch: pose k's entries keep their order, so each sum is the same
-    idx = (f.ravel()[None, :] + N * np.arange(K)[:, None]).ravel()
-    acc = np.stack([np.bincount(idx, np.repeat(weighted[..., c], 3, axis=1).ravel(), minlength=K * N)
-                    for c in range(3)], axis=1).reshape(K, N, 3)
+    if incidence is not None:  # (N, F) @ (F, 3K): each vertex's faces in ascending order, as bincount's
+        if incidence.shape != (N, len(f)):
+            raise ValueError(f"incidence must be ({N}, {len(f)}), got {incidence.shape}")
+        acc = (incidence @ weighted.transpose(1, 0, 2).reshape(len(f), 3 * K)).reshape(N, K, 3).transpose(1, 0, 2)
+    else:  # one bincount over the batch: pose k's entries keep their order, so each sum is the same
+        idx = (f.ravel()[None, :] + N * np.arange(K)[:, None]).ravel()
+        acc = np.stack([np.bincount(idx, np.repeat(weighted[..., c], 3, axis=1).ravel(), minlength=K * N)
+                        for c in range(3)], axis=1).reshape(K, N, 3)
     norm_v = np.linalg.norm(acc, axis=2)
     dist = np.linalg.norm(v, axis=2)
     with np.errstate(divide="ignore", invalid="ignore"):

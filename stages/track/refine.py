@@ -321,12 +321,16 @@ def _subsample(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(k, n)).astype(np.int64))
 
 
-def vertex_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def vertex_normals(v: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
     """(N, 3) area-weighted vertex normals (not normalised: only their direction is used).
 
-    v : (N, 3) float vertices; faces : (F, 3) int, counter-clockwise seen from outside.
+    v : (N, 3) float vertices; faces : (F, 3) int, counter-clockwise seen from outside;
+    incidence : optional (N, F) :func:`stages.incidence.face_incidence` of ``faces`` (the
+    same sums, in the same order, by one sparse product).
     """
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])  # 2 * area * normal
+    if incidence is not None:
+        return incidence @ fn
     idx = faces.ravel()
     w = np.repeat(fn, 3, axis=0)
     return np.stack([np.bincount(idx, w[:, c], minlength=len(v)) for c in range(3)], axis=1)
@@ -356,7 +360,7 @@ def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidat
     """
     out = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:])
     v = out.vertices[0]
-    normals = vertex_normals(v, model.faces)
+    normals = vertex_normals(v, model.faces, model.face_incidence)
     cand = candidates[np.einsum("nc,nc->n", normals[candidates], v[candidates]) < 0]
     if cand.size == 0 or len(points) == 0:
         pairs = Pairs(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
