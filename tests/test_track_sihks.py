@@ -143,3 +143,7 @@ def test_eigenpairs_solve_the_generalised_problem(ellipsoid):
     np.testing.assert_allclose(evecs.T @ (mass[:, None] * evecs), np.eye(30), atol=1e-8)
     residual = L @ evecs - mass[:, None] * evecs * evals
     assert np.abs(residual).max() < 1e-6 * max(1.0, evals.max())
+    fewer, _ = laplacian_eigenpairs(v, f, 30, ncv=45)  # fewer Lanczos vectors: the same eigenvalues
+    np.testing.assert_allclose(fewer, evals, rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError, match="arpack_ncv"):
+        SihksParams(n_eigen=100, arpack_ncv=101)

@@ -216,17 +216,21 @@ def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, li
         jac = model.jacobian(pose, betas, trans, vertex_ids=pairs.vertex_ids)
         s = np.sqrt(params.alpha / pairs.norm)
         diff = jac.vertex_positions[pairs.slot] - pairs.points
-        Jv = jac.vertices[pairs.slot]  # (P, 3, 85)
+        Jv = jac.vertices[pairs.slot]  # (P, 3, 85), a copy of the rows: scaled in place below
         if pairs.weights is not None:
             sw = np.sqrt(pairs.weights)
-            diff, Jv = diff * sw[:, None], Jv * sw[:, None, None]
+            diff *= sw[:, None]
+            Jv *= sw[:, None, None]
         if pairs.normals is not None and params.tangential_weight != 1.0:
             # W^(1/2) = sqrt(w_t) I + (1 - sqrt(w_t)) n n^T
             st, nrm = np.sqrt(params.tangential_weight), pairs.normals
             diff = st * diff + (1.0 - st) * nrm * np.einsum("pc,pc->p", nrm, diff)[:, None]
-            Jv = st * Jv + (1.0 - st) * nrm[:, :, None] * np.einsum("pc,pcq->pq", nrm, Jv)[:, None, :]
+            along = np.einsum("pc,pcq->pq", nrm, Jv)  # (P, 85), before Jv is scaled
+            Jv *= st
+            Jv += (1.0 - st) * nrm[:, :, None] * along[:, None, :]
+        Jv *= s
         r.append(s * diff.ravel())
-        rows.append(s * Jv.reshape(-1, N_THETA))
+        rows.append(Jv.reshape(-1, N_THETA))
     eye = np.eye(N_THETA)
     viol = limits.violation(pose)
     r.append(np.sqrt(params.beta) * viol)

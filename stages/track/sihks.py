@@ -35,7 +35,10 @@ from stages.track.meshops import check_mesh_arrays, component_labels, cotangent_
 class SihksParams:
     """n_eigen eigenpairs; tau grid; t = t_min_m2 2^(tau - tau_min) (square metres);
     kept FFT bins [freq_lo, freq_hi) (0-based); components smaller than
-    min_component_vertices get no descriptor; seed for ARPACK's start vector."""
+    min_component_vertices get no descriptor; seed for ARPACK's start vector;
+    arpack_ncv Lanczos vectors (at least n_eigen + 2; 0: scipy's default, 2 n_eigen + 1):
+    160 for 100 eigenpairs of a ~2k-vertex mesh is about 17 % faster than the default, at
+    the same eigenvalues to 1e-6 (relative; 120 is slower again)."""
 
     n_eigen: int = 100
     tau_min: float = 1.0
@@ -46,10 +49,13 @@ class SihksParams:
     freq_hi: int = 20
     min_component_vertices: int = 20
     seed: int = 0
+    arpack_ncv: int = 160
 
     def __post_init__(self) -> None:
         if self.n_eigen < 2:
             raise ValueError(f"n_eigen must be >= 2, got {self.n_eigen}")
+        if self.arpack_ncv and self.arpack_ncv < self.n_eigen + 2:
+            raise ValueError(f"arpack_ncv must be 0 or >= n_eigen + 2 = {self.n_eigen + 2}, got {self.arpack_ncv}")
         if not (self.tau_step > 0 and self.tau_max > self.tau_min):
             raise ValueError(f"need tau_max > tau_min and tau_step > 0, got {self.tau_min}, {self.tau_max}, {self.tau_step}")
         if not self.t_min_m2 > 0:
@@ -73,7 +79,7 @@ class SihksParams:
 
 
 def laplacian_eigenpairs(
-    vertices: np.ndarray, faces: np.ndarray, k: int, *, seed: int = 0
+    vertices: np.ndarray, faces: np.ndarray, k: int, *, seed: int = 0, ncv: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lowest k eigenpairs of L phi = lambda M phi (cotangent Laplacian, lumped mass).
 
@@ -82,6 +88,7 @@ def laplacian_eigenpairs(
     vertices : (N, 3) float, metres; every vertex must be in a non-degenerate face
     faces : (F, 3) int
     k : int, clipped to N - 1
+    ncv : ARPACK's Lanczos vectors (0: scipy's default; clipped to N)
 
     Returns
     -------
@@ -99,7 +106,7 @@ def laplacian_eigenpairs(
     # of the generalised mode's reverse-communication calls (no products with M)
     d = 1.0 / np.sqrt(mass)
     a = sp.diags(d) @ L @ sp.diags(d)
-    evals, y = eigsh(a.tocsc(), k=k, sigma=-1e-8, which="LM", v0=v0)
+    evals, y = eigsh(a.tocsc(), k=k, sigma=-1e-8, which="LM", v0=v0, ncv=min(ncv, n) if ncv else None)
     order = np.argsort(evals)
     return np.maximum(evals[order], 0.0), d[:, None] * y[:, order]
 
@@ -155,7 +162,7 @@ def sihks_descriptors(
         return desc, valid
     remap = np.cumsum(keep) - 1
     f = f[keep[f].all(axis=1)]
-    evals, evecs = laplacian_eigenpairs(v[keep], remap[f], params.n_eigen, seed=params.seed)
+    evals, evecs = laplacian_eigenpairs(v[keep], remap[f], params.n_eigen, seed=params.seed, ncv=params.arpack_ncv)
     desc[keep] = sihks_from_eigenpairs(evals, evecs, params)
     valid[keep] = True
     return desc, valid
