@@ -253,3 +253,19 @@ def test_inverted_alignment_without_an_alignment_of_this_cloud():
     assert inverted_alignment(cloud, nxt, wrong) is None
     empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
     assert inverted_alignment(cloud, empty, {"vertices": cloud.vertices.astype(np.float32)}) is None
+
+
+def test_the_chains_visible_ids_do_not_outlive_its_own_fits():
+    """A tracked state's visible_ids (for the chain's next step) describe the chain's own
+    fit: neither the fused states nor the smoothed output carry them on."""
+    model = make_toy_model()
+    rng = np.random.default_rng(4)
+    fwd, back = _track_states(rng, 6), _track_states(rng, 6)
+    tagged = [{**s, "visible_ids": np.arange(5, dtype=np.int32),
+               "visible_key": chain.visibility_key(s["pose"], s["betas"], s["trans"])} for s in fwd]
+    for s in fuse_passes(tagged, back, 0.5):
+        assert "visible_ids" not in s and "visible_key" not in s and "joints" not in s
+    for out in (smooth_run(SmoothParams(), state=tagged, model=model, backward=back)["state"],
+                smooth_run(SmoothParams(), state=tagged, model=model)["state"]):
+        assert all("visible_ids" not in s and "visible_key" not in s for s in out)
+        assert all("joints" in s for s in out)

@@ -82,7 +82,9 @@ def fuse_passes(forward: list[dict], backward: list[dict], weight: float | np.nd
     poses = Rotation.from_quat(q.reshape(-1, 4)).as_rotvec().reshape(t, 3 * N_JOINTS)
     trans = ((1.0 - w)[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in forward])
              + w[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in backward]))
-    return [{**{k: v for k, v in s.items() if k != "joints"}, "pose": poses[i], "trans": trans[i],
+    # joints and the visible vertex ids belong to the forward pass's pose, not the fused one
+    return [{**{k: v for k, v in s.items() if k not in ("joints", "visible_ids", "visible_key")},
+             "pose": poses[i], "trans": trans[i],
              "flagged": np.asarray(bool(lost_f[i] and lost_b[i]))} for i, s in enumerate(forward)]
 
 
