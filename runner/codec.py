@@ -2,7 +2,7 @@
 
 | kind     | value                         | file                                                   |
 |----------|-------------------------------|--------------------------------------------------------|
-| mesh     | :class:`runner.types.Mesh`    | binary little-endian PLY (plyfile), dtypes preserved   |
+| mesh     | :class:`runner.types.Mesh`    | binary little-endian PLY (plyfile's bytes, by numpy)   |
 | arrays   | ``dict[str, np.ndarray]``     | MCAP, one channel per key, message encoding ``x-npy``  |
 | json     | JSON-able ``dict``            | MCAP, one channel ``json``, message encoding ``json``  |
 | npz      | ``dict[str, np.ndarray]``     | ``.npz`` (zip of ``.npy``, fixed timestamps)           |
@@ -121,17 +121,29 @@ def canonical_json_bytes(value: Any, *, indent: int | None = None) -> bytes:
     return text.encode("utf-8")
 
 
-def _ply_bytes(mesh: Mesh) -> bytes:
-    from plyfile import PlyData, PlyElement
+_PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar"}  # numpy -> PLY scalar type names
+_PLY_DTYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "uchar": "u1", "uint8": "u1"}
+_PLY_FACE = np.dtype([("n", "u1"), ("vertex_indices", "<i4", (3,))])  # "property list uchar int", triangles
 
-    v = mesh.vertices
-    vdtype = "f4" if v.dtype == np.float32 else "f8"
+
+def _ply_vertex_fields(mesh: Mesh) -> list[tuple[str, str]]:
+    vdtype = "f4" if mesh.vertices.dtype == np.float32 else "f8"
     fields = [("x", vdtype), ("y", vdtype), ("z", vdtype)]
     if mesh.vertex_normals is not None:
         fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
     if mesh.vertex_colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    vert = np.empty(len(v), dtype=fields)
+    return fields
+
+
+def _ply_bytes(mesh: Mesh) -> bytes:
+    """Binary little-endian PLY: the bytes plyfile writes for this layout (vertex x y z
+    float or double, optional float normals and uchar colours; triangles as ``list uchar
+    int vertex_indices``), built with numpy in one pass: plyfile writes list properties row
+    by row (52 ms for a 12k-vertex mesh against about 1 ms)."""
+    v = mesh.vertices
+    fields = _ply_vertex_fields(mesh)
+    vert = np.empty(len(v), dtype=[(name, "<" + t if t != "u1" else t) for name, t in fields])
     vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
     if mesh.vertex_normals is not None:
         n = mesh.vertex_normals.astype(np.float32)
@@ -139,14 +151,13 @@ def _ply_bytes(mesh: Mesh) -> bytes:
     if mesh.vertex_colors is not None:
         c = mesh.vertex_colors.astype(np.uint8)
         vert["red"], vert["green"], vert["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    faces = np.empty(len(mesh.faces), dtype=[("vertex_indices", "i4", (3,))])
+    faces = np.empty(len(mesh.faces), dtype=_PLY_FACE)
+    faces["n"] = 3
     faces["vertex_indices"] = mesh.faces
-    ply = PlyData([PlyElement.describe(vert, "vertex"),
-                   PlyElement.describe(faces, "face", len_types={"vertex_indices": "u1"})],
-                  text=False, byte_order="<")
-    buf = io.BytesIO()
-    ply.write(buf)
-    return buf.getvalue()
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
+    header += [f"property {_PLY_TYPES[t]} {name}" for name, t in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header", ""]
+    return "\n".join(header).encode("ascii") + vert.tobytes() + faces.tobytes()
 
 
 def _npz_bytes(arrays: dict[str, Any]) -> bytes:
@@ -207,7 +218,57 @@ def _read_npy(data: bytes, where: str) -> np.ndarray:
         raise ArtifactError(f"{where}: not a readable .npy array ({exc})") from None
 
 
+def _read_ply_fast(data: bytes) -> Mesh | None:
+    """The layout :func:`_ply_bytes` writes, read by ``np.frombuffer``; None for any other
+    layout (then plyfile reads it): a binary little-endian PLY with a vertex element of
+    scalar float, double or uchar properties x y z [nx ny nz] [red green blue], then a face
+    element of triangles (``list uchar int vertex_indices``), and nothing else."""
+    end = data.find(b"end_header\n")
+    if end < 0 or not data.startswith(b"ply\n"):
+        return None
+    lines = data[:end].decode("ascii", errors="replace").split("\n")
+    if lines[1:2] != ["format binary_little_endian 1.0"]:
+        return None
+    elements: list[list] = []
+    for line in lines[2:]:
+        w = line.split()
+        if len(w) == 3 and w[0] == "element":
+            elements.append([w[1], int(w[2]), []])
+        elif len(w) == 3 and w[0] == "property" and elements and w[1] in _PLY_DTYPES:
+            elements[-1][2].append((w[2], _PLY_DTYPES[w[1]]))
+        elif w == ["property", "list", "uchar", "int", "vertex_indices"] and elements and elements[-1][0] == "face":
+            elements[-1][2].append(("vertex_indices", None))
+        elif w:
+            return None  # comments, other elements or types: plyfile's
+    if [e[0] for e in elements] != ["vertex", "face"] or elements[1][2] != [("vertex_indices", None)]:
+        return None
+    (_, n_v, vprops), (_, n_f, _) = elements
+    names = [name for name, _ in vprops]
+    if names[:3] != ["x", "y", "z"] or len(set(names)) != len(names):
+        return None
+    vdtype = np.dtype(vprops)
+    offset = end + len(b"end_header\n")
+    if len(data) != offset + n_v * vdtype.itemsize + n_f * _PLY_FACE.itemsize:
+        return None
+    vert = np.frombuffer(data, vdtype, count=n_v, offset=offset)
+    faces = np.frombuffer(data, _PLY_FACE, count=n_f, offset=offset + n_v * vdtype.itemsize)
+    if not (faces["n"] == 3).all():
+        return None
+    def columns(keys: tuple[str, str, str]) -> np.ndarray | None:
+        return np.stack([vert[k] for k in keys], axis=1) if set(keys) <= set(names) else None
+
+    v = columns(("x", "y", "z"))
+    normals, colors = columns(("nx", "ny", "nz")), columns(("red", "green", "blue"))
+    return Mesh(v, faces["vertex_indices"].astype(np.int32), vertex_normals=normals, vertex_colors=colors)
+
+
 def _read_ply(data: bytes, where: str) -> Mesh:
+    try:
+        fast = _read_ply_fast(data)
+    except (ValueError, UnicodeError):
+        fast = None
+    if fast is not None:
+        return fast
     from plyfile import PlyData
 
     try:

@@ -43,6 +43,61 @@ def test_mesh_without_optional_attributes_and_without_faces(tmp_path, rng):
     np.testing.assert_array_equal(r.vertices, m.vertices)
 
 
+def _plyfile_bytes(mesh: Mesh) -> bytes:
+    """The reference: the same layout written by plyfile (what the codec wrote before)."""
+    from plyfile import PlyData, PlyElement
+
+    v = mesh.vertices
+    t = "f4" if v.dtype == np.float32 else "f8"
+    fields = [("x", t), ("y", t), ("z", t)]
+    fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")] if mesh.vertex_normals is not None else []
+    fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")] if mesh.vertex_colors is not None else []
+    vert = np.empty(len(v), dtype=fields)
+    vert["x"], vert["y"], vert["z"] = v.T
+    if mesh.vertex_normals is not None:
+        vert["nx"], vert["ny"], vert["nz"] = mesh.vertex_normals.T
+    if mesh.vertex_colors is not None:
+        vert["red"], vert["green"], vert["blue"] = mesh.vertex_colors.T
+    faces = np.empty(len(mesh.faces), dtype=[("vertex_indices", "i4", (3,))])
+    faces["vertex_indices"] = mesh.faces
+    ply = PlyData([PlyElement.describe(vert, "vertex"),
+                   PlyElement.describe(faces, "face", len_types={"vertex_indices": "u1"})], text=False, byte_order="<")
+    buf = io.BytesIO()
+    ply.write(buf)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("normals,colors", [(True, True), (True, False), (False, True), (False, False)])
+def test_mesh_bytes_are_plyfiles_and_read_back_either_way(rng, dtype, normals, colors):
+    """numpy writes the bytes plyfile writes (the same digests as before), and the fast
+    reader gives what plyfile reads; a layout it does not know goes to plyfile."""
+    from runner.codec import _read_ply_fast
+
+    for m in (_mesh(rng, dtype, normals, colors), Mesh(rng.random((5, 3)).astype(dtype), np.zeros((0, 3), np.int32))):
+        data = to_bytes(Output("mesh"), m)
+        assert data == _plyfile_bytes(m)
+        fast = _read_ply_fast(data)
+        assert fast is not None
+        for got in (fast, from_bytes(Output("mesh"), data)):
+            assert got.vertices.dtype == dtype and got.faces.dtype == np.int32
+            np.testing.assert_array_equal(got.vertices, m.vertices)
+            np.testing.assert_array_equal(got.faces, m.faces)
+            for a, b in ((got.vertex_normals, m.vertex_normals), (got.vertex_colors, m.vertex_colors)):
+                assert (a is None) == (b is None) and (a is None or np.array_equal(a, b))
+    # a comment line, a quad, or a truncated body: not the codec's layout, left to plyfile
+    data = to_bytes(Output("mesh"), _mesh(rng, dtype, normals, colors))
+    commented = data.replace(b"format binary_little_endian 1.0\n", b"format binary_little_endian 1.0\ncomment x\n")
+    assert _read_ply_fast(commented) is None
+    np.testing.assert_array_equal(from_bytes(Output("mesh"), commented).faces, _mesh(np.random.default_rng(0)).faces)
+    quad = bytearray(data)
+    quad[len(data) - 13] = 4  # the last face's count
+    assert _read_ply_fast(bytes(quad)) is None
+    assert _read_ply_fast(data[:-1]) is None
+    with pytest.raises(ArtifactError, match="not a readable PLY"):
+        from_bytes(Output("mesh"), data[:-1], "cut.ply")
+
+
 def test_arrays_json_npz_round_trip(tmp_path, rng):
     arrays = {"pose": rng.random(72), "flag": np.array(True), "name": np.array("demo"),
               "depth_mm": rng.integers(0, 4000, (4, 5), dtype=np.uint16), "empty": np.zeros((0, 3))}
