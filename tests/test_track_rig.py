@@ -41,6 +41,11 @@ def test_a_rig_made_for_other_parameters_is_not_used(toy):
     assert np.array_equal(other.sub.ids, make_sub_body(toy, 300).ids)
     assert rig_for(toy, 200, 5, rig).params.markers_per_bone == 5
     assert rig_for(toy, 200, 4, None).params == RigParams(200, 4)
+    # another model of the same size (its template moved): not this rig's
+    arrays = make_toy_model()
+    other_model = BodyModel.from_arrays({**arrays, "v_template": arrays["v_template"] * 1.1})
+    assert other_model.n_verts == toy.n_verts and not rig.fits(other_model, 200, 4)
+    assert rig_for(other_model, 200, 4, rig) is not rig
 
 
 def test_bad_rig_arrays_raise(toy):

@@ -11,6 +11,7 @@ chain's steps read them; a plain call without a rig makes its own, the same.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,22 +38,33 @@ class RigParams:
             raise ValueError(f"markers_per_bone must be >= 1, got {self.markers_per_bone}")
 
 
+def model_key(model: BodyModel) -> np.ndarray:
+    """(16,) uint8: a digest of what a rig is made from, the model's template vertices,
+    faces and skinning weights (their exact bytes)."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (model.v_template, model.faces, model.weights):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return np.frombuffer(h.digest(), np.uint8).copy()
+
+
 @dataclass(frozen=True)
 class Rig:
     """sub : SubBody (ids (K,) int64 body vertex ids, faces (G, 3) int32 over 0..K-1);
     markers : (M,) int64 body vertex ids, grouped by joint; params : what it was made for;
-    n_verts : the body model's vertex count."""
+    n_verts : the body model's vertex count; model : :func:`model_key` of that model."""
 
     sub: SubBody
     markers: np.ndarray
     params: RigParams
     n_verts: int
+    model: np.ndarray
 
     def fits(self, model: BodyModel, sub_body_vertices: int, markers_per_bone: int) -> bool:
         """Whether this rig is the one :func:`make_rig` would make for ``model`` with these
-        parameters (a model of the same size; the same parameters)."""
+        parameters (the same model, by :func:`model_key`; the same parameters)."""
         return (self.n_verts == model.n_verts and self.params.sub_body_vertices == sub_body_vertices
-                and self.params.markers_per_bone == markers_per_bone)
+                and self.params.markers_per_bone == markers_per_bone
+                and np.array_equal(self.model, model_key(model)))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The ``rig`` artifact: sub_ids, sub_faces, markers, and the parameters and size it fits."""
@@ -60,13 +72,13 @@ class Rig:
                 "markers": np.asarray(self.markers, np.int64),
                 "sub_body_vertices": np.asarray(self.params.sub_body_vertices, np.int64),
                 "markers_per_bone": np.asarray(self.params.markers_per_bone, np.int64),
-                "n_verts": np.asarray(self.n_verts, np.int64)}
+                "n_verts": np.asarray(self.n_verts, np.int64), "model": np.asarray(self.model, np.uint8)}
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> "Rig":
         """Read :meth:`to_arrays`' dict back (an artifact of the ``rig`` stage)."""
-        missing = sorted({"sub_ids", "sub_faces", "markers", "sub_body_vertices", "markers_per_bone", "n_verts"}
-                         - set(arrays))
+        missing = sorted({"sub_ids", "sub_faces", "markers", "sub_body_vertices", "markers_per_bone", "n_verts",
+                          "model"} - set(arrays))
         if missing:
             raise ValueError(f"a rig needs {missing}; got keys {sorted(arrays)}")
         n = int(np.asarray(arrays["n_verts"]))
@@ -77,13 +89,13 @@ class Rig:
             if ids.size and (ids.min() < 0 or ids.max() >= bound):
                 raise ValueError(f"rig {name} out of range [0, {bound})")
         params = RigParams(int(np.asarray(arrays["sub_body_vertices"])), int(np.asarray(arrays["markers_per_bone"])))
-        return cls(SubBody(ids=sub_ids, faces=faces), markers, params, n)
+        return cls(SubBody(ids=sub_ids, faces=faces), markers, params, n, np.asarray(arrays["model"], np.uint8))
 
 
 def make_rig(model: BodyModel, params: RigParams = RigParams()) -> Rig:
     """The sub-body and the IK markers of ``model`` (see the module's docstring)."""
     return Rig(make_sub_body(model, params.sub_body_vertices), select_markers(model, params.markers_per_bone),
-               params, model.n_verts)
+               params, model.n_verts, model_key(model))
 
 
 def rig_for(model: BodyModel, sub_body_vertices: int, markers_per_bone: int, rig: Rig | None = None) -> Rig:
