@@ -244,7 +244,7 @@ def _read_ply_fast(data: bytes) -> Mesh | None:
         return None
     (_, n_v, vprops), (_, n_f, _) = elements
     names = [name for name, _ in vprops]
-    if names[:3] != ["x", "y", "z"] or len(set(names)) != len(names):
+    if names[:3] != ["x", "y", "z"] or len(set(names)) != len(names) or n_v < 0 or n_f < 0:
         return None
     vdtype = np.dtype(vprops)
     offset = end + len(b"end_header\n")

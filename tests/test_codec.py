@@ -94,6 +94,7 @@ def test_mesh_bytes_are_plyfiles_and_read_back_either_way(rng, dtype, normals, c
     quad[len(data) - 13] = 4  # the last face's count
     assert _read_ply_fast(bytes(quad)) is None
     assert _read_ply_fast(data[:-1]) is None
+    assert _read_ply_fast(data.replace(b"element face 3", b"element face -3")) is None
     with pytest.raises(ArtifactError, match="not a readable PLY"):
         from_bytes(Output("mesh"), data[:-1], "cut.ply")
 
