@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 
 from runner.types import Mesh, Output, StageDef
+from stages.body.limits import JointLimits, load_joint_limits
 from stages.body.model import BodyModel, facing
 from stages.body.names import SMPL_JOINTS
 from stages.seq.camera import Camera
@@ -301,11 +302,11 @@ def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpace
     return score
 
 
-def _ik(model, targets, ids, pose, betas, trans, params: TrackParams):
+def _ik(model, targets, ids, pose, betas, trans, params: TrackParams, limits: JointLimits | None = None):
     if len(ids) < 8:
         return pose, trans
     res = solve_ik(model, targets, ids, pose, betas, trans,
-                   IKParams(n_iter=params.ik_iters, damping=params.ik_damping))
+                   IKParams(n_iter=params.ik_iters, damping=params.ik_damping), limits=limits)
     return res.pose, res.trans
 
 
@@ -340,7 +341,7 @@ def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
 
 def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape,
             max_pair_m: float = 0.1, view: DepthView | None = None, fs_ids: np.ndarray | None = None,
-            fs_weight: float | None = None, fs_max_m: float | None = None):
+            fs_weight: float | None = None, fs_max_m: float | None = None, limits: JointLimits | None = None):
     pts = np.asarray(cloud_pts, np.float64)
     if view is not None and fs_ids is None:
         fs_ids = _free_space_ids(model, params)
@@ -356,7 +357,7 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                                      free_space_tol_m=params.free_space_tol_m,
                                      free_space_margin_px=params.free_space_margin_px,
                                      free_space_max_m=params.free_space_max_m if fs_max_m is None else fs_max_m),
-                 view=view, free_space_ids=fs_ids)
+                 view=view, free_space_ids=fs_ids, limits=limits)
     return res.pose, res.betas, res.trans
 
 
@@ -441,8 +442,9 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     vis[seen_prev] = True
     m_vis = markers[vis[markers]]
     nn, ok = nearest_within(body_prev.vertices[m_vis], prev_pts, params.max_corr_m)
+    limits = load_joint_limits()  # the default table IK and refinement read (once per frame, not per solve)
     pose1, trans1 = _ik(model, body_prev.vertices[m_vis[ok]] + flow[nn[ok]], m_vis[ok], start_pose, betas,
-                        start_trans, params)
+                        start_trans, params, limits)
     cands.append((pose1, trans1))
     scores.append(_score(model, score_pts, pose1, betas, trans1, fs, posed))
     best = int(np.argmin(scores))
@@ -459,7 +461,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     vis1 = np.zeros(model.n_verts, bool)
     vis1[seen1] = True
     keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
-    pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params)
+    pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params, limits)
     score2 = _score(model, score_pts, pose2, betas, trans2, fs, posed)
     if score2 > scores[best]:
         pose2, trans2 = pose1, trans1
@@ -467,7 +469,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
                                     iters=params.refine_iters, shape=params.refine_shape,
-                                    max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids)
+                                    max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids, limits=limits)
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
     seen3 = visible_ids(body3)
     residual = fit_residual(pts, body3.vertices[seen3])
