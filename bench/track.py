@@ -92,16 +92,6 @@ from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 
-
-def frozen(arrays: dict) -> dict:
-    """The model's arrays read-only, as the runner hands a cached artifact to a step (the
-    body model then takes them without a copy: ``BodyModel.from_arrays``)."""
-    out = {}
-    for k, a in arrays.items():
-        a = np.array(a)
-        a.setflags(write=False)
-        out[k] = a
-    return out
 # Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
 # frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to the camera's
 # axis (pjump faces the camera; at pdance's frame 24 the dancer has its back to it, arms
@@ -181,6 +171,17 @@ def scaled_meshseq(path: Path, height_m: float) -> Path:
             v, f = np.asarray(z["vertices"], np.float64), np.asarray(z["faces"], np.int32)
         s = height_m / np.ptp(v[0, :, 1])
         np.savez(out, vertices=(v * s).astype(np.float32), faces=f)
+    return out
+
+
+def frozen(arrays: dict) -> dict:
+    """The model's arrays read-only, as the runner hands a cached artifact to a step (the
+    body model then takes them without a copy: ``BodyModel.from_arrays``)."""
+    out = {}
+    for k, a in arrays.items():
+        a = np.array(a)
+        a.setflags(write=False)
+        out[k] = a
     return out
 
 

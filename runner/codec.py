@@ -121,19 +121,9 @@ def canonical_json_bytes(value: Any, *, indent: int | None = None) -> bytes:
     return text.encode("utf-8")
 
 
-_PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar"}  # numpy -> PLY scalar type names
+_PLY_TYPES = {"<f4": "float", "<f8": "double", "u1": "uchar"}  # numpy -> PLY scalar type names
 _PLY_DTYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "uchar": "u1", "uint8": "u1"}
 _PLY_FACE = np.dtype([("n", "u1"), ("vertex_indices", "<i4", (3,))])  # "property list uchar int", triangles
-
-
-def _ply_vertex_fields(mesh: Mesh) -> list[tuple[str, str]]:
-    vdtype = "f4" if mesh.vertices.dtype == np.float32 else "f8"
-    fields = [("x", vdtype), ("y", vdtype), ("z", vdtype)]
-    if mesh.vertex_normals is not None:
-        fields += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
-    if mesh.vertex_colors is not None:
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    return fields
 
 
 def _ply_bytes(mesh: Mesh) -> bytes:
@@ -142,8 +132,13 @@ def _ply_bytes(mesh: Mesh) -> bytes:
     int vertex_indices``), built with numpy in one pass: plyfile writes list properties row
     by row (52 ms for a 12k-vertex mesh against about 1 ms)."""
     v = mesh.vertices
-    fields = _ply_vertex_fields(mesh)
-    vert = np.empty(len(v), dtype=[(name, "<" + t if t != "u1" else t) for name, t in fields])
+    vdtype = "<f4" if v.dtype == np.float32 else "<f8"
+    fields = [("x", vdtype), ("y", vdtype), ("z", vdtype)]
+    if mesh.vertex_normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if mesh.vertex_colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vert = np.empty(len(v), dtype=fields)
     vert["x"], vert["y"], vert["z"] = v[:, 0], v[:, 1], v[:, 2]
     if mesh.vertex_normals is not None:
         n = mesh.vertex_normals.astype(np.float32)
@@ -254,6 +249,7 @@ def _read_ply_fast(data: bytes) -> Mesh | None:
     faces = np.frombuffer(data, _PLY_FACE, count=n_f, offset=offset + n_v * vdtype.itemsize)
     if not (faces["n"] == 3).all():
         return None
+
     def columns(keys: tuple[str, str, str]) -> np.ndarray | None:
         return np.stack([vert[k] for k in keys], axis=1) if set(keys) <= set(names) else None
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.sparse
 import trimesh
 
 from stages.track.meshops import vertex_normals, vertex_normals_batch, visible_vertex_mask, visible_vertex_masks
@@ -86,3 +87,12 @@ def test_normals_through_the_incidence_are_the_same_to_the_bit():
                           vertex_normals(posed, toy.faces))
     with pytest.raises(ValueError, match="incidence must be"):  # another mesh's
         vertex_normals(posed, toy.faces, incidence=inc)
+    # the sums are the incidence's: one without the first face changes its corners' normals
+    # (and only theirs), so a path that ignored it would fail here
+    cut = (inc @ scipy.sparse.diags(np.r_[0.0, np.ones(len(f) - 1)])).tocsr()
+    cut.sort_indices()  # each row's faces ascending, as face_incidence makes them
+    corners = np.unique(f[0])
+    for got, full in ((vertex_normals(v[1], f, incidence=cut), vertex_normals(v[1], f)),
+                      (refine.vertex_normals(v[2], f, cut), refine.vertex_normals(v[2], f))):
+        changed = np.flatnonzero(np.any(got != full, axis=1))
+        assert set(changed) <= set(corners) and len(changed) > 0

@@ -207,6 +207,9 @@ class TrackParams:
             raise ValueError(f"init_lookahead_gain must be in (0, 1], got {self.init_lookahead_gain}")
 
 
+VISIBILITY_KEYS = ("visible_ids", "visible_key")  # what _state keeps of a fit's visibility; only its own fit's
+
+
 def visibility_key(pose, betas, trans) -> np.ndarray:
     """(16,) uint8: a digest of the exact float64 bytes of pose (72,), betas (10,) and
     trans (3,), naming the posed body a state's ``visible_ids`` belong to."""
@@ -264,9 +267,13 @@ class _Posed:
         self.model, self.betas = model, betas
         self._memo: dict[tuple[bytes, bytes], tuple[Mesh, np.ndarray]] = {}
 
+    @staticmethod
+    def _key(pose, trans) -> tuple[bytes, bytes]:
+        return np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes()
+
     def __call__(self, pose, trans) -> tuple[Mesh, np.ndarray]:
         """(the posed body, with vertex normals; (V,) int64 ids of its vertices the camera sees)."""
-        key = (np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes())
+        key = self._key(pose, trans)
         if key not in self._memo:
             body, _ = posed_mesh(self.model, pose, self.betas, trans)
             self._memo[key] = (body, visible_ids(body))
@@ -276,7 +283,7 @@ class _Posed:
         """Take ``ids`` as the visible vertex ids of the body at (pose, translation), with this
         shape: the result of :func:`visible_ids` on it, computed before (a state's
         ``visible_ids``; the caller checks its ``visible_key``)."""
-        key = (np.asarray(pose, np.float64).tobytes(), np.asarray(trans, np.float64).tobytes())
+        key = self._key(pose, trans)
         if key not in self._memo:
             body, _ = posed_mesh(self.model, pose, self.betas, trans)
             self._memo[key] = (body, np.asarray(ids, np.int64))

@@ -16,7 +16,7 @@ In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backw
 the backward pass: a chain reading its own ``@next``, so the runner runs it from the
 slice's last frame to its first, after the forward ``track`` chain. Its move from the
 next frame onto this one is ``align``'s forward alignment turned round
-(:func:`inverted_alignment`), so its step is the chain's ``track_frame`` alone, about 0.4 s
+(:func:`inverted_alignment`), so its step is the chain's ``track_frame`` alone, about 0.35 s
 CPU per frame. It is on by default (``--set track_back.enabled=false`` turns it off);
 ``smooth`` fuses the two (:func:`fuse_passes`, with :func:`pass_weights`) before it smooths.
 ``bench/track.py`` measures it (both passes by default; docs/tracking.md, "Forward and
@@ -36,7 +36,7 @@ from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.body.names import N_JOINTS
 from stages.track.bodyfit import nearest_within
-from stages.track.chain import TrackParams, track_frame
+from stages.track.chain import VISIBILITY_KEYS, TrackParams, track_frame
 from stages.track.freespace import depth_view
 from stages.track.rig import Rig
 
@@ -83,7 +83,7 @@ def fuse_passes(forward: list[dict], backward: list[dict], weight: float | np.nd
     trans = ((1.0 - w)[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in forward])
              + w[:, None] * np.stack([np.asarray(s["trans"], np.float64) for s in backward]))
     # joints and the visible vertex ids belong to the forward pass's pose, not the fused one
-    return [{**{k: v for k, v in s.items() if k not in ("joints", "visible_ids", "visible_key")},
+    return [{**{k: v for k, v in s.items() if k != "joints" and k not in VISIBILITY_KEYS},
              "pose": poses[i], "trans": trans[i],
              "flagged": np.asarray(bool(lost_f[i] and lost_b[i]))} for i, s in enumerate(forward)]
 

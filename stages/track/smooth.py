@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
 from stages.track.bodyfit import posed_mesh
+from stages.track.chain import VISIBILITY_KEYS
 from stages.track.passes import fuse_passes, pass_weights
 
 
@@ -121,9 +122,6 @@ def smooth_states(states: list[dict], params: SmoothParams = SmoothParams()) -> 
     return out
 
 
-CHAIN_ONLY = ("visible_ids", "visible_key")  # a tracked state's, for the chain's next step (chain._state)
-
-
 def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None) -> dict:
     """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
 
@@ -132,7 +130,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     With a backward pass the two are fused first (:func:`stages.track.passes.fuse_passes`,
     with :func:`stages.track.passes.pass_weights`' weights), then smoothed; without, the
     forward pass is smoothed as it is. Each state then carries ``backward_weight`` () (NaN
-    without a backward pass), and no longer the chain's ``visible_ids`` (``CHAIN_ONLY``).
+    without a backward pass), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
@@ -144,7 +142,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
         state = fuse_passes(state, back, w)
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
-    states = [{k: v for k, v in s.items() if k not in CHAIN_ONLY} for s in smooth_states(state, params)]
+    states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
     bodies = []
     for t, s in enumerate(states):
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
