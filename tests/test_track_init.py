@@ -351,17 +351,22 @@ def test_sub_body_score_of_a_batch_equals_pose_by_pose(default_model_arrays):
     pose, trans = place(bm, arms_pose(bm, 60.0), r_cam_from_model(0.0), pts.mean(axis=0))
     cand = limb_candidates(bm, pose, np.zeros(10), LIMBS[0], load_joint_limits())[::7]
     sub, camera = make_sub_body(bm, SCORE_VERTICES), Camera.from_meta(seq["meta"]["camera"])
-    score = _SubBodyScore(bm, pts, sub, camera)
+    # the image cut below the hips too: parts of the body fall outside it
+    cut = Camera.from_meta({**seq["meta"]["camera"], "height": int(round(camera.cy)) + 20})
 
-    def alone(p):  # the score's definition, pose by pose
+    def alone(p, cam):  # the score's definition, pose by pose
         v = bm.forward(p, np.zeros(10), trans, vertex_ids=sub.ids).vertices[0]
         vis = v[visible_vertex_mask(v, sub.faces, vertex_normals(v, sub.faces))]
-        seen = vis[in_view(camera, vis)]
+        seen = vis[in_view(cam, vis)]
         return fit_residual(pts, vis) + np.minimum(KDTree(pts).query(seen, k=1)[0], 0.5).mean()
 
     turned = np.repeat(pose[None], 4, axis=0)  # the root turned: every vertex moves, nothing in common
     turned[:, 1] += np.deg2rad([0.0, 5.0, 10.0, 15.0])
-    for poses in (cand, turned):
-        batch = score(poses, np.zeros(10), trans)
-        assert len(set(batch.tolist())) > 1
-        assert np.array_equal(batch, [alone(p) for p in poses])
+    for cam in (camera, cut):
+        score = _SubBodyScore(bm, pts, sub, cam)
+        for poses in (cand, turned):
+            batch = score(poses, np.zeros(10), trans)
+            assert len(set(batch.tolist())) > 1
+            assert np.array_equal(batch, [alone(p, cam) for p in poses])
+    assert not np.array_equal(_SubBodyScore(bm, pts, sub, cut)(cand, np.zeros(10), trans),
+                              _SubBodyScore(bm, pts, sub, camera)(cand, np.zeros(10), trans))

@@ -51,6 +51,40 @@ def test_batched_visibility_with_nothing_or_everything_moving():
     assert np.array_equal(masks, np.stack([visible_vertex_mask(p, f, vertex_normals(p, f)) for p in moved]))
 
 
+def test_batched_visibility_casts_only_the_rays_a_moving_part_can_block():
+    """The moving faces are cast against only the rays that can meet them before their
+    vertex (image box, depth): the same masks as pose by pose, with the part in front,
+    behind, beside and straddling the camera plane."""
+    from stages.track.meshops import _rays_that_may_hit
+
+    rng = np.random.default_rng(2)
+    v, f, n_big = two_spheres(rng, 6)
+    at = np.array([[0.0, 0.0, 1.5], [0.0, 0.0, 2.6], [0.6, 0.0, 2.0], [0.2, 0.1, 1.2], [0.0, 0.0, 0.05],
+                   [-0.1, 0.05, 1.9]])
+    v = v.copy()
+    small = v[:, n_big:] - v[:, n_big:].mean(axis=1, keepdims=True)
+    v[:, n_big:] = small + at[:, None]  # pose 4's small sphere straddles z = 0
+    normals = vertex_normals_batch(v, f)
+    masks = visible_vertex_masks(v, f, normals)
+    assert np.array_equal(masks, np.stack([visible_vertex_mask(p, f, n) for p, n in zip(v, normals)]))
+    assert masks[1, :n_big].sum() == masks[2, :n_big].sum()  # behind or beside: the big sphere all seen
+    assert masks[0, :n_big].sum() < masks[1, :n_big].sum()   # in front: some of it hidden
+
+    dist = np.linalg.norm(v, axis=2)
+    direction = (v / dist[..., None]).astype(np.float32)
+    ask = np.ones(len(v[0]), bool)
+    corners = v[:, n_big:]
+    behind = _rays_that_may_hit(corners[1], direction[1], dist[1] - 0.01, ask)
+    assert np.all(dist[1, behind] - 0.01 > corners[1][:, 2].min() - 1e-6)  # only rays reaching past it
+    assert n_big > len(np.setdiff1d(behind, np.arange(n_big, len(ask))))  # most of the big sphere skipped
+    front = _rays_that_may_hit(corners[0], direction[0], dist[0] - 0.01, ask)
+    uv = direction[0, front, :2] / direction[0, front, 2:]
+    box = corners[0][:, :2] / corners[0][:, 2:]
+    assert np.all((uv >= box.min(0) - 1e-4) & (uv <= box.max(0) + 1e-4))  # only rays through its image box
+    assert 0 < len(front) < len(ask)
+    assert np.array_equal(_rays_that_may_hit(corners[4], direction[4], dist[4] - 0.01, ask), np.arange(len(ask)))
+
+
 def test_vertex_normals_of_a_sphere_point_outwards_and_a_lone_vertex_at_the_camera():
     m = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
     centre = np.array([0.1, -0.05, 2.0])

@@ -200,9 +200,16 @@ class _SubBodyScore:
 
     def __call__(self, poses: np.ndarray, betas: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(K,) metres: mean distance of the points to the visible sub-body plus that of the
-        visible sub-body to the points (each capped at 0.5 m), for (K, 72) poses."""
+        visible sub-body to the points (each capped at 0.5 m), for (K, 72) poses.
+
+        The poses of a batch differ in a few joints, so what does not depend on the pose is
+        computed once per batch: the vertices every pose puts in the same place and shows
+        (``common``) are queried once, and a pose's other visible vertices are asked only
+        for the points that may lie nearer to them than to the common ones (their bounding
+        box says which). The same figures, bit for bit, as pose by pose."""
         poses = np.asarray(poses, np.float64).reshape(-1, 72)
         out = np.full(len(poses), np.inf)
+        n = len(self.sub.ids)
         for start in range(0, len(poses), SCORE_BATCH):  # posed in batches: bounded memory
             verts = self.model.forward(poses[start:start + SCORE_BATCH], betas, trans, vertex_ids=self.sub.ids).vertices
             masks = visible_vertex_masks(verts, self.sub.faces, vertex_normals_batch(verts, self.sub.faces))
@@ -212,17 +219,35 @@ class _SubBodyScore:
             common = np.all(verts == verts[:1], axis=(0, 2)) & masks.all(axis=0)
             to_common = (KDTree(verts[0][common]).query(self.points, k=1)[0] if common.any()
                          else np.full(len(self.points), np.inf))
+            to_common = np.minimum(to_common, FIT_CAP_M)
+            # the visible vertices to the points (two_sided_residual's back term), per vertex
+            back_d, seen_v = np.empty(n), np.ones(n, bool)
+            back_d[common] = self.tree.query(verts[0][common], k=1)[0]
+            if self.camera is not None:
+                seen_v[common] = in_view(self.camera, verts[0][common])
             for k, (v, mask) in enumerate(zip(verts, masks), start):
-                vis = v[mask]
-                if not len(vis):
+                if not mask.any():
                     continue
-                seen = vis if self.camera is None else vis[in_view(self.camera, vis)]  # two_sided_residual
-                back = float(np.minimum(self.tree.query(seen, k=1)[0], FIT_CAP_M).mean()) if len(seen) else FIT_CAP_M
                 extra = mask & ~common
+                if extra.any():
+                    ve = v[extra]
+                    back_d[extra] = self.tree.query(ve, k=1)[0]
+                    if self.camera is not None:
+                        seen_v[extra] = in_view(self.camera, ve)
+                seen = mask & seen_v  # in index order, as vis[in_view(camera, vis)] takes them
+                back = float(np.minimum(back_d[seen], FIT_CAP_M).mean()) if seen.any() else FIT_CAP_M
                 d = to_common
                 if extra.any():
-                    d = np.minimum(d, KDTree(v[extra]).query(self.points, k=1, distance_upper_bound=FIT_CAP_M)[0])
-                out[k] = float(np.mean(np.minimum(d, FIT_CAP_M))) + back  # fit_residual(self.points, vis)
+                    # a point no nearer to the extra vertices' box than to a common vertex
+                    # (or than the cap) keeps its distance
+                    lo, hi = ve.min(axis=0), ve.max(axis=0)
+                    gap = np.linalg.norm(np.maximum(np.maximum(lo - self.points, self.points - hi), 0.0), axis=1)
+                    ask = np.flatnonzero(gap < to_common + 1e-9)  # 1e-9: rounding
+                    if len(ask):
+                        d = to_common.copy()
+                        d[ask] = np.minimum(d[ask], KDTree(ve).query(self.points[ask], k=1,
+                                                                     distance_upper_bound=FIT_CAP_M)[0])
+                out[k] = float(np.mean(d)) + back  # fit_residual(self.points, vis)
         return out
 
 

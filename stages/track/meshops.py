@@ -131,6 +131,37 @@ def _first_hits(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray)
     return scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
 
 
+def _rays_that_may_hit(corners: np.ndarray, direction: np.ndarray, reach: np.ndarray, ask: np.ndarray,
+                       margin: float = 1e-4) -> np.ndarray:
+    """Ids of the asked rays that can meet a triangle with these corners before their reach.
+
+    A triangle wholly in front of the camera (every corner at z > 0) projects into the
+    convex hull of its corners' image points x/z, y/z, so a ray whose image point lies
+    outside the box around all corners' points (widened by ``margin``, in normalised image
+    units) misses it; every point of such a triangle lies at a ray length of at least the
+    corners' least z, so a ray whose vertex is no farther than that (``reach``, the
+    vertex's distance less the occlusion tolerance) cannot be occluded by it. A ray left
+    out would find no hit that changes its vertex's visibility. Corners at z <= 0: every
+    asked ray.
+
+    corners : (C, 3) float, metres, camera frame; direction : (N, 3) float32 unit rays;
+    reach : (N,) float, metres; ask : (N,) bool. Returns (R,) int64 ray ids, ascending.
+    """
+    ii = np.flatnonzero(ask)
+    z = corners[:, 2]
+    if not len(ii) or not len(corners) or z.min() <= 0.0:
+        return ii
+    ii = ii[reach[ii] > z.min() - 1e-6]  # 1e-6: the scene's float32 corners
+    uv = corners[:, :2] / z[:, None]
+    lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
+    d = direction[ii].astype(np.float64)
+    ahead = d[:, 2] > 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        duv = d[:, :2] / d[:, 2:3]
+    inside = np.all((duv >= lo) & (duv <= hi), axis=1)
+    return ii[~ahead | inside]
+
+
 def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
                          occlusion_tol_m: float = 0.01) -> np.ndarray:
     """:func:`visible_vertex_mask` of K poses of one mesh at once.
@@ -140,7 +171,9 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     hits on two sets of faces, so the faces whose vertices do not move over the batch are
     put in one ray-casting scene, built once, and only the faces that move in a scene per
     pose: the same test as :func:`visible_vertex_mask` pose by pose, with most of its
-    cost (building the scene) paid once.
+    cost paid once. A vertex that does not move is cast against the still faces once for
+    all poses, and the moving faces only against the rays that can meet them before
+    their vertex (:func:`_rays_that_may_hit`): the same masks, bit for bit.
 
     Parameters
     ----------
@@ -170,12 +203,17 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     still_faces = still[f].all(axis=1)
     t_hit = np.full((K, N), np.inf, np.float32)
     if still_faces.any():  # the faces that do not move: one scene, all poses' rays in one cast
-        kk, ii = np.nonzero(ask)
-        t_hit[kk, ii] = _first_hits(v32[0], f[still_faces], direction[kk, ii])
+        # a still vertex's ray is the same in every pose: cast once, not once per pose
+        once = np.flatnonzero(ask.any(axis=0) & still)
+        kk, ii = np.nonzero(ask & ~still)
+        hits = _first_hits(v32[0], f[still_faces], np.concatenate([direction[0, once], direction[kk, ii]]))
+        t_hit[:, once] = hits[:len(once)]
+        t_hit[kk, ii] = hits[len(once):]
     if not still_faces.all():
         moving = f[~still_faces]
+        corners = np.unique(moving)
         for k in range(K):
-            ii = np.flatnonzero(ask[k])
+            ii = _rays_that_may_hit(v[k, corners], direction[k], dist[k] - occlusion_tol_m, ask[k])
             if len(ii):
                 t_hit[k, ii] = np.minimum(t_hit[k, ii], _first_hits(v32[k], moving, direction[k, ii]))
     return ask & (t_hit >= dist - occlusion_tol_m)
