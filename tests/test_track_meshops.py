@@ -75,7 +75,7 @@ def test_batched_visibility_casts_only_the_rays_a_moving_part_can_block():
     ask = np.ones(len(v[0]), bool)
     corners = v[:, n_big:]
     behind = _rays_that_may_hit(corners[1], direction[1], dist[1] - 0.01, ask)
-    assert np.all(dist[1, behind] - 0.01 > corners[1][:, 2].min() - 1e-6)  # only rays reaching past it
+    assert np.all(dist[1, behind] - 0.01 > corners[1][:, 2].min() - 1e-5)  # only rays reaching past it
     assert n_big > len(np.setdiff1d(behind, np.arange(n_big, len(ask))))  # most of the big sphere skipped
     front = _rays_that_may_hit(corners[0], direction[0], dist[0] - 0.01, ask)
     uv = direction[0, front, :2] / direction[0, front, 2:]

@@ -151,7 +151,7 @@ def _rays_that_may_hit(corners: np.ndarray, direction: np.ndarray, reach: np.nda
     z = corners[:, 2]
     if not len(ii) or not len(corners) or z.min() <= 0.0:
         return ii
-    ii = ii[reach[ii] > z.min() - 1e-6]  # 1e-6: the scene's float32 corners
+    ii = ii[reach[ii] > z.min() - 1e-5]  # 1e-5: the float32 scene and its hit distances
     uv = corners[:, :2] / z[:, None]
     lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
     d = direction[ii].astype(np.float64)
