@@ -19,6 +19,11 @@ when its mean joint error is over 60 mm.
 
     nice -n 5 .venv/bin/python bench/init.py [--starts kick arm_raise ...]
     nice -n 5 .venv/bin/python bench/init.py --headings   # the A-pose start at 12 headings
+    nice -n 5 .venv/bin/python bench/init.py --score --starts a_pose pdance_front   # the limb search's score alone
+
+``--score`` times only the limb search's sub-body score (``init._SubBodyScore``): every
+limb's fine candidates (``init.limb_candidates``) around the start's first finalist, CPU
+per scored pose, the median of 5 repeats.
 """
 
 from __future__ import annotations
@@ -41,11 +46,14 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 import track as bench_track  # noqa: E402
+from stages.body.limits import load_joint_limits  # noqa: E402
 from stages.body.model import BodyModel, facing  # noqa: E402
 from stages.evaluate.metrics import sequence_hausdorff  # noqa: E402
+from stages.seq.camera import Camera  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
-from stages.track.bodyfit import posed_mesh  # noqa: E402
+from stages.track import init as track_init  # noqa: E402
+from stages.track.bodyfit import make_sub_body, posed_mesh  # noqa: E402
 from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
@@ -97,11 +105,39 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
     return out
 
 
+def score_report(bm: BodyModel, model: dict, table: dict, names: list[str], tri_params: TriangulateParams,
+                 repeats: int = 5) -> None:
+    """Print, per start, the limb search's sub-body score's CPU per pose (median of ``repeats``)."""
+    limits = load_joint_limits()
+    sub = make_sub_body(bm, track_init.SCORE_VERTICES)
+    print(f"{'start':14s} {'poses':>6s} {'ms/pose':>8s}  (sub-body score, median of {repeats})")
+    for name in names:
+        params, k = table[name]
+        seq = synth_run(params, model=model, sequence=name) if params is not None else \
+            bench_track.synthesise(name, 1, model)
+        if seq is None:
+            continue
+        pts = np.asarray(tri_run(tri_params, depth=seq["depth"][k], meta=seq["meta"])["mesh_sub"].vertices, np.float64)
+        pose, betas, trans = track_init.automatic_finalists(bm, pts, refine_iters=2)[0]
+        score = track_init._SubBodyScore(bm, pts, sub, Camera.from_meta(seq["meta"]["camera"]))
+        cands = [track_init.limb_candidates(bm, pose, betas, limb, limits, fine=True) for limb in track_init.LIMBS]
+        n = sum(len(c) for c in cands)
+        cpus = []
+        for _ in range(repeats):
+            c0 = time.process_time()
+            for c in cands:
+                score(c, betas, trans)
+            cpus.append(time.process_time() - c0)
+        print(f"{name:14s} {n:6d} {1e3 * np.median(cpus) / n:8.3f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--starts", nargs="+", default=None, help="names (default: all)")
     ap.add_argument("--headings", action="store_true",
                     help="instead: the demo's first frame (A pose) at 12 headings, 30 degrees apart")
+    ap.add_argument("--score", action="store_true",
+                    help="instead: CPU per pose of the limb search's sub-body score on each start")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. free_space_init_weight=0 (values parsed as Python literals)")
     ap.add_argument("--triangulate-set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -118,6 +154,9 @@ def main() -> None:
                  for d in range(0, 360, 30)}
     names = args.starts or list(table)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
+    if args.score:
+        score_report(bm, model, table, names, tri_params)
+        return
     if overrides:
         print(f"TrackParams overrides: {overrides}")
     if args.triangulate_set:

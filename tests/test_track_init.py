@@ -313,7 +313,6 @@ def test_automatic_init_of_a_subject_cut_off_by_the_image(default_model_arrays):
     """Standing 1.3 m from the camera, feet and the top of the head out of the image: the
     start compared its fits with the cut-off parts counted as missed and chose the fit
     turned away (mean joint error about 390 mm)."""
-    bm = BodyModel.from_arrays(default_model_arrays)
     seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, distance_m=1.3), model=default_model_arrays,
                     sequence="t")
     tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
@@ -362,11 +361,13 @@ def test_sub_body_score_of_a_batch_equals_pose_by_pose(default_model_arrays):
 
     turned = np.repeat(pose[None], 4, axis=0)  # the root turned: every vertex moves, nothing in common
     turned[:, 1] += np.deg2rad([0.0, 5.0, 10.0, 15.0])
+    of_cand = []
     for cam in (camera, cut):
         score = _SubBodyScore(bm, pts, sub, cam)
         for poses in (cand, turned):
             batch = score(poses, np.zeros(10), trans)
             assert len(set(batch.tolist())) > 1
             assert np.array_equal(batch, [alone(p, cam) for p in poses])
-    assert not np.array_equal(_SubBodyScore(bm, pts, sub, cut)(cand, np.zeros(10), trans),
-                              _SubBodyScore(bm, pts, sub, camera)(cand, np.zeros(10), trans))
+            if poses is cand:
+                of_cand.append(batch)
+    assert not np.array_equal(*of_cand)  # the cut image leaves parts out: other scores
