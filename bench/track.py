@@ -230,7 +230,10 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
     frames' meshes, clouds, alignments and depth images (``@head:6``), so those frames'
     triangulate, sihks and align run before it; each frame's time counts its own steps.
     ``start``: the state of the first frame of ``order``, taken as it is (no
-    initialisation; a backward pass starts from the forward pass's last state).
+    initialisation; a backward pass starts from the forward pass's last state). The
+    returned states keep pose, betas, trans, joints, flagged and residual_m, except the
+    last, which is the chain's whole state (its velocity, visible vertices and residual
+    history: what a backward pass starts from).
     ``alignments``: a dict, filled with each frame's ``align`` result {frame: aligned} when
     ``order`` is time order; for a backward pass (``order`` reversed), the forward pass's,
     turned round as the pipeline's ``track_back`` does (:func:`inverted_alignment`):
@@ -303,6 +306,11 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))
+    if states and prev is not None:
+        # the last frame's state whole: a backward pass starts from it (backward_start), as
+        # the pipeline's track_back gets the forward pass's whole state, velocity included
+        # (the others keep only what the figures and the smoothing read)
+        states[-1] = dict(prev)
     return states, bodies
 
 
