@@ -105,6 +105,17 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
     return out
 
 
+def start_frame(table: dict, name: str, model: dict, tri_params: TriangulateParams) -> tuple[dict, int, dict] | None:
+    """Start ``name`` of ``table`` (:func:`starts`): (its synthesised sequence, the frame
+    index, that frame's triangulate result), or None when its mesh sequence is absent."""
+    params, k = table[name]
+    seq = synth_run(params, model=model, sequence=name) if params is not None else \
+        bench_track.synthesise(name, 1, model)
+    if seq is None:
+        return None
+    return seq, k, tri_run(tri_params, depth=seq["depth"][k], meta=seq["meta"])
+
+
 def score_report(bm: BodyModel, model: dict, table: dict, names: list[str], tri_params: TriangulateParams,
                  repeats: int = 5) -> None:
     """Print, per start, the limb search's sub-body score's CPU per pose (median of ``repeats``)."""
@@ -112,12 +123,11 @@ def score_report(bm: BodyModel, model: dict, table: dict, names: list[str], tri_
     sub = make_sub_body(bm, track_init.SCORE_VERTICES)
     print(f"{'start':14s} {'poses':>6s} {'ms/pose':>8s}  (sub-body score, median of {repeats})")
     for name in names:
-        params, k = table[name]
-        seq = synth_run(params, model=model, sequence=name) if params is not None else \
-            bench_track.synthesise(name, 1, model)
-        if seq is None:
+        frame = start_frame(table, name, model, tri_params)
+        if frame is None:
             continue
-        pts = np.asarray(tri_run(tri_params, depth=seq["depth"][k], meta=seq["meta"])["mesh_sub"].vertices, np.float64)
+        seq, k, tri = frame
+        pts = np.asarray(tri["mesh_sub"].vertices, np.float64)
         pose, betas, trans = track_init.automatic_finalists(bm, pts, refine_iters=2)[0]
         score = track_init._SubBodyScore(bm, pts, sub, Camera.from_meta(seq["meta"]["camera"]))
         cands = [track_init.limb_candidates(bm, pose, betas, limb, limits, fine=True) for limb in track_init.LIMBS]
@@ -164,12 +174,10 @@ def main() -> None:
     print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s}")
     errors, cpus = [], []
     for name in names:
-        params, k = table[name]
-        seq = synth_run(params, model=model, sequence=name) if params is not None else \
-            bench_track.synthesise(name, 1, model)
-        if seq is None:
+        frame = start_frame(table, name, model, tri_params)
+        if frame is None:
             continue
-        tri = tri_run(tri_params, depth=seq["depth"][k], meta=seq["meta"])
+        seq, k, tri = frame
         c0 = time.process_time()
         view = (depth_view(tri["depth"]["depth_mm"], seq["meta"]["camera"])
                 if track_params.free_space_init_weight > 0 else None)

@@ -91,6 +91,8 @@ from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: 
 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
+# what track_sequence keeps of each frame's state (the last frame's is kept whole)
+KEPT_KEYS = ("pose", "betas", "trans", "joints", "flagged", "residual_m")
 
 # Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
 # frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to the camera's
@@ -283,7 +285,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             heads = {}
             if i == 0 and start is not None:
                 prev = start
-                states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
+                states.append({k: prev[k] for k in KEPT_KEYS})
                 if keep_bodies:
                     bodies.append(np.asarray(BodyModel.from_arrays(model).forward(
                         prev["pose"], prev["betas"], prev["trans"]).vertices[0], np.float64))
@@ -303,7 +305,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             prev = out["state"]
             for j in [j for j in prep if j < i]:  # frame i+1 needs frame i's results only
                 del prep[j], spent[j]
-            states.append({k: prev[k] for k in ("pose", "betas", "trans", "joints", "flagged", "residual_m")})
+            states.append({k: prev[k] for k in KEPT_KEYS})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))
     if states and prev is not None:
