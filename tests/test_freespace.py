@@ -10,7 +10,8 @@ from stages.body.toy import make_toy_model
 from stages.seq.camera import Camera
 from stages.seq.render import depth_to_mm, render_depth
 from stages.track.freespace import depth_view, free_space_targets
-from stages.track.refine import FreeSpace, RefineParams, energy_and_gradient, make_pairs, refine, residuals_and_jacobian
+from stages.track.refine import (FreeSpace, RefineParams, energy_and_gradient, make_pairs, normal_system, refine,
+                                 residuals_and_jacobian)
 
 CAM = Camera(width=64, height=48, fx=50.0, fy=50.0, cx=32.0, cy=24.0)
 
@@ -150,6 +151,11 @@ def test_gradient_with_free_space_pairs(toy):
     r, J = residuals_and_jacobian(theta, toy, pairs, limits, None, params)
     np.testing.assert_allclose(r @ r, e, rtol=1e-12)
     np.testing.assert_allclose(2 * J.T @ r, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+    # the Gauss-Newton system formed without the Jacobian (E1 grouped per vertex, E4 per pair)
+    A, g2, e2 = normal_system(theta, toy, pairs, limits, None, params)
+    np.testing.assert_allclose(A, J.T @ J, rtol=1e-9, atol=1e-10 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(2 * g2, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+    np.testing.assert_allclose(e2, e, rtol=1e-10)
 
 
 def _arm_cut(toy, pose, betas, trans, pts, margin_m=0.0):

@@ -8,7 +8,7 @@ import pytest
 from stages.body.limits import load_joint_limits
 from stages.body.model import BodyModel
 from stages.body.toy import make_toy_model
-from stages.track.refine import (Pairs, RefineParams, energy_and_gradient, make_pairs, refine,
+from stages.track.refine import (Pairs, RefineParams, energy_and_gradient, make_pairs, normal_system, refine,
                                  residuals_and_jacobian)
 
 
@@ -55,6 +55,36 @@ def test_gradient_matches_central_differences(toy, limits, tangential, temporal,
     r, J = residuals_and_jacobian(theta, toy, pairs, limits, prev, params)  # same energy as squares
     np.testing.assert_allclose(r @ r, e, rtol=1e-12)
     np.testing.assert_allclose(2 * J.T @ r, g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+
+
+def _assert_same_system(system, r, J):
+    """normal_system's (A, g, E) against the multiplied-out residuals and Jacobian."""
+    A, g, e = system
+    np.testing.assert_allclose(A, J.T @ J, rtol=1e-9, atol=1e-10 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-9, atol=1e-10 * np.abs(J.T @ r).max())
+    np.testing.assert_allclose(e, r @ r, rtol=1e-10)
+
+
+@pytest.mark.parametrize("tangential,temporal,prior", [(1.0, (), ()),
+                                                       (0.3, tuple(np.linspace(1.0, 30.0, 24)), tuple(np.linspace(0.0, 5.0, 24)))])
+def test_normal_system_equals_the_multiplied_out_jacobian(toy, limits, tangential, temporal, prior):
+    """E1's pairs grouped per vertex give the J^T J, J^T r and E of one row per pair, with
+    every term on (a limit violated, the temporal term, the pose prior)."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 1)
+    theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
+    theta[5] += 1.0
+    prev = pose + rng.normal(size=72) * 0.1
+    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior)
+    pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
+    assert len(pairs.points) > 1.5 * len(pairs.vertex_ids)  # vertices with several pairs: the grouping matters
+    _assert_same_system(normal_system(theta, toy, pairs, limits, prev, params),
+                        *residuals_and_jacobian(theta, toy, pairs, limits, prev, params))
+    # pairs a caller made with a normal per point (not per vertex) are summed one by one
+    odd = Pairs(pairs.vertex_ids, pairs.slot, pairs.points,
+                pairs.normals + rng.normal(size=pairs.normals.shape) * 0.3)
+    odd = Pairs(odd.vertex_ids, odd.slot, odd.points, odd.normals / np.linalg.norm(odd.normals, axis=1)[:, None])
+    _assert_same_system(normal_system(theta, toy, odd, limits, prev, params),
+                        *residuals_and_jacobian(theta, toy, odd, limits, prev, params))
 
 
 @pytest.mark.parametrize("method,max_iter,tol_m", [("lbfgsb", 60, 0.012), ("least_squares", 10, 0.012),

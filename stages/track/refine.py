@@ -40,10 +40,12 @@ finite differences) by one of:
   runs ``max_iter`` iterations with them fixed.
 - ``least_squares``: scipy's trust-region least squares with the exact residual Jacobian,
   same outer loop.
-- ``gauss_newton``: Levenberg-Marquardt on the exact residual Jacobian with the pairs
-  recomputed at every accepted step (ICP style), ``max_iter`` accepted steps. No library
-  optimiser can re-pair inside its loop, and re-pairing is what makes the data term
-  converge in a few steps; the 85 x 85 normal equations cost nothing next to the Jacobian.
+- ``gauss_newton``: Levenberg-Marquardt on the exact Gauss-Newton normal equations with the
+  pairs recomputed at every accepted step (ICP style), ``max_iter`` accepted steps. No
+  library optimiser can re-pair inside its loop, and re-pairing is what makes the data term
+  converge in a few steps. The 85 x 85 system is formed without the Jacobian
+  (:func:`normal_system`: E1's pairs grouped per model vertex, through
+  ``BodyModel.normal_equations``).
 
 All geometry in the camera frame, metres.
 """
@@ -268,12 +270,15 @@ def _solve_least_squares(theta, free, model, pairs, lim, pose_prev, params):
     return full(res.x), float(2.0 * res.cost)
 
 
-def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
-    """E(Theta) for fixed pairs from a forward pass only (no Jacobian)."""
+def _energy(theta, model, pairs, lim, pose_prev, params, vertices: np.ndarray | None = None) -> float:
+    """E(Theta) for fixed pairs from a forward pass only (no Jacobian); ``vertices``: the
+    model's (V, 3) posed vertices at ``theta`` when the caller has them (not posed again)."""
     pose, betas = theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS]
     e = 0.0
     if len(pairs.points):
-        v = model.forward(pose, betas, theta[N_POSE + N_BETAS:]).vertices[0][pairs.vertex_ids[pairs.slot]]
+        if vertices is None:
+            vertices = model.forward(pose, betas, theta[N_POSE + N_BETAS:]).vertices[0]
+        v = vertices[pairs.vertex_ids[pairs.slot]]
         diff = v - pairs.points
         wd = _weighted(diff, pairs.normals, params.tangential_weight)
         if pairs.weights is not None:
@@ -290,22 +295,108 @@ def _energy(theta, model, pairs, lim, pose_prev, params) -> float:
     return e
 
 
-def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params, fs=None):
+def normal_system(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
+                  pose_prev: np.ndarray | None, params: RefineParams) -> tuple[np.ndarray, np.ndarray, float]:
+    """The Gauss-Newton system of E for fixed pairs, without forming the Jacobian.
+
+    Returns (J^T J (85, 85), J^T r (85,), E) for the r and J of
+    :func:`residuals_and_jacobian` (E = r @ r; the same values up to rounding). E1's pairs
+    of one model vertex share its normal, so their terms sum to the term of their weighted
+    mean target times their total weight (plus a constant, the spread of the targets, which
+    changes neither the gradient nor the Hessian): one row per vertex instead of one per
+    point. E4's pairs enter as they are. The rows go through
+    :meth:`BodyModel.normal_equations`; the priors' terms are diagonal and added directly.
+    E itself is summed over the pairs, as :func:`_energy` sums it.
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    pose, betas, trans = theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]
+    A = np.zeros((N_THETA, N_THETA))
+    g = np.zeros(N_THETA)
+    e = 0.0
+    n = len(pairs.points)
+    if n:
+        c = params.alpha / pairs.norm
+        wt = params.tangential_weight
+        planar = pairs.normals is not None and wt != 1.0
+        n_data = n if pairs.n_data is None else pairs.n_data
+        w = np.ones(n) if pairs.weights is None else np.asarray(pairs.weights, np.float64)
+        # E1's groups: the pairs of one model vertex, which share its normal ...
+        group, group_vertex = pairs.slot[:n_data], pairs.vertex_ids
+        per_vertex = None
+        if planar:
+            per_vertex = np.zeros((len(group_vertex), 3))
+            per_vertex[group] = pairs.normals[:n_data]
+            if not np.array_equal(per_vertex[group], pairs.normals[:n_data]):
+                # ... unless the caller made the pairs otherwise: then each pair is its own group
+                group, group_vertex = np.arange(n_data), pairs.vertex_ids[pairs.slot[:n_data]]
+                per_vertex = pairs.normals[:n_data]
+        k = len(group_vertex)
+        total = np.bincount(group, w[:n_data], minlength=k)
+        grouped = np.flatnonzero(total > 0)
+        pts = pairs.points[:n_data]
+        mean = np.stack([np.bincount(group, w[:n_data] * pts[:, i], minlength=k)[grouped] for i in range(3)],
+                        axis=1) / total[grouped, None]
+        rows = [group_vertex[grouped], pairs.vertex_ids[pairs.slot[n_data:]]]
+        targets = [mean, pairs.points[n_data:]]
+        h = np.concatenate([c * total[grouped], c * w[n_data:]])
+        normals = normal_weights = None
+        if planar:
+            normals = np.concatenate([per_vertex[grouped], pairs.normals[n_data:]])
+            normal_weights = (1.0 - wt) * h
+            h = wt * h
+        ne = model.normal_equations(pose, betas, trans, np.concatenate(rows), np.concatenate(targets), h,
+                                    normals=normals, normal_weights=normal_weights)
+        A += ne.JtHJ
+        g += ne.JtHr
+        posed = np.zeros((k, 3))
+        posed[grouped] = ne.vertex_positions[:len(grouped)]
+        diff = np.concatenate([posed[group], ne.vertex_positions[len(grouped):]]) - pairs.points
+        wd = _weighted(diff, pairs.normals, wt)
+        if pairs.weights is not None:
+            wd = wd * pairs.weights[:, None]
+        e += c * float(np.sum(diff * wd))
+    d = np.zeros(N_THETA)  # the priors' Hessian diagonal
+    viol = limits.violation(pose)
+    d[:N_POSE] += params.beta * (viol != 0)
+    g[:N_POSE] += params.beta * viol
+    e += params.beta * float(viol @ viol)
+    if pose_prev is not None:
+        tw = _temporal_weights(params)
+        dp = pose - pose_prev
+        d[:N_POSE] += tw
+        g[:N_POSE] += tw * dp
+        e += float(dp @ (tw * dp))
+    d[N_POSE:N_POSE + N_BETAS] += params.shape_prior
+    g[N_POSE:N_POSE + N_BETAS] += params.shape_prior * betas
+    e += params.shape_prior * float(betas @ betas)
+    wp = _pose_prior_weights(params)
+    if wp is not None:
+        d[:N_POSE] += wp
+        g[:N_POSE] += wp * pose
+        e += float(pose @ (wp * pose))
+    A[np.diag_indices(N_THETA)] += d
+    return A, g, e
+
+
+def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, params, fs=None, pairs=None):
     """Levenberg-Marquardt with re-pairing after each accepted step; returns (theta, energy,
-    pairs, (accepted, rejected) step counts)."""
+    pairs, (accepted, rejected) step counts, the starting energy). ``pairs``: those of
+    ``theta``, when the caller has made them. A candidate step is posed once: its energy
+    and, when it is accepted, its pairs come from the same vertices."""
     lam = params.damping
-    pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
-    r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
-    e = float(r @ r)
+    if pairs is None:
+        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
+    A, g, e = normal_system(theta, model, pairs, lim, pose_prev, params)
+    e_start = e
+    sub = np.ix_(free, free)
     accepted = rejected = 0
     while accepted < params.max_iter and rejected < MAX_REJECTED:
-        Jf = J[:, free]
-        A = Jf.T @ Jf
-        g = Jf.T @ r
+        Af = A[sub]
         step = np.zeros_like(theta)
-        step[free] = -np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(len(A))), g)
+        step[free] = -np.linalg.solve(Af + lam * (np.diag(np.diag(Af)) + 1e-9 * np.eye(len(Af))), g[free])
         cand = theta + step
-        e_new = _energy(cand, model, pairs, lim, pose_prev, params)
+        v_cand = model.forward(cand[:N_POSE], cand[N_POSE:N_POSE + N_BETAS], cand[N_POSE + N_BETAS:]).vertices[0]
+        e_new = _energy(cand, model, pairs, lim, pose_prev, params, vertices=v_cand)
         if e_new >= e:
             rejected += 1
             lam *= 4.0
@@ -315,10 +406,9 @@ def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, 
         accepted += 1
         lam = max(lam / 3.0, 1e-9)
         theta = cand
-        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
-        r, J = residuals_and_jacobian(theta, model, pairs, lim, pose_prev, params)
-        e = float(r @ r)
-    return theta, e, pairs, (accepted, rejected)
+        pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs, vertices=v_cand)
+        A, g, e = normal_system(theta, model, pairs, lim, pose_prev, params)
+    return theta, e, pairs, (accepted, rejected), e_start
 
 
 def _subsample(n: int, k: int) -> np.ndarray:
@@ -355,15 +445,17 @@ class FreeSpace:
 
 
 def make_pairs(model: BodyModel, theta: np.ndarray, points: np.ndarray, candidates: np.ndarray,
-               max_pair_m: float, free_space: FreeSpace | None = None) -> Pairs:
+               max_pair_m: float, free_space: FreeSpace | None = None, vertices: np.ndarray | None = None) -> Pairs:
     """Nearest visible model vertex (among ``candidates``) for every target point, then
     (with ``free_space``) E4's pairs: the tested vertices in seen free space and their targets.
 
     Visible: the posed vertex normal faces the camera at the frame's origin
-    (``dot(n, v) < 0``); self-occlusion is not modelled.
+    (``dot(n, v) < 0``); self-occlusion is not modelled. ``vertices``: the model's (V, 3)
+    posed vertices at ``theta`` when the caller has them (not posed again).
     """
-    out = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:])
-    v = out.vertices[0]
+    if vertices is None:
+        vertices = model.forward(theta[:N_POSE], theta[N_POSE:N_POSE + N_BETAS], theta[N_POSE + N_BETAS:]).vertices[0]
+    v = vertices
     normals = vertex_normals(v, model.faces, model.face_incidence)
     cand = candidates[np.einsum("nc,nc->n", normals[candidates], v[candidates]) < 0]
     if cand.size == 0 or len(points) == 0:
@@ -435,12 +527,13 @@ def refine(model: BodyModel, points: np.ndarray, pose: np.ndarray, betas: np.nda
         fs = FreeSpace(view, ids, params.free_space_weight, params.free_space_tol_m, params.free_space_margin_px,
                        params.free_space_max_m)
     pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
-    e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
-    e_end = e_start
     steps = (0, 0)
     if params.method == "gauss_newton":
-        theta, e_end, pairs, steps = _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev,
-                                                         params, fs)
+        theta, e_end, pairs, steps, e_start = _solve_gauss_newton(theta, free, model, points, candidates, lim,
+                                                                  pose_prev, params, fs, pairs)
+    else:
+        e_start, _ = energy_and_gradient(theta, model, pairs, lim, pose_prev, params)
+        e_end = e_start
     for outer in range(params.n_outer if params.method != "gauss_newton" else 0):
         if outer:
             pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs)
