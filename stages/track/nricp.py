@@ -76,6 +76,7 @@ import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh, Output, StageDef
+from stages.incidence import face_incidence
 from stages.track.meshops import (
     boundary_vertex_mask,
     check_mesh_arrays,
@@ -175,6 +176,12 @@ class _NormalEquations:
         self.block_pos = np.asarray(lookup[r, c]).ravel().astype(np.int64) - 1
         self.outer = np.einsum("ni,nj->nij", vh, vh)  # (N, 4, 4)
         self._solver = None
+        # the full symmetric matrix's pattern, CSR, made once as symmetric() used to make it
+        # every time: each entry numbered by the upper-triangle entry it copies
+        numbered = sp.csc_matrix((np.arange(1.0, self.nnz + 1), self.indices, self.indptr), shape=self.shape)
+        full = (numbered + sp.triu(numbered, 1, format="csc").T).tocsr()
+        self._full_indptr, self._full_indices = full.indptr, full.indices
+        self._full_from = full.data.astype(np.int64) - 1
 
     def matrix(self, alpha: float, diag_w: np.ndarray, damping: float) -> sp.csc_matrix:
         """Upper triangle of alpha^2 S + blockdiag(diag_w_i vh_i vh_i^T + damping I), CSC."""
@@ -192,10 +199,12 @@ class _NormalEquations:
             self._solver.update(A_upper, upper=True)
         return np.stack([self._solver.solve(np.ascontiguousarray(rhs[:, k])) for k in range(rhs.shape[1])], axis=1)
 
-    @staticmethod
-    def symmetric(A_upper: sp.csc_matrix) -> sp.csr_matrix:
-        """The full symmetric matrix whose upper triangle is given (for products A X)."""
-        return (A_upper + sp.triu(A_upper, 1, format="csc").T).tocsr()
+    def symmetric(self, A_upper: sp.csc_matrix) -> sp.csr_matrix:
+        """The full symmetric matrix whose upper triangle is given (for products A X), CSR
+        on the pattern made once (an entry that is 0 stays stored: the same products)."""
+        if A_upper.nnz != self.nnz:
+            raise ValueError(f"A_upper has {A_upper.nnz} entries, the pattern {self.nnz}")
+        return sp.csr_matrix((A_upper.data[self._full_from], self._full_indices, self._full_indptr), shape=self.shape)
 
 
 def _closest_on_tangent_plane(p: np.ndarray, q: np.ndarray, nq: np.ndarray) -> np.ndarray:
@@ -276,6 +285,7 @@ def nricp(
         X.reshape(n, 4, 3)[:, 3, :] = disp / scale
         steps = [(params.alpha_end, params.beta_end, params.fine_iters)] * params.fine_steps
     system = _NormalEquations(vh, unique_edges(sf), params.gamma)
+    incidence = face_incidence(sf, n)  # the source's normals at every iteration, by one sparse product
     tree = KDTree(dv)
     border = boundary_vertex_mask(df, len(dv)) if len(df) else np.zeros(len(dv), bool)
     cos_max = np.cos(np.deg2rad(params.max_normal_angle_deg))
@@ -288,7 +298,7 @@ def nricp(
         dist, j = tree.query(cur, k=1)
         j = j.astype(np.int64)
         if w is None:
-            nrm = vertex_normals(cur, sf)
+            nrm = vertex_normals(cur, sf, incidence=incidence)
             ok = dist < params.max_distance_m
             ok &= np.einsum("ij,ij->i", nrm, dn[j]) >= cos_max
             if params.use_visibility:
