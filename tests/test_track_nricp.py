@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from pykdtree.kdtree import KDTree
 
 from runner.types import Mesh
@@ -224,3 +225,25 @@ def test_align_stage_moves_the_previous_cloud_onto_the_current(pair):
     assert np.array_equal(a["landmark_src"], a["landmark_dst"]) and len(a["landmark_src"]) > 30
     err = np.linalg.norm(a["vertices"] - gt, axis=1).mean()
     assert a["vertices"].shape == sv.shape and err < 0.2 * np.linalg.norm(gt - sv, axis=1).mean()
+
+
+def test_full_normal_matrix_on_its_pattern_is_the_upper_triangle_mirrored():
+    """The full symmetric matrix the solver multiplies by is the upper triangle plus its
+    mirror, and its products are those of the matrix built directly, bit for bit (a vertex
+    with no correspondence leaves zeros stored)."""
+    from stages.track.meshops import unique_edges
+    from stages.track.nricp import _NormalEquations
+
+    rng = np.random.default_rng(5)
+    v, f = surface(9, 8)
+    vh = np.concatenate([v - v.mean(axis=0), np.ones((len(v), 1))], axis=1)
+    system = _NormalEquations(vh, unique_edges(f), gamma=1.0)
+    diag_w = rng.uniform(0.0, 2.0, len(v)) * (rng.uniform(size=len(v)) > 0.3)
+    upper = system.matrix(0.7, diag_w, 1e-4)
+    full = system.symmetric(upper)
+    direct = (upper + upper.T - sp.diags(upper.diagonal())).tocsr()
+    np.testing.assert_array_equal(full.toarray(), direct.toarray())
+    X = rng.normal(size=(4 * len(v), 3))
+    np.testing.assert_array_equal(full @ X, (upper + sp.triu(upper, 1, format="csc").T).tocsr() @ X)
+    with pytest.raises(ValueError, match="entries"):
+        system.symmetric(sp.triu(upper, 1, format="csc"))
