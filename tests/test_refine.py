@@ -80,9 +80,8 @@ def test_normal_system_equals_the_multiplied_out_jacobian(toy, limits, tangentia
     _assert_same_system(normal_system(theta, toy, pairs, limits, prev, params),
                         *residuals_and_jacobian(theta, toy, pairs, limits, prev, params))
     # pairs a caller made with a normal per point (not per vertex) are summed one by one
-    odd = Pairs(pairs.vertex_ids, pairs.slot, pairs.points,
-                pairs.normals + rng.normal(size=pairs.normals.shape) * 0.3)
-    odd = Pairs(odd.vertex_ids, odd.slot, odd.points, odd.normals / np.linalg.norm(odd.normals, axis=1)[:, None])
+    per_point = pairs.normals + rng.normal(size=pairs.normals.shape) * 0.3
+    odd = Pairs(pairs.vertex_ids, pairs.slot, pairs.points, per_point / np.linalg.norm(per_point, axis=1)[:, None])
     _assert_same_system(normal_system(theta, toy, odd, limits, prev, params),
                         *residuals_and_jacobian(theta, toy, odd, limits, prev, params))
 
