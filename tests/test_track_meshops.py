@@ -130,3 +130,31 @@ def test_normals_through_the_incidence_are_the_same_to_the_bit():
                       (refine.vertex_normals(v[2], f, cut), refine.vertex_normals(v[2], f))):
         changed = np.flatnonzero(np.any(got != full, axis=1))
         assert set(changed) <= set(corners) and len(changed) > 0
+
+
+def test_row_norms_are_numpys_to_the_bit_and_lone_vertices_face_the_camera_in_every_pose():
+    """row_norms is np.linalg.norm over the last axis, bit for bit; in a batch, a vertex in
+    no face (or only in degenerate faces) gets the unit vector toward the camera in each pose,
+    and one at the camera centre gets (0, 0, -1)."""
+    from stages.track.meshops import face_normals, row_norms
+
+    rng = np.random.default_rng(3)
+    for shape in [(7, 3), (4, 50, 3), (0, 3), (5, 2)]:
+        x = rng.normal(size=shape) * 10.0 ** rng.uniform(-8, 3, size=shape)
+        assert np.array_equal(row_norms(x), np.linalg.norm(x, axis=-1))
+    v, f, _ = two_spheres(rng, 3)
+    n = v.shape[1]
+    lone = rng.normal(size=(3, 2, 3)) + [0.0, 0.0, 2.0]
+    lone[1, 0] = 0.0  # pose 1's first lone vertex at the camera centre
+    vv = np.concatenate([v, lone], axis=1)
+    ff = np.r_[f, [[n + 1, n + 1, 0]]]  # a degenerate face on the second lone vertex
+    normals = vertex_normals_batch(vv, ff)
+    assert np.array_equal(normals[:, :n], vertex_normals_batch(v, f))
+    want = -lone / np.linalg.norm(lone, axis=2, keepdims=True).clip(1e-300)
+    want[1, 0] = [0.0, 0.0, -1.0]
+    np.testing.assert_allclose(normals[:, n:], want, atol=1e-15)
+    assert np.array_equal(normals, np.stack([vertex_normals(p, ff) for p in vv]))
+    fn, area = face_normals(v[0], f)
+    cross = np.cross(v[0, f[:, 1]] - v[0, f[:, 0]], v[0, f[:, 2]] - v[0, f[:, 0]])
+    assert np.array_equal(area, 0.5 * np.linalg.norm(cross, axis=1))
+    assert np.array_equal(fn, cross / np.linalg.norm(cross, axis=1, keepdims=True))

@@ -36,6 +36,14 @@ def check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     return v, f
 
 
+def row_norms(x: np.ndarray) -> np.ndarray:
+    """Euclidean norms over the last axis, (..., C) -> (...): ``np.linalg.norm(x, axis=-1)``
+    to the bit (the same sum of squares, in the same order, then its square root), without
+    its overhead, which on the short rows of 3D points costs more than the sums."""
+    x = np.asarray(x)
+    return np.sqrt(np.add.reduce(x * x, axis=-1))
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit face normals (right-hand rule over the face's vertex order) and face areas.
 
@@ -46,8 +54,9 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    norm = np.linalg.norm(cross, axis=1)
+    p0 = v.take(f[:, 0], axis=0)
+    cross = np.cross(v.take(f[:, 1], axis=0) - p0, v.take(f[:, 2], axis=0) - p0)
+    norm = row_norms(cross)
     with np.errstate(divide="ignore", invalid="ignore"):
         normals = np.where(norm[:, None] > 0, cross / norm[:, None], 0.0)
     return normals, 0.5 * norm
@@ -101,8 +110,9 @@ def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray,
         raise ValueError(f"vertices must be (K, N, 3), got {v.shape}")
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     K, N = v.shape[:2]
-    cross = np.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]])  # (K, F, 3)
-    norm = np.linalg.norm(cross, axis=2)
+    p0 = v.take(f[:, 0], axis=1)
+    cross = np.cross(v.take(f[:, 1], axis=1) - p0, v.take(f[:, 2], axis=1) - p0)  # (K, F, 3)
+    norm = row_norms(cross)
     with np.errstate(divide="ignore", invalid="ignore"):
         fn = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)
     weighted = fn * (0.5 * norm)[..., None]
@@ -114,11 +124,16 @@ def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray,
         idx = (f.ravel()[None, :] + N * np.arange(K)[:, None]).ravel()
         acc = np.stack([np.bincount(idx, np.repeat(weighted[..., c], 3, axis=1).ravel(), minlength=K * N)
                         for c in range(3)], axis=1).reshape(K, N, 3)
-    norm_v = np.linalg.norm(acc, axis=2)
-    dist = np.linalg.norm(v, axis=2)
+    norm_v = row_norms(acc)
     with np.errstate(divide="ignore", invalid="ignore"):
-        to_cam = np.where(dist[..., None] > 0, -v / dist[..., None], np.array([0.0, 0.0, -1.0]))
-        return np.where(norm_v[..., None] > 0, acc / norm_v[..., None], to_cam)
+        out = acc / norm_v[..., None]
+    kk, ii = np.nonzero(~(norm_v > 0))  # vertices in no face (rare): toward the camera
+    if len(kk):
+        p = v[kk, ii]
+        dist = row_norms(p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[kk, ii] = np.where(dist[:, None] > 0, -p / dist[:, None], np.array([0.0, 0.0, -1.0]))
+    return out
 
 
 def _first_hits(vertices: np.ndarray, faces: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -194,7 +209,7 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     facing = np.einsum("kij,kij->ki", np.asarray(normals, dtype=np.float64), -v) > 0
     if len(f) == 0 or not facing.any():
         return facing
-    dist = np.linalg.norm(v, axis=2)
+    dist = row_norms(v)
     ask = facing & (dist > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         direction = (v / dist[..., None]).astype(np.float32)  # as visible_vertex_mask casts its rays
