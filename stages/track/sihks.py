@@ -24,8 +24,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import qdldl
 import scipy.sparse as sp
-from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import LinearOperator, eigsh
 
 from runner.types import Mesh, Output, StageDef
 from stages.track.meshops import check_mesh_arrays, component_labels, cotangent_laplacian, face_normals
@@ -105,8 +106,15 @@ def laplacian_eigenpairs(
     # (D L D) y = lambda y, phi = D y, which ARPACK's shift-invert mode solves with a quarter
     # of the generalised mode's reverse-communication calls (no products with M)
     d = 1.0 / np.sqrt(mass)
-    a = sp.diags(d) @ L @ sp.diags(d)
-    evals, y = eigsh(a.tocsc(), k=k, sigma=-1e-8, which="LM", v0=v0, ncv=min(ncv, n) if ncv else None)
+    a = (sp.diags(d) @ L @ sp.diags(d)).tocsc()
+    # shift-invert's solves with (a - sigma I), positive definite: by qdldl's sparse LDL^T,
+    # not eigsh's own SuperLU, whose solve costs 5x more here (0.30 against 0.05 ms on a
+    # 2k-vertex depth mesh, about 250 solves per call); the same descriptors to 1e-13
+    sigma = -1e-8
+    factor = qdldl.Solver(sp.triu(a - sigma * sp.identity(n, format="csc"), format="csc"), upper=True)
+    op_inv = LinearOperator((n, n), matvec=lambda x: factor.solve(np.ascontiguousarray(x, np.float64)),
+                            dtype=np.float64)
+    evals, y = eigsh(a, k=k, sigma=sigma, which="LM", v0=v0, ncv=min(ncv, n) if ncv else None, OPinv=op_inv)
     order = np.argsort(evals)
     return np.maximum(evals[order], 0.0), d[:, None] * y[:, order]
 
@@ -181,6 +189,6 @@ STAGE = StageDef(
     inputs=("mesh",),
     outputs={"sihks": Output("arrays")},
     params=SihksParams,
-    libraries=("numpy", "scipy"),
+    libraries=("numpy", "scipy", "qdldl"),
     doc="scale-invariant heat kernel signature per vertex of the subsampled point-cloud mesh",
 )
