@@ -77,8 +77,13 @@ def isotropic_map(vertices: np.ndarray, faces: np.ndarray, edge_m: float, iterat
     f = np.asarray(faces, np.int32)
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(v, f))
+    # checksurfdist off: that check (refuse an edit that moves the surface more than
+    # maxsurfdist) gave one of two meshes from the same input bytes, by what the process had
+    # done before (about 1 run in 5 after a synthesis; docs/tracking.md, "Normals and SIHKS's
+    # solves"); without it the result was the same in every run. Reprojection puts every
+    # vertex back on the input surface, and the map below is of closest points on it.
     ms.meshing_isotropic_explicit_remeshing(iterations=iterations, targetlen=pymeshlab.PureValue(edge_m),
-                                            reprojectflag=True)
+                                            reprojectflag=True, checksurfdist=False)
     m = ms.current_mesh()
     nv = np.array(m.vertex_matrix(), np.float64)   # copies: the MeshSet owns its buffers
     nf = np.array(m.face_matrix(), np.int64)
