@@ -422,6 +422,7 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarr
     incidence : optional (N, F) :func:`stages.incidence.face_incidence` of ``faces`` (the
     same sums, in the same order, by one sparse product).
     """
+    v = np.asarray(v)
     p0 = v.take(faces[:, 0], axis=0)
     fn = np.cross(v.take(faces[:, 1], axis=0) - p0, v.take(faces[:, 2], axis=0) - p0)  # 2 * area * normal
     if incidence is not None:
