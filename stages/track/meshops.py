@@ -47,18 +47,20 @@ def row_norms(x: np.ndarray) -> np.ndarray:
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit face normals (right-hand rule over the face's vertex order) and face areas.
 
+    ``vertices`` (N, 3), or (K, N, 3) for K poses of one mesh (each pose's the same as alone).
+
     Returns
     -------
-    normals : (F, 3) float64, unit; zero rows for degenerate (zero-area) faces
-    areas : (F,) float64, square metres
+    normals : (F, 3) (or (K, F, 3)) float64, unit; zero rows for degenerate (zero-area) faces
+    areas : (F,) (or (K, F)) float64, square metres
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    p0 = v.take(f[:, 0], axis=0)
-    cross = np.cross(v.take(f[:, 1], axis=0) - p0, v.take(f[:, 2], axis=0) - p0)
+    p0 = v.take(f[:, 0], axis=-2)
+    cross = np.cross(v.take(f[:, 1], axis=-2) - p0, v.take(f[:, 2], axis=-2) - p0)
     norm = row_norms(cross)
     with np.errstate(divide="ignore", invalid="ignore"):
-        normals = np.where(norm[:, None] > 0, cross / norm[:, None], 0.0)
+        normals = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)
     return normals, 0.5 * norm
 
 
@@ -110,12 +112,8 @@ def vertex_normals_batch(vertices: np.ndarray, faces: np.ndarray,
         raise ValueError(f"vertices must be (K, N, 3), got {v.shape}")
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     K, N = v.shape[:2]
-    p0 = v.take(f[:, 0], axis=1)
-    cross = np.cross(v.take(f[:, 1], axis=1) - p0, v.take(f[:, 2], axis=1) - p0)  # (K, F, 3)
-    norm = row_norms(cross)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        fn = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)
-    weighted = fn * (0.5 * norm)[..., None]
+    fn, area = face_normals(v, f)  # (K, F, 3), (K, F)
+    weighted = fn * area[..., None]
     if incidence is not None:  # (N, F) @ (F, 3K): each vertex's faces in ascending order, as bincount's
         if incidence.shape != (N, len(f)):
             raise ValueError(f"incidence must be ({N}, {len(f)}), got {incidence.shape}")
