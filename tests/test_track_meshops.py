@@ -158,3 +158,27 @@ def test_row_norms_are_numpys_to_the_bit_and_lone_vertices_face_the_camera_in_ev
     cross = np.cross(v[0, f[:, 1]] - v[0, f[:, 0]], v[0, f[:, 2]] - v[0, f[:, 0]])
     assert np.array_equal(area, 0.5 * np.linalg.norm(cross, axis=1))
     assert np.array_equal(fn, cross / np.linalg.norm(cross, axis=1, keepdims=True))
+
+
+def test_face_cross_is_twice_the_area_along_the_right_hand_normal_in_every_pose():
+    """stages.incidence.face_cross: a known triangle's (its area doubled, along +z for
+    counter-clockwise corners seen from +z, reversed when the order is), zero for a
+    degenerate face, and each pose of a batch the same as alone; the normals that start
+    from it (meshops', refine's, the clothing's) keep its direction."""
+    from stages.incidence import face_cross, face_incidence
+    from stages.seq.clothing import vertex_normals as clothing_normals
+    from stages.track import refine
+
+    v = np.array([[0.0, 0.0, 2.0], [0.3, 0.0, 2.0], [0.0, 0.2, 2.0], [0.1, 0.1, 2.0]])
+    f = np.array([[0, 1, 2], [0, 2, 1], [3, 3, 0]])
+    np.testing.assert_allclose(face_cross(v, f), [[0, 0, 0.06], [0, 0, -0.06], [0, 0, 0]], atol=1e-15)
+    rng = np.random.default_rng(4)
+    vs, fs, _ = two_spheres(rng, 3)
+    batch = face_cross(vs, fs)
+    assert batch.shape == (3, len(fs), 3)
+    assert all(np.array_equal(batch[k], face_cross(vs[k], fs)) for k in range(3))
+    inc = face_incidence(fs, vs.shape[1])
+    unit = vertex_normals_batch(vs, fs)
+    for got in (clothing_normals(vs, fs, inc), np.stack([refine.vertex_normals(p, fs) for p in vs])):
+        got = got / np.linalg.norm(got, axis=-1, keepdims=True)
+        np.testing.assert_allclose(got, unit, atol=1e-12)

@@ -22,6 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from stages.body.names import JOINT_INDEX
+from stages.incidence import face_cross
 from stages.incidence import face_incidence as incidence
 
 GARMENTS = ("none", "shirt_trousers", "dress")
@@ -234,8 +235,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, inc: sp.csr_matrix |
 
 def _unit_vertex_normals(v: np.ndarray, f: np.ndarray, inc: sp.csr_matrix) -> np.ndarray:
     """(N, 3) unit area-weighted vertex normals of one frame's vertices (N, 3)."""
-    p0 = v[f[:, 0]]
-    fn = np.cross(v[f[:, 1]] - p0, v[f[:, 2]] - p0)  # (F, 3), twice the area times the normal
+    fn = face_cross(v, f)  # (F, 3), twice the area times the normal
     vn = inc @ fn
     return vn / np.maximum(np.linalg.norm(vn, axis=-1, keepdims=True), 1e-12)
 

@@ -11,6 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from stages.incidence import face_cross
 from stages.o3d import o3d
 
 
@@ -54,10 +55,7 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     normals : (F, 3) (or (K, F, 3)) float64, unit; zero rows for degenerate (zero-area) faces
     areas : (F,) (or (K, F)) float64, square metres
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    p0 = v.take(f[:, 0], axis=-2)
-    cross = np.cross(v.take(f[:, 1], axis=-2) - p0, v.take(f[:, 2], axis=-2) - p0)
+    cross = face_cross(np.asarray(vertices, dtype=np.float64), faces)
     norm = row_norms(cross)
     with np.errstate(divide="ignore", invalid="ignore"):
         normals = np.where(norm[..., None] > 0, cross / norm[..., None], 0.0)

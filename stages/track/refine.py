@@ -63,6 +63,7 @@ from scipy.optimize import least_squares, minimize
 from stages.body.limits import DEFAULT_LIMITS_CSV, JointLimits, load_joint_limits
 from stages.body.model import BodyModel
 from stages.body.names import N_BETAS, N_POSE
+from stages.incidence import face_cross
 from stages.track.freespace import DepthView, free_space_targets
 
 N_THETA = N_POSE + N_BETAS + 3
@@ -423,8 +424,7 @@ def vertex_normals(v: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarr
     same sums, in the same order, by one sparse product).
     """
     v = np.asarray(v)
-    p0 = v.take(faces[:, 0], axis=0)
-    fn = np.cross(v.take(faces[:, 1], axis=0) - p0, v.take(faces[:, 2], axis=0) - p0)  # 2 * area * normal
+    fn = face_cross(v, faces)  # 2 * area * normal
     if incidence is not None:
         return incidence @ fn
     idx = faces.ravel()
