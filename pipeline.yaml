@@ -68,8 +68,24 @@ stages:
       depth: triangulate.depth
       meta: source.meta
       rig: rig.rig
-  smooth:                # the two passes fused (unless track_back is off), then zero-phase smoothing over time
-    inputs: {state: track.state, backward: track_back.state, model: body_model.model}
+  track_again:           # the chain forward again, from track_back's fit of the first frame (the automatic
+    params_from: track   # start's errors are not carried on); --set track_again.enabled=false: two passes
+    inputs:
+      model: body_model.model
+      cloud: triangulate.mesh_sub
+      cloud_prev: triangulate.mesh_sub@prev
+      aligned: align.aligned
+      state_prev: track_again.state@prev
+      backward: track_back.state
+      depth: triangulate.depth
+      meta: source.meta
+      rig: rig.rig
+  smooth:                # track_back fused with track_again (or with track when it is off), then zero-phase
+    inputs:              # smoothing over time
+      state: track.state
+      backward: track_back.state
+      again: track_again.state
+      model: body_model.model
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames
     group_by: source.meta.subject

@@ -21,6 +21,7 @@ REGISTRY = Registry.of(
     rig.STAGE,
     chain.STAGE,
     passes.STAGE,
+    passes.AGAIN_STAGE,
     smooth.STAGE,
     retrieve.STAGE,
     fusion.STAGE,

@@ -208,4 +208,6 @@ def test_passes_line_says_which_passes_made_the_motion():
     assert "one pass, forward in time" in one and "track_back.enabled" in one
     two = report.passes_html({"params": {"backward_weight": np.array([1.0, 0.9, 0.8])}})
     assert "forward and backward passes, fused" in two and "1.00 at the first frame, 0.80 at the last" in two
+    three = report.passes_html({"params": {"backward_weight": np.full(3, 0.5), "passes": np.array(3)}})
+    assert "three passes" in three and "the backward pass&#x27;s weight 0.50" in three
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""

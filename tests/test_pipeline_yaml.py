@@ -24,12 +24,20 @@ def test_the_project_pipeline_is_valid_and_its_backward_pass_is_on_by_default():
     assert str(pipe.nodes["smooth"].inputs["backward"]) == "track_back.state"
     assert str(back.inputs["aligned_next"]) == "align.aligned@next"  # the forward alignment, turned round
     assert pipe.order.index("track") < pipe.order.index("track_back") < pipe.order.index("smooth")
+    again = pipe.nodes["track_again"]  # the third pass: forward again, from track_back's first frame
+    assert again.scope == "chain" and again.params.enabled
+    wire = again.inputs["state_prev"]
+    assert (wire.node, wire.port, wire.prev) == ("track_again", "state", True)
+    assert str(again.inputs["backward"]) == "track_back.state" and str(again.inputs["aligned"]) == "align.aligned"
+    assert str(pipe.nodes["smooth"].inputs["again"]) == "track_again.state"
+    assert pipe.order.index("track_back") < pipe.order.index("track_again") < pipe.order.index("smooth")
 
 
 def test_both_passes_take_the_chains_parameters_from_track():
     """--set track.x reaches the backward pass too (params_from: track); track_back.x is its own."""
     pipe = load_pipeline(PIPELINE, REGISTRY, overrides=["track.refine_iters=20"])
     assert pipe.nodes["track"].params.refine_iters == 20 and pipe.nodes["track_back"].params.refine_iters == 20
+    assert pipe.nodes["track_again"].params.refine_iters == 20
     own = load_pipeline(PIPELINE, REGISTRY, overrides=["track.refine_iters=20", "track_back.refine_iters=9"])
     assert own.nodes["track"].params.refine_iters == 20 and own.nodes["track_back"].params.refine_iters == 9
     plain = load_pipeline(PIPELINE, REGISTRY)
@@ -45,11 +53,12 @@ def test_the_backward_pass_is_switched_off_from_the_command_line():
 
 
 @pytest.mark.slow
-def test_the_project_pipeline_runs_end_to_end_with_both_passes_and_without(tmp_path):
+def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_path):
     """pipeline.yaml itself over the embedded demo's first 3 frames (markers.json starts):
-    every export is written, the motion is the two passes fused (the backward pass alone at
-    the first frame), and the report says so; with the backward pass off, the forward
-    chain's steps are reused from the cache and the motion is the forward pass's."""
+    every export is written, the motion is the third pass fused with the backward one (half
+    and half), and the report says so; with the third pass off, the first two passes' steps
+    are reused from the cache and fused with the early frames leaning on the backward pass;
+    with the backward pass off too, the motion is the forward pass's."""
     def run(out, *extra):
         res = subprocess.run([sys.executable, "-m", "runner", "run", str(PIPELINE), "--frames", "0:3", "--out",
                               str(tmp_path / out), "--cache", str(tmp_path / "cache"), "--jobs", "2", *extra],
@@ -57,18 +66,26 @@ def test_the_project_pipeline_runs_end_to_end_with_both_passes_and_without(tmp_p
         assert res.returncode == 0, res.stderr[-3000:]
         return res.stderr
 
-    run("both")
+    run("three")
     for seq in ("demo_motion", "demo_turntable"):
-        d = tmp_path / "both" / seq
+        d = tmp_path / "three" / seq
         for name in ("params.npz", "metrics.json", "track.mcap", "render.png", "cmesh.ply", "body/000002.ply",
                      "cmesh_posed/000002.ply"):
             assert (d / name).is_file(), f"{seq}/{name} not exported"
         with np.load(d / "params.npz", allow_pickle=False) as p:
-            w = p["backward_weight"]
-        np.testing.assert_allclose(w, 0.5 + 0.5 * np.exp(-np.arange(3) / 30.0))
+            np.testing.assert_array_equal(p["backward_weight"], [0.5, 0.5, 0.5])
+            assert int(p["passes"]) == 3
+            three = p["poses"]
+    assert "three passes" in (tmp_path / "three" / "report.html").read_text()
+    log = run("both", "--set", "track_again.enabled=false")
+    assert re.search(r"demo_motion / track: 3 cached", log) and re.search(r"demo_motion / track_back: 3 cached", log), \
+        log[-3000:]
+    with np.load(tmp_path / "both" / "demo_motion" / "params.npz", allow_pickle=False) as p:
+        np.testing.assert_allclose(p["backward_weight"], 0.5 + 0.5 * np.exp(-np.arange(3) / 30.0))
+        assert int(p["passes"]) == 2 and not np.array_equal(p["poses"][1:], three[1:])
     assert "forward and backward passes, fused" in (tmp_path / "both" / "report.html").read_text()
     log = run("forward", "--set", "track_back.enabled=false")
     assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
     with np.load(tmp_path / "forward" / "demo_motion" / "params.npz", allow_pickle=False) as p:
-        assert np.all(np.isnan(p["backward_weight"]))
+        assert np.all(np.isnan(p["backward_weight"])) and int(p["passes"]) == 1
     assert "one pass, forward in time" in (tmp_path / "forward" / "report.html").read_text()

@@ -1,4 +1,4 @@
-"""Forward and backward tracking passes fused frame by frame (stages/track/passes.py)."""
+"""Forward, backward and third (forward again) tracking passes fused frame by frame (stages/track/passes.py)."""
 
 from dataclasses import replace
 
@@ -11,8 +11,8 @@ from stages.body.toy import make_toy_model
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.track.nricp import AlignParams, run_align
-from stages.track.passes import (BackwardParams, backward_start, fuse_passes, inverted_alignment, pass_weights,
-                                 run_backward)
+from stages.track.passes import (AgainParams, BackwardParams, backward_start, fuse_passes, inverted_alignment,
+                                 pass_weights, run_again, run_backward)
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -140,6 +140,46 @@ def test_smooth_fuses_the_backward_pass_before_smoothing():
         SmoothParams(backward_weight=1.5)
 
 
+def test_smooth_fuses_the_third_pass_with_the_backward_one_and_keeps_the_forward_record():
+    """With track_again: its states take the forward pass's place in the fusion, at
+    backward_weight on every frame (no lean), while every other key (frame 0's record, the
+    residuals) stays the forward pass's; a frame lost in both fused passes stays flagged."""
+    model = make_toy_model()
+    rng = np.random.default_rng(5)
+    fwd, back, again = _track_states(rng, 9), _track_states(rng, 9), _track_states(rng, 9)
+    fwd[0] = {**fwd[0], "heading_margin": np.asarray(1.3), "init_start": np.asarray(2)}
+    back[4], again[4] = {**back[4], "flagged": np.asarray(True)}, {**again[4], "flagged": np.asarray(True)}
+    raw = SmoothParams(window=1, backward_weight=0.25)  # no smoothing: the fused states themselves
+    got = smooth_run(raw, state=fwd, model=model, backward=back, again=again)["state"]
+    want = fuse_passes(again, back, 0.25)
+    for t, (g, f, s) in enumerate(zip(got, want, fwd)):
+        np.testing.assert_allclose(g["pose"], f["pose"], atol=1e-12)
+        np.testing.assert_allclose(g["trans"], f["trans"], atol=1e-12)
+        assert float(g["residual_m"]) == float(s["residual_m"]) and int(g["passes"]) == 3
+        assert float(g["backward_weight"]) == 0.25  # the start's lean is for a forward pass from frame 0's fit
+        assert bool(g["flagged"]) == (t == 4)
+    assert float(got[0]["heading_margin"]) == 1.3 and int(got[0]["init_start"]) == 2
+    two = smooth_run(raw, state=fwd, model=model, backward=back, again=[None] * 9)["state"]
+    assert int(two[0]["passes"]) == 2 and float(two[0]["backward_weight"]) == 1.0  # the lean, as before
+    assert not np.allclose(two[3]["trans"], got[3]["trans"])
+    assert int(smooth_run(raw, state=fwd, model=model)["state"][0]["passes"]) == 1
+    with pytest.raises(ValueError, match="third pass has no state for 1 of 9 frames"):
+        smooth_run(raw, state=fwd, model=model, backward=back, again=again[:4] + [None] + again[5:])
+
+
+def test_the_third_pass_is_off_without_its_switch_or_a_backward_pass_and_starts_turned_round():
+    model = make_toy_model()
+    args = dict(model=model, cloud=None, cloud_prev=None, aligned=None, state_prev=None)
+    back = {**_track_states(np.random.default_rng(6), 1)[0], "velocity": np.arange(75.0)}
+    assert run_again(AgainParams(enabled=False), backward=back, **args) == {"state": None}
+    assert run_again(AgainParams(), backward=None, **args) == {"state": None}
+    first = run_again(AgainParams(), backward=back, **args)["state"]
+    np.testing.assert_array_equal(first["pose"], back["pose"])
+    np.testing.assert_array_equal(first["velocity"], -np.arange(75.0))  # forward in time again
+    np.testing.assert_array_equal(first["residual_history"], [float(back["residual_m"])])
+    np.testing.assert_array_equal(back["velocity"], np.arange(75.0))  # the input is not modified
+
+
 @pytest.mark.slow
 def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_model_arrays):
     """The forward chain over 4 frames of a synthetic clothed motion, then track_back from its
@@ -172,6 +212,18 @@ def test_the_backward_pass_runs_from_the_last_frame_and_stays_on_track(default_m
         err = np.linalg.norm(back[i]["joints"] - truth[i], axis=1).mean()
         assert err < 0.08, f"frame {i}: mean joint error {err * 1000:.0f} mm"
         assert float(back[i]["residual_m"]) < 0.03
+    # the third pass: forward again from the backward pass's first frame, on align's alignments
+    again, prev = [], None
+    for i in range(4):
+        prev = run_again(AgainParams(), model=default_model_arrays, cloud=tri[i]["mesh_sub"],
+                         cloud_prev=None if i == 0 else tri[i - 1]["mesh_sub"], aligned=aligned_at[i],
+                         state_prev=prev, backward=back[i], depth=tri[i]["depth"], meta=meta)["state"]
+        again.append(prev)
+    np.testing.assert_array_equal(again[0]["pose"], back[0]["pose"])
+    for i in range(1, 4):
+        assert not np.array_equal(again[i]["pose"], back[i]["pose"]) and not bool(again[i]["flagged"])
+        err = np.linalg.norm(again[i]["joints"] - truth[i], axis=1).mean()
+        assert err < 0.08, f"third pass, frame {i}: mean joint error {err * 1000:.0f} mm"
 
 
 def test_per_frame_weights():

@@ -237,7 +237,7 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
-    (NaN: no backward pass)."""
+    (NaN: no backward pass) and ``passes`` () (3: the third pass too; absent in older runs)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
@@ -245,6 +245,10 @@ def passes_html(export: Mapping[str, Any]) -> str:
     if not len(w) or not np.all(np.isfinite(w)):
         return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
                 "backward pass is fused with it)</p>")
+    if int(np.asarray(p.get("passes", 0))) == 3:
+        text = (f"tracking: three passes (forward, backward, forward again from the backward pass's first frame); "
+                f"the last two fused, the backward pass's weight {w[0]:.2f}")
+        return f"<p>{html.escape(text)}</p>"
     text = f"tracking: forward and backward passes, fused; the backward pass's weight {w[0]:.2f} at the first frame"
     text += f", {w[-1]:.2f} at the last" if len(w) > 1 else ""
     return f"<p>{html.escape(text)}</p>"

@@ -118,10 +118,12 @@ def pass_weights(n_frames: int, weight: float = 0.5, decay_frames: float = 30.0)
 
 
 def backward_start(last: dict) -> dict:
-    """The backward pass's first state (the recording's last frame): the forward pass's
-    state ``last`` of that frame, a new dict, with its residual history restarted at its own
+    """The first state of a pass that runs the other way in time: another pass's state
+    ``last`` of that frame, a new dict, with its residual history restarted at its own
     residual and its velocity (``velocity`` (75,): pose and translation change per frame)
-    turned round, since the backward pass's next frame is the previous one in time."""
+    turned round. The backward pass starts so from the forward pass's last frame (its next
+    frame is the previous one in time), and the third pass (:func:`run_again`) from the
+    backward pass's first frame."""
     out = {**last, "residual_history": np.asarray([float(np.asarray(last["residual_m"]))], np.float64)}
     if "velocity" in last:
         out["velocity"] = -np.asarray(last["velocity"], np.float64)
@@ -203,6 +205,51 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
                                  rig=made)}
 
 
+@dataclass(frozen=True)
+class AgainParams(TrackParams):
+    """The third pass, forward again from the backward pass's first frame: ``enabled``
+    (false: every frame's state is None and ``smooth`` fuses the first two passes, as before
+    23 Dec, twenty-sixth), and the chain's knobs (:class:`TrackParams`; pipeline.yaml gives
+    the ``track_again`` node ``params_from: track``, as ``track_back``)."""
+
+    enabled: bool = True
+
+
+def run_again(params: AgainParams, *, model: dict, cloud: Mesh, cloud_prev: Mesh | None, aligned: dict | None,
+              state_prev: dict | None, backward: dict | None, depth: dict | None = None, meta: dict | None = None,
+              rig: dict | None = None) -> dict:
+    """Runner entry point (scope chain, wired ``@prev``): this frame's state in the third
+    pass, the chain forward again from the backward pass's fit of the slice's first frame;
+    None when not ``enabled`` or without a backward pass (``backward`` None).
+
+    Why (docs/tracking.md, "A third pass"): the forward pass starts from frame 0's
+    automatic fit, and where that fit is poor the forward pass carries its error on, so
+    the two-pass fusion leans its early frames on the backward pass. The backward pass
+    reaches frame 0 after the whole recording and its fit there is the better start. From
+    it, the chain's forward step runs again; ``smooth`` fuses this pass with the backward
+    one (the plain mean: neither started from frame 0's automatic fit).
+
+    At the slice's first frame (``state_prev`` None) the state is the backward pass's
+    (``backward``: ``track_back.state`` of this frame), its velocity turned round to point
+    forward in time (:func:`backward_start`). At every other frame, the chain's step
+    (:func:`stages.track.chain.track_frame`) from the previous frame's state, on
+    ``align``'s alignment (``aligned``), as the forward chain runs it. ``cloud``,
+    ``cloud_prev``: this and the previous frame's subsampled point-cloud meshes (camera
+    frame, metres); ``depth``, ``meta``: the free-space term's image; ``rig``: the ``rig``
+    stage's arrays, or None to make them here.
+    """
+    if not params.enabled or backward is None:
+        return {"state": None}
+    if state_prev is None or cloud_prev is None:
+        return {"state": backward_start(backward)}
+    view = None
+    if params.free_space_weight > 0 and depth is not None and meta is not None:
+        view = depth_view(depth["depth_mm"], meta["camera"])
+    made = None if rig is None else Rig.from_arrays(rig)
+    return {"state": track_frame(BodyModel.from_arrays(model), state_prev, cloud_prev, cloud, aligned, params, view,
+                                 rig=made)}
+
+
 STAGE = StageDef(
     name="track_back",
     fn=run_backward,
@@ -212,4 +259,16 @@ STAGE = StageDef(
     params=BackwardParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
     doc="the backward tracking pass (track_back.enabled, on by default): the chain from the last frame to the first",
+)
+
+AGAIN_STAGE = StageDef(
+    name="track_again",
+    fn=run_again,
+    scope="chain",
+    inputs=("model", "cloud", "cloud_prev", "aligned", "state_prev", "backward", "depth", "meta", "rig"),
+    outputs={"state": Output("arrays", optional=True)},
+    params=AgainParams,
+    libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
+    doc="the third tracking pass (track_again.enabled, on by default): the chain forward again, from the "
+        "backward pass's first frame",
 )

@@ -23,6 +23,8 @@ synthetic sequences; the Hausdorff figures and joint errors stay within a few pe
 
 When the pipeline runs the backward pass (``track_back``, on by default, :mod:`stages.track.passes`),
 this stage first fuses it with the forward pass, frame by frame, and smooths the result.
+With the third pass (``track_again``, on by default: the chain forward again from the
+backward pass's first frame), that pass takes the forward pass's place in the fusion.
 """
 
 from __future__ import annotations
@@ -44,9 +46,11 @@ from stages.track.passes import fuse_passes, pass_weights
 class SmoothParams:
     """window : frames (odd; 1 or less: off); order : polynomial order (< window);
     where there is a backward pass (:func:`stages.track.passes.pass_weights`):
-    backward_weight : its weight in [0, 1] (0: the forward pass as it is);
-    start_decay_frames : the early frames lean on the backward pass: its weight is 1 at
-    frame 0, falling to ``backward_weight`` with this time constant (frames; 0: no lean)."""
+    backward_weight : its weight in [0, 1] (0: the other pass as it is);
+    start_decay_frames : without the third pass, the early frames lean on the backward
+    pass: its weight is 1 at frame 0, falling to ``backward_weight`` with this time
+    constant (frames; 0: no lean). With the third pass there is no lean: neither of the
+    two passes fused started from frame 0's automatic fit."""
 
     window: int = 7
     order: int = 2
@@ -122,25 +126,54 @@ def smooth_states(states: list[dict], params: SmoothParams = SmoothParams()) -> 
     return out
 
 
-def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None) -> dict:
+def _whole(states: list, n: int, what: str) -> list:
+    """``states`` if it has a state for each of the ``n`` frames, else a ValueError naming the pass."""
+    if len(states) != n or any(s is None for s in states):
+        missing = sum(s is None for s in states) + max(0, n - len(states))
+        raise ValueError(f"smooth: the {what} pass has no state for {missing} of {n} frames")
+    return states
+
+
+def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None,
+        again: list | None = None) -> dict:
     """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
 
     ``state``: the forward pass's T states (``track.state``); ``backward``: the backward
-    pass's (``track_back.state``, in time order), every one None when that pass is off.
-    With a backward pass the two are fused first (:func:`stages.track.passes.fuse_passes`,
-    with :func:`stages.track.passes.pass_weights`' weights), then smoothed; without, the
-    forward pass is smoothed as it is. Each state then carries ``backward_weight`` () (NaN
-    without a backward pass), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
+    pass's (``track_back.state``, in time order), every one None when that pass is off;
+    ``again``: the third pass's (``track_again.state``), every one None when it is off.
+    With a backward pass the passes are fused first (:func:`stages.track.passes.fuse_passes`),
+    then smoothed:
+
+    - with the third pass, it and the backward pass, at ``backward_weight`` on every frame;
+      each state keeps the forward pass's other keys (frame 0's initialisation record, the
+      residuals), with the fused pose, translation and ``flagged`` (lost in both);
+    - without it, the forward and backward passes, with
+      :func:`stages.track.passes.pass_weights`' weights (the early frames leaning on the
+      backward pass).
+
+    Without a backward pass the forward pass is smoothed as it is. Each state then carries
+    ``backward_weight`` () (NaN without a backward pass) and ``passes`` () int64 (how many
+    passes were run: 1, 2 or 3), and no longer the chain's ``visible_ids``
+    (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
+    third = [] if again is None else list(again)
     w = np.full(len(state), np.nan)
+    passes = 1
     if any(b is not None for b in back):
-        if len(back) != len(state) or any(b is None for b in back):
-            missing = sum(b is None for b in back) + max(0, len(state) - len(back))
-            raise ValueError(f"smooth: the backward pass has no state for {missing} of {len(state)} frames")
-        w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
-        state = fuse_passes(state, back, w)
+        back = _whole(back, len(state), "backward")
+        if any(a is not None for a in third):
+            third = _whole(third, len(state), "third")
+            w = np.full(len(state), params.backward_weight)
+            fused = fuse_passes(third, back, w)
+            state = [{**s, "pose": f["pose"], "trans": f["trans"], "flagged": f["flagged"]}
+                     for s, f in zip(state, fused)]
+            passes = 3
+        else:
+            w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
+            state = fuse_passes(state, back, w)
+            passes = 2
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
     bodies = []
@@ -148,6 +181,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
+        s["passes"] = np.asarray(passes, np.int64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
 
@@ -156,10 +190,10 @@ STAGE = StageDef(
     name="smooth",
     fn=run,
     scope="sequence",
-    inputs=("state", "model", "backward"),
+    inputs=("state", "model", "backward", "again"),
     outputs={"state": Output("arrays", fanout=True), "body": Output("mesh", fanout=True)},
     params=SmoothParams,
     libraries=("numpy", "scipy"),
-    doc="the forward and backward passes fused (when there is a backward pass), then zero-phase "
+    doc="the tracking passes fused (the backward pass with the third, or with the forward one), then zero-phase "
         "Savitzky-Golay smoothing of the tracked pose and translation over time",
 )
