@@ -24,8 +24,10 @@ The body states that drive retrieve/fusion/poisson/arap are either the true para
 (``tracked``: the pipeline's tracking path, bench/track.py's ``track_sequence``: triangulate,
 sihks, align and track per frame, frame 0 from markers.json when the sequence has one, else
 automatic and judged by the frames after it; then, as the pipeline's default since 23 Dec
-(nineteenth), the backward pass from the last frame (``--forward-only``: not); then fused
-and smoothed over time by the ``smooth`` stage, as the pipeline does. Until 21 Dec
+(nineteenth), the backward pass from the last frame, and since 24 Dec (twenty-sixth) the
+third pass, forward again from the backward pass's first frame (``--passes 2`` or 1: not;
+``--forward-only``: ``--passes 1``); then fused and smoothed over time by the ``smooth``
+stage, as the pipeline does. Until 21 Dec
 (fourteenth) this was the chain alone, without the ``align`` step and the look ahead).
 Quality is the figures of specs/outputs.md as the evaluate stage computes them
 (stages.evaluate.evaluate.evaluate_gt) for the tracked body versus the reposed consensus
@@ -143,19 +145,21 @@ def true_states(seq: dict) -> list[dict]:
              "flagged": np.array(False)} for t in range(len(seq["cloud"]))]
 
 
-def tracked_states(seq: dict, model: dict, backward: bool = True) -> tuple[list[dict], float]:
+def tracked_states(seq: dict, model: dict, passes: int = 3) -> tuple[list[dict], float]:
     """The tracked states as the pipeline makes them (bench/track.py's ``track_sequence``:
     triangulate, sihks, align and track per frame, frame 0 from markers.json when the
-    sequence has one, else automatic and judged by the frames after it; with ``backward``,
-    as the pipeline's default, also the backward pass, ``track_back``), then the ``smooth``
-    stage (which fuses the two passes); (states, median CPU s per frame of the forward
-    chain, frames >= 1)."""
+    sequence has one, else automatic and judged by the frames after it; with ``passes`` 2
+    also the backward pass, ``track_back``; with 3, the pipeline's default, the third pass
+    too, ``track_again``), then the ``smooth`` stage (which fuses the passes); (states,
+    median CPU s per frame of the forward chain, frames >= 1)."""
     clock = bench_track.StageClock()
     alignments: dict = {}
-    states, _ = bench_track.track_sequence(model, seq, seq["markers"] is not None, clock, keep_bodies=False,
-                                           alignments=alignments)
-    back = bench_track.backward_pass(model, seq, states, alignments, chain.TrackParams())[0] if backward else None
-    out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back)["state"]
+    marked = seq["markers"] is not None
+    states, _ = bench_track.track_sequence(model, seq, marked, clock, keep_bodies=False, alignments=alignments)
+    back = bench_track.backward_pass(model, seq, states, alignments, chain.TrackParams())[0] if passes >= 2 else None
+    again = (bench_track.again_pass(model, seq, back, alignments, marked, chain.TrackParams())[0]
+             if passes >= 3 else None)
+    out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back, again=again)["state"]
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 
 
@@ -210,9 +214,10 @@ def main() -> None:
     ap.add_argument("--subjects", nargs="+", default=["demo", "dress", "pdance"])
     ap.add_argument("--states", nargs="+", default=["true", "tracked"], choices=["true", "tracked"])
     ap.add_argument("--frames", type=int, default=60, help="frames of each motion sequence")
-    ap.add_argument("--forward-only", action="store_true",
-                    help="track forward only (the pipeline's --set track_back.enabled=false); by default both "
-                         "passes, fused, as the pipeline does")
+    ap.add_argument("--passes", type=int, choices=[1, 2, 3], default=3,
+                    help="tracking passes, as bench/track.py's --passes (3: the pipeline's default; 2: --set "
+                         "track_again.enabled=false; 1: --set track_back.enabled=false)")
+    ap.add_argument("--forward-only", action="store_const", const=1, dest="passes", help="--passes 1")
     ap.add_argument("--repeats", type=int, default=3, help="repeats of the build (median)")
     ap.add_argument("--snap", type=float, nargs="+", default=[arap.ArapParams().snap_m],
                     help="ArapParams.snap_m values to evaluate (metres)")
@@ -263,7 +268,7 @@ def main() -> None:
                 states = {n: true_states(s) for n, s in seqs.items()}
                 track_s = None
             else:
-                tracked = {n: tracked_states(s, model, backward=not args.forward_only) for n, s in seqs.items()}
+                tracked = {n: tracked_states(s, model, passes=args.passes) for n, s in seqs.items()}
                 states = {n: st for n, (st, _) in tracked.items()}
                 track_s = float(np.median([s for _, s in tracked.values()]))
             for side in args.side_align:

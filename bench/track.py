@@ -34,16 +34,19 @@ the input's own size is the same for both).
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
 
-As the pipeline does by default (``track_back``), the chain also runs backward in time,
-from the forward pass's last state, each frame moved from the next one by the forward
-pass's alignment turned round (its "backward chain" time counts that and the chain's step,
-what ``track_back`` runs; the summary's "both s" adds the forward chain's), and the two
-passes are fused frame by frame
-(stages/track/passes.py: each joint's rotation between the passes', the early frames
-leaning on the backward pass) and smoothed: the figures of each pass alone (smoothed) and
-of the fusion are printed, and the summary's are the fusion's, the pipeline's output.
-``--forward-only`` runs the forward pass alone (the pipeline's ``--set
-track_back.enabled=false``); the summary's figures are then the forward pass's, smoothed.
+As the pipeline does by default, the chain runs three times (``--passes``): forward
+(``track``); backward in time from the forward pass's last state (``track_back``), each
+frame moved from the next one by the forward pass's alignment turned round (its "backward
+chain" time counts that and the chain's step); and forward again from the backward pass's
+fit of frame 0 (``track_again``, on the forward pass's alignments: its "again chain" time
+is the chain's step). The pipeline's ``smooth`` fuses the last two frame by frame
+(stages/track/passes.py: each joint's rotation half way between the passes') and smooths
+them: the figures of each pass alone (smoothed) and of the fusion are printed, and the
+summary's are the fusion's, the pipeline's output; its "all s" adds the passes' CPU per
+frame. ``--passes 2`` fuses the forward and backward passes, the early frames leaning on
+the backward pass (the pipeline's ``--set track_again.enabled=false``); ``--passes 1``
+(or ``--forward-only``) runs the forward pass alone (``--set track_back.enabled=false``),
+and the summary's figures are then the forward pass's, smoothed.
 
 ``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
 0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
@@ -83,7 +86,7 @@ from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: 
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
-from stages.track.passes import backward_start, fuse_passes, inverted_alignment, pass_weights  # noqa: E402
+from stages.track.passes import backward_start, inverted_alignment  # noqa: E402
 from stages.track.rig import RigParams, run as rig_run  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
@@ -225,7 +228,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
 def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock, order=None,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
                    tri_params: TriangulateParams = TriangulateParams(), head: int = 6,
-                   start: dict | None = None, alignments: dict | None = None) -> tuple[list, list]:
+                   start: dict | None = None, alignments: dict | None = None,
+                   reuse_alignments: bool = False) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
 
     As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
@@ -240,7 +244,10 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
     ``order`` is time order; for a backward pass (``order`` reversed), the forward pass's,
     turned round as the pipeline's ``track_back`` does (:func:`inverted_alignment`):
     then neither sihks nor align runs, and a frame's time counts the inversion and the
-    chain's step (the pipeline reads triangulate's result from its cache)."""
+    chain's step (the pipeline reads triangulate's result from its cache).
+    ``reuse_alignments``: in time order, take each frame's ``align`` result from
+    ``alignments`` (a pass after the first, as the pipeline's ``track_again`` reads the
+    cached ones): neither sihks nor align runs, and a frame's time is the chain's step."""
     meta = seq["meta"]
     markers = seq["markers"] if use_markers else None
     order = list(range(len(seq["depth"])) if order is None else order)
@@ -259,6 +266,10 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                 tri = tri_run(tri_params, depth=seq["depth"][order[i]], meta=meta)
             tri_spent = [time.perf_counter() - w, time.process_time() - c]
             w, c = time.perf_counter(), time.process_time()
+            if reuse_alignments and not backward:
+                prep[i] = (tri, None, alignments.get(order[i]) if i else None)
+                spent[i] = [0.0, 0.0]
+                return prep[i]
             if backward:
                 with clock.time("align (the forward one, turned round)"):
                     aligned = None if before is None else inverted_alignment(
@@ -396,6 +407,20 @@ def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict,
     return states[::-1], float(np.median(cpu))
 
 
+def again_pass(model: dict, seq: dict, back: list[dict], alignments: dict, use_markers: bool, params: chain.TrackParams,
+               tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
+    """The third pass, as the pipeline's ``track_again`` runs it: the chain forward again
+    from the backward pass's first frame (``back``: its states in time order, frame 0's
+    whole; turned round by :func:`backward_start`), on the forward pass's alignments
+    (``alignments``): (its states in time order, its median CPU seconds per tracked frame,
+    the chain's step alone)."""
+    clock = StageClock()
+    states, _ = track_sequence(model, seq, use_markers, clock, keep_bodies=False, params=params, tri_params=tri_params,
+                               start=backward_start(back[0]), alignments=alignments, reuse_alignments=True)
+    cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
+    return states, float(np.median(cpu))
+
+
 def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
     """``passes`` {name: T states} -> one npz: ``<name>_<key>`` (T, ...) for pose, betas,
     trans, flagged and residual_m (a temporary file renamed into place)."""
@@ -409,14 +434,15 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
 
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
-            backward: bool = False, save: Path | None = None) -> tuple:
+            passes: int = 1, save: Path | None = None) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
-    output figures, floor figures) for the summary (``group``: the label without the seed;
-    the output: the fused passes smoothed, or with ``backward`` false the forward pass
-    smoothed).
-    ``backward``: also run the chain backward from the last frame and print the figures of
-    that pass and of the two fused (stages/track/passes.py), each smoothed. ``save``: a
-    folder for the states (:func:`save_states`)."""
+    output figures, floor figures, CPU of all passes) for the summary (``group``: the label
+    without the seed; the output: what the pipeline's ``smooth`` makes of the passes run).
+    ``passes``: 1 the forward pass alone (smoothed); 2 also the chain backward from the
+    last frame, the two fused (stages/track/passes.py, the early frames leaning on the
+    backward pass); 3 (the pipeline's default) also the chain forward again from the
+    backward pass's first frame, fused with the backward pass. Each pass's figures
+    (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`)."""
     clock = StageClock()
     alignments: dict = {}
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params,
@@ -430,33 +456,38 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     print_times(clock)
     print(f"    smooth (whole sequence): cpu {s_cpu:6.3f} s")
     rows = [("chain", raw), ("smoothed", acc)]
-    if backward:
-        back, back_cpu = backward_pass(model, seq, states, alignments, params, tri_params)
-        sp = SmoothParams()
-        weights = pass_weights(len(states), sp.backward_weight, sp.start_decay_frames)
-        fused = fuse_passes(states, back, weights)  # as the pipeline's smooth fuses
-        rows += [(what, accuracy(seq, *smoothed(model, st)[:2])) for what, st in (("backward", back), ("fused", fused))]
+    run = {"forward": states}
+    cpus = {}
+    if passes >= 2:
+        run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, params, tri_params)
+        rows.append(("backward", accuracy(seq, *smoothed(model, run["backward"])[:2])))
+    if passes >= 3:
+        run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, params, tri_params)
+        rows.append(("again", accuracy(seq, *smoothed(model, run["again"])[:2])))
+    if passes >= 2:  # as the pipeline's smooth fuses them
+        out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
+        rows.append(("fused", accuracy(seq, out["state"], [np.asarray(b.vertices, np.float64) for b in out["body"]])))
     if save is not None:
         init = "markers" if use_markers else "auto"
-        save_states(save / f"{name}_s{seed or 0}_{init}.npz", {"forward": states, **({"backward": back} if backward else {})})
+        save_states(save / f"{name}_s{seed or 0}_{init}.npz", run)
     for what, a in rows:
         print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
               f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
-              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'fused') else ''}",
+              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'again', 'fused') else ''}",
               flush=True)
-    if backward:
-        print(f"    backward chain: cpu {back_cpu:6.3f} s per frame (median)")
+    for what, cpu in cpus.items():
+        print(f"    {what} chain: cpu {cpu:6.3f} s per frame (median)")
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
     chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
-    out = dict(rows)["fused"] if backward else acc
-    both = np.median(chain_rows[:, 1]) + back_cpu if backward else float("nan")
-    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor, both
+    out = dict(rows)["fused"] if passes >= 2 else acc
+    every = np.median(chain_rows[:, 1]) + sum(cpus.values())
+    return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor, every
 
 
-def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict, both: float) -> None:
-    print(f"  {label:54s} {w:7.3f} {c:7.3f} {both:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
+def print_summary_row(label: str, w: float, c: float, r: dict, a: dict, f: dict, every: float) -> None:
+    print(f"  {label:54s} {w:7.3f} {c:7.3f} {every:7.3f} {a['drift'] * 1e3:6.2f} {a['h50'] * 1e3:6.1f} {a['h95'] * 1e3:6.1f} "
           f"{a['h95max'] * 1e3:7.1f} {a['joint'] * 1e3:6.1f} {a['flagged']:4d} {r['drift'] * 1e3:11.2f} "
           f"{f['drift'] * 1e3:11.2f}")
 
@@ -478,10 +509,12 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", default=["demo", "kick", "squat", "turn", "pdance", "pjump"])
     ap.add_argument("--garment", default="shirt_trousers", choices=["none", "shirt_trousers", "dress"])
     ap.add_argument("--yaw", type=float, default=None, help="mesh sequences: override the yaw (degrees)")
-    ap.add_argument("--forward-only", action="store_true",
-                    help="track forward only (the pipeline's --set track_back.enabled=false); by default each "
-                         "sequence is also tracked backward from its last frame and the two passes fused, as the "
-                         "pipeline does")
+    ap.add_argument("--passes", type=int, choices=[1, 2, 3], default=3,
+                    help="as the pipeline (the default, 3): forward, backward from the last frame, forward again "
+                         "from the backward pass's first frame, the last two fused; 2: the pipeline's --set "
+                         "track_again.enabled=false (forward and backward fused); 1: --set track_back.enabled=false "
+                         "(forward only)")
+    ap.add_argument("--forward-only", action="store_const", const=1, dest="passes", help="--passes 1")
     ap.add_argument("--save", type=Path, default=None, metavar="DIR",
                     help="write each run's tracked states (each pass's, before fusion and smoothing) to "
                          "DIR/<sequence>_s<seed>_<init>.npz, for offline study")
@@ -532,18 +565,18 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params, backward=not args.forward_only, save=args.save))
-    output = "the forward pass's" if args.forward_only else "the fused passes'"
-    print("\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of both passes (the forward "
-          "chain's median plus the backward pass's); accuracy of the pipeline's output, "
+                                       params, tri_params, passes=args.passes, save=args.save))
+    output = "the forward pass's" if args.passes == 1 else "the fused passes'"
+    print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
+          "(the forward chain's median plus the others'); accuracy of the pipeline's output, "
           f"{output} smoothed trajectory, with the forward chain's own "
           "drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
-    header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'both s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
+    header = (f"  {'sequence':54s} {'wall s':>7s} {'cpu s':>7s} {'all s':>7s} {'drift':>6s} {'H50':>6s} {'H95':>6s} {'maxH95':>7s} "
               f"{'joint':>6s} {'flag':>4s} {'chain drift':>11s} {'floor drift':>11s}   (mm)")
     print(header)
-    for label, _, w, c, r, a, f, both in summary:
-        print_summary_row(label, w, c, r, a, f, both)
+    for label, _, w, c, r, a, f, every in summary:
+        print_summary_row(label, w, c, r, a, f, every)
     if args.seeds > 1:
         print(f"\nmedian over the {args.seeds} noise seeds, per sequence (each figure's own median)")
         print(header)
