@@ -197,12 +197,19 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     if state_next is None or cloud_next is None:
         return {"state": backward_start(forward)}
     aligned = inverted_alignment(cloud, cloud_next, aligned_next)
+    return {"state": _chain_step(params, model, state_next, cloud_next, cloud, aligned, depth, meta, rig)}
+
+
+def _chain_step(params: TrackParams, model: dict, before: dict, cloud_before: Mesh, cloud: Mesh,
+                aligned: dict | None, depth: dict | None, meta: dict | None, rig: dict | None) -> dict:
+    """The chain's step (:func:`stages.track.chain.track_frame`) of a pass after the first:
+    this frame fitted from the state of the frame before it in the pass (``before``, on
+    ``cloud_before``), with the frame's depth for the free-space term when there is one."""
     view = None
     if params.free_space_weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
     made = None if rig is None else Rig.from_arrays(rig)
-    return {"state": track_frame(BodyModel.from_arrays(model), state_next, cloud_next, cloud, aligned, params, view,
-                                 rig=made)}
+    return track_frame(BodyModel.from_arrays(model), before, cloud_before, cloud, aligned, params, view, rig=made)
 
 
 @dataclass(frozen=True)
@@ -242,12 +249,7 @@ def run_again(params: AgainParams, *, model: dict, cloud: Mesh, cloud_prev: Mesh
         return {"state": None}
     if state_prev is None or cloud_prev is None:
         return {"state": backward_start(backward)}
-    view = None
-    if params.free_space_weight > 0 and depth is not None and meta is not None:
-        view = depth_view(depth["depth_mm"], meta["camera"])
-    made = None if rig is None else Rig.from_arrays(rig)
-    return {"state": track_frame(BodyModel.from_arrays(model), state_prev, cloud_prev, cloud, aligned, params, view,
-                                 rig=made)}
+    return {"state": _chain_step(params, model, state_prev, cloud_prev, cloud, aligned, depth, meta, rig)}
 
 
 STAGE = StageDef(
