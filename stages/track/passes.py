@@ -216,7 +216,7 @@ def _chain_step(params: TrackParams, model: dict, before: dict, cloud_before: Me
 class AgainParams(TrackParams):
     """The third pass, forward again from the backward pass's first frame: ``enabled``
     (false: every frame's state is None and ``smooth`` fuses the first two passes, as before
-    23 Dec, twenty-sixth), and the chain's knobs (:class:`TrackParams`; pipeline.yaml gives
+    24 Dec, twenty-sixth), and the chain's knobs (:class:`TrackParams`; pipeline.yaml gives
     the ``track_again`` node ``params_from: track``, as ``track_back``)."""
 
     enabled: bool = True
