@@ -393,6 +393,12 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
+def median_step_cpu(clock: StageClock) -> float:
+    """A pass's median CPU seconds per tracked frame (frames >= 1; NaN with none)."""
+    cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
+    return float(np.median(cpu))
+
+
 def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict, params: chain.TrackParams,
                   tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
     """The chain run backward in time from the forward pass's last state (``forward``: its
@@ -403,8 +409,7 @@ def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict,
     start = backward_start(forward[-1])  # as the pipeline's track_back starts
     states, _ = track_sequence(model, seq, False, clock, order=list(range(len(forward)))[::-1], keep_bodies=False,
                                params=params, tri_params=tri_params, start=start, alignments=alignments)
-    cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
-    return states[::-1], float(np.median(cpu))
+    return states[::-1], median_step_cpu(clock)
 
 
 def again_pass(model: dict, seq: dict, back: list[dict], alignments: dict, use_markers: bool, params: chain.TrackParams,
@@ -417,8 +422,7 @@ def again_pass(model: dict, seq: dict, back: list[dict], alignments: dict, use_m
     clock = StageClock()
     states, _ = track_sequence(model, seq, use_markers, clock, keep_bodies=False, params=params, tri_params=tri_params,
                                start=backward_start(back[0]), alignments=alignments, reuse_alignments=True)
-    cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
-    return states, float(np.median(cpu))
+    return states, median_step_cpu(clock)
 
 
 def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
