@@ -182,3 +182,65 @@ def test_face_cross_is_twice_the_area_along_the_right_hand_normal_in_every_pose(
     for got in (clothing_normals(vs, fs, inc), np.stack([refine.vertex_normals(p, fs) for p in vs])):
         got = got / np.linalg.norm(got, axis=-1, keepdims=True)
         np.testing.assert_allclose(got, unit, atol=1e-12)
+
+
+def test_closed_outward_tells_a_closed_outward_surface_from_open_inverted_and_torn_ones():
+    from stages.incidence import closed_outward
+
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    v, f = np.asarray(m.vertices) + [0.0, 0.0, 2.0], np.asarray(m.faces)
+    assert closed_outward(v, f)
+    assert not closed_outward(v, f[:, ::-1])  # closed and consistent, turned inward
+    assert not closed_outward(v, f[1:])  # a hole
+    one_flipped = f.copy()
+    one_flipped[5] = one_flipped[5, ::-1]
+    assert not closed_outward(v, one_flipped)  # inconsistent winding
+    assert not closed_outward(v, np.r_[f, f[:1]])  # a face twice
+    assert not closed_outward(v, np.zeros((0, 3), np.int64))
+
+
+def test_culled_visibility_of_closed_meshes_is_the_full_casts_and_open_meshes_are_cast_whole():
+    """``closed``: only the camera-facing faces go into the scene. On closed outward meshes
+    (two spheres, one in front of the other, in several poses, pose by pose and batched)
+    the masks are those of the whole mesh; on an open one the default casts every face,
+    and a back face that hides a vertex still hides it."""
+    from stages.track.meshops import camera_facing_faces
+
+    rng = np.random.default_rng(3)
+    v, f, n_big = two_spheres(rng, 8)
+    normals = vertex_normals_batch(v, f)
+    whole = visible_vertex_masks(v, f, normals)
+    assert np.array_equal(visible_vertex_masks(v, f, normals, closed=True), whole)
+    assert np.array_equal(np.stack([visible_vertex_mask(p, f, n, closed=True) for p, n in zip(v, normals)]), whole)
+    assert not whole[0, :n_big].all()  # pose 0 hides part of the big sphere: the culled scene must hide it too
+    facing = camera_facing_faces(v[0], f)
+    assert 0.3 < facing.mean() < 0.7  # about half the faces cast
+
+    # an open mesh: a square 1 m away whose front faces away from the camera, before a point
+    # 2 m away on the axis; cast whole, the square hides the point
+    quad = np.array([[-0.5, -0.5, 1.0], [0.5, -0.5, 1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, 1.0]])
+    pts = np.r_[quad, [[0.0, 0.0, 2.0], [0.0, 0.0, 1.9], [0.1, 0.0, 1.9]]]
+    away = np.array([[0, 1, 2], [0, 2, 3]])  # right-hand normal +z: away from the camera
+    tri = np.array([[4, 5, 6]])
+    faces = np.r_[away, tri]
+    assert not camera_facing_faces(pts, away).any()
+    assert camera_facing_faces(pts, away[:, ::-1]).all()
+    n = np.tile([0.0, 0.0, -1.0], (len(pts), 1))
+    assert not visible_vertex_mask(pts, faces, n)[4]  # hidden by the back face
+    assert visible_vertex_mask(pts, faces, n, closed=True)[4]  # what culling an open mesh would get wrong
+
+
+def test_the_body_models_surface_is_closed_and_its_visibility_is_culled_without_change(default_model_arrays):
+    from stages.body.model import BodyModel
+    from stages.track.bodyfit import posed_mesh, visible_ids
+
+    default_body = BodyModel.from_arrays(default_model_arrays)
+    assert default_body.closed_surface
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        pose = rng.normal(0.0, 0.15, 72)
+        pose[:3] = [0.0, rng.uniform(-np.pi, np.pi), 0.0]
+        body, _ = posed_mesh(default_body, pose, np.zeros(10), np.array([0.0, 0.2, 2.4]))
+        seen = visible_ids(body, closed=True)
+        assert np.array_equal(seen, visible_ids(body))
+        assert 0.3 < len(seen) / default_body.n_verts < 0.7

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse
 
 from stages.body.names import N_BETAS, N_JOINTS, N_POSE, SMPL_JOINTS
-from stages.incidence import face_incidence
+from stages.incidence import closed_outward, face_incidence
 from stages.body.derivatives import NormalEquations, jacobian_from_terms, normal_equations_from_terms, skinning_terms
 from stages.rotation import axis_angle_to_matrix
 
@@ -262,6 +262,14 @@ class BodyModel:
         """(N, F) vertex-face incidence of ``faces`` (:func:`stages.incidence.face_incidence`):
         made on first use, for the vertex normals of every posed body."""
         return face_incidence(self.faces, self.n_verts)
+
+    @cached_property
+    def closed_surface(self) -> bool:
+        """Whether ``faces`` close the rest-pose surface, turned outward
+        (:func:`stages.incidence.closed_outward`; SMPL's and the default body's do): then a
+        posed body's visibility casts its camera-facing faces only
+        (:func:`stages.track.meshops.visible_vertex_masks`, ``closed``). Made on first use."""
+        return closed_outward(self.v_template, self.faces)
 
     def rest_joints(self, betas) -> np.ndarray:
         """(B, 24, 3) float64 rest-pose joints (model frame) for betas (10,) | (B, 10)."""

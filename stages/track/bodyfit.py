@@ -68,10 +68,13 @@ def posed_mesh(model: BodyModel, pose: np.ndarray, betas: np.ndarray, trans: np.
     return Mesh(v, model.faces, vertex_normals=normals.astype(np.float32)), out.joints[0]
 
 
-def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01) -> np.ndarray:
-    """(V,) int64 ids of the mesh's vertices that the camera at the origin sees."""
+def visible_ids(mesh: Mesh, occlusion_tol_m: float = 0.01, closed: bool = False) -> np.ndarray:
+    """(V,) int64 ids of the mesh's vertices that the camera at the origin sees. ``closed``:
+    the mesh is a closed surface turned outward (a posed body whose model's
+    ``closed_surface`` holds), so only its camera-facing faces are cast
+    (:func:`stages.track.meshops.visible_vertex_masks`)."""
     return np.flatnonzero(visible_vertex_mask(mesh.vertices, mesh.faces, mesh.vertex_normals,
-                                              occlusion_tol_m=occlusion_tol_m))
+                                              occlusion_tol_m=occlusion_tol_m, closed=closed))
 
 
 def in_view(camera, points: np.ndarray, margin_px: float = IN_VIEW_MARGIN_PX) -> np.ndarray:

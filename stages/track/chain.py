@@ -158,7 +158,9 @@ class TrackParams:
     fine_iters: int = 2
     ik_iters: int = 50
     ik_damping: float = 0.02
+    ik_tol_m: float = 1e-5
     refine_iters: int = 12
+    refine_rel_tol: float = 0.0
     refine_outer: int = 3
     refine_gamma: float = 1.0
     refine_shape: bool = False  # shape is estimated at frame 0 (init), then held: per-frame shape jitters
@@ -276,7 +278,7 @@ class _Posed:
         key = self._key(pose, trans)
         if key not in self._memo:
             body, _ = posed_mesh(self.model, pose, self.betas, trans)
-            self._memo[key] = (body, visible_ids(body))
+            self._memo[key] = (body, visible_ids(body, closed=self.model.closed_surface))
         return self._memo[key]
 
     def seen(self, pose, trans, ids: np.ndarray) -> None:
@@ -297,7 +299,7 @@ def _score(model: BodyModel, pts: np.ndarray, pose, betas, trans, fs: _FreeSpace
     target, per point). ``posed``: the frame's :class:`_Posed` for ``betas``, reused."""
     if posed is None:
         body, _ = posed_mesh(model, pose, betas, trans)
-        seen = visible_ids(body)
+        seen = visible_ids(body, closed=model.closed_surface)
     else:
         body, seen = posed(pose, trans)
     score = fit_residual(pts, body.vertices[seen])
@@ -313,7 +315,7 @@ def _ik(model, targets, ids, pose, betas, trans, params: TrackParams, limits: Jo
     if len(ids) < 8:
         return pose, trans
     res = solve_ik(model, targets, ids, pose, betas, trans,
-                   IKParams(n_iter=params.ik_iters, damping=params.ik_damping), limits=limits)
+                   IKParams(n_iter=params.ik_iters, damping=params.ik_damping, tol_m=params.ik_tol_m), limits=limits)
     return res.pose, res.trans
 
 
@@ -348,7 +350,8 @@ def _temporal_weights(params: TrackParams) -> tuple[float, ...]:
 
 def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams, *, iters, shape,
             max_pair_m: float = 0.1, view: DepthView | None = None, fs_ids: np.ndarray | None = None,
-            fs_weight: float | None = None, fs_max_m: float | None = None, limits: JointLimits | None = None):
+            fs_weight: float | None = None, fs_max_m: float | None = None, limits: JointLimits | None = None,
+            rel_tol: float = 0.0):
     pts = np.asarray(cloud_pts, np.float64)
     if view is not None and fs_ids is None:
         fs_ids = _free_space_ids(model, params)
@@ -356,7 +359,8 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
         pts = pts[np.linspace(0, len(pts) - 1, params.refine_points).astype(np.int64)]
     res = refine(model, pts, pose, betas, trans, pose_prev=prev_pose,
                  params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
-                                     n_outer=params.refine_outer, max_iter=iters, optimise_shape=shape,
+                                     n_outer=params.refine_outer, max_iter=iters, rel_tol=rel_tol,
+                                     optimise_shape=shape,
                                      tangential_weight=params.refine_tangential,
                                      temporal_weights=_temporal_weights(params), pose_prior=_pose_prior(params),
                                      max_pair_m=max_pair_m,
@@ -476,9 +480,10 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
                                     iters=params.refine_iters, shape=params.refine_shape,
-                                    max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids, limits=limits)
+                                    max_pair_m=params.refine_max_pair_m, view=view, fs_ids=fs_ids, limits=limits,
+                                    rel_tol=params.refine_rel_tol)
     body3, joints3 = posed_mesh(model, pose3, betas3, trans3)
-    seen3 = visible_ids(body3)
+    seen3 = visible_ids(body3, closed=model.closed_surface)
     residual = fit_residual(pts, body3.vertices[seen3])
     typical = float(np.median(history)) if len(history) else residual
     if residual > max(params.flag_factor * typical, params.flag_floor_m):
@@ -634,7 +639,7 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
 def _frame0_state(model: BodyModel, pts: np.ndarray, pose, betas, trans, margin: float) -> dict:
     """A first frame's state: the fit's residual on the cloud ``pts`` (P, 3) and ``margin``."""
     body, joints = posed_mesh(model, pose, betas, trans)
-    seen = visible_ids(body)
+    seen = visible_ids(body, closed=model.closed_surface)
     residual = fit_residual(pts, body.vertices[seen])
     return _state(pose, betas, trans, joints, residual, [residual], False, len(pts), heading_margin=margin,
                   visible=seen)

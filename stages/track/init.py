@@ -131,7 +131,7 @@ def two_sided_residual(model: BodyModel, pts: np.ndarray, pose, betas, trans, ca
     answer them, and a subject cut off by the image border would otherwise be fitted with
     its limbs pulled into the picture."""
     body, _ = posed_mesh(model, pose, betas, trans)
-    vis = body.vertices[visible_ids(body)]
+    vis = body.vertices[visible_ids(body, closed=model.closed_surface)]
     seen = vis if camera is None else vis[in_view(camera, vis)]
     back = fit_residual(seen, pts) if len(seen) else FIT_CAP_M  # none in view: the cap, as _SubBodyScore
     return fit_residual(pts, vis) + back
@@ -345,7 +345,7 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
     owner = np.argmax(np.asarray(model.weights), axis=1)  # (V,) the joint that moves each vertex most
     body, _ = posed_mesh(model, out, betas, trans)
     seen = np.zeros(model.n_verts, bool)
-    seen[visible_ids(body)] = True
+    seen[visible_ids(body, closed=model.closed_surface)] = True
     for left, right in LIMB_CHAINS:
         ids = {side: [_joint(model, n) for n in chain] for side, chain in (("l", left), ("r", right))}
         # the upper and middle segment: the joints LIMBS names for the limb search

@@ -173,8 +173,20 @@ def _rays_that_may_hit(corners: np.ndarray, direction: np.ndarray, reach: np.nda
     return ii[~ahead | inside]
 
 
+def camera_facing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: the faces whose front (right-hand rule over their vertex order) faces the
+    camera at the origin, ``n . (0 - p0) > 0``: exact for a planar triangle, the same sign
+    at every point of it. Edge-on and degenerate faces are not facing.
+
+    vertices : (N, 3) float, metres, camera frame; faces : (F, 3) int.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return np.einsum("ij,ij->i", face_cross(v, f), v[f[:, 0]]) < 0.0
+
+
 def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
-                         occlusion_tol_m: float = 0.01) -> np.ndarray:
+                         occlusion_tol_m: float = 0.01, closed: bool = False) -> np.ndarray:
     """:func:`visible_vertex_mask` of K poses of one mesh at once.
 
     The poses of a search differ in a few joints (one limb re-aimed), so most vertices sit
@@ -186,12 +198,22 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     all poses, and the moving faces only against the rays that can meet them before
     their vertex (:func:`_rays_that_may_hit`): the same masks, bit for bit.
 
+    ``closed``: the mesh is a closed surface with its faces turned outward (a body model's),
+    seen from outside. A ray from the camera then enters the surface before it can leave
+    it, so the first face it meets faces the camera, and the faces turned away can be left
+    out of the scene (:func:`camera_facing_faces`): about half the faces, and the ray
+    casting's cost is building the scene over them. The masks are the same except where a
+    ray grazes a face, or where skinning folds a surface inside out (a sliver whose back
+    faces the camera in front of its front). Without ``closed`` (an open mesh: a back face
+    may be the first one a ray meets) every face is cast.
+
     Parameters
     ----------
     vertices : (K, N, 3) float, metres, camera frame (the camera at the origin)
     faces : (F, 3) int
     normals : (K, N, 3) float, unit vertex normals
     occlusion_tol_m : float, metres
+    closed : bool, cast against the camera-facing faces only (see above)
 
     Returns
     -------
@@ -213,11 +235,13 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
     still = np.all(v == v[:1], axis=(0, 2))  # (N,) the vertices every pose puts in the same place
     still_faces = still[f].all(axis=1)
     t_hit = np.full((K, N), np.inf, np.float32)
-    if still_faces.any():  # the faces that do not move: one scene, all poses' rays in one cast
+    # a still face faces the camera alike in every pose (its corners are the same)
+    cast_still = still_faces & camera_facing_faces(v[0], f) if closed else still_faces
+    if cast_still.any():  # the faces that do not move: one scene, all poses' rays in one cast
         # a still vertex's ray is the same in every pose: cast once, not once per pose
         once = np.flatnonzero(ask.any(axis=0) & still)
         kk, ii = np.nonzero(ask & ~still)
-        hits = _first_hits(v32[0], f[still_faces], np.concatenate([direction[0, once], direction[kk, ii]]))
+        hits = _first_hits(v32[0], f[cast_still], np.concatenate([direction[0, once], direction[kk, ii]]))
         t_hit[:, once] = hits[:len(once)]
         t_hit[kk, ii] = hits[len(once):]
     if not still_faces.all():
@@ -225,8 +249,9 @@ def visible_vertex_masks(vertices: np.ndarray, faces: np.ndarray, normals: np.nd
         corners = np.unique(moving)
         for k in range(K):
             ii = _rays_that_may_hit(v[k, corners], direction[k], dist[k] - occlusion_tol_m, ask[k])
-            if len(ii):
-                t_hit[k, ii] = np.minimum(t_hit[k, ii], _first_hits(v32[k], moving, direction[k, ii]))
+            cast = moving[camera_facing_faces(v[k], moving)] if closed else moving
+            if len(ii) and len(cast):
+                t_hit[k, ii] = np.minimum(t_hit[k, ii], _first_hits(v32[k], cast, direction[k, ii]))
     return ask & (t_hit >= dist - occlusion_tol_m)
 
 
@@ -326,12 +351,15 @@ def visible_vertex_mask(
     normals: np.ndarray,
     *,
     occlusion_tol_m: float = 0.01,
+    closed: bool = False,
 ) -> np.ndarray:
     """Which vertices the camera (at the origin) sees.
 
     A vertex p with normal n is visible when it faces the camera, n . (0 - p) > 0, and
     the ray from the camera centre toward p hits no face of the mesh more than
-    ``occlusion_tol_m`` before reaching p (open3d ``RaycastingScene``).
+    ``occlusion_tol_m`` before reaching p (open3d ``RaycastingScene``). ``closed``: the
+    mesh is closed with outward faces, so only its camera-facing faces are cast
+    (:func:`visible_vertex_masks`).
 
     Parameters
     ----------
@@ -346,4 +374,4 @@ def visible_vertex_mask(
     """
     v = np.asarray(vertices, dtype=np.float64)
     return visible_vertex_masks(v[None], faces, np.asarray(normals, dtype=np.float64)[None],
-                                occlusion_tol_m=occlusion_tol_m)[0]
+                                occlusion_tol_m=occlusion_tol_m, closed=closed)[0]

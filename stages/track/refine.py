@@ -89,6 +89,7 @@ class RefineParams:
     optimise_shape: bool = True
     method: Literal["lbfgsb", "least_squares", "gauss_newton"] = "gauss_newton"
     damping: float = 1e-3  # gauss_newton: initial Levenberg-Marquardt damping (relative to diag)
+    rel_tol: float = 0.0  # gauss_newton: stop after an accepted step that lowers E by under this fraction (0: never)
     free_space_weight: float = 0.0  # E4 per violating vertex, relative to one E1 pair (0 = off)
     free_space_tol_m: float = 0.02  # E4: in front of the measured depth by more than this
     free_space_margin_px: float = 1.5  # E4: outside the silhouette by more than this
@@ -406,8 +407,13 @@ def _solve_gauss_newton(theta, free, model, points, candidates, lim, pose_prev, 
             continue
         accepted += 1
         lam = max(lam / 3.0, 1e-9)
+        # done: the last accepted step, or one that gained under rel_tol of the energy
+        done = accepted >= params.max_iter or e - e_new < params.rel_tol * e
         theta = cand
         pairs = make_pairs(model, theta, points, candidates, params.max_pair_m, fs, vertices=v_cand)
+        if done:  # no step follows: the energy on the new pairs, without the system
+            e = _energy(theta, model, pairs, lim, pose_prev, params, vertices=v_cand)
+            break
         A, g, e = normal_system(theta, model, pairs, lim, pose_prev, params)
     return theta, e, pairs, (accepted, rejected), e_start
 
