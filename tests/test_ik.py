@@ -89,3 +89,20 @@ def test_inputs_untouched_and_bad_shapes(toy, limits):
         solve_ik(toy, target[:-1], ids, pose, np.zeros(10), np.zeros(3), limits=limits)
     with pytest.raises(ValueError, match="joints_target"):
         solve_ik(toy, target, ids, pose, np.zeros(10), np.zeros(3), joints_target=np.zeros((23, 3)), limits=limits)
+
+
+def test_a_looser_tolerance_stops_sooner_at_nearly_the_same_fit(toy, limits):
+    """``tol_m``: the solve stops once an undamped step gains under 1 % of it. Against targets
+    with 1 cm of noise (no pose reaches them), 1 mm stops in fewer iterations than 10 um,
+    within a tenth of a millimetre of its RMS."""
+    rng = np.random.default_rng(7)
+    true = _true_pose(rng, limits, 0.2)
+    trans = np.array([0.0, 0.1, 2.4])
+    ids = select_markers(toy)
+    target = toy.forward(true, None, trans).vertices[0, ids] + rng.normal(size=(len(ids), 3)) * 0.01
+    start = limits.clamp(true + rng.normal(size=72) * 0.1)
+    tight = solve_ik(toy, target, ids, start, np.zeros(10), trans, IKParams(tol_m=1e-5), limits=limits)
+    loose = solve_ik(toy, target, ids, start, np.zeros(10), trans, IKParams(tol_m=1e-3), limits=limits)
+    assert tight.rms_m > 5e-3  # the noise: neither reaches the targets
+    assert loose.n_iter < tight.n_iter
+    assert loose.rms_m - tight.rms_m < 1e-4

@@ -232,3 +232,21 @@ def test_forward_energy_matches_the_squares_with_every_term(toy, limits):
     pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
     r, _ = residuals_and_jacobian(theta, toy, pairs, limits, prev, params)
     np.testing.assert_allclose(_energy(theta, toy, pairs, limits, prev, params), r @ r, rtol=1e-10)
+
+
+def test_gauss_newton_rel_tol_stops_once_a_step_gains_little(toy, limits):
+    """``rel_tol``: the refinement stops after the first accepted step that lowers the energy
+    by under that fraction, at nearly the energy of running every step; 0 runs them all."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 5)
+    start = limits.clamp(pose + rng.normal(size=72) * 0.05)
+    base = RefineParams(max_iter=20, optimise_shape=False)
+    full = refine(toy, points, start, betas, trans + 0.01, base, pose_prev=pose, limits=limits)
+    short = refine(toy, points, start, betas, trans + 0.01, replace(base, rel_tol=1e-3), pose_prev=pose,
+                   limits=limits)
+    assert full.n_accepted == 20
+    assert 1 < short.n_accepted < 20
+    assert short.energy_end < 0.1 * short.energy_start
+    assert short.energy_end < 1.05 * full.energy_end
+    v_true = toy.forward(pose, betas, trans).vertices[0]
+    err = np.linalg.norm(toy.forward(short.pose, short.betas, short.trans).vertices[0] - v_true, axis=1).mean()
+    assert err < 0.006

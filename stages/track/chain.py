@@ -461,21 +461,23 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     best = int(np.argmin(scores))
     pose1, trans1 = cands[best]
 
-    # 3. fine NRICP of the posed sub-body onto M_t (no landmarks)
-    body1, seen1 = posed(pose1, trans1)
-    sub_mesh = Mesh(body1.vertices[sub.ids], sub.faces, vertex_normals=body1.vertex_normals[sub.ids])
-    fitted, _ = nricp(sub_mesh, cloud, None,
-                      NricpParams(n_steps=params.fine_steps, iters_per_step=params.fine_iters,
-                                  beta_start=0.0, beta_end=0.0, max_distance_m=params.max_corr_m))
+    # 3. fine NRICP of the posed sub-body onto M_t (no landmarks); fine_steps 0: neither it nor step 4
+    pose2, trans2 = pose1, trans1
+    if params.fine_steps > 0:
+        body1, seen1 = posed(pose1, trans1)
+        sub_mesh = Mesh(body1.vertices[sub.ids], sub.faces, vertex_normals=body1.vertex_normals[sub.ids])
+        fitted, _ = nricp(sub_mesh, cloud, None,
+                          NricpParams(n_steps=params.fine_steps, iters_per_step=params.fine_iters,
+                                      beta_start=0.0, beta_end=0.0, max_distance_m=params.max_corr_m))
 
-    # 4. IK again: visible sub-body vertices to their NRICP positions
-    vis1 = np.zeros(model.n_verts, bool)
-    vis1[seen1] = True
-    keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
-    pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params, limits)
-    score2 = _score(model, score_pts, pose2, betas, trans2, fs, posed)
-    if score2 > scores[best]:
-        pose2, trans2 = pose1, trans1
+        # 4. IK again: visible sub-body vertices to their NRICP positions
+        vis1 = np.zeros(model.n_verts, bool)
+        vis1[seen1] = True
+        keep = vis1[sub.ids] & (np.linalg.norm(fitted - sub_mesh.vertices, axis=1) > 0)
+        pose2, trans2 = _ik(model, fitted[keep], sub.ids[keep], pose1, betas, trans1, params, limits)
+        score2 = _score(model, score_pts, pose2, betas, trans2, fs, posed)
+        if score2 > scores[best]:
+            pose2, trans2 = pose1, trans1
 
     # 5. refinement of pose (and shape) against M_t with the temporal term
     pose3, betas3, trans3 = _refine(model, pts, pose2, betas, trans2, pose0, params,
