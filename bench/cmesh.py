@@ -150,15 +150,16 @@ def tracked_states(seq: dict, model: dict, passes: int = 3) -> tuple[list[dict],
     triangulate, sihks, align and track per frame, frame 0 from markers.json when the
     sequence has one, else automatic and judged by the frames after it; with ``passes`` 2
     also the backward pass, ``track_back``; with 3, the pipeline's default, the third pass
-    too, ``track_again``), then the ``smooth`` stage (which fuses the passes); (states,
+    too, ``track_again``; both later passes with pipeline.yaml's own parameters for them,
+    :func:`bench_track.later_pass_params`), then the ``smooth`` stage (which fuses the passes); (states,
     median CPU s per frame of the forward chain, frames >= 1)."""
     clock = bench_track.StageClock()
     alignments: dict = {}
     marked = seq["markers"] is not None
     states, _ = bench_track.track_sequence(model, seq, marked, clock, keep_bodies=False, alignments=alignments)
-    back = bench_track.backward_pass(model, seq, states, alignments, chain.TrackParams())[0] if passes >= 2 else None
-    again = (bench_track.again_pass(model, seq, back, alignments, marked, chain.TrackParams())[0]
-             if passes >= 3 else None)
+    later = replace(chain.TrackParams(), **bench_track.later_pass_params())  # as pipeline.yaml sets them
+    back = bench_track.backward_pass(model, seq, states, alignments, later)[0] if passes >= 2 else None
+    again = bench_track.again_pass(model, seq, back, alignments, marked, later)[0] if passes >= 3 else None
     out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back, again=again)["state"]
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 

@@ -48,6 +48,11 @@ the backward pass (the pipeline's ``--set track_again.enabled=false``); ``--pass
 (or ``--forward-only``) runs the forward pass alone (``--set track_back.enabled=false``),
 and the summary's figures are then the forward pass's, smoothed.
 
+The backward and third passes run with the chain's parameters and their own, as
+pipeline.yaml gives the ``track_back`` and ``track_again`` nodes (read from it: the two must
+agree); ``--set`` reaches all three passes except where those nodes set their own, as
+``--set track.x=...`` does in the pipeline, and ``--later-set`` overrides the later passes'.
+
 ``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
 0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
 
@@ -75,6 +80,7 @@ from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -393,6 +399,19 @@ def rss_report(model_path: Path) -> None:
         print(f"  {n:4d} frames: peak RSS before tracking {int(before) / 1024:7.1f} MB, after {int(after) / 1024:7.1f} MB")
 
 
+def later_pass_params(pipeline: Path = REPO / "pipeline.yaml") -> dict:
+    """The backward and third passes' own parameters in pipeline.yaml (``params:`` of the
+    ``track_back`` and ``track_again`` nodes, less ``enabled``), which they set over the
+    ``track`` node's (``params_from: track``); the two nodes must agree."""
+    stages = yaml.safe_load(pipeline.read_text())["stages"]
+    own = [{k: v for k, v in ((stages.get(n) or {}).get("params") or {}).items() if k != "enabled"}
+           for n in ("track_back", "track_again")]
+    if own[0] != own[1]:
+        raise SystemExit(f"{pipeline}: track_back's params {own[0]} and track_again's {own[1]} differ; "
+                         "bench/track.py runs both later passes with one set")
+    return own[0]
+
+
 def median_step_cpu(clock: StageClock) -> float:
     """A pass's median CPU seconds per tracked frame (frames >= 1; NaN with none)."""
     cpu = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))[:, 1]
@@ -438,7 +457,7 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
 
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
-            passes: int = 1, save: Path | None = None) -> tuple:
+            passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     output figures, floor figures, CPU of all passes) for the summary (``group``: the label
     without the seed; the output: what the pipeline's ``smooth`` makes of the passes run).
@@ -446,7 +465,9 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     last frame, the two fused (stages/track/passes.py, the early frames leaning on the
     backward pass); 3 (the pipeline's default) also the chain forward again from the
     backward pass's first frame, fused with the backward pass. Each pass's figures
-    (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`)."""
+    (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`).
+    ``later``: the backward and third passes' parameters (None: ``params``)."""
+    later = params if later is None else later
     clock = StageClock()
     alignments: dict = {}
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params,
@@ -463,10 +484,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     run = {"forward": states}
     cpus = {}
     if passes >= 2:
-        run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, params, tri_params)
+        run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, later, tri_params)
         rows.append(("backward", accuracy(seq, *smoothed(model, run["backward"])[:2])))
     if passes >= 3:
-        run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, params, tri_params)
+        run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, later, tri_params)
         rows.append(("again", accuracy(seq, *smoothed(model, run["again"])[:2])))
     if passes >= 2:  # as the pipeline's smooth fuses them
         out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
@@ -528,6 +549,9 @@ def main() -> None:
     ap.add_argument("--markers", choices=["both", "yes", "no"], default="both")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override TrackParams fields, e.g. refine_iters=8 (values parsed as Python literals)")
+    ap.add_argument("--later-set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override TrackParams fields of the backward and third passes only, over --set and "
+                         "pipeline.yaml's track_back / track_again params (e.g. fine_steps=3)")
     ap.add_argument("--seeds", type=int, default=1,
                     help="run each sequence with this many sensor-noise seeds (0, 1, ...) and print their medians: "
                          "frame 0's basin, and with it a real sequence's figures, moves with the noise")
@@ -554,6 +578,11 @@ def main() -> None:
     params = replace(chain.TrackParams(), **overrides)
     if overrides:
         print(f"TrackParams overrides: {overrides}")
+    later_own = {**later_pass_params(), **parse_overrides(args.later_set)}
+    later = replace(params, **later_own)
+    if args.passes > 1 and later_own:
+        print(f"backward and third passes: {later_own} over those (pipeline.yaml's track_back / track_again"
+              f"{' and --later-set' if args.later_set else ''})")
     tri_params = replace(TriangulateParams(), **parse_overrides(args.triangulate_set))
     if args.distance is not None:
         print(f"every subject {args.distance} m from the camera")
@@ -569,7 +598,7 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params, passes=args.passes, save=args.save))
+                                       params, tri_params, passes=args.passes, save=args.save, later=later))
     output = "the forward pass's" if args.passes == 1 else "the fused passes'"
     print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
           "(the forward chain's median plus the others'); accuracy of the pipeline's output, "

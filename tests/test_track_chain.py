@@ -303,3 +303,36 @@ def test_automatic_first_frame_through_run_is_judged_by_the_frames_after_it(defa
 def test_lookahead_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=field):
         chain.TrackParams(**{field: value})
+
+
+def test_without_fine_steps_the_step_skips_nricp_and_the_ik_after_it(default_model_arrays, monkeypatch):
+    """``fine_steps`` 0: the step runs no fine NRICP and no second IK (one IK solve, none on
+    the sub-body), and the coarse IK and the refinement still fit the frame."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="kick", n_frames=12, seed=2), model=default_model_arrays, sequence="t")
+    tris = [tri_run(TriangulateParams(), depth=seq["depth"][i], meta=seq["meta"]) for i in (5, 6)]
+    truth = seq["gt_params"]
+    j0 = bm.forward(truth["pose"][5], truth["betas"], truth["trans"][5]).joints[0]
+    s0 = chain._state(truth["pose"][5], truth["betas"], truth["trans"][5], j0, 0.012, [0.012], False, 2000)
+    calls = {"nricp": 0, "ik": 0}
+    real_nricp, real_ik = chain.nricp, chain.solve_ik
+
+    def nricp(*a, **k):
+        calls["nricp"] += 1
+        return real_nricp(*a, **k)
+
+    def solve_ik(*a, **k):
+        calls["ik"] += 1
+        return real_ik(*a, **k)
+
+    monkeypatch.setattr(chain, "nricp", nricp)
+    monkeypatch.setattr(chain, "solve_ik", solve_ik)
+    errs = []
+    for steps in (3, 0):
+        calls.update(nricp=0, ik=0)
+        s1 = chain.track_frame(bm, s0, tris[0]["mesh_sub"], tris[1]["mesh_sub"], None,
+                               replace(chain.TrackParams(), fine_steps=steps))
+        assert calls == ({"nricp": 1, "ik": 2} if steps else {"nricp": 0, "ik": 1})
+        assert not bool(s1["flagged"])
+        errs.append(np.linalg.norm(s1["joints"] - truth["joints"][6], axis=1).mean())
+    assert errs[1] < 0.03, f"joint error {errs[1] * 1e3:.1f} mm without the fine steps ({errs[0] * 1e3:.1f} with)"

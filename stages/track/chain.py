@@ -73,6 +73,13 @@ HEADING_WARN_MARGIN = 1.05
 class TrackParams:
     """Knobs of the chain (distances in metres).
 
+    fine_steps, fine_iters : the fine NRICP's stiffness steps and solves per step (step 3 of
+        the chain); ``fine_steps`` 0 skips it and the IK after it (step 4)
+    ik_tol_m : the IK's ``IKParams.tol_m``: it stops once an undamped step gains under 1 %
+        of this (metres of RMS marker error), or the markers are this close
+    refine_rel_tol : RefineParams.rel_tol: the per-frame refinement stops after an accepted
+        step that lowers its energy by under this fraction (0: it runs ``refine_iters``
+        accepted steps)
     refine_tangential : RefineParams.tangential_weight (1 = the paper's point-to-point E1)
     refine_gamma_extremities : factor on the temporal weight of wrists, hands, ankles, feet
     refine_twist_prior : pose prior (per rad^2 from rest) on TWISTS only: the neck's and the
