@@ -111,15 +111,22 @@ def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
     assert np.linalg.norm(s2["joints"] - seq["gt_params"]["joints"][0], axis=1).mean() < 0.08
 
 
-def test_a_wrong_flow_cannot_pull_the_fit_off(default_model_arrays):
-    """A coherently wrong align flow (issue 5: on fast limbs the frame-to-frame NRICP flow is
-    poor) ends, after NRICP, IK and refinement, within 5 mm of the fit without any flow."""
-    bm = BodyModel.from_arrays(default_model_arrays)
-    seq = synth_run(SynthParams(motion="kick", n_frames=12, seed=2), model=default_model_arrays, sequence="t")
+def _kick_frame_5(arrays):
+    """The body model, frames 5 and 6 of a 12-frame kick (triangulated), its ground truth, and
+    frame 5's state at the true pose: a step of the chain from a known start."""
+    bm = BodyModel.from_arrays(arrays)
+    seq = synth_run(SynthParams(motion="kick", n_frames=12, seed=2), model=arrays, sequence="t")
     tris = [tri_run(TriangulateParams(), depth=seq["depth"][i], meta=seq["meta"]) for i in (5, 6)]
     truth = seq["gt_params"]
     j0 = bm.forward(truth["pose"][5], truth["betas"], truth["trans"][5]).joints[0]
     s0 = chain._state(truth["pose"][5], truth["betas"], truth["trans"][5], j0, 0.012, [0.012], False, 2000)
+    return bm, tris, truth, s0
+
+
+def test_a_wrong_flow_cannot_pull_the_fit_off(default_model_arrays):
+    """A coherently wrong align flow (issue 5: on fast limbs the frame-to-frame NRICP flow is
+    poor) ends, after NRICP, IK and refinement, within 5 mm of the fit without any flow."""
+    bm, tris, truth, s0 = _kick_frame_5(default_model_arrays)
     prev_v = np.asarray(tris[0]["mesh_sub"].vertices, np.float64)
     # a coherent wrong flow: everything 12 cm to the side, the top half 8 cm forward as well
     garbage = {"vertices": prev_v + [0.12, 0.0, 0.0] + (prev_v[:, 1:2] < np.median(prev_v[:, 1])) * [0.0, 0.0, -0.08]}
@@ -308,12 +315,7 @@ def test_lookahead_parameters_are_checked(field, value):
 def test_without_fine_steps_the_step_skips_nricp_and_the_ik_after_it(default_model_arrays, monkeypatch):
     """``fine_steps`` 0: the step runs no fine NRICP and no second IK (one IK solve, none on
     the sub-body), and the coarse IK and the refinement still fit the frame."""
-    bm = BodyModel.from_arrays(default_model_arrays)
-    seq = synth_run(SynthParams(motion="kick", n_frames=12, seed=2), model=default_model_arrays, sequence="t")
-    tris = [tri_run(TriangulateParams(), depth=seq["depth"][i], meta=seq["meta"]) for i in (5, 6)]
-    truth = seq["gt_params"]
-    j0 = bm.forward(truth["pose"][5], truth["betas"], truth["trans"][5]).joints[0]
-    s0 = chain._state(truth["pose"][5], truth["betas"], truth["trans"][5], j0, 0.012, [0.012], False, 2000)
+    bm, tris, truth, s0 = _kick_frame_5(default_model_arrays)
     calls = {"nricp": 0, "ik": 0}
     real_nricp, real_ik = chain.nricp, chain.solve_ik
 
