@@ -41,7 +41,8 @@ finite differences) by one of:
 - ``least_squares``: scipy's trust-region least squares with the exact residual Jacobian,
   same outer loop.
 - ``gauss_newton``: Levenberg-Marquardt on the exact Gauss-Newton normal equations with the
-  pairs recomputed at every accepted step (ICP style), ``max_iter`` accepted steps. No
+  pairs recomputed at every accepted step (ICP style), ``max_iter`` accepted steps (fewer
+  with ``rel_tol``: it stops after a step that gains under that fraction of the energy). No
   library optimiser can re-pair inside its loop, and re-pairing is what makes the data term
   converge in a few steps. The 85 x 85 system is formed without the Jacobian
   (:func:`normal_system`: E1's pairs grouped per model vertex, through
