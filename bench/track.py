@@ -53,6 +53,9 @@ pipeline.yaml gives the ``track_back`` and ``track_again`` nodes (read from it: 
 agree); ``--set`` reaches all three passes except where those nodes set their own, as
 ``--set track.x=...`` does in the pipeline, and ``--later-set`` overrides the later passes'.
 
+``--parts`` also prints where the output is wrong: each body part's mean distance to the
+ground truth, over all frames and at the three worst frames (a lost hand, a twisted head).
+
 ``--distance M`` puts every sequence's subject M metres from the camera (the Kinect v2 sees
 0.5-4.5 m; the sequences' own distances are 2.4 m, pjump 3.0, cmu_walk 1.7).
 
@@ -81,12 +84,14 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
+from pykdtree.kdtree import KDTree  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
+from stages.body.names import SMPL_JOINTS  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
 from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
@@ -119,10 +124,16 @@ KEPT_KEYS = ("pose", "betas", "trans", "joints", "flagged", "residual_m")
 # Their scale is not a person's (pdance is 1.98 m tall, headless pjump 1.95 m): they are
 # scaled about their first frame's feet to 1.75 m (pdance) and 1.52 m (pjump, a 1.75 m
 # person without the head), inside the default body model's shape space.
+# ``pdance_oblique`` and ``pjump_oblique`` are pdance_front and pjump turned 30 degrees from
+# the camera (yaw -60 and 60): a subject who does not quite face the camera, as in many real
+# recordings, and a view nothing was tuned on (docs/tracking.md, "Oblique views").
 MESHSEQ = {"pdance": {"meshseq_start": 24, "yaw_deg": 90.0, "distance_m": 2.4},
            "pdance_front": {"meshseq_start": 24, "yaw_deg": -90.0, "distance_m": 2.4},
-           "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0}}
-MESHSEQ_FILE = {"pdance": "pdance", "pdance_front": "pdance", "pjump": "pjump"}
+           "pjump": {"meshseq_start": 96, "yaw_deg": 90.0, "distance_m": 3.0},
+           "pdance_oblique": {"meshseq_start": 24, "yaw_deg": -60.0, "distance_m": 2.4},
+           "pjump_oblique": {"meshseq_start": 96, "yaw_deg": 60.0, "distance_m": 3.0}}
+MESHSEQ_FILE = {"pdance": "pdance", "pdance_front": "pdance", "pjump": "pjump", "pdance_oblique": "pdance",
+                "pjump_oblique": "pjump"}
 MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 # Motion capture (CMU, ../shared/data/motion) on the clothed body model: real human motion
 # with known joints. (file, first frame, frame stride, synthesis options); the first frame
@@ -353,6 +364,44 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     return out
 
 
+# body parts for ``--parts``: each body-model vertex belongs to the joint that weighs it most
+PARTS = {"head": ("neck", "head"),
+         "torso": ("pelvis", "spine1", "spine2", "spine3", "left_collar", "right_collar"),
+         "left arm": ("left_shoulder", "left_elbow"), "right arm": ("right_shoulder", "right_elbow"),
+         "left hand": ("left_wrist", "left_hand"), "right hand": ("right_wrist", "right_hand"),
+         "left leg": ("left_hip", "left_knee"), "right leg": ("right_hip", "right_knee"),
+         "left foot": ("left_ankle", "left_foot"), "right foot": ("right_ankle", "right_foot")}
+
+
+def part_errors(model: dict, seq: dict, bodies: list) -> dict:
+    """Where a tracked body is wrong, per body part (:data:`PARTS`): {part: (T,) metres}, each
+    frame's mean distance from the part's body vertices to the nearest ground-truth vertex
+    (the body -> ground truth direction of outputs.md's Hausdorff distance), and under
+    ``"h95"`` each frame's 95 percentile Hausdorff distance. ``bodies``: T (V, 3) tracked
+    body vertices, camera frame, metres."""
+    owner = np.argmax(np.asarray(model["weights"]), axis=1)
+    names = list(SMPL_JOINTS)
+    members = {part: np.isin(owner, [names.index(j) for j in joints]) for part, joints in PARTS.items()}
+    out = {part: np.empty(len(bodies)) for part in PARTS}
+    for t, (b, g) in enumerate(zip(bodies, seq["gt"])):
+        d, _ = KDTree(np.asarray(g.vertices, np.float64)).query(np.asarray(b, np.float64), k=1)
+        for part, m in members.items():
+            out[part][t] = d[m].mean()
+    gt = [np.asarray(m.vertices, np.float64) for m in seq["gt"]]
+    out["h95"] = sequence_hausdorff({"body": list(bodies)}, gt, percentiles=(95,))["body"][:, 0]
+    return out
+
+
+def print_part_errors(errors: dict) -> None:
+    """``--parts``: each part's mean error over the frames and at the three worst frames (by H95)."""
+    worst = np.argsort(errors["h95"])[::-1][:3]
+    print("    per body part, mean distance of its vertices to the ground truth (mm): over all frames; "
+          + ", ".join(f"frame {t} (H95 {1e3 * errors['h95'][t]:.0f})" for t in worst))
+    for part in PARTS:
+        e = errors[part]
+        print(f"      {part:11s} {1e3 * np.mean(e):6.1f}   " + "  ".join(f"{1e3 * e[t]:6.1f}" for t in worst))
+
+
 ORDER = ("triangulate", "sihks", "align", "track (frame 0: init)", "track", "  track: coarse IK", "  track: fine NRICP",
          "  track: IK again", "  track: refine", "chain, frames >= 1")
 
@@ -457,7 +506,8 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
 
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
-            passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None) -> tuple:
+            passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None,
+            parts: bool = False) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     output figures, floor figures, CPU of all passes) for the summary (``group``: the label
     without the seed; the output: what the pipeline's ``smooth`` makes of the passes run).
@@ -466,7 +516,8 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     backward pass); 3 (the pipeline's default) also the chain forward again from the
     backward pass's first frame, fused with the backward pass. Each pass's figures
     (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`).
-    ``later``: the backward and third passes' parameters (None: ``params``)."""
+    ``later``: the backward and third passes' parameters (None: ``params``). ``parts``: also
+    print the output's error per body part (:func:`part_errors`)."""
     later = params if later is None else later
     clock = StageClock()
     alignments: dict = {}
@@ -489,9 +540,11 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     if passes >= 3:
         run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, later, tri_params)
         rows.append(("again", accuracy(seq, *smoothed(model, run["again"])[:2])))
+    out_bodies = s_bodies
     if passes >= 2:  # as the pipeline's smooth fuses them
         out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
-        rows.append(("fused", accuracy(seq, out["state"], [np.asarray(b.vertices, np.float64) for b in out["body"]])))
+        out_bodies = [np.asarray(b.vertices, np.float64) for b in out["body"]]
+        rows.append(("fused", accuracy(seq, out["state"], out_bodies)))
     if save is not None:
         init = "markers" if use_markers else "auto"
         save_states(save / f"{name}_s{seed or 0}_{init}.npz", run)
@@ -500,6 +553,8 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
               f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
               f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'again', 'fused') else ''}",
               flush=True)
+    if parts:
+        print_part_errors(part_errors(model, seq, out_bodies))
     for what, cpu in cpus.items():
         print(f"    {what} chain: cpu {cpu:6.3f} s per frame (median)")
     floor = floor_accuracy(model, seq, s_bodies[0])
@@ -564,6 +619,8 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=None, metavar="M",
                     help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
                          "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
+    ap.add_argument("--parts", action="store_true",
+                    help="also print the output's error per body part, over all frames and at the three worst")
     ap.add_argument("--rss", action="store_true")
     ap.add_argument("--rss-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -598,7 +655,8 @@ def main() -> None:
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
-                                       params, tri_params, passes=args.passes, save=args.save, later=later))
+                                       params, tri_params, passes=args.passes, save=args.save, later=later,
+                                       parts=args.parts))
     output = "the forward pass's" if args.passes == 1 else "the fused passes'"
     print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
           "(the forward chain's median plus the others'); accuracy of the pipeline's output, "
