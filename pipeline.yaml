@@ -114,6 +114,7 @@ stages:
       gt: source.gt
       state: smooth.state
       cloud: triangulate.mesh
+      model: body_model.model
   export_params:
     inputs: {state: smooth.state, meta: source.meta, model: body_model.model}
   track_mcap:
@@ -132,6 +133,7 @@ exports:
   "{sequence}/body/{frame:06d}.ply": smooth.body
   "{sequence}/cmesh_posed/{frame:06d}.ply": surface.cmesh_posed
   "{sequence}/metrics.json": evaluate.metrics
+  "{sequence}/parts.json": evaluate.parts   # where the tracked body is off, per body part (beyond outputs.md)
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
   "{sequence}/cmesh.ply": poisson.cmesh   # the subject's consensus mesh, in each of its sequences

@@ -84,16 +84,15 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
-from pykdtree.kdtree import KDTree  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
-from stages.body.names import SMPL_JOINTS  # noqa: E402
+from stages.body.names import BODY_PARTS, vertex_parts  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
-from stages.evaluate.metrics import mean_abs_drift, sequence_hausdorff  # noqa: E402
+from stages.evaluate.metrics import mean_abs_drift, part_distances, sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
@@ -364,30 +363,15 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     return out
 
 
-# body parts for ``--parts``: each body-model vertex belongs to the joint that weighs it most
-PARTS = {"head": ("neck", "head"),
-         "torso": ("pelvis", "spine1", "spine2", "spine3", "left_collar", "right_collar"),
-         "left arm": ("left_shoulder", "left_elbow"), "right arm": ("right_shoulder", "right_elbow"),
-         "left hand": ("left_wrist", "left_hand"), "right hand": ("right_wrist", "right_hand"),
-         "left leg": ("left_hip", "left_knee"), "right leg": ("right_hip", "right_knee"),
-         "left foot": ("left_ankle", "left_foot"), "right foot": ("right_ankle", "right_foot")}
-
-
 def part_errors(model: dict, seq: dict, bodies: list) -> dict:
-    """Where a tracked body is wrong, per body part (:data:`PARTS`): {part: (T,) metres}, each
-    frame's mean distance from the part's body vertices to the nearest ground-truth vertex
-    (the body -> ground truth direction of outputs.md's Hausdorff distance), and under
-    ``"h95"`` each frame's 95 percentile Hausdorff distance. ``bodies``: T (V, 3) tracked
-    body vertices, camera frame, metres."""
-    owner = np.argmax(np.asarray(model["weights"]), axis=1)
-    names = list(SMPL_JOINTS)
-    members = {part: np.isin(owner, [names.index(j) for j in joints]) for part, joints in PARTS.items()}
-    out = {part: np.empty(len(bodies)) for part in PARTS}
-    for t, (b, g) in enumerate(zip(bodies, seq["gt"])):
-        d, _ = KDTree(np.asarray(g.vertices, np.float64)).query(np.asarray(b, np.float64), k=1)
-        for part, m in members.items():
-            out[part][t] = d[m].mean()
+    """Where a tracked body is wrong, per body part (``stages.body.names.BODY_PARTS``):
+    {part: (T,) metres}, each frame's mean distance from the part's body vertices to the
+    nearest ground-truth vertex (``stages.evaluate.metrics.part_distances``, as the
+    pipeline's parts.json), and under ``"h95"`` each frame's 95 percentile Hausdorff
+    distance. ``bodies``: T (V, 3) tracked body vertices, camera frame, metres."""
     gt = [np.asarray(m.vertices, np.float64) for m in seq["gt"]]
+    d = part_distances(bodies, gt, vertex_parts(model["weights"]), len(BODY_PARTS))
+    out = {part: d[:, k] for k, part in enumerate(BODY_PARTS)}
     out["h95"] = sequence_hausdorff({"body": list(bodies)}, gt, percentiles=(95,))["body"][:, 0]
     return out
 
@@ -397,7 +381,7 @@ def print_part_errors(errors: dict) -> None:
     worst = np.argsort(errors["h95"])[::-1][:3]
     print("    per body part, mean distance of its vertices to the ground truth (mm): over all frames; "
           + ", ".join(f"frame {t} (H95 {1e3 * errors['h95'][t]:.0f})" for t in worst))
-    for part in PARTS:
+    for part in BODY_PARTS:
         e = errors[part]
         print(f"      {part:11s} {1e3 * np.mean(e):6.1f}   " + "  ".join(f"{1e3 * e[t]:6.1f}" for t in worst))
 

@@ -139,6 +139,75 @@ def test_evaluate_stage_layout_with_gt(rng):
     assert list(m2) == ["frames", "body", "per_frame"] and list(m2["per_frame"]) == ["body"]
 
 
+def _parted_grid(n_parts=3, per=9):
+    """(n_parts * per, 3) points 10 cm apart and each one's part (grouped by part)."""
+    v = np.stack(np.meshgrid(*[np.arange(3) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)[:n_parts * per] + [0, 0, 2.0]
+    return v, np.repeat(np.arange(n_parts), per)
+
+
+def test_part_distances_known_offsets_and_an_empty_part():
+    v, parts = _parted_grid()
+    offset = np.array([[0.001, 0, 0], [0, 0.003, 0], [0, 0, 0.005]])  # per part; well under half the spacing
+    gt = v + offset[parts]
+    d = metrics.part_distances([v, v], [gt, v], parts, 4)
+    assert d.shape == (2, 4)
+    np.testing.assert_allclose(d[0, :3], [0.001, 0.003, 0.005], atol=1e-12)
+    np.testing.assert_allclose(d[1, :3], 0.0, atol=1e-12)  # on the ground truth itself
+    assert np.isnan(d[:, 3]).all()  # a part with no vertex
+    with pytest.raises(ValueError, match="parts"):
+        metrics.part_distances([v], [gt], parts[:-1], 3)
+    with pytest.raises(ValueError, match=r"\[0, 2\)"):
+        metrics.part_distances([v], [gt], parts, 2)
+    with pytest.raises(ValueError, match="1 frames, reference 2"):
+        metrics.part_distances([v], [gt, gt], parts, 3)
+
+
+def test_vertex_parts_take_the_heaviest_joint():
+    from stages.body.names import BODY_PARTS, SMPL_JOINTS, vertex_parts
+    w = np.zeros((3, 24))
+    w[0, SMPL_JOINTS.index("left_wrist")] = 0.7
+    w[0, SMPL_JOINTS.index("left_elbow")] = 0.3
+    w[1, SMPL_JOINTS.index("head")] = 1.0
+    w[2, SMPL_JOINTS.index("right_knee")] = 0.6
+    w[2, SMPL_JOINTS.index("right_ankle")] = 0.4
+    names = list(BODY_PARTS)
+    assert [names[k] for k in vertex_parts(w)] == ["left hand", "head", "right leg"]
+    with pytest.raises(ValueError, match=r"\(N, 24\)"):
+        vertex_parts(w[:, :23])
+
+
+def test_evaluate_stage_parts_need_gt_and_model():
+    from stages.body.names import BODY_PARTS, SMPL_JOINTS
+    v, parts = _parted_grid()
+    w = np.zeros((len(v), 24))
+    joint = [SMPL_JOINTS.index(j) for j in ("head", "left_wrist", "right_foot")]  # parts head, left hand, right foot
+    w[np.arange(len(v)), np.asarray(joint)[parts]] = 1.0
+    shift = np.array([0.002, 0.0, 0.0])
+    tri = np.array([[0, 1, 3]])  # one face: without ground truth the residuals need a surface
+    body = [Mesh(v, tri), Mesh(v, tri)]
+    gt = [Mesh(v + shift * (parts == 1)[:, None], np.zeros((0, 3))), Mesh(v, np.zeros((0, 3)))]
+    state = [{"residual_m": np.array(0.0)}] * 2
+    out = evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body,
+                       model={"weights": w})
+    p = out["parts"]
+    json.dumps(p, allow_nan=False)
+    assert p["frames"] == 2 and [r["name"] for r in p["parts"]] == list(BODY_PARTS)
+    rows = {r["name"]: r for r in p["parts"]}
+    assert rows["left hand"]["worst_frame"] == 0 and rows["left hand"]["worst_m"] == pytest.approx(0.002)
+    assert rows["left hand"]["mean_m"] == pytest.approx(0.001) and rows["left hand"]["vertices"] == 9
+    assert rows["head"]["mean_m"] == pytest.approx(0.0, abs=1e-12)
+    assert rows["torso"]["vertices"] == 0 and rows["torso"]["mean_m"] is None
+    assert rows["torso"]["per_frame_m"] == [None, None]
+    # no parts without the model or without ground truth; a body that is not the model's is refused
+    assert evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state,
+                        cloud=body)["parts"] is None
+    assert evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=None, state=state, cloud=body,
+                        model={"weights": w})["parts"] is None
+    with pytest.raises(ValueError, match="26 vertices"):
+        evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state, cloud=body,
+                     model={"weights": w[:-1]})
+
+
 def test_evaluate_stage_varying_gt_topology_gives_null_drift(rng):
     gt = [Mesh(rng.normal(size=(20 + t, 3)), np.zeros((0, 3))) for t in range(3)]
     body = [Mesh(rng.normal(size=(15, 3)), np.zeros((0, 3))) for _ in range(3)]

@@ -25,6 +25,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from runner import codec
 from runner.types import Mesh, NoParams, Output, Registry, StageDef
 from stages.body.model import BodyModel
+from stages.body.names import BODY_PARTS
 from stages.body.toy import make_toy_model
 from stages.evaluate import evaluate, foxglove, params, render, report
 
@@ -87,7 +88,7 @@ source: {stage: ingest, input: source, frames: body, inputs: {model: toy_model.m
 stages:
   toy_model: {}
   evaluate: {inputs: {body: source.body, cmesh_posed: source.cmesh, gt: source.gt, state: source.state,
-                      cloud: source.cloud}}
+                      cloud: source.cloud, model: toy_model.model}}
   export_params: {inputs: {state: source.state, meta: source.meta, model: toy_model.model},
                   params: {model_name: toy}}
   track_mcap: {inputs: {cloud: source.cloud, body: source.body, cmesh_posed: source.cmesh, state: source.state,
@@ -100,6 +101,7 @@ sequences:
 exports:
   "{sequence}/body/{frame:06d}.ply": source.body
   "{sequence}/metrics.json": evaluate.metrics
+  "{sequence}/parts.json": evaluate.parts
   "{sequence}/params.npz": export_params.params
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
@@ -119,8 +121,8 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     bm = BodyModel.from_arrays(model)
     for seq in ("withgt", "nogt"):
         d = out / seq
-        assert sorted(p.name for p in d.iterdir()) == ["body", "metrics.json", "params.npz", "render.png",
-                                                         "track.mcap"]
+        assert sorted(p.name for p in d.iterdir()) == ["body", "metrics.json", "params.npz"] + \
+            (["parts.json"] if seq == "withgt" else []) + ["render.png", "track.mcap"]  # parts need gt
         with np.load(d / "params.npz", allow_pickle=False) as z:
             p = {k: z[k] for k in z.files}
         assert str(p["model"]) == params.model_tag(model, "toy")
@@ -136,5 +138,10 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     assert "fit_residual_m" in json.loads((out / "nogt" / "metrics.json").read_text())["body"]
     page = (out / "report.html").read_text(encoding="utf-8")
     assert "toy generator asked to fail &lt;on purpose&gt;" in page
-    assert page.count("data:image/png;base64,") == 2 and page.count('<svg class="plot"') == 3
+    parts = json.loads((out / "withgt" / "parts.json").read_text())
+    assert [r["name"] for r in parts["parts"]] == list(BODY_PARTS) and parts["frames"] == 5
+    assert sum(r["vertices"] for r in parts["parts"]) == len(model["v_template"])
+    assert "Where the tracked body is off" in page
+    # Figure 6's two plots and the worst parts' for withgt, the residuals' for nogt
+    assert page.count("data:image/png;base64,") == 2 and page.count('<svg class="plot"') == 4
     assert "flagged frames (1 of 5): 3" in page

@@ -169,10 +169,29 @@ def test_report_names_unreadable_exports_instead_of_failing(tmp_path):
     (d / "metrics.json").write_text("{not json")
     (d / "params.npz").write_bytes(b"PK broken")
     (d / "render.png").write_bytes(b"GIF89a")
+    (d / "parts.json").write_text('{"frames": 2}')
     summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
                "steps": []}
     page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
-    assert page.count("unreadable export") == 3 and "render.png: not a PNG file (6 bytes)" in page
+    assert page.count("unreadable export") == 4 and "render.png: not a PNG file (6 bytes)" in page
+    assert "parts.json: not a parts.json layout" in page
+
+
+def test_parts_table_marks_the_worst_parts_and_plots_them():
+    rows = [{"name": n, "joints": [], "vertices": 10, "mean_m": m, "worst_frame": 1, "worst_m": 2 * m,
+             "per_frame_m": [0.0, 2 * m, None]}
+            for n, m in (("head", 0.010), ("torso", 0.020), ("left hand", 0.150), ("right hand", 0.030),
+                         ("left foot", 0.012))]
+    rows.append({"name": "right foot", "joints": [], "vertices": 0, "mean_m": None, "worst_frame": None,
+                 "worst_m": None, "per_frame_m": [None, None, None]})
+    page = report.parts_html({"frames": 3, "parts": rows})
+    assert page.count("<tr class='warn'>") == 3  # the three worst: left hand, right hand, torso
+    for name in ("left hand", "right hand", "torso"):
+        assert f"<tr class='warn'><td>{name}</td>" in page
+    assert "<td>left hand</td><td>150.00</td><td>300.00</td><td>1</td>" in page
+    assert "right foot" not in page  # no vertices, no figure
+    assert page.count('<svg class="plot"') == 1 and "(left hand, right hand, torso)" in page
+    assert report.parts_html({"frames": 3, "parts": rows[-1:]}) == ""
 
 
 def test_start_line_names_the_kept_candidate_and_the_others():

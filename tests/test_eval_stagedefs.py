@@ -24,5 +24,5 @@ def test_stage_signature_matches_declared_inputs(module):
 
 def test_stage_names_and_outputs():
     got = {m.STAGE.name: {k: (o.kind, o.ext) for k, o in m.STAGE.outputs.items()} for m in MODULES}
-    assert got == {"evaluate": {"metrics": ("json", "")}, "export_params": {"params": ("npz", "")},
+    assert got == {"evaluate": {"metrics": ("json", ""), "parts": ("json", "")}, "export_params": {"params": ("npz", "")},
                    "track_mcap": {"mcap": ("file", ".mcap")}, "render": {"sheet": ("file", ".png")}}

@@ -12,6 +12,11 @@ Per-frame lists: ``hausdorff_m`` and residual lists have one entry per frame;
 A figure that cannot be computed is ``null``: drift when the ground truth's vertex
 count changes between frames (no fixed correspondences, sequence-format.md), a
 reduction whose body figure is 0.
+
+With ground truth and the body model (``model``), also ``parts`` (exported as
+``parts.json``, beyond outputs.md; docs/outputs.md): where the tracked body is off, per
+body part (``stages.body.names.BODY_PARTS``) the mean distance of its vertices to the
+nearest ground-truth vertex, per frame and over the sequence.
 """
 
 from __future__ import annotations
@@ -22,7 +27,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from runner.types import Mesh, Output, StageDef
-from stages.evaluate.metrics import PERCENTILES, hausdorff_from_distances, mean_abs_drift, sequence_hausdorff
+from stages.body.names import BODY_PARTS, vertex_parts
+from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, part_distances, sequence_hausdorff
 from stages.o3d import o3d
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
@@ -197,6 +203,37 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     return out
 
 
+def evaluate_parts(body: Sequence[np.ndarray], gt: Sequence[np.ndarray], weights: np.ndarray) -> dict:
+    """``parts.json``: per body part, the mean distance (metres) of the tracked body's
+    vertices to the nearest ground-truth vertex.
+
+    Parameters
+    ----------
+    body : T arrays (V, 3) float, the tracked body's vertices (camera frame, metres)
+    gt : T arrays (M_t, 3) float, the ground truth's vertices (same frame)
+    weights : (V, 24) the body model's skinning weights (a vertex's part: its heaviest joint's)
+
+    Returns
+    -------
+    {"frames": T, "parts": [{"name", "joints", "vertices", "mean_m", "worst_frame",
+    "worst_m", "per_frame_m": [T floats]}, ...]} in ``BODY_PARTS`` order; a part without
+    vertices has null figures
+    """
+    parts = vertex_parts(weights)
+    d = part_distances(body, gt, parts, len(BODY_PARTS))
+    counts = np.bincount(parts, minlength=len(BODY_PARTS))
+    rows = []
+    for k, (name, joints) in enumerate(BODY_PARTS.items()):
+        col = d[:, k]
+        ok = bool(counts[k]) and bool(np.isfinite(col).all())
+        rows.append({"name": name, "joints": list(joints), "vertices": int(counts[k]),
+                     "mean_m": float(col.mean()) if ok else None,
+                     "worst_frame": int(np.argmax(col)) if ok else None,
+                     "worst_m": float(col.max()) if ok else None,
+                     "per_frame_m": [_finite_or_none(x) for x in col]})
+    return {"frames": len(body), "parts": rows}
+
+
 def _check_lengths(n: int, **lists: Sequence | None) -> None:
     for name, value in lists.items():
         if value is not None and len(value) != n:
@@ -204,8 +241,10 @@ def _check_lengths(n: int, **lists: Sequence | None) -> None:
 
 
 def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
-        state: list[dict], cloud: list[Mesh]) -> dict:
-    """Runner entry point (sequence scope): ``{"metrics": metrics.json dict}``."""
+        state: list[dict], cloud: list[Mesh], model: Mapping[str, np.ndarray] | None = None) -> dict:
+    """Runner entry point (sequence scope): ``{"metrics": metrics.json dict, "parts": parts.json
+    dict or None}``; ``parts`` needs the ground truth and the body model's arrays (``model``,
+    for its skinning weights), else it is None (nothing exported)."""
     n = len(body)
     if n == 0:
         raise ValueError("evaluate: body has 0 frames")
@@ -219,11 +258,17 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
                               [m.vertices for m in gt])
     else:
         metrics = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points)
-    return {"metrics": metrics}
+    parts = None
+    if gt is not None and model is not None:
+        weights = np.asarray(model["weights"])
+        if any(len(m.vertices) != len(weights) for m in body):
+            raise ValueError(f"evaluate: the body meshes do not have the model's {len(weights)} vertices")
+        parts = evaluate_parts([m.vertices for m in body], [m.vertices for m in gt], weights)
+    return {"metrics": metrics, "parts": parts}
 
 
 STAGE = StageDef(name="evaluate", fn=run, scope="sequence",
-                 inputs=("body", "cmesh_posed", "gt", "state", "cloud"),
-                 outputs={"metrics": Output("json")}, params=EvaluateParams,
+                 inputs=("body", "cmesh_posed", "gt", "state", "cloud", "model"),
+                 outputs={"metrics": Output("json"), "parts": Output("json", optional=True)}, params=EvaluateParams,
                  libraries=("numpy", "pykdtree", "open3d"),
                  doc="drift and percentile Hausdorff vs gt (or fit residuals), outputs.md metrics.json")

@@ -209,3 +209,37 @@ def mean_abs_drift(tracked: np.ndarray, reference: np.ndarray) -> tuple[float, n
     if drift.size == 0:
         return 0.0, np.zeros(0, np.float64)
     return float(drift.mean()), drift.mean(axis=1)
+
+
+def part_distances(tracked: Sequence[np.ndarray], reference: Sequence[np.ndarray], parts: np.ndarray,
+                   n_parts: int) -> np.ndarray:
+    """Where a tracked body is off: per frame and part, the mean distance from the part's
+    tracked vertices to the nearest reference vertex (the tracked -> reference direction of
+    the percentile Hausdorff distance, part by part).
+
+    Parameters
+    ----------
+    tracked : T arrays (N, 3) float, metres, camera frame (one body's vertices, fixed order)
+    reference : T arrays (M_t, 3) float, metres, the same frame (the ground truth)
+    parts : (N,) int, each tracked vertex's part in [0, n_parts)
+        (:func:`stages.body.names.vertex_parts`)
+    n_parts : int
+
+    Returns
+    -------
+    (T, n_parts) float64, metres; NaN for a part with no vertex
+    """
+    if len(tracked) != len(reference):
+        raise ValueError(f"tracked has {len(tracked)} frames, reference {len(reference)}")
+    parts = np.asarray(parts, dtype=np.int64)
+    if parts.ndim != 1 or (parts.size and (parts.min() < 0 or parts.max() >= n_parts)):
+        raise ValueError(f"parts must be (N,) in [0, {n_parts}), got shape {parts.shape}")
+    counts = np.bincount(parts, minlength=n_parts).astype(np.float64)
+    out = np.empty((len(tracked), n_parts))
+    for t, (a, b) in enumerate(zip(tracked, reference)):
+        if len(a) != len(parts):
+            raise ValueError(f"frame {t}: tracked has {len(a)} vertices, parts {len(parts)}")
+        d = nearest_distance(a, b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[t] = np.bincount(parts, weights=d, minlength=n_parts) / counts
+    return out

@@ -1,11 +1,12 @@
 """The report finalizer: ``<out>/report.html``, one self-contained page over a run.
 
 ``write_report(summary, out_dir)`` reads what the run exported (docs/outputs.md, "What
-the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/params.npz`` and
-``<out>/<seq>/render.png``, each optional, plus the runner's summary dict. Per sequence
-it shows the key-frame renders, the paper's Figure 6 (drift and 50/75/95 percentile
-Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground truth, the fit
-residuals, a Table-1 style table, a warning when frame 0's automatic start hardly told
+the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/parts.json``,
+``<out>/<seq>/params.npz`` and ``<out>/<seq>/render.png``, each optional, plus the runner's
+summary dict. Per sequence it shows the key-frame renders, the paper's Figure 6 (drift and
+50/75/95 percentile Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground
+truth, the fit residuals, a Table-1 style table, where the tracked body is off per body
+part (each part's mean distance to the ground truth, and the worst parts per frame), a warning when frame 0's automatic start hardly told
 front from back (params.npz ``heading_margin``), flagged frames, the segmentation leftovers
 triangulate dropped (params.npz ``leftover_px``), and time per stage with cache hits;
 failed sequences with their errors. Images are inlined as data: URIs and plots as SVG;
@@ -63,12 +64,21 @@ def load_export(seq_dir: Path) -> dict[str, Any]:
 
     Returns
     -------
-    {"metrics": dict | None, "params": {key: array} | None, "render": PNG bytes | None,
-     "problems": [str]}: a file that is present but unreadable is None and named in problems
-    (the page says so instead of failing the whole report)
+    {"metrics": dict | None, "parts": dict | None, "params": {key: array} | None,
+     "render": PNG bytes | None, "problems": [str]}: a file that is present but unreadable
+    is None and named in problems (the page says so instead of failing the whole report)
     """
-    out: dict[str, Any] = {"metrics": None, "params": None, "render": None, "problems": []}
+    out: dict[str, Any] = {"metrics": None, "parts": None, "params": None, "render": None, "problems": []}
     m, p, r = seq_dir / "metrics.json", seq_dir / "params.npz", seq_dir / "render.png"
+    pj = seq_dir / "parts.json"
+    try:
+        if pj.is_file():
+            parts = json.loads(pj.read_text(encoding="utf-8"))
+            if not isinstance(parts, dict) or not isinstance(parts.get("parts"), list):
+                raise ValueError("not a parts.json layout (no list of parts)")
+            out["parts"] = parts
+    except (OSError, ValueError) as exc:
+        out["problems"].append(f"{pj.name}: {exc}")
     try:
         if m.is_file():
             metrics = json.loads(m.read_text(encoding="utf-8"))
@@ -223,6 +233,34 @@ def figures_table(metrics: Mapping[str, Any]) -> str:
     return f"<table class='figures'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
 
 
+PART_COLORS = ("#d62728", "#1f4fd6", "#2ca02c")  # the worst, second and third part's lines
+
+
+def parts_html(parts: Mapping[str, Any], worst: int = 3) -> str:
+    """Where the tracked body is off (parts.json): a table of each body part's mean distance
+    to the ground truth and its worst frame (mm, the worst ``worst`` parts marked), and the
+    ``worst`` parts' distance per frame as one SVG plot; '' when no part has a figure."""
+    rows = [r for r in parts.get("parts", []) if r.get("mean_m") is not None]
+    if not rows:
+        return ""
+    ranked = sorted(rows, key=lambda r: -r["mean_m"])[:worst]
+    names = {r["name"] for r in ranked}
+    cells = []
+    for r in rows:
+        cls = " class='warn'" if r["name"] in names else ""
+        cells.append(f"<tr{cls}><td>{html.escape(str(r['name']))}</td><td>{_mm(r['mean_m'])}</td>"
+                     f"<td>{_mm(r.get('worst_m'))}</td><td>{r.get('worst_frame', '–')}</td></tr>")
+    table = ("<table class='figures'><thead><tr><th>body part</th><th>mean [mm]</th><th>worst frame [mm]</th>"
+             f"<th>at frame</th></tr></thead><tbody>{''.join(cells)}</tbody></table>")
+    series = [Series(str(r["name"]), range(len(r["per_frame_m"])),
+                     [None if v is None else 1000.0 * v for v in r["per_frame_m"]], PART_COLORS[i % len(PART_COLORS)])
+              for i, r in enumerate(ranked)]
+    plot = line_plot(series, "Body parts farthest from the ground truth, per frame (" +
+                     ", ".join(r["name"] for r in ranked) + ")", "frame", "mean distance [mm]")
+    return ("<h3>Where the tracked body is off: each part's vertices to the nearest ground-truth vertex</h3>"
+            + table + "<div class='plots'>" + plot + "</div>")
+
+
 def flagged_html(export: Mapping[str, Any]) -> str:
     """Flagged frames from params.npz's ``flagged`` (T,) bool."""
     p = export.get("params")
@@ -334,6 +372,8 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
                      f"({int(m['frames'])} frames)</h3>")
         parts.append(figures_table(m))
         parts.append("<div class='plots'>" + "".join(figure6(m) if gt else residual_plots(m)) + "</div>")
+        if export.get("parts") is not None:
+            parts.append(parts_html(export["parts"]))
     elif not failed:
         parts.append("<p class='muted'>no metrics.json exported</p>")
     parts.append(heading_html(export))
