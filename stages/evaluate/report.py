@@ -6,8 +6,9 @@ the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/parts.json``,
 summary dict. Per sequence it shows the key-frame renders, the paper's Figure 6 (drift and
 50/75/95 percentile Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground
 truth, the fit residuals, a Table-1 style table, where the tracked body is off per body
-part (each part's mean distance to the ground truth, and the worst parts per frame), a warning when frame 0's automatic start hardly told
-front from back (params.npz ``heading_margin``), flagged frames, the segmentation leftovers
+part (parts.json: each part's mean distance to the ground truth, and the worst parts per
+frame), a warning when frame 0's automatic start hardly told front from back (params.npz
+``heading_margin``), flagged frames, the segmentation leftovers
 triangulate dropped (params.npz ``leftover_px``), and time per stage with cache hits;
 failed sequences with their errors. Images are inlined as data: URIs and plots as SVG;
 a Content-Security-Policy forbids every network fetch, so the page renders offline.
