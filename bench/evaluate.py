@@ -45,7 +45,16 @@ def sequence(T: int, rng: np.random.Generator) -> dict:
     body = [Mesh(body0 * 1.02 + p + rng.normal(scale=0.003, size=body0.shape), empty) for p in path]
     cmesh = [Mesh(cm0 * 1.01 + p + rng.normal(scale=0.002, size=cm0.shape), empty) for p in path]
     state = [{"residual_m": np.array(0.0)} for _ in range(T)]
-    return dict(body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body)
+    return dict(body=body, cmesh_posed=cmesh, gt=gt, state=state, cloud=body, model=model_like(len(body0), rng))
+
+
+def model_like(n_vertices: int, rng: np.random.Generator) -> dict:
+    """What ``evaluate`` reads of the body model, for a body of ``n_vertices``: skinning weights
+    (n_vertices, 24), each vertex bound to one random joint (the per-part figures' cost does not
+    depend on which)."""
+    w = np.zeros((n_vertices, 24))
+    w[np.arange(n_vertices), rng.integers(0, 24, n_vertices)] = 1.0
+    return {"weights": w}
 
 
 def real_sequence(path: Path, T: int, rng: np.random.Generator) -> dict:
@@ -62,7 +71,7 @@ def real_sequence(path: Path, T: int, rng: np.random.Generator) -> dict:
     cmesh = seq + rng.normal(scale=0.002, size=seq.shape)
     return dict(body=[Mesh(b, empty) for b in body], cmesh_posed=[Mesh(c, empty) for c in cmesh],
                 gt=[Mesh(g, empty) for g in seq], state=[{"residual_m": np.array(0.0)} for _ in range(T)],
-                cloud=[Mesh(b, empty) for b in body])
+                cloud=[Mesh(b, empty) for b in body], model=model_like(len(sub), rng))
 
 
 def main() -> None:
@@ -77,12 +86,14 @@ def main() -> None:
     times, cpu = [], []
     for _ in range(args.repeats):
         t, c = time.perf_counter(), time.process_time()
-        m = evaluate.run(evaluate.EvaluateParams(), **inputs)["metrics"]
+        out = evaluate.run(evaluate.EvaluateParams(), **inputs)
+        m = out["metrics"]
+        assert out["parts"] is not None
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     n = [len(inputs[k][0].vertices) for k in ("gt", "body", "cmesh_posed")]
     print(f"evaluate ({what}): {args.frames} frames, gt {n[0]} / body {n[1]} / cmesh {n[2]} vertices, "
-          f"body + cmesh vs gt: median {np.median(times):.2f} s over {args.repeats} "
+          f"body + cmesh vs gt, and the body's parts: median {np.median(times):.2f} s over {args.repeats} "
           f"(min {min(times):.2f} s; target <= 5 s); CPU time median {np.median(cpu):.2f} s "
           f"(2 cores; load average {os.getloadavg()[0]:.2f})")
     print(f"  body d95 {1000 * m['body']['hausdorff_m']['95']:.2f} mm, cmesh d95 "

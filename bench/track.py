@@ -92,7 +92,7 @@ from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
 from stages.body.names import BODY_PARTS, vertex_parts  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
-from stages.evaluate.metrics import mean_abs_drift, part_distances, sequence_hausdorff  # noqa: E402
+from stages.evaluate.metrics import mean_abs_drift, sequence_figures, sequence_hausdorff  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
@@ -366,13 +366,14 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
 def part_errors(model: dict, seq: dict, bodies: list) -> dict:
     """Where a tracked body is wrong, per body part (``stages.body.names.BODY_PARTS``):
     {part: (T,) metres}, each frame's mean distance from the part's body vertices to the
-    nearest ground-truth vertex (``stages.evaluate.metrics.part_distances``, as the
+    nearest ground-truth vertex (``stages.evaluate.metrics.sequence_figures``, as the
     pipeline's parts.json), and under ``"h95"`` each frame's 95 percentile Hausdorff
     distance. ``bodies``: T (V, 3) tracked body vertices, camera frame, metres."""
     gt = [np.asarray(m.vertices, np.float64) for m in seq["gt"]]
-    d = part_distances(bodies, gt, vertex_parts(model["weights"]), len(BODY_PARTS))
-    out = {part: d[:, k] for k, part in enumerate(BODY_PARTS)}
-    out["h95"] = sequence_hausdorff({"body": list(bodies)}, gt, percentiles=(95,))["body"][:, 0]
+    hd, pm = sequence_figures({"body": list(bodies)}, gt, percentiles=(95,),
+                              parts={"body": (vertex_parts(model["weights"]), len(BODY_PARTS))})
+    out = {part: pm["body"][:, k] for k, part in enumerate(BODY_PARTS)}
+    out["h95"] = hd["body"][:, 0]
     return out
 
 

@@ -162,6 +162,24 @@ def test_part_distances_known_offsets_and_an_empty_part():
         metrics.part_distances([v], [gt, gt], parts, 3)
 
 
+def test_sequence_figures_share_the_queries_of_hausdorff_and_parts(rng):
+    """The one-pass figures equal the separate ones bit for bit, per set, with and without parts."""
+    v, parts = _parted_grid()
+    frames = [v + rng.normal(scale=0.004, size=v.shape) for _ in range(4)]
+    other = [v[::2] + rng.normal(scale=0.004, size=v[::2].shape) for _ in range(4)]
+    ref = [v + rng.normal(scale=0.002, size=v.shape) for _ in range(4)]
+    hd, pm = metrics.sequence_figures({"body": frames, "cmesh": other}, ref, parts={"body": (parts, 4)})
+    assert set(pm) == {"body"} and pm["body"].shape == (4, 4)
+    np.testing.assert_array_equal(pm["body"], metrics.part_distances(frames, ref, parts, 4))
+    alone = metrics.sequence_hausdorff({"body": frames, "cmesh": other}, ref)
+    for name in ("body", "cmesh"):
+        np.testing.assert_array_equal(hd[name], alone[name])
+    with pytest.raises(ValueError, match="not a tracked set"):
+        metrics.sequence_figures({"body": frames}, ref, parts={"cmesh": (parts, 4)})
+    with pytest.raises(ValueError, match="its parts"):
+        metrics.sequence_figures({"body": other}, ref, parts={"body": (parts, 4)})
+
+
 def test_vertex_parts_take_the_heaviest_joint():
     from stages.body.names import BODY_PARTS, SMPL_JOINTS, vertex_parts
     w = np.zeros((3, 24))
@@ -198,6 +216,10 @@ def test_evaluate_stage_parts_need_gt_and_model():
     assert rows["head"]["mean_m"] == pytest.approx(0.0, abs=1e-12)
     assert rows["torso"]["vertices"] == 0 and rows["torso"]["mean_m"] is None
     assert rows["torso"]["per_frame_m"] == [None, None]
+    # one pass of queries gives what the separate functions give
+    verts = [m.vertices for m in body]
+    assert p == evaluate.evaluate_parts(verts, [m.vertices for m in gt], w)
+    assert out["metrics"] == evaluate.evaluate_gt(verts, None, [m.vertices for m in gt])
     # no parts without the model or without ground truth; a body that is not the model's is refused
     assert evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state,
                         cloud=body)["parts"] is None

@@ -28,7 +28,7 @@ import numpy as np
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.names import BODY_PARTS, vertex_parts
-from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, part_distances, sequence_hausdorff
+from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, part_distances, sequence_figures
 from stages.o3d import o3d
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
@@ -124,10 +124,30 @@ def evaluate_gt(body: Sequence[np.ndarray], cmesh: Sequence[np.ndarray] | None,
     -------
     JSON-able dict: frames, body, [cmesh, reduction_pct], per_frame
     """
+    return evaluate_gt_parts(body, cmesh, gt, None)[0]
+
+
+def evaluate_gt_parts(body: Sequence[np.ndarray], cmesh: Sequence[np.ndarray] | None,
+                      gt: Sequence[np.ndarray], weights: np.ndarray | None) -> tuple[dict, dict | None]:
+    """metrics.json and, with the body model's skinning weights, parts.json, from one pass of
+    nearest-neighbour queries (the body's distances to the ground truth serve both).
+
+    Parameters
+    ----------
+    body, cmesh, gt : as :func:`evaluate_gt`
+    weights : (N, 24) the body model's skinning weights, or None for no parts
+
+    Returns
+    -------
+    (metrics, parts): :func:`evaluate_gt`'s dict, and :func:`evaluate_parts`' (None without
+    ``weights``)
+    """
     tracked: dict[str, Sequence[np.ndarray]] = {"body": body}
     if cmesh is not None:
         tracked["cmesh"] = cmesh
-    hd = sequence_hausdorff(tracked, gt, PERCENTILES)
+    labels = None if weights is None else vertex_parts(weights)
+    hd, pm = sequence_figures(tracked, gt, PERCENTILES,
+                              parts=None if labels is None else {"body": (labels, len(BODY_PARTS))})
     figs = {name: mesh_figures(frames, gt, hd[name]) for name, frames in tracked.items()}
     out: dict = {"frames": len(gt)}
     for name in tracked:
@@ -135,7 +155,8 @@ def evaluate_gt(body: Sequence[np.ndarray], cmesh: Sequence[np.ndarray] | None,
     if cmesh is not None:
         out["reduction_pct"] = reduction_pct(out["body"], out["cmesh"])
     out["per_frame"] = {name: figs[name]["per_frame"] for name in tracked}
-    return out
+    parts = None if labels is None else parts_json(pm["body"], labels)
+    return out, parts
 
 
 def cloud_to_surface(cloud: np.ndarray, mesh: Mesh) -> np.ndarray:
@@ -219,9 +240,19 @@ def evaluate_parts(body: Sequence[np.ndarray], gt: Sequence[np.ndarray], weights
     "worst_m", "per_frame_m": [T floats]}, ...]} in ``BODY_PARTS`` order; a part without
     vertices has null figures
     """
-    parts = vertex_parts(weights)
-    d = part_distances(body, gt, parts, len(BODY_PARTS))
-    counts = np.bincount(parts, minlength=len(BODY_PARTS))
+    labels = vertex_parts(weights)
+    return parts_json(part_distances(body, gt, labels, len(BODY_PARTS)), labels)
+
+
+def parts_json(d: np.ndarray, labels: np.ndarray) -> dict:
+    """:func:`evaluate_parts`' dict from the per-frame part means.
+
+    Parameters
+    ----------
+    d : (T, len(BODY_PARTS)) float, metres, each part's mean distance per frame (NaN: no vertex)
+    labels : (V,) int, each body vertex's part (:func:`stages.body.names.vertex_parts`)
+    """
+    counts = np.bincount(labels, minlength=len(BODY_PARTS))
     rows = []
     for k, (name, joints) in enumerate(BODY_PARTS.items()):
         col = d[:, k]
@@ -231,7 +262,7 @@ def evaluate_parts(body: Sequence[np.ndarray], gt: Sequence[np.ndarray], weights
                      "worst_frame": int(np.argmax(col)) if ok else None,
                      "worst_m": float(col.max()) if ok else None,
                      "per_frame_m": [_finite_or_none(x) for x in col]})
-    return {"frames": len(body), "parts": rows}
+    return {"frames": len(d), "parts": rows}
 
 
 def _check_lengths(n: int, **lists: Sequence | None) -> None:
@@ -252,18 +283,17 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     gt = gt if gt else None
     cmesh_posed = cmesh_posed if cmesh_posed else None
     _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud)
-    if gt is not None:
-        metrics = evaluate_gt([m.vertices for m in body],
-                              None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
-                              [m.vertices for m in gt])
-    else:
-        metrics = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points)
-    parts = None
-    if gt is not None and model is not None:
+    if gt is None:
+        return {"metrics": evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points),
+                "parts": None}
+    weights = None
+    if model is not None:
         weights = np.asarray(model["weights"])
         if any(len(m.vertices) != len(weights) for m in body):
             raise ValueError(f"evaluate: the body meshes do not have the model's {len(weights)} vertices")
-        parts = evaluate_parts([m.vertices for m in body], [m.vertices for m in gt], weights)
+    metrics, parts = evaluate_gt_parts([m.vertices for m in body],
+                                       None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
+                                       [m.vertices for m in gt], weights)
     return {"metrics": metrics, "parts": parts}
 
 

@@ -118,22 +118,46 @@ def percentile_hausdorff(P: np.ndarray, Q: np.ndarray,
     return hausdorff_from_distances(d_pq, d_qp, percentiles)
 
 
-def _frame_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
-                     percentiles: Sequence[float], t: int) -> dict[str, np.ndarray]:
+def _part_means(d: np.ndarray, labels: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(n_parts,) mean of ``d`` over each part's vertices; NaN for a part with none."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.bincount(labels, weights=d, minlength=len(counts)) / counts
+
+
+def _check_parts(parts: np.ndarray, n_parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex labels as int64 and each part's vertex count (float64), or ValueError."""
+    labels = np.asarray(parts, dtype=np.int64)
+    if labels.ndim != 1 or (labels.size and (labels.min() < 0 or labels.max() >= n_parts)):
+        raise ValueError(f"parts must be (N,) in [0, {n_parts}), got shape {labels.shape}")
+    return labels, np.bincount(labels, minlength=n_parts).astype(np.float64)
+
+
+def _frame_figures(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
+                   percentiles: Sequence[float], parts: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                   t: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     r = _points(reference[t], f"reference[{t}]")
     ref_tree = KDTree(r)
-    out = {}
+    hd, pm = {}, {}
     for name, frames in tracked.items():
         p = _points(frames[t], f"{name}[{t}]")
         d_pr, _ = ref_tree.query(p, k=1)
         d_rp, _ = KDTree(p).query(r, k=1)
-        out[name] = hausdorff_from_distances(d_pr, d_rp, percentiles)
-    return out
+        hd[name] = hausdorff_from_distances(d_pr, d_rp, percentiles)
+        if name in parts:
+            labels, counts = parts[name]
+            if len(p) != len(labels):
+                raise ValueError(f"{name}[{t}] has {len(p)} vertices, its parts {len(labels)}")
+            pm[name] = _part_means(np.asarray(d_pr, np.float64), labels, counts)
+    return hd, pm
 
 
-def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
-                       percentiles: Sequence[float] = PERCENTILES, workers: int = 2) -> dict[str, np.ndarray]:
-    """Percentile Hausdorff distance per frame of one or more tracked sequences.
+def sequence_figures(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
+                     percentiles: Sequence[float] = PERCENTILES, workers: int = 2,
+                     parts: Mapping[str, tuple[np.ndarray, int]] | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Percentile Hausdorff distance per frame of one or more tracked sequences and, for the
+    sets named in ``parts``, each part's mean tracked -> reference distance per frame
+    (:func:`part_distances`' figure, from the same nearest-neighbour queries).
 
     The reference's k-d tree is built once per frame and shared by every tracked set.
     Frames are independent and run on ``workers`` threads (pykdtree and numpy release the
@@ -146,23 +170,54 @@ def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: S
     reference : T arrays (M_t, 3) float, metres, same frames as every tracked sequence
     percentiles : K values in [0, 100]
     workers : threads, >= 1
+    parts : {name: ((N,) int labels in [0, n_parts), n_parts)} for tracked sets of fixed
+        vertex count N; None for none
 
     Returns
     -------
-    {name: (T, K) float64, metres}
+    hausdorff : {name: (T, K) float64, metres}
+    part_means : {name in parts: (T, n_parts) float64, metres; NaN for a part with no vertex}
     """
     for name, frames in tracked.items():
         if len(frames) != len(reference):
             raise ValueError(f"{name} has {len(frames)} frames but the reference has {len(reference)}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    out = {name: np.zeros((len(reference), len(percentiles)), np.float64) for name in tracked}
+    checked: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, (labels, n_parts) in (parts or {}).items():
+        if name not in tracked:
+            raise ValueError(f"parts names {name!r}, which is not a tracked set ({sorted(tracked)})")
+        checked[name] = _check_parts(labels, n_parts)
+    T = len(reference)
+    hd_out = {name: np.zeros((T, len(percentiles)), np.float64) for name in tracked}
+    pm_out = {name: np.zeros((T, len(counts)), np.float64) for name, (_, counts) in checked.items()}
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        per_frame = pool.map(partial(_frame_hausdorff, tracked, reference, percentiles), range(len(reference)))
-        for t, frame in enumerate(per_frame):
-            for name, row in frame.items():
-                out[name][t] = row
-    return out
+        per_frame = pool.map(partial(_frame_figures, tracked, reference, percentiles, checked), range(T))
+        for t, (hd, pm) in enumerate(per_frame):
+            for name, row in hd.items():
+                hd_out[name][t] = row
+            for name, row in pm.items():
+                pm_out[name][t] = row
+    return hd_out, pm_out
+
+
+def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
+                       percentiles: Sequence[float] = PERCENTILES, workers: int = 2) -> dict[str, np.ndarray]:
+    """Percentile Hausdorff distance per frame of one or more tracked sequences
+    (:func:`sequence_figures` without the parts).
+
+    Parameters
+    ----------
+    tracked : {name: T arrays (N_t, 3) float, metres}; vertex counts may change per frame
+    reference : T arrays (M_t, 3) float, metres, same frames as every tracked sequence
+    percentiles : K values in [0, 100]
+    workers : threads, >= 1
+
+    Returns
+    -------
+    {name: (T, K) float64, metres}
+    """
+    return sequence_figures(tracked, reference, percentiles, workers)[0]
 
 
 def drift_per_pair(tracked: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -231,15 +286,10 @@ def part_distances(tracked: Sequence[np.ndarray], reference: Sequence[np.ndarray
     """
     if len(tracked) != len(reference):
         raise ValueError(f"tracked has {len(tracked)} frames, reference {len(reference)}")
-    parts = np.asarray(parts, dtype=np.int64)
-    if parts.ndim != 1 or (parts.size and (parts.min() < 0 or parts.max() >= n_parts)):
-        raise ValueError(f"parts must be (N,) in [0, {n_parts}), got shape {parts.shape}")
-    counts = np.bincount(parts, minlength=n_parts).astype(np.float64)
+    labels, counts = _check_parts(parts, n_parts)
     out = np.empty((len(tracked), n_parts))
     for t, (a, b) in enumerate(zip(tracked, reference)):
-        if len(a) != len(parts):
-            raise ValueError(f"frame {t}: tracked has {len(a)} vertices, parts {len(parts)}")
-        d = nearest_distance(a, b)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[t] = np.bincount(parts, weights=d, minlength=n_parts) / counts
+        if len(a) != len(labels):
+            raise ValueError(f"frame {t}: tracked has {len(a)} vertices, parts {len(labels)}")
+        out[t] = _part_means(nearest_distance(a, b), labels, counts)
     return out
