@@ -96,7 +96,7 @@ from stages.evaluate.metrics import mean_abs_drift, sequence_figures, sequence_h
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
-from stages.track.passes import backward_start, inverted_alignment  # noqa: E402
+from stages.track.passes import BackwardParams, backward_start, inverted_alignment  # noqa: E402
 from stages.track.rig import RigParams, run as rig_run  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
@@ -245,7 +245,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
                    tri_params: TriangulateParams = TriangulateParams(), head: int = 6,
                    start: dict | None = None, alignments: dict | None = None,
-                   reuse_alignments: bool = False) -> tuple[list, list]:
+                   reuse_alignments: bool = False, keep_whole: int | None = None) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
 
     As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
@@ -255,7 +255,8 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
     initialisation; a backward pass starts from the forward pass's last state). The
     returned states keep pose, betas, trans, joints, flagged and residual_m, except the
     last, which is the chain's whole state (its velocity, visible vertices and residual
-    history: what a backward pass starts from).
+    history: what a backward pass starts from), and the state at position ``keep_whole``
+    of ``order`` (where a backward pass with a window starts).
     ``alignments``: a dict, filled with each frame's ``align`` result {frame: aligned} when
     ``order`` is time order; for a backward pass (``order`` reversed), the forward pass's,
     turned round as the pipeline's ``track_back`` does (:func:`inverted_alignment`):
@@ -332,7 +333,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             prev = out["state"]
             for j in [j for j in prep if j < i]:  # frame i+1 needs frame i's results only
                 del prep[j], spent[j]
-            states.append({k: prev[k] for k in KEPT_KEYS})
+            states.append(dict(prev) if i == keep_whole else {k: prev[k] for k in KEPT_KEYS})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))
     if states and prev is not None:
@@ -452,36 +453,56 @@ def median_step_cpu(clock: StageClock) -> float:
     return float(np.median(cpu))
 
 
+def window_length(n_frames: int, window_frames: int) -> int:
+    """How many of the first frames the later passes cover (``track_back.window_frames``; 0: all)."""
+    return n_frames if window_frames <= 0 else min(window_frames, n_frames)
+
+
 def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict, params: chain.TrackParams,
-                  tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
-    """The chain run backward in time from the forward pass's last state (``forward``: its
-    states in time order; ``alignments``: its ``align`` results per frame, turned round as
-    the pipeline's ``track_back`` does): (the backward pass's states in time order, its
-    median CPU seconds per tracked frame, the inversion and the chain's step)."""
+                  tri_params: TriangulateParams = TriangulateParams(), window_frames: int = 0) -> tuple[list, float]:
+    """The chain run backward in time from the forward pass's state at the last frame of
+    the window (the first ``window_frames``, 0: all; ``forward``: its states in time order,
+    the one at the window's last frame whole; ``alignments``: its ``align`` results per
+    frame, turned round as the pipeline's ``track_back`` does): (the backward pass's states
+    in time order, None after the window, as the pipeline's; its median CPU seconds per
+    tracked frame, the inversion and the chain's step)."""
     clock = StageClock()
-    start = backward_start(forward[-1])  # as the pipeline's track_back starts
-    states, _ = track_sequence(model, seq, False, clock, order=list(range(len(forward)))[::-1], keep_bodies=False,
+    n = window_length(len(forward), window_frames)
+    start = backward_start(forward[n - 1])  # as the pipeline's track_back starts
+    states, _ = track_sequence(model, seq, False, clock, order=list(range(n))[::-1], keep_bodies=False,
                                params=params, tri_params=tri_params, start=start, alignments=alignments)
-    return states[::-1], median_step_cpu(clock)
+    return states[::-1] + [None] * (len(forward) - n), median_step_cpu(clock)
 
 
 def again_pass(model: dict, seq: dict, back: list[dict], alignments: dict, use_markers: bool, params: chain.TrackParams,
                tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
     """The third pass, as the pipeline's ``track_again`` runs it: the chain forward again
-    from the backward pass's first frame (``back``: its states in time order, frame 0's
-    whole; turned round by :func:`backward_start`), on the forward pass's alignments
-    (``alignments``): (its states in time order, its median CPU seconds per tracked frame,
-    the chain's step alone)."""
+    from the backward pass's first frame over the frames the backward pass covers
+    (``back``: its states in time order, frame 0's whole, None after its window; frame
+    0's turned round by :func:`backward_start`), on the forward pass's alignments
+    (``alignments``): (its states in time order, None after the window; its median CPU
+    seconds per tracked frame, the chain's step alone)."""
     clock = StageClock()
-    states, _ = track_sequence(model, seq, use_markers, clock, keep_bodies=False, params=params, tri_params=tri_params,
-                               start=backward_start(back[0]), alignments=alignments, reuse_alignments=True)
-    return states, median_step_cpu(clock)
+    n = sum(b is not None for b in back)
+    states, _ = track_sequence(model, seq, use_markers, clock, order=list(range(n)), keep_bodies=False, params=params,
+                               tri_params=tri_params, start=backward_start(back[0]), alignments=alignments,
+                               reuse_alignments=True)
+    return states + [None] * (len(back) - n), median_step_cpu(clock)
+
+
+def window_seq(seq: dict, n: int) -> dict:
+    """The sequence's first ``n`` frames, as :func:`accuracy` reads it (ground truth and joints)."""
+    out = {**seq, "gt": seq["gt"][:n]}
+    if seq.get("gt_params") is not None:
+        out["gt_params"] = {**seq["gt_params"], "joints": seq["gt_params"]["joints"][:n]}
+    return out
 
 
 def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
     """``passes`` {name: T states} -> one npz: ``<name>_<key>`` (T, ...) for pose, betas,
-    trans, flagged and residual_m (a temporary file renamed into place)."""
-    arrays = {f"{name}_{k}": np.stack([np.asarray(s[k]) for s in states])
+    trans, flagged and residual_m (a later pass with a window: its window's frames; a
+    temporary file renamed into place)."""
+    arrays = {f"{name}_{k}": np.stack([np.asarray(s[k]) for s in states if s is not None])
               for name, states in passes.items() for k in ("pose", "betas", "trans", "flagged", "residual_m")}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
@@ -492,7 +513,7 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
             passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None,
-            parts: bool = False) -> tuple:
+            parts: bool = False, window_frames: int = 0) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     output figures, floor figures, CPU of all passes) for the summary (``group``: the label
     without the seed; the output: what the pipeline's ``smooth`` makes of the passes run).
@@ -502,12 +523,16 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     backward pass's first frame, fused with the backward pass. Each pass's figures
     (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`).
     ``later``: the backward and third passes' parameters (None: ``params``). ``parts``: also
-    print the output's error per body part (:func:`part_errors`)."""
+    print the output's error per body part (:func:`part_errors`). ``window_frames``: the
+    later passes cover the first this many frames (``track_back.window_frames``; 0: all),
+    and the output is the forward pass's after them; each later pass's figures are then
+    its window's."""
     later = params if later is None else later
     clock = StageClock()
     alignments: dict = {}
+    n_win = window_length(len(seq["depth"]), window_frames)
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params,
-                                    alignments=alignments)
+                                    alignments=alignments, keep_whole=n_win - 1)
     raw = accuracy(seq, states, bodies)
     s_states, s_bodies, s_cpu = smoothed(model, states)
     acc = accuracy(seq, s_states, s_bodies)
@@ -519,12 +544,14 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     rows = [("chain", raw), ("smoothed", acc)]
     run = {"forward": states}
     cpus = {}
+    part = "" if n_win == len(states) else f", first {n_win}"
     if passes >= 2:
-        run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, later, tri_params)
-        rows.append(("backward", accuracy(seq, *smoothed(model, run["backward"])[:2])))
+        run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, later, tri_params,
+                                                          window_frames)
+        rows.append((f"backward{part}", accuracy(window_seq(seq, n_win), *smoothed(model, run["backward"][:n_win])[:2])))
     if passes >= 3:
         run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, later, tri_params)
-        rows.append(("again", accuracy(seq, *smoothed(model, run["again"])[:2])))
+        rows.append((f"again{part}", accuracy(window_seq(seq, n_win), *smoothed(model, run["again"][:n_win])[:2])))
     out_bodies = s_bodies
     if passes >= 2:  # as the pipeline's smooth fuses them
         out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
@@ -536,7 +563,7 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     for what, a in rows:
         print(f"    accuracy, {what:8s}: drift {a['drift'] * 1e3:5.2f} mm  H50 {a['h50'] * 1e3:5.1f} mm  H95 "
               f"{a['h95'] * 1e3:5.1f} mm  worst-frame H95 {a['h95max'] * 1e3:5.1f} mm  joint error "
-              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{' (smoothed)' if what in ('backward', 'again', 'fused') else ''}",
+              f"{a['joint'] * 1e3:5.1f} mm  flagged {a['flagged']}{'' if what in ('chain', 'smoothed') else ' (smoothed)'}",
               flush=True)
     if parts:
         print_part_errors(part_errors(model, seq, out_bodies))
@@ -604,6 +631,9 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=None, metavar="M",
                     help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
                          "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
+    ap.add_argument("--window", type=int, default=BackwardParams().window_frames, metavar="N",
+                    help="the later passes cover the first N frames (track_back.window_frames; 0: all; default "
+                         "the pipeline's)")
     ap.add_argument("--parts", action="store_true",
                     help="also print the output's error per body part, over all frames and at the three worst")
     ap.add_argument("--rss", action="store_true")
@@ -641,7 +671,7 @@ def main() -> None:
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
                                        params, tri_params, passes=args.passes, save=args.save, later=later,
-                                       parts=args.parts))
+                                       parts=args.parts, window_frames=args.window))
     output = "the forward pass's" if args.passes == 1 else "the fused passes'"
     print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
           "(the forward chain's median plus the others'); accuracy of the pipeline's output, "

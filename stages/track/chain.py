@@ -228,10 +228,17 @@ def visibility_key(pose, betas, trans) -> np.ndarray:
     return np.frombuffer(h.digest(), np.uint8).copy()
 
 
+def _next_step(prev: dict) -> int:
+    """The ``chain_step`` of the state that follows ``prev`` in its pass."""
+    return int(np.asarray(prev.get("chain_step", -1))) + 1
+
+
 def _state(pose, betas, trans, joints, residual, history, flagged, n_points, velocity=None,
-           heading_margin: float = float("nan"), visible: np.ndarray | None = None) -> dict:
+           heading_margin: float = float("nan"), visible: np.ndarray | None = None, step: int = 0) -> dict:
     """The chain's state port; ``velocity`` (75,) is pose (72) and trans (3) change per frame;
-    ``heading_margin`` is frame 0's (``initial_frame``), NaN at every other frame.
+    ``heading_margin`` is frame 0's (``initial_frame``), NaN at every other frame; ``step``
+    (kept as ``chain_step``, int64 ()): the frames since the pass's first state, 0 there (in
+    the forward pass, the frame's place in the slice: the backward pass's window reads it).
     ``visible``: the ids of the vertices the camera sees on the body posed by this state,
     when the fit computed them; they are kept as ``visible_ids`` (int32) with
     ``visible_key`` (:func:`visibility_key` of this state's pose, betas and trans), so that
@@ -251,6 +258,7 @@ def _state(pose, betas, trans, joints, residual, history, flagged, n_points, vel
         "flagged": np.asarray(bool(flagged)),
         "n_points": np.asarray(int(n_points), np.int64),
         "velocity": np.zeros(75) if velocity is None else np.asarray(velocity, np.float64).reshape(75),
+        "chain_step": np.asarray(int(step), np.int64),
     }
 
 
@@ -416,7 +424,7 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
     Returns
     -------
     state dict of frame t: pose (72,), betas (10,), trans (3,), joints (24, 3), residual_m,
-    residual_history, flagged, n_points
+    residual_history, flagged, n_points, chain_step (``prev``'s plus one)
     """
     pose0, betas, trans0 = prev["pose"], prev["betas"], prev["trans"]
     history = np.asarray(prev["residual_history"], np.float64)
@@ -499,7 +507,8 @@ def track_frame(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, ali
         return _predicted(model, prev, cloud_prev, cloud, history, residual)
     history = np.r_[history, residual][-HISTORY:]
     velocity = np.r_[pose3 - pose0, trans3 - trans0]
-    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts), velocity, visible=seen3)
+    return _state(pose3, betas3, trans3, joints3, residual, history, False, len(pts), velocity, visible=seen3,
+                  step=_next_step(prev))
 
 
 def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, history: np.ndarray,
@@ -511,7 +520,8 @@ def _predicted(model: BodyModel, prev: dict, cloud_prev: Mesh, cloud: Mesh, hist
     trans = np.asarray(prev["trans"], np.float64) + shift
     out = model.forward(prev["pose"], prev["betas"], trans)
     r = residual if np.isfinite(residual) else float(np.median(history)) if len(history) else 0.0
-    return _state(prev["pose"], prev["betas"], trans, out.joints[0], r, history, True, len(cloud.vertices))
+    return _state(prev["pose"], prev["betas"], trans, out.joints[0], r, history, True, len(cloud.vertices),
+                  step=_next_step(prev))
 
 
 def heading_words(margin: float) -> str:

@@ -121,10 +121,12 @@ def backward_start(last: dict) -> dict:
     """The first state of a pass that runs the other way in time: another pass's state
     ``last`` of that frame, a new dict, with its residual history restarted at its own
     residual and its velocity (``velocity`` (75,): pose and translation change per frame)
-    turned round. The backward pass starts so from the forward pass's last frame (its next
-    frame is the previous one in time), and the third pass (:func:`run_again`) from the
-    backward pass's first frame."""
-    out = {**last, "residual_history": np.asarray([float(np.asarray(last["residual_m"]))], np.float64)}
+    turned round, and its ``chain_step`` 0 (the new pass's first state). The backward pass
+    starts so from the forward pass's last frame of its window (its next frame is the
+    previous one in time), and the third pass (:func:`run_again`) from the backward pass's
+    first frame."""
+    out = {**last, "residual_history": np.asarray([float(np.asarray(last["residual_m"]))], np.float64),
+           "chain_step": np.asarray(0, np.int64)}
     if "velocity" in last:
         out["velocity"] = -np.asarray(last["velocity"], np.float64)
     return out
@@ -168,19 +170,45 @@ def inverted_alignment(cloud: Mesh, cloud_next: Mesh, aligned_next: dict | None)
 @dataclass(frozen=True)
 class BackwardParams(TrackParams):
     """The backward pass: ``enabled`` (false: every frame's state is None and ``smooth`` keeps
-    the forward pass as it is), and the chain's knobs (:class:`TrackParams`). pipeline.yaml
-    gives the ``track_back`` node ``params_from: track``, so the two passes run with the
-    same knobs and ``--set track.x=...`` reaches both (``--set track_back.x=...`` sets this
-    pass's own)."""
+    the forward pass as it is), ``window_frames`` (the slice's first frames it covers; 0:
+    all; see :func:`run_backward`), and the chain's knobs (:class:`TrackParams`).
+    pipeline.yaml gives the ``track_back`` node ``params_from: track``, so the two passes
+    run with the same knobs and ``--set track.x=...`` reaches both (``--set
+    track_back.x=...`` sets this pass's own)."""
 
     enabled: bool = True
+    window_frames: int = 60
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.window_frames < 0:
+            raise ValueError(f"window_frames must be >= 0 (0: the whole slice), got {self.window_frames}")
+
+
+def in_window(forward: dict, window_frames: int) -> bool:
+    """Whether a frame is one of the slice's first ``window_frames`` (0: every frame is), by
+    its forward-pass state's ``chain_step`` (the frame's place in the slice; a state without
+    it counts as inside)."""
+    if window_frames <= 0 or "chain_step" not in forward:
+        return True
+    return int(np.asarray(forward["chain_step"])) < window_frames
 
 
 def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next: Mesh | None,
                  aligned_next: dict | None, state_next: dict | None, forward: dict,
                  depth: dict | None = None, meta: dict | None = None, rig: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
-    to its first): this frame's state in the backward pass, None when not ``enabled``.
+    to its first): this frame's state in the backward pass, None when not ``enabled`` and
+    at the frames after the slice's first ``window_frames`` (:func:`in_window`).
+
+    Why a window (docs/tracking.md, "The later passes' window"): the later passes are
+    there to mend the start, where the forward pass carries frame 0's automatic fit. On a
+    long recording the backward pass reaches frame 0 only after every frame of it, and a
+    limb it lost on the way comes back with it into the third pass; the two then
+    disagree, and their mean, which ``smooth`` outputs, is worse than either (pdance over
+    177 frames: H95 189 mm against the forward pass's 51). So the backward pass starts
+    at the window's last frame, from the forward pass's fit there, and after the window
+    the output is the forward pass's.
 
     ``cloud`` is this frame's subsampled point-cloud mesh (camera frame, metres);
     ``cloud_next``, ``aligned_next`` (the ``align`` stage's result at the next frame: this
@@ -192,7 +220,7 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     chain's step (:func:`stages.track.chain.track_frame`) fits this frame from the next
     one's state. ``rig``: the ``rig`` stage's arrays, or None to make them here.
     """
-    if not params.enabled:
+    if not params.enabled or not in_window(forward, params.window_frames):
         return {"state": None}
     if state_next is None or cloud_next is None:
         return {"state": backward_start(forward)}

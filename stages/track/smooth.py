@@ -50,12 +50,17 @@ class SmoothParams:
     start_decay_frames : without the third pass, the early frames lean on the backward
     pass: its weight is 1 at frame 0, falling to ``backward_weight`` with this time
     constant (frames; 0: no lean). With the third pass there is no lean: neither of the
-    two passes fused started from frame 0's automatic fit."""
+    two passes fused started from frame 0's automatic fit. handover_frames: where the later
+    passes cover only the slice's first frames (``track_back.window_frames``), over this
+    many frames before the window's end the backward pass's weight rises to 1: there it
+    started from the forward pass's fit, so the output hands over to the forward pass
+    without a jump."""
 
     window: int = 7
     order: int = 2
     backward_weight: float = 0.5
     start_decay_frames: float = 30.0
+    handover_frames: int = 10
 
     def __post_init__(self) -> None:
         if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
@@ -65,6 +70,8 @@ class SmoothParams:
             raise ValueError(f"smooth: backward_weight must be in [0, 1], got {self.backward_weight}")
         if not self.start_decay_frames >= 0:
             raise ValueError(f"smooth: start_decay_frames must be >= 0, got {self.start_decay_frames}")
+        if self.handover_frames < 0:
+            raise ValueError(f"smooth: handover_frames must be >= 0, got {self.handover_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -126,12 +133,32 @@ def smooth_states(states: list[dict], params: SmoothParams = SmoothParams()) -> 
     return out
 
 
-def _whole(states: list, n: int, what: str) -> list:
-    """``states`` if it has a state for each of the ``n`` frames, else a ValueError naming the pass."""
-    if len(states) != n or any(s is None for s in states):
-        missing = sum(s is None for s in states) + max(0, n - len(states))
-        raise ValueError(f"smooth: the {what} pass has no state for {missing} of {n} frames")
-    return states
+def _covered(states: list, n: int, what: str) -> int:
+    """How many of the ``n`` frames, from the first, have a state in ``states``: a pass covers
+    the slice or its first frames (``track_back.window_frames``), else a ValueError naming
+    the pass."""
+    have = np.array([s is not None for s in states] + [False] * max(0, n - len(states)), bool)[:n]
+    k = int(np.argmin(have)) if not have.all() else n
+    if len(states) > n or have[k:].any() or k == 0:
+        missing = int((~have).sum()) + max(0, len(states) - n)
+        raise ValueError(f"smooth: the {what} pass has no state for {missing} of {n} frames, and they are not "
+                         "the frames after its window")
+    return k
+
+
+def handover_weights(n: int, weight: float, handover_frames: int) -> np.ndarray:
+    """The backward pass's weight over a window of ``n`` frames that ends before the slice
+    does: ``weight``, rising linearly to 1 over the last ``handover_frames`` (at the window's
+    last frame the backward pass is the forward pass's fit, so the output meets the forward
+    pass there): (n,) float64."""
+    w = np.full(n, float(weight))
+    if handover_frames > 0 and n:
+        r = min(handover_frames, n - 1) if n > 1 else 0
+        if r > 0:
+            w[n - 1 - r:] += (1.0 - weight) * np.linspace(0.0, 1.0, r + 1)
+        else:
+            w[-1] = 1.0
+    return w
 
 
 def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None,
@@ -139,10 +166,11 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
 
     ``state``: the forward pass's T states (``track.state``); ``backward``: the backward
-    pass's (``track_back.state``, in time order), every one None when that pass is off;
-    ``again``: the third pass's (``track_again.state``), every one None when it is off.
-    With a backward pass the passes are fused first (:func:`stages.track.passes.fuse_passes`),
-    then smoothed:
+    pass's (``track_back.state``, in time order), every one None when that pass is off, and
+    None after its window when it covers only the slice's first frames; ``again``: the
+    third pass's (``track_again.state``), alike. With a backward pass the passes are fused
+    first (:func:`stages.track.passes.fuse_passes`) over the frames they cover, then
+    smoothed:
 
     - with the third pass, it and the backward pass, at ``backward_weight`` on every frame;
       each state keeps the forward pass's other keys (frame 0's initialisation record, the
@@ -151,29 +179,39 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
       :func:`stages.track.passes.pass_weights`' weights (the early frames leaning on the
       backward pass).
 
-    Without a backward pass the forward pass is smoothed as it is. Each state then carries
-    ``backward_weight`` () (NaN without a backward pass) and ``passes`` () int64 (how many
-    passes were run: 1, 2 or 3), and no longer the chain's ``visible_ids``
-    (``VISIBILITY_KEYS``).
+    After a window that ends before the slice does, the forward pass as it is; with the
+    third pass, the window's last ``handover_frames`` lean on the backward pass
+    (:func:`handover_weights`), which there meets the forward pass. Without a backward
+    pass the forward pass is smoothed as it is. Each state then carries
+    ``backward_weight`` () (NaN without a backward pass or after its window),
+    ``fused_passes`` () int64 (how many passes made this frame: 2 where two were fused, 1
+    where the forward pass is the output) and ``passes`` () int64 (how many passes were
+    run: 1, 2 or 3), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
     third = [] if again is None else list(again)
-    w = np.full(len(state), np.nan)
+    T = len(state)
+    w = np.full(T, np.nan)
+    fused_n = np.ones(T, np.int64)
     passes = 1
     if any(b is not None for b in back):
-        back = _whole(back, len(state), "backward")
+        n = _covered(back, T, "backward")
         if any(a is not None for a in third):
-            third = _whole(third, len(state), "third")
-            w = np.full(len(state), params.backward_weight)
-            fused = fuse_passes(third, back, w)
+            if _covered(third, T, "third") != n:
+                raise ValueError(f"smooth: the backward pass covers the first {n} of {T} frames and the third "
+                                 f"pass {_covered(third, T, 'third')}; they must cover the same frames")
+            w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
+                     else np.full(n, params.backward_weight))
+            fused = fuse_passes(third[:n], back[:n], w[:n])
             state = [{**s, "pose": f["pose"], "trans": f["trans"], "flagged": f["flagged"]}
-                     for s, f in zip(state, fused)]
+                     for s, f in zip(state[:n], fused)] + list(state[n:])
             passes = 3
         else:
-            w = pass_weights(len(state), params.backward_weight, params.start_decay_frames)
-            state = fuse_passes(state, back, w)
+            w[:n] = pass_weights(n, params.backward_weight, params.start_decay_frames)
+            state = fuse_passes(state[:n], back[:n], w[:n]) + list(state[n:])
             passes = 2
+        fused_n[:n] = 2
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
     bodies = []
@@ -181,6 +219,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
+        s["fused_passes"] = np.asarray(fused_n[t], np.int64)
         s["passes"] = np.asarray(passes, np.int64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
