@@ -56,9 +56,9 @@ stages:
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
       rig: rig.rig
-  track_back:            # the chain again, backward in time from track's last frame (it reads its own @next,
-    params_from: track   # so it runs last frame to first), with track's parameters (--set track.x reaches it);
-    inputs:              # --set track_back.enabled=false: forward only
+  track_back:            # the chain again, backward in time over the first 60 frames (track_back.window_frames;
+    params_from: track   # 0: all) from track's fit of the 60th (it reads its own @next, so it runs last frame
+    inputs:              # to first), with track's parameters (--set track.x reaches it); enabled=false: forward only
       model: body_model.model
       cloud: triangulate.mesh_sub
       cloud_next: triangulate.mesh_sub@next

@@ -58,7 +58,8 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
     every export is written, the motion is the third pass fused with the backward one (half
     and half), and the report says so; with the third pass off, the first two passes' steps
     are reused from the cache and fused with the early frames leaning on the backward pass;
-    with the backward pass off too, the motion is the forward pass's."""
+    with the later passes over the first 2 frames alone, the third frame is the forward
+    pass's; with the backward pass off too, the motion is the forward pass's."""
     def run(out, *extra):
         res = subprocess.run([sys.executable, "-m", "runner", "run", str(PIPELINE), "--frames", "0:3", "--out",
                               str(tmp_path / out), "--cache", str(tmp_path / "cache"), "--jobs", "2", *extra],
@@ -74,6 +75,7 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
             assert (d / name).is_file(), f"{seq}/{name} not exported"
         with np.load(d / "params.npz", allow_pickle=False) as p:
             np.testing.assert_array_equal(p["backward_weight"], [0.5, 0.5, 0.5])
+            np.testing.assert_array_equal(p["fused_passes"], [2, 2, 2])  # within the later passes' window
             assert int(p["passes"]) == 3
             three = p["poses"]
     assert "three passes" in (tmp_path / "three" / "report.html").read_text()
@@ -84,6 +86,15 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
         np.testing.assert_allclose(p["backward_weight"], 0.5 + 0.5 * np.exp(-np.arange(3) / 30.0))
         assert int(p["passes"]) == 2 and not np.array_equal(p["poses"][1:], three[1:])
     assert "forward and backward passes, fused" in (tmp_path / "both" / "report.html").read_text()
+    # the later passes over the first 2 frames: the backward pass starts at frame 1 from the
+    # forward pass's fit (its weight 1 there), and frame 2 is the forward pass's alone
+    log = run("window", "--set", "track_back.window_frames=2")
+    assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
+    with np.load(tmp_path / "window" / "demo_motion" / "params.npz", allow_pickle=False) as p:
+        np.testing.assert_array_equal(p["backward_weight"], [0.5, 1.0, np.nan])
+        np.testing.assert_array_equal(p["fused_passes"], [2, 2, 1])
+        assert int(p["passes"]) == 3 and not np.array_equal(p["poses"], three)
+    assert "after the first 2 frames" in (tmp_path / "window" / "report.html").read_text()
     log = run("forward", "--set", "track_back.enabled=false")
     assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
     with np.load(tmp_path / "forward" / "demo_motion" / "params.npz", allow_pickle=False) as p:

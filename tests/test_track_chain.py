@@ -109,6 +109,8 @@ def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
     s2 = chain.track_frame(bm, s1, few, tri["mesh_sub"], None, params)
     assert not bool(s2["flagged"])
     assert np.linalg.norm(s2["joints"] - seq["gt_params"]["joints"][0], axis=1).mean() < 0.08
+    # every step counts, the flagged one too: the frame's place in the slice (the backward pass's window)
+    assert [int(s["chain_step"]) for s in (s0, s1, s2)] == [0, 1, 2]
 
 
 def _kick_frame_5(arrays):

@@ -167,6 +167,64 @@ def test_smooth_fuses_the_third_pass_with_the_backward_one_and_keeps_the_forward
         smooth_run(raw, state=fwd, model=model, backward=back, again=again[:4] + [None] + again[5:])
 
 
+def test_the_backward_pass_covers_its_window_and_starts_at_its_last_frame():
+    """Frames after the slice's first window_frames (by the forward state's chain_step) get no
+    state; the window's last frame starts from the forward pass's fit, its chain_step 0;
+    window 0 covers every frame; a state without chain_step counts as inside."""
+    model = make_toy_model()
+    fwd = {**_track_states(np.random.default_rng(8), 1)[0], "velocity": np.arange(75.0)}
+    args = dict(model=model, cloud=None, cloud_next=None, aligned_next=None, state_next=None)
+    p = BackwardParams(window_frames=4)
+    for step, inside in ((0, True), (3, True), (4, False), (50, False)):
+        got = run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"]
+        assert (got is not None) == inside, step
+    start = run_backward(p, forward={**fwd, "chain_step": np.asarray(3)}, **args)["state"]
+    np.testing.assert_array_equal(start["pose"], fwd["pose"])
+    assert int(start["chain_step"]) == 0 and np.array_equal(start["velocity"], -np.arange(75.0))
+    assert run_backward(BackwardParams(window_frames=0), forward={**fwd, "chain_step": np.asarray(500)},
+                        **args)["state"] is not None
+    assert run_backward(p, forward=fwd, **args)["state"] is not None
+    with pytest.raises(ValueError, match="window_frames"):
+        BackwardParams(window_frames=-1)
+
+
+def test_smooth_hands_over_to_the_forward_pass_after_the_window():
+    """Later passes covering the first n frames: those frames fused, the backward pass's weight
+    rising to 1 over the last handover_frames (where it started from the forward pass's fit),
+    the forward pass as it is after; the records say which frames were fused."""
+    model = make_toy_model()
+    rng = np.random.default_rng(9)
+    T, n = 12, 7
+    fwd, back, again = _track_states(rng, T), _track_states(rng, n), _track_states(rng, n)
+    back[-1] = {**fwd[n - 1]}  # the backward pass starts from the forward pass's fit at the window's last frame
+    raw = SmoothParams(window=1, backward_weight=0.5, handover_frames=3)
+    got = smooth_run(raw, state=fwd, model=model, backward=back + [None] * (T - n), again=again + [None] * (T - n))
+    st = got["state"]
+    w = np.array([float(s["backward_weight"]) for s in st])
+    np.testing.assert_allclose(w[:n], [0.5, 0.5, 0.5, 0.5, 2 / 3, 5 / 6, 1.0])
+    assert np.isnan(w[n:]).all()
+    assert [int(s["fused_passes"]) for s in st] == [2] * n + [1] * (T - n)
+    assert all(int(s["passes"]) == 3 for s in st)
+    want = fuse_passes(again, back, w[:n])
+    for t in range(n):
+        np.testing.assert_allclose(st[t]["pose"], want[t]["pose"], atol=1e-12)
+    for t in range(n - 1, T):  # from the window's last frame on: the forward pass's own fit
+        np.testing.assert_allclose(st[t]["pose"], fwd[t]["pose"], atol=1e-9)
+        np.testing.assert_allclose(st[t]["trans"], fwd[t]["trans"], atol=1e-12)
+    # two passes: the forward and backward ones fused over the window, the forward pass after
+    two = smooth_run(replace(raw, start_decay_frames=0.0), state=fwd, model=model, backward=back + [None] * (T - n))
+    np.testing.assert_allclose(two["state"][T - 1]["pose"], fwd[T - 1]["pose"], atol=1e-12)
+    assert [int(s["fused_passes"]) for s in two["state"]] == [2] * n + [1] * (T - n)
+    # passes over different frames, or a gap inside the window, are refused
+    with pytest.raises(ValueError, match="must cover the same frames"):
+        smooth_run(raw, state=fwd, model=model, backward=back + [None] * (T - n),
+                   again=again[:-1] + [None] * (T - n + 1))
+    with pytest.raises(ValueError, match="not the frames after its window"):
+        smooth_run(raw, state=fwd, model=model, backward=[None] + back[1:] + [None] * (T - n))
+    with pytest.raises(ValueError, match="handover_frames"):
+        SmoothParams(handover_frames=-1)
+
+
 def test_the_third_pass_is_off_without_its_switch_or_a_backward_pass_and_starts_turned_round():
     model = make_toy_model()
     args = dict(model=model, cloud=None, cloud_prev=None, aligned=None, state_prev=None)

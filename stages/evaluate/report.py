@@ -276,21 +276,26 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
-    (NaN: no backward pass) and ``passes`` () (3: the third pass too; absent in older runs)."""
+    (NaN: no backward pass, or after its window), ``fused_passes`` (T,) (1 after the later
+    passes' window; absent in older runs) and ``passes`` () (3: the third pass too)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
     w = np.asarray(p["backward_weight"], np.float64)
-    if not len(w) or not np.all(np.isfinite(w)):
+    if not len(w) or not np.isfinite(w[0]):
         return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
                 "backward pass is fused with it)</p>")
+    fused = np.asarray(p.get("fused_passes", np.zeros(0)), np.int64)
+    n = int(np.argmin(fused == 2)) if len(fused) == len(w) and (fused == 1).any() else len(w)
+    after = (f"; after the first {n} frames (track_back.window_frames), the forward pass alone"
+             if n < len(w) else "")
     if int(np.asarray(p.get("passes", 0))) == 3:
         text = (f"tracking: three passes (forward, backward, forward again from the backward pass's first frame); "
-                f"the last two fused, the backward pass's weight {w[0]:.2f}")
+                f"the last two fused, the backward pass's weight {w[0]:.2f}{after}")
         return f"<p>{html.escape(text)}</p>"
     text = f"tracking: forward and backward passes, fused; the backward pass's weight {w[0]:.2f} at the first frame"
-    text += f", {w[-1]:.2f} at the last" if len(w) > 1 else ""
-    return f"<p>{html.escape(text)}</p>"
+    text += f", {w[n - 1]:.2f} at the last" if n > 1 else ""
+    return f"<p>{html.escape(text + after)}</p>"
 
 
 def leftovers_html(export: Mapping[str, Any]) -> str:

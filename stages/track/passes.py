@@ -14,7 +14,10 @@ stays with it.
 
 In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backward`) is
 the backward pass: a chain reading its own ``@next``, so the runner runs it from the
-slice's last frame to its first, after the forward ``track`` chain. Its move from the
+slice's last frame to its first, after the forward ``track`` chain. It covers the slice's
+first ``window_frames`` (60; 0: all) and starts at the window's last frame from the
+forward pass's fit there (docs/tracking.md, "The later passes' window"); the third pass
+covers the same frames, and after them the output is the forward pass's. Its move from the
 next frame onto this one is ``align``'s forward alignment turned round
 (:func:`inverted_alignment`), so its step is the chain's ``track_frame`` alone, about 0.35 s
 CPU per frame. It is on by default (``--set track_back.enabled=false`` turns it off);

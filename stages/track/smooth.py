@@ -25,6 +25,10 @@ When the pipeline runs the backward pass (``track_back``, on by default, :mod:`s
 this stage first fuses it with the forward pass, frame by frame, and smooths the result.
 With the third pass (``track_again``, on by default: the chain forward again from the
 backward pass's first frame), that pass takes the forward pass's place in the fusion.
+The later passes cover the slice's first ``track_back.window_frames`` (60 by default);
+after them the forward pass is the output, handed over to without a jump (the backward
+pass starts there from the forward pass's fit, and its weight rises to 1 over the
+window's last ``handover_frames``).
 """
 
 from __future__ import annotations
