@@ -48,6 +48,11 @@ the backward pass (the pipeline's ``--set track_again.enabled=false``); ``--pass
 (or ``--forward-only``) runs the forward pass alone (``--set track_back.enabled=false``),
 and the summary's figures are then the forward pass's, smoothed.
 
+As the pipeline does (``track_back.window_frames``), the backward and third passes cover
+the first 60 frames (``--window N``; 0: all), the backward pass starting at the 60th from
+the forward pass's fit there, and after them the output is the forward pass's; each later
+pass's figures are then its window's ("backward, first 60").
+
 The backward and third passes run with the chain's parameters and their own, as
 pipeline.yaml gives the ``track_back`` and ``track_again`` nodes (read from it: the two must
 agree); ``--set`` reaches all three passes except where those nodes set their own, as
