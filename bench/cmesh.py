@@ -74,6 +74,7 @@ from stages.cmesh.poisson import is_closed_manifold  # noqa: E402
 from stages.evaluate.evaluate import evaluate_gt  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain, smooth  # noqa: E402
+from stages.track.passes import BackwardParams  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 import track as bench_track  # noqa: E402
 
@@ -151,14 +152,17 @@ def tracked_states(seq: dict, model: dict, passes: int = 3) -> tuple[list[dict],
     sequence has one, else automatic and judged by the frames after it; with ``passes`` 2
     also the backward pass, ``track_back``; with 3, the pipeline's default, the third pass
     too, ``track_again``; both later passes with pipeline.yaml's own parameters for them,
-    :func:`bench_track.later_pass_params`), then the ``smooth`` stage (which fuses the passes); (states,
+    :func:`bench_track.later_pass_params`, over the pipeline's window of first frames), then the ``smooth`` stage (which fuses the passes); (states,
     median CPU s per frame of the forward chain, frames >= 1)."""
     clock = bench_track.StageClock()
     alignments: dict = {}
     marked = seq["markers"] is not None
-    states, _ = bench_track.track_sequence(model, seq, marked, clock, keep_bodies=False, alignments=alignments)
+    window = BackwardParams().window_frames  # the later passes' window, as the pipeline's
+    n_win = bench_track.window_length(len(seq["depth"]), window)
+    states, _ = bench_track.track_sequence(model, seq, marked, clock, keep_bodies=False, alignments=alignments,
+                                           keep_whole=n_win - 1)
     later = replace(chain.TrackParams(), **bench_track.later_pass_params())  # as pipeline.yaml sets them
-    back = bench_track.backward_pass(model, seq, states, alignments, later)[0] if passes >= 2 else None
+    back = bench_track.backward_pass(model, seq, states, alignments, later, window_frames=window)[0] if passes >= 2 else None
     again = bench_track.again_pass(model, seq, back, alignments, marked, later)[0] if passes >= 3 else None
     out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back, again=again)["state"]
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
