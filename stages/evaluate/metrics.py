@@ -203,20 +203,9 @@ def sequence_figures(tracked: Mapping[str, Sequence[np.ndarray]], reference: Seq
 
 def sequence_hausdorff(tracked: Mapping[str, Sequence[np.ndarray]], reference: Sequence[np.ndarray],
                        percentiles: Sequence[float] = PERCENTILES, workers: int = 2) -> dict[str, np.ndarray]:
-    """Percentile Hausdorff distance per frame of one or more tracked sequences
-    (:func:`sequence_figures` without the parts).
-
-    Parameters
-    ----------
-    tracked : {name: T arrays (N_t, 3) float, metres}; vertex counts may change per frame
-    reference : T arrays (M_t, 3) float, metres, same frames as every tracked sequence
-    percentiles : K values in [0, 100]
-    workers : threads, >= 1
-
-    Returns
-    -------
-    {name: (T, K) float64, metres}
-    """
+    """Percentile Hausdorff distance per frame of one or more tracked sequences:
+    :func:`sequence_figures`' first result, {name: (T, K) float64, metres}, with the same
+    parameters and no parts."""
     return sequence_figures(tracked, reference, percentiles, workers)[0]
 
 
