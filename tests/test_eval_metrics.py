@@ -145,32 +145,38 @@ def _parted_grid(n_parts=3, per=9):
     return v, np.repeat(np.arange(n_parts), per)
 
 
-def test_part_distances_known_offsets_and_an_empty_part():
+def test_part_means_known_offsets_and_an_empty_part():
     v, parts = _parted_grid()
     offset = np.array([[0.001, 0, 0], [0, 0.003, 0], [0, 0, 0.005]])  # per part; well under half the spacing
     gt = v + offset[parts]
-    d = metrics.part_distances([v, v], [gt, v], parts, 4)
+    _, pm = metrics.sequence_figures({"body": [v, v]}, [gt, v], parts={"body": (parts, 4)})
+    d = pm["body"]
     assert d.shape == (2, 4)
     np.testing.assert_allclose(d[0, :3], [0.001, 0.003, 0.005], atol=1e-12)
     np.testing.assert_allclose(d[1, :3], 0.0, atol=1e-12)  # on the ground truth itself
     assert np.isnan(d[:, 3]).all()  # a part with no vertex
-    with pytest.raises(ValueError, match="parts"):
-        metrics.part_distances([v], [gt], parts[:-1], 3)
+    with pytest.raises(ValueError, match="its parts"):
+        metrics.sequence_figures({"body": [v]}, [gt], parts={"body": (parts[:-1], 3)})
     with pytest.raises(ValueError, match=r"\[0, 2\)"):
-        metrics.part_distances([v], [gt], parts, 2)
-    with pytest.raises(ValueError, match="1 frames, reference 2"):
-        metrics.part_distances([v], [gt, gt], parts, 3)
+        metrics.sequence_figures({"body": [v]}, [gt], parts={"body": (parts, 2)})
+    with pytest.raises(ValueError, match="1 frames but the reference has 2"):
+        metrics.sequence_figures({"body": [v]}, [gt, gt], parts={"body": (parts, 3)})
 
 
 def test_sequence_figures_share_the_queries_of_hausdorff_and_parts(rng):
-    """The one-pass figures equal the separate ones bit for bit, per set, with and without parts."""
+    """The one-pass figures equal separate computations bit for bit: the Hausdorff figures
+    sequence_hausdorff's, the part means those of a brute-force nearest distance."""
     v, parts = _parted_grid()
     frames = [v + rng.normal(scale=0.004, size=v.shape) for _ in range(4)]
     other = [v[::2] + rng.normal(scale=0.004, size=v[::2].shape) for _ in range(4)]
     ref = [v + rng.normal(scale=0.002, size=v.shape) for _ in range(4)]
     hd, pm = metrics.sequence_figures({"body": frames, "cmesh": other}, ref, parts={"body": (parts, 4)})
     assert set(pm) == {"body"} and pm["body"].shape == (4, 4)
-    np.testing.assert_array_equal(pm["body"], metrics.part_distances(frames, ref, parts, 4))
+    counts = np.bincount(parts, minlength=4).astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        want = np.stack([np.bincount(parts, weights=brute_nearest(f, r), minlength=4) / counts
+                         for f, r in zip(frames, ref)])
+    np.testing.assert_array_equal(pm["body"], want)
     alone = metrics.sequence_hausdorff({"body": frames, "cmesh": other}, ref)
     for name in ("body", "cmesh"):
         np.testing.assert_array_equal(hd[name], alone[name])
@@ -216,10 +222,8 @@ def test_evaluate_stage_parts_need_gt_and_model():
     assert rows["head"]["mean_m"] == pytest.approx(0.0, abs=1e-12)
     assert rows["torso"]["vertices"] == 0 and rows["torso"]["mean_m"] is None
     assert rows["torso"]["per_frame_m"] == [None, None]
-    # one pass of queries gives what the separate functions give
-    verts = [m.vertices for m in body]
-    assert p == evaluate.evaluate_parts(verts, [m.vertices for m in gt], w)
-    assert out["metrics"] == evaluate.evaluate_gt(verts, None, [m.vertices for m in gt])
+    # the metrics are those computed without the parts
+    assert out["metrics"] == evaluate.evaluate_gt([m.vertices for m in body], None, [m.vertices for m in gt])
     # no parts without the model or without ground truth; a body that is not the model's is refused
     assert evaluate.run(evaluate.EvaluateParams(), body=body, cmesh_posed=None, gt=gt, state=state,
                         cloud=body)["parts"] is None

@@ -28,7 +28,7 @@ import numpy as np
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.names import BODY_PARTS, vertex_parts
-from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, part_distances, sequence_figures
+from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, sequence_figures
 from stages.o3d import o3d
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
@@ -139,7 +139,7 @@ def evaluate_gt_parts(body: Sequence[np.ndarray], cmesh: Sequence[np.ndarray] | 
 
     Returns
     -------
-    (metrics, parts): :func:`evaluate_gt`'s dict, and :func:`evaluate_parts`' (None without
+    (metrics, parts): :func:`evaluate_gt`'s dict, and :func:`parts_json`' (None without
     ``weights``)
     """
     tracked: dict[str, Sequence[np.ndarray]] = {"body": body}
@@ -224,33 +224,21 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     return out
 
 
-def evaluate_parts(body: Sequence[np.ndarray], gt: Sequence[np.ndarray], weights: np.ndarray) -> dict:
-    """``parts.json``: per body part, the mean distance (metres) of the tracked body's
-    vertices to the nearest ground-truth vertex.
+def parts_json(d: np.ndarray, labels: np.ndarray) -> dict:
+    """``parts.json`` from the per-frame part means: per body part, the mean distance
+    (metres) of the tracked body's vertices to the nearest ground-truth vertex.
 
     Parameters
     ----------
-    body : T arrays (V, 3) float, the tracked body's vertices (camera frame, metres)
-    gt : T arrays (M_t, 3) float, the ground truth's vertices (same frame)
-    weights : (V, 24) the body model's skinning weights (a vertex's part: its heaviest joint's)
+    d : (T, len(BODY_PARTS)) float, metres, each part's mean distance per frame (NaN: no vertex)
+    labels : (V,) int, each body vertex's part (:func:`stages.body.names.vertex_parts`: its
+        heaviest joint's)
 
     Returns
     -------
     {"frames": T, "parts": [{"name", "joints", "vertices", "mean_m", "worst_frame",
     "worst_m", "per_frame_m": [T floats]}, ...]} in ``BODY_PARTS`` order; a part without
     vertices has null figures
-    """
-    labels = vertex_parts(weights)
-    return parts_json(part_distances(body, gt, labels, len(BODY_PARTS)), labels)
-
-
-def parts_json(d: np.ndarray, labels: np.ndarray) -> dict:
-    """:func:`evaluate_parts`' dict from the per-frame part means.
-
-    Parameters
-    ----------
-    d : (T, len(BODY_PARTS)) float, metres, each part's mean distance per frame (NaN: no vertex)
-    labels : (V,) int, each body vertex's part (:func:`stages.body.names.vertex_parts`)
     """
     counts = np.bincount(labels, minlength=len(BODY_PARTS))
     rows = []

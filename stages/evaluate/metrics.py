@@ -156,8 +156,10 @@ def sequence_figures(tracked: Mapping[str, Sequence[np.ndarray]], reference: Seq
                      parts: Mapping[str, tuple[np.ndarray, int]] | None = None
                      ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Percentile Hausdorff distance per frame of one or more tracked sequences and, for the
-    sets named in ``parts``, each part's mean tracked -> reference distance per frame
-    (:func:`part_distances`' figure, from the same nearest-neighbour queries).
+    sets named in ``parts``, where each is off: per frame and part, the mean distance from
+    the part's tracked vertices to the nearest reference vertex (the tracked -> reference
+    direction of the Hausdorff distance, part by part, from the same nearest-neighbour
+    queries).
 
     The reference's k-d tree is built once per frame and shared by every tracked set.
     Frames are independent and run on ``workers`` threads (pykdtree and numpy release the
@@ -253,32 +255,3 @@ def mean_abs_drift(tracked: np.ndarray, reference: np.ndarray) -> tuple[float, n
     if drift.size == 0:
         return 0.0, np.zeros(0, np.float64)
     return float(drift.mean()), drift.mean(axis=1)
-
-
-def part_distances(tracked: Sequence[np.ndarray], reference: Sequence[np.ndarray], parts: np.ndarray,
-                   n_parts: int) -> np.ndarray:
-    """Where a tracked body is off: per frame and part, the mean distance from the part's
-    tracked vertices to the nearest reference vertex (the tracked -> reference direction of
-    the percentile Hausdorff distance, part by part).
-
-    Parameters
-    ----------
-    tracked : T arrays (N, 3) float, metres, camera frame (one body's vertices, fixed order)
-    reference : T arrays (M_t, 3) float, metres, the same frame (the ground truth)
-    parts : (N,) int, each tracked vertex's part in [0, n_parts)
-        (:func:`stages.body.names.vertex_parts`)
-    n_parts : int
-
-    Returns
-    -------
-    (T, n_parts) float64, metres; NaN for a part with no vertex
-    """
-    if len(tracked) != len(reference):
-        raise ValueError(f"tracked has {len(tracked)} frames, reference {len(reference)}")
-    labels, counts = _check_parts(parts, n_parts)
-    out = np.empty((len(tracked), n_parts))
-    for t, (a, b) in enumerate(zip(tracked, reference)):
-        if len(a) != len(labels):
-            raise ValueError(f"frame {t}: tracked has {len(a)} vertices, parts {len(labels)}")
-        out[t] = _part_means(nearest_distance(a, b), labels, counts)
-    return out
