@@ -23,7 +23,7 @@ def _tracked(model_arrays, T, rng, vary_betas=False):
         state.append({"pose": pose, "betas": b, "trans": trans, "joints": out.joints[0],
                       "flagged": np.array(t == 1), "residual_m": np.array(0.001 * t),
                       "heading_margin": np.array(1.25 if t == 0 else np.nan),
-                      "leftover_px": np.array(7 * t, np.int64), "fused_passes": np.array(2 if t < 3 else 1),
+                      "leftover_px": np.array(7 * t, np.int64),
                       **({"init_lookahead_m": np.array([0.016, 0.015, 0.017]), "init_start": np.array(1),
                           "init_lookahead_from": np.array([0, 0, 1]), "init_lookahead_kind": np.array([0, 2, 0])}
                          if t == 0 else {})})
@@ -49,8 +49,6 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     assert float(p["mocap_framerate"]) == 30.0
     np.testing.assert_array_equal(p["flagged"], [False, True, False, False, False])
     np.testing.assert_array_equal(p["leftover_px"], [0, 7, 14, 21, 28])
-    np.testing.assert_array_equal(p["fused_passes"], [2, 2, 2, 1, 1])
-    assert p["fused_passes"].dtype == np.int64
     assert p["heading_margin"].shape == () and float(p["heading_margin"]) == 1.25  # frame 0's
     np.testing.assert_array_equal(p["init_lookahead_m"], [0.016, 0.015, 0.017])
     assert p["init_start"].shape == () and int(p["init_start"]) == 1

@@ -231,9 +231,8 @@ def test_passes_line_says_which_passes_made_the_motion():
     assert "three passes" in three and "the backward pass&#x27;s weight 0.50" in three
     assert "forward pass alone" not in three
     windowed = report.passes_html({"params": {"backward_weight": np.r_[np.full(3, 0.5), np.full(2, np.nan)],
-                                              "fused_passes": np.array([2, 2, 2, 1, 1]), "passes": np.array(3)}})
+                                              "passes": np.array(3)}})
     assert "three passes" in windowed and "after the first 3 frames" in windowed and "forward pass alone" in windowed
-    two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan],
-                                           "fused_passes": np.array([2, 2, 1])}})
+    two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan]}})
     assert "1.00 at the first frame, 0.90 at the last; after the first 2 frames" in two_w
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""

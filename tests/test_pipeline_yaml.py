@@ -75,7 +75,6 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
             assert (d / name).is_file(), f"{seq}/{name} not exported"
         with np.load(d / "params.npz", allow_pickle=False) as p:
             np.testing.assert_array_equal(p["backward_weight"], [0.5, 0.5, 0.5])
-            np.testing.assert_array_equal(p["fused_passes"], [2, 2, 2])  # within the later passes' window
             assert int(p["passes"]) == 3
             three = p["poses"]
     assert "three passes" in (tmp_path / "three" / "report.html").read_text()
@@ -92,7 +91,6 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
     assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
     with np.load(tmp_path / "window" / "demo_motion" / "params.npz", allow_pickle=False) as p:
         np.testing.assert_array_equal(p["backward_weight"], [0.5, 1.0, np.nan])
-        np.testing.assert_array_equal(p["fused_passes"], [2, 2, 1])
         assert int(p["passes"]) == 3 and not np.array_equal(p["poses"], three)
     assert "after the first 2 frames" in (tmp_path / "window" / "report.html").read_text()
     log = run("forward", "--set", "track_back.enabled=false")

@@ -203,7 +203,6 @@ def test_smooth_hands_over_to_the_forward_pass_after_the_window():
     w = np.array([float(s["backward_weight"]) for s in st])
     np.testing.assert_allclose(w[:n], [0.5, 0.5, 0.5, 0.5, 2 / 3, 5 / 6, 1.0])
     assert np.isnan(w[n:]).all()
-    assert [int(s["fused_passes"]) for s in st] == [2] * n + [1] * (T - n)
     assert all(int(s["passes"]) == 3 for s in st)
     want = fuse_passes(again, back, w[:n])
     for t in range(n):
@@ -214,7 +213,7 @@ def test_smooth_hands_over_to_the_forward_pass_after_the_window():
     # two passes: the forward and backward ones fused over the window, the forward pass after
     two = smooth_run(replace(raw, start_decay_frames=0.0), state=fwd, model=model, backward=back + [None] * (T - n))
     np.testing.assert_allclose(two["state"][T - 1]["pose"], fwd[T - 1]["pose"], atol=1e-12)
-    assert [int(s["fused_passes"]) for s in two["state"]] == [2] * n + [1] * (T - n)
+    assert np.isfinite([float(s["backward_weight"]) for s in two["state"]]).tolist() == [True] * n + [False] * (T - n)
     # passes over different frames, or a gap inside the window, are refused
     with pytest.raises(ValueError, match="must cover the same frames"):
         smooth_run(raw, state=fwd, model=model, backward=back + [None] * (T - n),

@@ -276,8 +276,8 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
-    (NaN: no backward pass, or after its window), ``fused_passes`` (T,) (1 after the later
-    passes' window; absent in older runs) and ``passes`` () (3: the third pass too)."""
+    (NaN: no backward pass, or after its window, where the forward pass alone made the
+    frame) and ``passes`` () (3: the third pass too; absent in older runs)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
@@ -285,8 +285,7 @@ def passes_html(export: Mapping[str, Any]) -> str:
     if not len(w) or not np.isfinite(w[0]):
         return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
                 "backward pass is fused with it)</p>")
-    fused = np.asarray(p.get("fused_passes", np.zeros(0)), np.int64)
-    n = int(np.argmin(fused == 2)) if len(fused) == len(w) and (fused == 1).any() else len(w)
+    n = int(np.argmin(np.isfinite(w))) if not np.isfinite(w).all() else len(w)  # the fused frames
     after = (f"; after the first {n} frames (track_back.window_frames), the forward pass alone"
              if n < len(w) else "")
     if int(np.asarray(p.get("passes", 0))) == 3:

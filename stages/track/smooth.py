@@ -156,12 +156,11 @@ def handover_weights(n: int, weight: float, handover_frames: int) -> np.ndarray:
     last frame the backward pass is the forward pass's fit, so the output meets the forward
     pass there): (n,) float64."""
     w = np.full(n, float(weight))
-    if handover_frames > 0 and n:
-        r = min(handover_frames, n - 1) if n > 1 else 0
-        if r > 0:
-            w[n - 1 - r:] += (1.0 - weight) * np.linspace(0.0, 1.0, r + 1)
-        else:
-            w[-1] = 1.0
+    r = min(handover_frames, n - 1)
+    if r > 0:
+        w[n - 1 - r:] += (1.0 - weight) * np.linspace(0.0, 1.0, r + 1)
+    elif handover_frames > 0 and n:  # a one-frame window: that frame is the forward pass's fit
+        w[-1] = 1.0
     return w
 
 
@@ -187,24 +186,23 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     third pass, the window's last ``handover_frames`` lean on the backward pass
     (:func:`handover_weights`), which there meets the forward pass. Without a backward
     pass the forward pass is smoothed as it is. Each state then carries
-    ``backward_weight`` () (NaN without a backward pass or after its window),
-    ``fused_passes`` () int64 (how many passes made this frame: 2 where two were fused, 1
-    where the forward pass is the output) and ``passes`` () int64 (how many passes were
-    run: 1, 2 or 3), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
+    ``backward_weight`` () (NaN without a backward pass or after its window: where the
+    forward pass alone is the output) and ``passes`` () int64 (how many passes were run:
+    1, 2 or 3), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
     third = [] if again is None else list(again)
     T = len(state)
     w = np.full(T, np.nan)
-    fused_n = np.ones(T, np.int64)
     passes = 1
     if any(b is not None for b in back):
         n = _covered(back, T, "backward")
         if any(a is not None for a in third):
-            if _covered(third, T, "third") != n:
+            n_third = _covered(third, T, "third")
+            if n_third != n:
                 raise ValueError(f"smooth: the backward pass covers the first {n} of {T} frames and the third "
-                                 f"pass {_covered(third, T, 'third')}; they must cover the same frames")
+                                 f"pass {n_third}; they must cover the same frames")
             w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
                      else np.full(n, params.backward_weight))
             fused = fuse_passes(third[:n], back[:n], w[:n])
@@ -215,7 +213,6 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             w[:n] = pass_weights(n, params.backward_weight, params.start_decay_frames)
             state = fuse_passes(state[:n], back[:n], w[:n]) + list(state[n:])
             passes = 2
-        fused_n[:n] = 2
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
     bodies = []
@@ -223,7 +220,6 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
-        s["fused_passes"] = np.asarray(fused_n[t], np.int64)
         s["passes"] = np.asarray(passes, np.int64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
