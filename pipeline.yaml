@@ -56,9 +56,10 @@ stages:
       aligned_head: align.aligned@head:6
       depth_head: triangulate.depth@head:6
       rig: rig.rig
-  track_back:            # the chain again, backward in time over the first 60 frames (track_back.window_frames;
-    params_from: track   # 0: all) from track's fit of the 60th (it reads its own @next, so it runs last frame
-    inputs:              # to first), with track's parameters (--set track.x reaches it); enabled=false: forward only
+  track_back:            # the chain again, backward in time, in journeys of 60 frames (track_back.window_frames;
+    params_from: track   # 0: one), each from track's fit at its tile's last frame (tiled=false: the first alone;
+    inputs:              # it reads its own @next, so it runs last frame to first), with track's parameters
+                         # (--set track.x reaches it); enabled=false: forward only
       model: body_model.model
       cloud: triangulate.mesh_sub
       cloud_next: triangulate.mesh_sub@next
@@ -69,19 +70,20 @@ stages:
       meta: source.meta
       rig: rig.rig
   track_again:           # the chain forward again, from track_back's fit of the first frame (the automatic
-    params_from: track   # start's errors are not carried on); --set track_again.enabled=false: two passes
-    inputs:
+    params_from: track   # start's errors are not carried on) over its first journey; --set
+    inputs:              # track_again.enabled=false: two passes
       model: body_model.model
       cloud: triangulate.mesh_sub
       cloud_prev: triangulate.mesh_sub@prev
       aligned: align.aligned
       state_prev: track_again.state@prev
       backward: track_back.state
+      backward_prev: track_back.state@prev   # where the first journey ends
       depth: triangulate.depth
       meta: source.meta
       rig: rig.rig
-  smooth:                # track_back fused with track_again (or with track when it is off), then zero-phase
-    inputs:              # smoothing over time
+  smooth:                # track_back fused with track_again (or with track when it is off) over the first
+    inputs:              # window, with track after it, then zero-phase smoothing over time
       state: track.state
       backward: track_back.state
       again: track_again.state

@@ -158,9 +158,8 @@ def tracked_states(seq: dict, model: dict, passes: int = 3) -> tuple[list[dict],
     alignments: dict = {}
     marked = seq["markers"] is not None
     window = BackwardParams().window_frames  # the later passes' window, as the pipeline's
-    n_win = bench_track.window_length(len(seq["depth"]), window)
     states, _ = bench_track.track_sequence(model, seq, marked, clock, keep_bodies=False, alignments=alignments,
-                                           keep_whole=n_win - 1)
+                                           keep_whole=bench_track.journey_ends(len(seq["depth"]), window))
     later = replace(chain.TrackParams(), **bench_track.later_pass_params())  # as pipeline.yaml sets them
     back = bench_track.backward_pass(model, seq, states, alignments, later, window_frames=window)[0] if passes >= 2 else None
     again = bench_track.again_pass(model, seq, back, alignments, marked, later)[0] if passes >= 3 else None

@@ -104,13 +104,13 @@ from stages.track.nricp import AlignParams, run_align  # noqa: E402
 from stages.track.passes import BackwardParams, backward_start, inverted_alignment  # noqa: E402
 from stages.track.rig import RigParams, run as rig_run  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
-from stages.track.smooth import SmoothParams, run as smooth_run  # noqa: E402
+from stages.track.smooth import SmoothParams, journeys, run as smooth_run  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
 MODEL_CACHE = REPO / "bench" / "out" / "default_body.npz"
 # what track_sequence keeps of each frame's state (the last frame's is kept whole)
-KEPT_KEYS = ("pose", "betas", "trans", "joints", "flagged", "residual_m")
+KEPT_KEYS = ("pose", "betas", "trans", "joints", "flagged", "residual_m", "chain_step")
 
 # Mesh sequences, rendered as the synthesis tools do (Kinect v2 noise, 512x424): their own
 # frames have the subject side-on to +Z, so a yaw of 90 degrees turns it to the camera's
@@ -250,7 +250,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
                    keep_bodies: bool = True, params: chain.TrackParams = chain.TrackParams(),
                    tri_params: TriangulateParams = TriangulateParams(), head: int = 6,
                    start: dict | None = None, alignments: dict | None = None,
-                   reuse_alignments: bool = False, keep_whole: int | None = None) -> tuple[list, list]:
+                   reuse_alignments: bool = False, keep_whole: tuple[int, ...] = ()) -> tuple[list, list]:
     """Run triangulate, sihks, align and track over the frames (``order``: frame indices).
 
     As pipeline.yaml wires it: the first frame's track step also gets the first ``head``
@@ -260,8 +260,8 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
     initialisation; a backward pass starts from the forward pass's last state). The
     returned states keep pose, betas, trans, joints, flagged and residual_m, except the
     last, which is the chain's whole state (its velocity, visible vertices and residual
-    history: what a backward pass starts from), and the state at position ``keep_whole``
-    of ``order`` (where a backward pass with a window starts).
+    history: what a backward pass starts from), and the states at the positions
+    ``keep_whole`` of ``order`` (where a backward pass's journeys start).
     ``alignments``: a dict, filled with each frame's ``align`` result {frame: aligned} when
     ``order`` is time order; for a backward pass (``order`` reversed), the forward pass's,
     turned round as the pipeline's ``track_back`` does (:func:`inverted_alignment`):
@@ -318,7 +318,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             heads = {}
             if i == 0 and start is not None:
                 prev = start
-                states.append({k: prev[k] for k in KEPT_KEYS})
+                states.append({k: prev[k] for k in KEPT_KEYS if k in prev})
                 if keep_bodies:
                     bodies.append(np.asarray(BodyModel.from_arrays(model).forward(
                         prev["pose"], prev["betas"], prev["trans"]).vertices[0], np.float64))
@@ -338,7 +338,7 @@ def track_sequence(model: dict, seq: dict, use_markers: bool, clock: StageClock,
             prev = out["state"]
             for j in [j for j in prep if j < i]:  # frame i+1 needs frame i's results only
                 del prep[j], spent[j]
-            states.append(dict(prev) if i == keep_whole else {k: prev[k] for k in KEPT_KEYS})
+            states.append(dict(prev) if i in keep_whole else {k: prev[k] for k in KEPT_KEYS if k in prev})
             if keep_bodies:
                 bodies.append(np.asarray(out["body"].vertices, np.float64))
     if states and prev is not None:
@@ -463,32 +463,53 @@ def window_length(n_frames: int, window_frames: int) -> int:
     return n_frames if window_frames <= 0 else min(window_frames, n_frames)
 
 
+def tiles(n_frames: int, window_frames: int, tiled: bool = BackwardParams().tiled) -> list[tuple[int, int]]:
+    """[(start, stop), ...]: the backward pass's journeys, as the pipeline's ``track_back``
+    makes them (``track_back.window_frames``, ``track_back.tiled``): the first window, and
+    when ``tiled`` every later tile of ``window_frames`` (the last one cut at the slice's
+    end); each journey runs from stop - 1 back to start."""
+    n = window_length(n_frames, window_frames)
+    if not tiled or n >= n_frames:
+        return [(0, n)]
+    return [(a, min(a + n, n_frames)) for a in range(0, n_frames, n)]
+
+
+def journey_ends(n_frames: int, window_frames: int, tiled: bool = BackwardParams().tiled) -> tuple[int, ...]:
+    """The frames where the backward pass's journeys start (:func:`tiles`): the forward
+    states :func:`track_sequence` must keep whole (``keep_whole``)."""
+    return tuple(b - 1 for _, b in tiles(n_frames, window_frames, tiled))
+
+
 def backward_pass(model: dict, seq: dict, forward: list[dict], alignments: dict, params: chain.TrackParams,
-                  tri_params: TriangulateParams = TriangulateParams(), window_frames: int = 0) -> tuple[list, float]:
-    """The chain run backward in time from the forward pass's state at the last frame of
-    the window (the first ``window_frames``, 0: all; ``forward``: its states in time order,
-    the one at the window's last frame whole; ``alignments``: its ``align`` results per
-    frame, turned round as the pipeline's ``track_back`` does): (the backward pass's states
-    in time order, None after the window, as the pipeline's; its median CPU seconds per
-    tracked frame, the inversion and the chain's step)."""
+                  tri_params: TriangulateParams = TriangulateParams(), window_frames: int = 0,
+                  tiled: bool = BackwardParams().tiled) -> tuple[list, float]:
+    """The chain run backward in time in journeys (:func:`tiles`), each from the forward
+    pass's state at its last frame (``forward``: its states in time order, those at the
+    journeys' last frames whole, :func:`journey_ends`; ``alignments``: its ``align``
+    results per frame, turned round as the pipeline's ``track_back`` does): (the backward
+    pass's states in time order, None where no journey goes (after the first window when
+    not ``tiled``), as the pipeline's; its median CPU seconds per tracked frame, the
+    inversion and the chain's step)."""
     clock = StageClock()
-    n = window_length(len(forward), window_frames)
-    start = backward_start(forward[n - 1])  # as the pipeline's track_back starts
-    states, _ = track_sequence(model, seq, False, clock, order=list(range(n))[::-1], keep_bodies=False,
-                               params=params, tri_params=tri_params, start=start, alignments=alignments)
-    return states[::-1] + [None] * (len(forward) - n), median_step_cpu(clock)
+    out: list = [None] * len(forward)
+    for a, b in tiles(len(forward), window_frames, tiled):
+        start = backward_start(forward[b - 1])  # as the pipeline's track_back starts
+        states, _ = track_sequence(model, seq, False, clock, order=list(range(a, b))[::-1], keep_bodies=False,
+                                   params=params, tri_params=tri_params, start=start, alignments=alignments)
+        out[a:b] = states[::-1]
+    return out, median_step_cpu(clock)
 
 
 def again_pass(model: dict, seq: dict, back: list[dict], alignments: dict, use_markers: bool, params: chain.TrackParams,
                tri_params: TriangulateParams = TriangulateParams()) -> tuple[list, float]:
     """The third pass, as the pipeline's ``track_again`` runs it: the chain forward again
     from the backward pass's first frame over the frames the backward pass covers
-    (``back``: its states in time order, frame 0's whole, None after its window; frame
-    0's turned round by :func:`backward_start`), on the forward pass's alignments
-    (``alignments``): (its states in time order, None after the window; its median CPU
-    seconds per tracked frame, the chain's step alone)."""
+    (``back``: its states in time order, frame 0's whole; frame 0's turned round by
+    :func:`backward_start`) over the backward pass's first journey, on the forward pass's
+    alignments (``alignments``): (its states in time order, None after the first journey;
+    its median CPU seconds per tracked frame, the chain's step alone)."""
     clock = StageClock()
-    n = sum(b is not None for b in back)
+    n = journeys([b for b in back if b is not None])[0][1]  # the backward pass's first journey
     states, _ = track_sequence(model, seq, use_markers, clock, order=list(range(n)), keep_bodies=False, params=params,
                                tri_params=tri_params, start=backward_start(back[0]), alignments=alignments,
                                reuse_alignments=True)
@@ -518,7 +539,7 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
             passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None,
-            parts: bool = False, window_frames: int = 0) -> tuple:
+            parts: bool = False, window_frames: int = 0, tiled: bool = BackwardParams().tiled) -> tuple:
     """Track one sequence, print its figures; (label, group, wall, cpu, chain figures,
     output figures, floor figures, CPU of all passes) for the summary (``group``: the label
     without the seed; the output: what the pipeline's ``smooth`` makes of the passes run).
@@ -529,15 +550,17 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     (smoothed) are printed too. ``save``: a folder for the states (:func:`save_states`).
     ``later``: the backward and third passes' parameters (None: ``params``). ``parts``: also
     print the output's error per body part (:func:`part_errors`). ``window_frames``: the
-    later passes cover the first this many frames (``track_back.window_frames``; 0: all),
-    and the output is the forward pass's after them; each later pass's figures are then
-    its window's."""
+    backward pass's journeys and the third pass's frames (``track_back.window_frames``; 0:
+    all); ``tiled``: the backward pass in journeys over every tile after the first
+    (``track_back.tiled``), else the output is the forward pass's after the first window.
+    Each later pass's figures are over the frames it covers."""
     later = params if later is None else later
     clock = StageClock()
     alignments: dict = {}
     n_win = window_length(len(seq["depth"]), window_frames)
     states, bodies = track_sequence(model, seq, use_markers, clock, params=params, tri_params=tri_params,
-                                    alignments=alignments, keep_whole=n_win - 1)
+                                    alignments=alignments, keep_whole=journey_ends(len(seq["depth"]), window_frames,
+                                                                                   tiled))
     raw = accuracy(seq, states, bodies)
     s_states, s_bodies, s_cpu = smoothed(model, states)
     acc = accuracy(seq, s_states, s_bodies)
@@ -552,8 +575,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
     part = "" if n_win == len(states) else f", first {n_win}"
     if passes >= 2:
         run["backward"], cpus["backward"] = backward_pass(model, seq, states, alignments, later, tri_params,
-                                                          window_frames)
-        rows.append((f"backward{part}", accuracy(window_seq(seq, n_win), *smoothed(model, run["backward"][:n_win])[:2])))
+                                                          window_frames, tiled)
+        n_back = sum(b is not None for b in run["backward"])
+        rows.append((f"backward{', tiled' if n_back > n_win else part}",
+                     accuracy(window_seq(seq, n_back), *smoothed(model, run["backward"][:n_back])[:2])))
     if passes >= 3:
         run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, later, tri_params)
         rows.append((f"again{part}", accuracy(window_seq(seq, n_win), *smoothed(model, run["again"][:n_win])[:2])))
@@ -637,8 +662,12 @@ def main() -> None:
                     help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
                          "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
     ap.add_argument("--window", type=int, default=BackwardParams().window_frames, metavar="N",
-                    help="the later passes cover the first N frames (track_back.window_frames; 0: all; default "
+                    help="the backward pass's journeys and the third pass cover N frames (track_back.window_frames; "
+                         "0: all; default "
                          "the pipeline's)")
+    ap.add_argument("--tiled", choices=["yes", "no"], default="yes" if BackwardParams().tiled else "no",
+                    help="the backward pass in journeys over every window after the first, fused with the forward "
+                         "pass (track_back.tiled; default the pipeline's); no: the forward pass alone after the first")
     ap.add_argument("--parts", action="store_true",
                     help="also print the output's error per body part, over all frames and at the three worst")
     ap.add_argument("--rss", action="store_true")
@@ -676,7 +705,7 @@ def main() -> None:
             for use_markers in settings:
                 summary.append(run_one(model, seq, name, seed if args.seeds > 1 or args.first_seed else None, use_markers,
                                        params, tri_params, passes=args.passes, save=args.save, later=later,
-                                       parts=args.parts, window_frames=args.window))
+                                       parts=args.parts, window_frames=args.window, tiled=args.tiled == "yes"))
     output = "the forward pass's" if args.passes == 1 else "the fused passes'"
     print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
           "(the forward chain's median plus the others'); accuracy of the pipeline's output, "

@@ -30,7 +30,6 @@ def canonical_and_frame(model, rng):
 
 def test_handles_land_on_their_targets():
     """Issue 6: handles of the ARAP step land on their targets."""
-    rng = np.random.default_rng(0)
     s = o3d.geometry.TriangleMesh.create_sphere(0.3, 30)
     v, f = np.asarray(s.vertices), np.asarray(s.triangles)
     handles = np.flatnonzero(v[:, 1] > 0.2)

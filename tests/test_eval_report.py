@@ -233,6 +233,10 @@ def test_passes_line_says_which_passes_made_the_motion():
     windowed = report.passes_html({"params": {"backward_weight": np.r_[np.full(3, 0.5), np.full(2, np.nan)],
                                               "passes": np.array(3)}})
     assert "three passes" in windowed and "after the first 3 frames" in windowed and "forward pass alone" in windowed
+    tiled = report.passes_html({"params": {"backward_weight": np.r_[0.5, 0.5, 1.0, 0.0, 0.25, 0.5, 0.0, 0.5],
+                                           "passes": np.array(3)}})
+    assert "after the first 3 frames" in tiled and "restarted from its fit every 3 frames" in tiled
+    assert "forward pass alone" not in tiled
     two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan]}})
     assert "1.00 at the first frame, 0.90 at the last; after the first 2 frames" in two_w
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""

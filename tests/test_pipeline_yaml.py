@@ -85,12 +85,13 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
         np.testing.assert_allclose(p["backward_weight"], 0.5 + 0.5 * np.exp(-np.arange(3) / 30.0))
         assert int(p["passes"]) == 2 and not np.array_equal(p["poses"][1:], three[1:])
     assert "forward and backward passes, fused" in (tmp_path / "both" / "report.html").read_text()
-    # the later passes over the first 2 frames: the backward pass starts at frame 1 from the
-    # forward pass's fit (its weight 1 there), and frame 2 is the forward pass's alone
+    # journeys of 2 frames: the backward pass starts at frame 1 from the forward pass's fit (its
+    # weight 1 there), the third pass covers frames 0-1, and frame 2 starts the second tile
+    # (the backward pass there the forward pass's fit, its weight 0)
     log = run("window", "--set", "track_back.window_frames=2")
     assert re.search(r"demo_motion / track: 3 cached", log), log[-3000:]
     with np.load(tmp_path / "window" / "demo_motion" / "params.npz", allow_pickle=False) as p:
-        np.testing.assert_array_equal(p["backward_weight"], [0.5, 1.0, np.nan])
+        np.testing.assert_array_equal(p["backward_weight"], [0.5, 1.0, 0.0])
         assert int(p["passes"]) == 3 and not np.array_equal(p["poses"], three)
     assert "after the first 2 frames" in (tmp_path / "window" / "report.html").read_text()
     log = run("forward", "--set", "track_back.enabled=false")

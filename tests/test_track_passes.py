@@ -10,9 +10,10 @@ from runner.types import Mesh
 from stages.body.toy import make_toy_model
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
+from stages.track import passes as passes_mod
 from stages.track.nricp import AlignParams, run_align
-from stages.track.passes import (AgainParams, BackwardParams, backward_start, fuse_passes, inverted_alignment,
-                                 pass_weights, run_again, run_backward)
+from stages.track.passes import (AgainParams, BackwardParams, backward_start, ends_tile, fuse_passes,
+                                 inverted_alignment, pass_weights, run_again, run_backward)
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -174,7 +175,7 @@ def test_the_backward_pass_covers_its_window_and_starts_at_its_last_frame():
     model = make_toy_model()
     fwd = {**_track_states(np.random.default_rng(8), 1)[0], "velocity": np.arange(75.0)}
     args = dict(model=model, cloud=None, cloud_next=None, aligned_next=None, state_next=None)
-    p = BackwardParams(window_frames=4)
+    p = BackwardParams(window_frames=4, tiled=False)
     for step, inside in ((0, True), (3, True), (4, False), (50, False)):
         got = run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"]
         assert (got is not None) == inside, step
@@ -186,6 +187,83 @@ def test_the_backward_pass_covers_its_window_and_starts_at_its_last_frame():
     assert run_backward(p, forward=fwd, **args)["state"] is not None
     with pytest.raises(ValueError, match="window_frames"):
         BackwardParams(window_frames=-1)
+
+
+def test_a_tiled_backward_pass_restarts_from_the_forward_fit_at_every_tile_end(monkeypatch):
+    """Tiled (the default): every frame has a state; the last frame of each window_frames
+    tile (chain_step 3, 7, 11 with 4) starts a journey from the forward pass's fit, whatever
+    the next frame's state; inside a tile the chain steps on from the next frame's state."""
+    model = make_toy_model()
+    rng = np.random.default_rng(12)
+    fwd = {**_track_states(rng, 1)[0], "velocity": np.arange(75.0)}
+    nxt = {**_track_states(rng, 1)[0], "chain_step": np.asarray(2)}
+    cloud = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    args = dict(model=model, cloud=cloud, cloud_next=cloud, aligned_next=None, state_next=nxt)
+    p = BackwardParams(window_frames=4)
+    for step in (3, 7, 11):
+        got = run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"]
+        np.testing.assert_array_equal(got["pose"], fwd["pose"])
+        assert int(got["chain_step"]) == 0 and np.array_equal(got["velocity"], -np.arange(75.0))
+    calls = []
+    monkeypatch.setattr(passes_mod, "_chain_step", lambda params, model, before, *a: calls.append(before) or {"stepped": 1})
+    for step in (2, 4, 50):  # inside a tile: a step from the next frame's state, also after the first window
+        assert run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"] == {"stepped": 1}
+    assert len(calls) == 3 and all(c is nxt for c in calls)
+    # window 0: one journey, never restarted before the slice's last frame
+    assert not ends_tile({"chain_step": np.asarray(59)}, 0)
+    assert ends_tile({"chain_step": np.asarray(59)}, 60) and not ends_tile({}, 60)
+
+
+def test_the_third_pass_stops_where_the_backward_pass_first_journey_ends(monkeypatch):
+    """The third pass runs while the backward pass's state at the previous frame is not a
+    journey's start; at the frame after one (its chain_step 0), and at every frame after, None."""
+    model = make_toy_model()
+    rng = np.random.default_rng(13)
+    back = [{**s, "chain_step": np.asarray(c)} for s, c in zip(_track_states(rng, 6), (2, 1, 0, 2, 1, 0))]
+    cloud = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    monkeypatch.setattr(passes_mod, "_chain_step",
+                        lambda params, model, before, *a: {**before, "chain_step": before["chain_step"] + 1})
+    got, prev = [], None
+    for t in range(6):
+        prev = run_again(AgainParams(), model=model, cloud=cloud, cloud_prev=None if t == 0 else cloud,
+                         aligned=None, state_prev=prev, backward=back[t],
+                         backward_prev=None if t == 0 else back[t - 1])["state"]
+        got.append(prev)
+    assert [g is not None for g in got] == [True, True, True, False, False, False]
+    assert [int(g["chain_step"]) for g in got[:3]] == [0, 1, 2]
+
+
+def test_smooth_fuses_the_forward_pass_with_a_tiled_backward_pass_after_the_first_window():
+    """Journeys of 4 frames over 10 (by chain_step): the first fused with the third pass, its
+    last frames handing over; each later tile fused with the forward pass, the backward
+    pass's weight rising from 0 at the tile's first frame; the output is continuous where
+    the tiles meet (the backward pass is the forward pass's fit at each tile's last frame)."""
+    model = make_toy_model()
+    rng = np.random.default_rng(14)
+    T = 10
+    fwd, back, again = _track_states(rng, T), _track_states(rng, T), _track_states(rng, 4)
+    steps = [3, 2, 1, 0, 3, 2, 1, 0, 1, 0]
+    back = [{**(fwd[t] if c == 0 else b), "chain_step": np.asarray(c)} for t, (b, c) in enumerate(zip(back, steps))]
+    raw = SmoothParams(window=1, backward_weight=0.5, handover_frames=2, tile_ramp_frames=2)
+    st = smooth_run(raw, state=fwd, model=model, backward=back, again=again + [None] * (T - 4))["state"]
+    w = np.array([float(s["backward_weight"]) for s in st])
+    np.testing.assert_allclose(w, [0.5, 0.5, 0.75, 1.0, 0.0, 0.25, 0.5, 0.5, 0.0, 0.25])
+    want = fuse_passes(again, back[:4], w[:4]) + fuse_passes(fwd[4:], back[4:], w[4:])
+    for t in range(T):
+        np.testing.assert_allclose(st[t]["pose"], want[t]["pose"], atol=1e-12)
+        np.testing.assert_allclose(st[t]["trans"], want[t]["trans"], atol=1e-12)
+    for t in (3, 4, 7, 8, 9):  # the tiles' ends and starts: the forward pass's own fit
+        np.testing.assert_allclose(st[t]["pose"], fwd[t]["pose"], atol=1e-9)
+    assert not np.allclose(st[5]["pose"], fwd[5]["pose"])
+    # the same with two passes: the first tile leans on the backward pass as before
+    two = smooth_run(replace(raw, start_decay_frames=0.0), state=fwd, model=model, backward=back)["state"]
+    np.testing.assert_allclose([float(s["backward_weight"]) for s in two], [0.5] * 4 + w[4:].tolist())
+    # steps that do not count down to a journey's start are refused
+    broken = back[:5] + [{**back[5], "chain_step": np.asarray(5)}] + back[6:]
+    with pytest.raises(ValueError, match="does not count down"):
+        smooth_run(raw, state=fwd, model=model, backward=broken)
+    with pytest.raises(ValueError, match="tile_ramp_frames"):
+        SmoothParams(tile_ramp_frames=-1.0)
 
 
 def test_smooth_hands_over_to_the_forward_pass_after_the_window():

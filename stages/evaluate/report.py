@@ -277,7 +277,8 @@ def flagged_html(export: Mapping[str, Any]) -> str:
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
     (NaN: no backward pass, or after its window, where the forward pass alone made the
-    frame) and ``passes`` () (3: the third pass too; absent in older runs)."""
+    frame; 0 after frame 0 where a tile of a tiled backward pass starts, its weight rising
+    from there) and ``passes`` () (3: the third pass too; absent in older runs)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
@@ -288,6 +289,11 @@ def passes_html(export: Mapping[str, Any]) -> str:
     n = int(np.argmin(np.isfinite(w))) if not np.isfinite(w).all() else len(w)  # the fused frames
     after = (f"; after the first {n} frames (track_back.window_frames), the forward pass alone"
              if n < len(w) else "")
+    tile = np.flatnonzero((w[1:n] == 0.0) & (w[:n - 1] > 0.0))  # where the second tile starts
+    if tile.size:
+        n = int(tile[0]) + 1
+        after = (f"; after the first {n} frames (track_back.window_frames), the forward pass fused with the "
+                 f"backward pass restarted from its fit every {n} frames (track_back.tiled)") + after
     if int(np.asarray(p.get("passes", 0))) == 3:
         text = (f"tracking: three passes (forward, backward, forward again from the backward pass's first frame); "
                 f"the last two fused, the backward pass's weight {w[0]:.2f}{after}")

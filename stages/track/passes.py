@@ -14,10 +14,11 @@ stays with it.
 
 In pipeline.yaml the ``track_back`` node (stage ``track_back``, :func:`run_backward`) is
 the backward pass: a chain reading its own ``@next``, so the runner runs it from the
-slice's last frame to its first, after the forward ``track`` chain. It covers the slice's
-first ``window_frames`` (60; 0: all) and starts at the window's last frame from the
-forward pass's fit there (docs/tracking.md, "The later passes' window"); the third pass
-covers the same frames, and after them the output is the forward pass's. Its move from the
+slice's last frame to its first, after the forward ``track`` chain. It runs in journeys
+of ``window_frames`` (60; 0: one over the whole slice), each starting from the forward
+pass's fit at the last frame of its tile of the slice (docs/tracking.md, "The later
+passes' window" and "A backward pass per tile"); the third pass covers the first tile, and
+after it ``smooth`` fuses the backward pass with the forward one. Its move from the
 next frame onto this one is ``align``'s forward alignment turned round
 (:func:`inverted_alignment`), so its step is the chain's ``track_frame`` alone, about 0.35 s
 CPU per frame. It is on by default (``--set track_back.enabled=false`` turns it off);
@@ -173,14 +174,18 @@ def inverted_alignment(cloud: Mesh, cloud_next: Mesh, aligned_next: dict | None)
 @dataclass(frozen=True)
 class BackwardParams(TrackParams):
     """The backward pass: ``enabled`` (false: every frame's state is None and ``smooth`` keeps
-    the forward pass as it is), ``window_frames`` (the slice's first frames it covers; 0:
-    all; see :func:`run_backward`), and the chain's knobs (:class:`TrackParams`).
+    the forward pass as it is), ``window_frames`` (the length of each of its journeys, the
+    third pass's too; 0: one journey over the whole slice; see :func:`run_backward`),
+    ``tiled`` (after the first window, a journey per ``window_frames`` tile, each from the
+    forward pass's fit at the tile's last frame; false: the first window alone, the forward
+    pass as it is after it), and the chain's knobs (:class:`TrackParams`).
     pipeline.yaml gives the ``track_back`` node ``params_from: track``, so the two passes
     run with the same knobs and ``--set track.x=...`` reaches both (``--set
     track_back.x=...`` sets this pass's own)."""
 
     enabled: bool = True
     window_frames: int = 60
+    tiled: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -197,21 +202,36 @@ def in_window(forward: dict, window_frames: int) -> bool:
     return int(np.asarray(forward["chain_step"])) < window_frames
 
 
+def ends_tile(forward: dict, window_frames: int) -> bool:
+    """Whether a frame is the last of a ``window_frames`` tile of the slice (frames 0 ..
+    W-1, W .. 2W-1, ...; never with ``window_frames`` 0 or a state without ``chain_step``),
+    by its forward-pass state's ``chain_step``: where a tiled backward pass starts a
+    journey."""
+    if window_frames <= 0 or "chain_step" not in forward:
+        return False
+    return int(np.asarray(forward["chain_step"])) % window_frames == window_frames - 1
+
+
 def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next: Mesh | None,
                  aligned_next: dict | None, state_next: dict | None, forward: dict,
                  depth: dict | None = None, meta: dict | None = None, rig: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@next``: it runs from the slice's last frame
-    to its first): this frame's state in the backward pass, None when not ``enabled`` and
-    at the frames after the slice's first ``window_frames`` (:func:`in_window`).
+    to its first): this frame's state in the backward pass, None when not ``enabled``, and
+    when not ``tiled`` at the frames after the slice's first ``window_frames``
+    (:func:`in_window`).
 
-    Why a window (docs/tracking.md, "The later passes' window"): the later passes are
-    there to mend the start, where the forward pass carries frame 0's automatic fit. On a
-    long recording the backward pass reaches frame 0 only after every frame of it, and a
-    limb it lost on the way comes back with it into the third pass; the two then
-    disagree, and their mean, which ``smooth`` outputs, is worse than either (pdance over
-    177 frames: H95 189 mm against the forward pass's 51). So the backward pass starts
-    at the window's last frame, from the forward pass's fit there, and after the window
-    the output is the forward pass's.
+    Why journeys of ``window_frames`` (docs/tracking.md, "The later passes' window" and
+    "A backward pass per tile"): the later passes are there to mend the start, where the
+    forward pass carries frame 0's automatic fit. On a long recording a backward pass
+    reaches frame 0 only after every frame of it, and a limb it lost on the way comes
+    back with it into the third pass; the two then disagree, and their mean, which
+    ``smooth`` outputs, is worse than either (pdance over 177 frames: H95 189 mm against
+    the forward pass's 51). So the backward pass starts at the first window's last frame,
+    from the forward pass's fit there. ``tiled``: it starts again, from the forward pass's
+    fit, at the last frame of every later tile of ``window_frames`` (:func:`ends_tile`;
+    and at the slice's last frame), so every journey is at most ``window_frames`` long and
+    ``smooth`` fuses it with the forward pass there, for the drift a mean of two passes
+    buys. Not ``tiled``: after the first window the output is the forward pass's.
 
     ``cloud`` is this frame's subsampled point-cloud mesh (camera frame, metres);
     ``cloud_next``, ``aligned_next`` (the ``align`` stage's result at the next frame: this
@@ -223,9 +243,9 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     chain's step (:func:`stages.track.chain.track_frame`) fits this frame from the next
     one's state. ``rig``: the ``rig`` stage's arrays, or None to make them here.
     """
-    if not params.enabled or not in_window(forward, params.window_frames):
+    if not params.enabled or not (params.tiled or in_window(forward, params.window_frames)):
         return {"state": None}
-    if state_next is None or cloud_next is None:
+    if state_next is None or cloud_next is None or ends_tile(forward, params.window_frames):
         return {"state": backward_start(forward)}
     aligned = inverted_alignment(cloud, cloud_next, aligned_next)
     return {"state": _chain_step(params, model, state_next, cloud_next, cloud, aligned, depth, meta, rig)}
@@ -254,11 +274,15 @@ class AgainParams(TrackParams):
 
 
 def run_again(params: AgainParams, *, model: dict, cloud: Mesh, cloud_prev: Mesh | None, aligned: dict | None,
-              state_prev: dict | None, backward: dict | None, depth: dict | None = None, meta: dict | None = None,
-              rig: dict | None = None) -> dict:
+              state_prev: dict | None, backward: dict | None, backward_prev: dict | None = None,
+              depth: dict | None = None, meta: dict | None = None, rig: dict | None = None) -> dict:
     """Runner entry point (scope chain, wired ``@prev``): this frame's state in the third
-    pass, the chain forward again from the backward pass's fit of the slice's first frame;
-    None when not ``enabled`` or without a backward pass (``backward`` None).
+    pass, the chain forward again from the backward pass's fit of the slice's first frame,
+    over the backward pass's first journey (its first window); None when not ``enabled``,
+    without a backward pass (``backward`` None), and after that journey: once the
+    backward pass's state at the previous frame (``backward_prev``) was a journey's start
+    (``chain_step`` 0), or once this pass has stopped (``state_prev`` None after the
+    slice's first frame).
 
     Why (docs/tracking.md, "A third pass"): the forward pass starts from frame 0's
     automatic fit, and where that fit is poor the forward pass carries its error on, so
@@ -267,7 +291,7 @@ def run_again(params: AgainParams, *, model: dict, cloud: Mesh, cloud_prev: Mesh
     it, the chain's forward step runs again; ``smooth`` fuses this pass with the backward
     one (the plain mean: neither started from frame 0's automatic fit).
 
-    At the slice's first frame (``state_prev`` None) the state is the backward pass's
+    At the slice's first frame (``cloud_prev`` None) the state is the backward pass's
     (``backward``: ``track_back.state`` of this frame), its velocity turned round to point
     forward in time (:func:`backward_start`). At every other frame, the chain's step
     (:func:`stages.track.chain.track_frame`) from the previous frame's state, on
@@ -278,8 +302,10 @@ def run_again(params: AgainParams, *, model: dict, cloud: Mesh, cloud_prev: Mesh
     """
     if not params.enabled or backward is None:
         return {"state": None}
-    if state_prev is None or cloud_prev is None:
+    if cloud_prev is None:  # the slice's first frame
         return {"state": backward_start(backward)}
+    if state_prev is None or (backward_prev is not None and int(np.asarray(backward_prev.get("chain_step", -1))) == 0):
+        return {"state": None}
     return {"state": _chain_step(params, model, state_prev, cloud_prev, cloud, aligned, depth, meta, rig)}
 
 
@@ -298,7 +324,8 @@ AGAIN_STAGE = StageDef(
     name="track_again",
     fn=run_again,
     scope="chain",
-    inputs=("model", "cloud", "cloud_prev", "aligned", "state_prev", "backward", "depth", "meta", "rig"),
+    inputs=("model", "cloud", "cloud_prev", "aligned", "state_prev", "backward", "backward_prev", "depth", "meta",
+            "rig"),
     outputs={"state": Output("arrays", optional=True)},
     params=AgainParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),

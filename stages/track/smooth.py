@@ -25,10 +25,15 @@ When the pipeline runs the backward pass (``track_back``, on by default, :mod:`s
 this stage first fuses it with the forward pass, frame by frame, and smooths the result.
 With the third pass (``track_again``, on by default: the chain forward again from the
 backward pass's first frame), that pass takes the forward pass's place in the fusion.
-The later passes cover the slice's first ``track_back.window_frames`` (60 by default);
-after them the forward pass is the output, handed over to without a jump (the backward
-pass starts there from the forward pass's fit, and its weight rises to 1 over the
-window's last ``handover_frames``).
+The backward pass runs in journeys of ``track_back.window_frames`` (60 by default), each
+from the forward pass's fit at the last frame of its tile of the slice; the third pass
+covers the first. After the first window the output hands over without a jump (the
+backward pass's weight rises to 1 over the window's last ``handover_frames``, where it
+meets the forward pass's fit), and over each later tile the forward and backward passes
+are fused, the backward pass's weight rising from 0 at the tile's first frame to
+``backward_weight`` over ``tile_ramp_frames`` (at its last frame it is the forward pass's
+fit again). With ``track_back.tiled=false`` the forward pass alone is the output after
+the first window.
 """
 
 from __future__ import annotations
@@ -58,13 +63,17 @@ class SmoothParams:
     passes cover only the slice's first frames (``track_back.window_frames``), over this
     many frames before the window's end the backward pass's weight rises to 1: there it
     started from the forward pass's fit, so the output hands over to the forward pass
-    without a jump."""
+    without a jump. tile_ramp_frames: over each tile after the first (``track_back.tiled``),
+    the backward pass's weight rises linearly from 0 at the tile's first frame (where the
+    output meets the tile before, which ended on the forward pass's fit) to
+    ``backward_weight`` over this many frames (0: ``backward_weight`` throughout)."""
 
     window: int = 7
     order: int = 2
     backward_weight: float = 0.5
     start_decay_frames: float = 30.0
     handover_frames: int = 10
+    tile_ramp_frames: float = 30.0
 
     def __post_init__(self) -> None:
         if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
@@ -76,6 +85,8 @@ class SmoothParams:
             raise ValueError(f"smooth: start_decay_frames must be >= 0, got {self.start_decay_frames}")
         if self.handover_frames < 0:
             raise ValueError(f"smooth: handover_frames must be >= 0, got {self.handover_frames}")
+        if not self.tile_ramp_frames >= 0:
+            raise ValueError(f"smooth: tile_ramp_frames must be >= 0, got {self.tile_ramp_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -150,6 +161,33 @@ def _covered(states: list, n: int, what: str) -> int:
     return k
 
 
+def journeys(states: list[dict]) -> list[tuple[int, int]]:
+    """[(start, stop), ...]: the backward pass's journeys over the frames it covers
+    (``states``, in time order, every one a state), from their ``chain_step``: each journey
+    runs backward from its last frame in time (``chain_step`` 0, where it started from the
+    forward pass's fit) to its first, its ``chain_step`` one more each frame; one journey
+    when a state has no ``chain_step`` (a cache from before 24 Dec, twenty-ninth). A
+    ValueError when the steps do not count so."""
+    if not states or any("chain_step" not in s for s in states):
+        return [(0, len(states))] if states else []
+    cs = np.array([int(np.asarray(s["chain_step"])) for s in states])
+    bad = np.flatnonzero((cs[:-1] != 0) & (cs[:-1] != cs[1:] + 1))
+    if cs[-1] != 0 or len(bad):
+        t = int(bad[0]) if len(bad) else len(cs) - 1
+        raise ValueError(f"smooth: the backward pass's chain_step does not count down to a journey's start at "
+                         f"frame {t} ({cs[t]}, next {cs[t + 1] if t + 1 < len(cs) else 'none'})")
+    ends = np.flatnonzero(cs == 0) + 1
+    return list(zip([0, *ends[:-1].tolist()], ends.tolist()))
+
+
+def tile_weights(n: int, weight: float, ramp_frames: float) -> np.ndarray:
+    """The backward pass's weight over a tile after the first, ``n`` frames from its first:
+    ``weight`` x min(1, t / ``ramp_frames``) (0 at the tile's first frame, where the output
+    meets the tile before; ``weight`` throughout with ``ramp_frames`` 0): (n,) float64."""
+    t = np.arange(int(n), dtype=np.float64)
+    return np.full(int(n), float(weight)) if ramp_frames <= 0 else float(weight) * np.minimum(1.0, t / ramp_frames)
+
+
 def handover_weights(n: int, weight: float, handover_frames: int) -> np.ndarray:
     """The backward pass's weight over a window of ``n`` frames that ends before the slice
     does: ``weight``, rising linearly to 1 over the last ``handover_frames`` (at the window's
@@ -182,13 +220,17 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
       :func:`stages.track.passes.pass_weights`' weights (the early frames leaning on the
       backward pass).
 
-    After a window that ends before the slice does, the forward pass as it is; with the
-    third pass, the window's last ``handover_frames`` lean on the backward pass
-    (:func:`handover_weights`), which there meets the forward pass. Without a backward
-    pass the forward pass is smoothed as it is. Each state then carries
-    ``backward_weight`` () (NaN without a backward pass or after its window: where the
-    forward pass alone is the output) and ``passes`` () int64 (how many passes were run:
-    1, 2 or 3), and no longer the chain's ``visible_ids`` (``VISIBILITY_KEYS``).
+    Those are the frames of the backward pass's first journey (:func:`journeys`; the
+    third pass must cover the same). Where the first window ends before the slice does,
+    with the third pass its last ``handover_frames`` lean on the backward pass
+    (:func:`handover_weights`), which there meets the forward pass. Over each later
+    journey of a tiled backward pass (``track_back.tiled``), the forward and backward
+    passes are fused, with :func:`tile_weights`; after the first window of one that is not
+    tiled, the forward pass as it is. Without a backward pass the forward pass is smoothed
+    as it is. Each state then carries ``backward_weight`` () (NaN without a backward pass
+    or where it has no state: where the forward pass alone is the output) and ``passes``
+    () int64 (how many passes were run: 1, 2 or 3), and no longer the chain's
+    ``visible_ids`` (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
@@ -197,12 +239,14 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     w = np.full(T, np.nan)
     passes = 1
     if any(b is not None for b in back):
-        n = _covered(back, T, "backward")
+        k = _covered(back, T, "backward")
+        trips = journeys(back[:k])
+        n = trips[0][1]  # the first journey's frames
         if any(a is not None for a in third):
             n_third = _covered(third, T, "third")
             if n_third != n:
-                raise ValueError(f"smooth: the backward pass covers the first {n} of {T} frames and the third "
-                                 f"pass {n_third}; they must cover the same frames")
+                raise ValueError(f"smooth: the backward pass's first journey covers the first {n} of {T} frames "
+                                 f"and the third pass {n_third}; they must cover the same frames")
             w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
                      else np.full(n, params.backward_weight))
             fused = fuse_passes(third[:n], back[:n], w[:n])
@@ -213,6 +257,9 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             w[:n] = pass_weights(n, params.backward_weight, params.start_decay_frames)
             state = fuse_passes(state[:n], back[:n], w[:n]) + list(state[n:])
             passes = 2
+        for a, b in trips[1:]:  # a tiled backward pass's later journeys, fused with the forward pass
+            w[a:b] = tile_weights(b - a, params.backward_weight, params.tile_ramp_frames)
+            state = list(state[:a]) + fuse_passes(state[a:b], back[a:b], w[a:b]) + list(state[b:])
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
     bodies = []
@@ -233,6 +280,7 @@ STAGE = StageDef(
     outputs={"state": Output("arrays", fanout=True), "body": Output("mesh", fanout=True)},
     params=SmoothParams,
     libraries=("numpy", "scipy"),
-    doc="the tracking passes fused (the backward pass with the third, or with the forward one), then zero-phase "
-        "Savitzky-Golay smoothing of the tracked pose and translation over time",
+    doc="the tracking passes fused (the backward pass with the third, or with the forward one; after the first "
+        "window, with the forward one), then zero-phase Savitzky-Golay smoothing of the tracked pose and translation "
+        "over time",
 )
