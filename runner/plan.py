@@ -207,10 +207,25 @@ class Plan:
             return ("one", self._sid(prod, seq, frame, None), port)
         return ("list", [("one", self._sid(prod, seq, f, None), port) for f in self.frames[seq]])
 
+    def segment_frames(self, node: str) -> int:
+        """The length of a chain node's segments (``StageDef.segment`` of its params; 0: one
+        chain over the slice)."""
+        spec = self.nodes[node]
+        sd = self.stage_of(node)
+        if spec.scope != "chain" or sd.segment is None:
+            return 0
+        n = int(sd.segment(spec.params))
+        if n < 0:
+            raise ValueError(f"{node}: its segment length must be >= 0, got {n}")
+        return n
+
     def _selectors(self, node: str, seq: str | None, frame: int | None, group: str | None) -> dict:
         spec = self.nodes[node]
         wires = self.seq_spec[seq].inputs if node == SOURCE else spec.inputs
         out = {}
+        seg = self.segment_frames(node) if node != SOURCE and spec.scope == "chain" else 0
+        # a chain in segments: this frame's place in its segment, from the slice's first frame
+        at = None if not seg or frame is None else (frame - self.frames[seq].start) % seg
         if node == SOURCE and self.seq_spec[seq].path is not None:
             out[self.pipeline.source_input] = ("path", str(self.seq_spec[seq].path))
         for port, w in wires.items():
@@ -234,10 +249,12 @@ class Plan:
                 out[port] = ("dict", {m: self._seq_value(w.node, w.port, m, None) for m in members})
             elif w.prev:
                 first = self.frames[seq].start
-                out[port] = ("none",) if frame <= first else ("one", self._sid(w.node, seq, frame - 1, None), w.port)
+                out[port] = ("none",) if frame <= first or at == 0 else (
+                    "one", self._sid(w.node, seq, frame - 1, None), w.port)
             elif w.next:
                 last = self.frames[seq][-1]
-                out[port] = ("none",) if frame >= last else ("one", self._sid(w.node, seq, frame + 1, None), w.port)
+                out[port] = ("none",) if frame >= last or at == seg - 1 else (
+                    "one", self._sid(w.node, seq, frame + 1, None), w.port)
             elif w.head:
                 r = self.frames[seq]
                 out[port] = ("none",) if frame != r.start else (

@@ -134,6 +134,12 @@ class StageDef:
     ``fn`` must be a module-level function (worker processes import it by reference).
     ``version`` is bumped by hand when results change for a reason the code hash cannot
     see. ``libraries`` are the distributions whose installed versions enter the step key.
+    ``segment`` (chain stages only): a function of a node's params giving the length, in
+    frames, of the segments its chain restarts at (0 or None: one chain over the slice).
+    Every ``@prev`` and ``@next`` wire of such a node then reads None across each segment
+    boundary (counted from the slice's first frame), as at the slice's own ends, so a
+    segment's steps wait on no other segment's and segments run in parallel. The stage
+    must start its chain there as it does at the slice's ends.
     """
 
     name: str
@@ -145,10 +151,13 @@ class StageDef:
     version: str = "1"
     libraries: tuple[str, ...] = ("numpy",)
     doc: str = ""
+    segment: Callable[[Any], int] | None = None
 
     def __post_init__(self) -> None:
         if self.scope not in SCOPES:
             raise ValueError(f"stage {self.name!r}: unknown scope {self.scope!r}; expected one of {SCOPES}")
+        if self.segment is not None and self.scope != "chain":
+            raise ValueError(f"stage {self.name!r}: only a chain stage has segments, not a {self.scope} stage")
         if not dataclasses.is_dataclass(self.params):
             raise ValueError(f"stage {self.name!r}: params must be a dataclass type, got {self.params!r}")
 

@@ -286,6 +286,33 @@ def test_frame_stage_reads_the_previous_frame_and_group_results_export_per_seque
     assert files["alpha/mesh/000001.ply"] == ref["alpha/mesh/000000.ply"]
 
 
+def test_a_chain_in_segments_restarts_at_each_segment_both_ways(tmp_path):
+    """``StageDef.segment``: a chain node whose stage has segments of 2 frames reads None
+    through its ``@prev`` (``@next``) wire at each segment's first (last) frame, counted
+    from the slice's first frame; segment 0 is one chain."""
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["seg_fwd"] = {"stage": "accum_seg", "params": {"segment": 2},
+                                "inputs": {"x": "double.x", "prev": "seg_fwd.state@prev"}}
+    doc["stages"]["seg_back"] = {"stage": "accum_seg", "params": {"segment": 2},
+                                 "inputs": {"x": "double.x", "prev": "seg_back.state@next"}}
+    doc["stages"]["seg_one"] = {"stage": "accum_seg", "inputs": {"x": "double.x", "prev": "seg_one.state@prev"}}
+    for name in ("seg_fwd", "seg_back", "seg_one"):
+        doc["stages"][f"{name}_ends"] = {"stage": "first_last", "inputs": {"states": f"{name}.state"}}
+        doc["exports"][f"{{sequence}}/{name}.json"] = f"{name}_ends.summary"
+    text = yaml.safe_dump(doc)
+    code, _ = run(tmp_path, text)
+    assert code == 0
+
+    def counts(name, seq, out="o"):
+        return json.loads((tmp_path / out / seq / f"{name}.json").read_text())["counts"]
+
+    assert counts("seg_fwd", "gamma") == [0, 1, 0, 1, 0] and counts("seg_back", "gamma") == [1, 0, 1, 0, 0]
+    assert counts("seg_fwd", "alpha") == [0, 1, 0, 1] and counts("seg_back", "alpha") == [1, 0, 1, 0]
+    assert counts("seg_one", "gamma") == [0, 1, 2, 3, 4]
+    code, _ = run(tmp_path, text, "--frames", "1:4", out="o2")
+    assert code == 0 and counts("seg_fwd", "gamma", "o2") == [0, 1, 0] and counts("seg_back", "gamma", "o2") == [1, 0, 0]
+
+
 def test_a_chain_reading_its_own_next_result_runs_backward_in_time(tmp_path):
     """``@next``: a second node of the ``accum`` stage wired to its own next frame's state
     starts at the slice's last frame (None there) and carries its sums back to frame 0;

@@ -6,14 +6,15 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 from runner.codec import encode
 from runner.plan import READY, SKIPPED, WAITING, FrameSlice, Plan
 from runner.progress import Progress
 from runner.spec import load_pipeline
 from runner.store import Store, artifact_entry
-from runner.types import Output
-from tests.toy_stages import PIPELINE, REGISTRY
+from runner.types import Output, StageDef
+from tests.toy_stages import PIPELINE, REGISTRY, SegmentParams, accum_seg, segment_of
 
 
 @pytest.fixture
@@ -62,6 +63,27 @@ def test_plan_waves_and_selectors(plan):
     shapes = {s.group: s for s in late if s.node == "subject_shape"}
     assert set(shapes) == {"ann", "bob"}
     assert list(shapes["ann"].inputs["summaries"][1]) == ["alpha"]
+
+
+def test_a_chain_in_segments_waits_on_no_other_segment(tmp_path):
+    """A chain stage with segments (StageDef.segment): at a segment's first frame the
+    ``@prev`` wire is None and the step does not depend on the segment before; a segment
+    on a stage that is not a chain is refused."""
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["seg"] = {"stage": "accum_seg", "params": {"segment": 2},
+                            "inputs": {"x": "double.x", "prev": "seg.state@prev"}}
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    p = load_pipeline(path, REGISTRY)
+    plan = Plan(p, REGISTRY, p.sequences, FrameSlice())
+    plan.initial()
+    by = {(s.node, s.frame): s for s in plan.expand_sequence("gamma", 5)}
+    assert plan.segment_frames("seg") == 2 and plan.segment_frames("accum") == 0
+    assert [by[("seg", f)].inputs["prev"] == ("none",) for f in range(5)] == [True, False, True, False, True]
+    assert by[("seg", 1)].id not in by[("seg", 2)].deps and by[("seg", 2)].id in by[("seg", 3)].deps
+    with pytest.raises(ValueError, match="only a chain stage has segments"):
+        StageDef(name="bad", fn=accum_seg, scope="frame", inputs=("x", "prev"), params=SegmentParams,
+                 outputs={"state": Output("arrays")}, segment=segment_of)
 
 
 def test_store_verification_deletes_corrupt_objects(tmp_path):

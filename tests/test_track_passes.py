@@ -13,7 +13,7 @@ from stages.track import chain
 from stages.track import passes as passes_mod
 from stages.track.nricp import AlignParams, run_align
 from stages.track.passes import (AgainParams, BackwardParams, backward_start, ends_tile, fuse_passes,
-                                 inverted_alignment, pass_weights, run_again, run_backward)
+                                 inverted_alignment, journey_frames, pass_weights, run_again, run_backward)
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
 from stages.track.triangulate import TriangulateParams, run as tri_run
@@ -212,6 +212,9 @@ def test_a_tiled_backward_pass_restarts_from_the_forward_fit_at_every_tile_end(m
     # window 0: one journey, never restarted before the slice's last frame
     assert not ends_tile({"chain_step": np.asarray(59)}, 0)
     assert ends_tile({"chain_step": np.asarray(59)}, 60) and not ends_tile({}, 60)
+    # the runner's segments are the journeys (each wired None past its tile's last frame)
+    assert journey_frames(p) == 4 and journey_frames(BackwardParams(window_frames=4, tiled=False)) == 0
+    assert journey_frames(BackwardParams(enabled=False)) == 0 and journey_frames(BackwardParams(window_frames=0)) == 0
 
 
 def test_the_third_pass_stops_where_the_backward_pass_first_journey_ends(monkeypatch):

@@ -151,6 +151,21 @@ def head_sum(params: ShapeParams, *, xs: list | None, depths: list | None) -> di
                      "x": [float(x["x"].sum()) for x in xs]}}
 
 
+@dataclass(frozen=True)
+class SegmentParams:
+    segment: int = 0
+
+
+def accum_seg(params: SegmentParams, *, x: dict, prev: dict | None) -> dict:
+    """``accum`` in segments of ``params.segment`` frames (``segment_of``): ``prev`` is None
+    at each segment's start, where its count restarts."""
+    return accum(DoubleParams(), x=x, prev=prev)
+
+
+def segment_of(params: SegmentParams) -> int:
+    return params.segment
+
+
 def const(params: ShapeParams) -> dict:
     return {"table": {"a": np.arange(5, dtype=np.int32)}}
 
@@ -178,6 +193,8 @@ STAGES = (
              outputs={"sums": Output("json")}),
     StageDef(name="const", fn=const, scope="global", inputs=(), params=ShapeParams,
              outputs={"table": Output("npz")}),
+    StageDef(name="accum_seg", fn=accum_seg, scope="chain", inputs=("x", "prev"), params=SegmentParams,
+             outputs={"state": Output("arrays")}, segment=segment_of),
 )
 
 REGISTRY = Registry.of(*STAGES)

@@ -212,6 +212,14 @@ def ends_tile(forward: dict, window_frames: int) -> bool:
     return int(np.asarray(forward["chain_step"])) % window_frames == window_frames - 1
 
 
+def journey_frames(params: BackwardParams) -> int:
+    """The backward pass's segments for the runner (``StageDef.segment``): its journeys'
+    length when it is ``tiled`` (each journey then waits on no other, and they run in
+    parallel, each as soon as the forward pass has passed its tile's last frame); 0 (one
+    chain) otherwise."""
+    return params.window_frames if params.enabled and params.tiled else 0
+
+
 def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next: Mesh | None,
                  aligned_next: dict | None, state_next: dict | None, forward: dict,
                  depth: dict | None = None, meta: dict | None = None, rig: dict | None = None) -> dict:
@@ -231,7 +239,10 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     fit, at the last frame of every later tile of ``window_frames`` (:func:`ends_tile`;
     and at the slice's last frame), so every journey is at most ``window_frames`` long and
     ``smooth`` fuses it with the forward pass there, for the drift a mean of two passes
-    buys. Not ``tiled``: after the first window the output is the forward pass's.
+    buys. Not ``tiled``: after the first window the output is the forward pass's. The
+    runner knows the journeys (``StageDef.segment``, :func:`journey_frames`): at a tile's
+    last frame it wires the next frame's values as None, so each journey waits only on
+    the forward pass, and the journeys run in parallel.
 
     ``cloud`` is this frame's subsampled point-cloud mesh (camera frame, metres);
     ``cloud_next``, ``aligned_next`` (the ``align`` stage's result at the next frame: this
@@ -317,7 +328,9 @@ STAGE = StageDef(
     outputs={"state": Output("arrays", optional=True)},
     params=BackwardParams,
     libraries=("numpy", "scipy", "fast-simplification", "pykdtree", "qdldl", "open3d"),
-    doc="the backward tracking pass (track_back.enabled, on by default): the chain from the last frame to the first",
+    doc="the backward tracking pass (track_back.enabled, on by default): the chain from the last frame to the first, "
+        "in journeys of window_frames",
+    segment=journey_frames,
 )
 
 AGAIN_STAGE = StageDef(
