@@ -43,7 +43,7 @@ is the chain's step). The pipeline's ``smooth`` fuses the last two frame by fram
 (stages/track/passes.py: each joint's rotation half way between the passes') and smooths
 them: the figures of each pass alone (smoothed) and of the fusion are printed, and the
 summary's are the fusion's, the pipeline's output; its "all s" adds the passes' CPU per
-frame. ``--passes 2`` fuses the forward and backward passes, the early frames leaning on
+frame (each later pass's median step times the share of the frames it covers). ``--passes 2`` fuses the forward and backward passes, the early frames leaning on
 the backward pass (the pipeline's ``--set track_again.enabled=false``); ``--passes 1``
 (or ``--forward-only``) runs the forward pass alone (``--set track_back.enabled=false``),
 and the summary's figures are then the forward pass's, smoothed.
@@ -604,7 +604,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
     chain_rows = np.array(clock.rows.get("chain, frames >= 1", [(np.nan, np.nan)]))
     out = dict(rows)["fused"] if passes >= 2 else acc
-    every = np.median(chain_rows[:, 1]) + sum(cpus.values())
+    # each later pass's median step, times the share of the frames it covers (the third
+    # pass covers the first window alone; a backward pass that is not tiled, too)
+    cover = {k: sum(s is not None for s in run[k]) / len(states) for k in cpus}
+    every = np.median(chain_rows[:, 1]) + sum(cpus[k] * cover[k] for k in cpus)
     return label, group, np.median(chain_rows[:, 0]), np.median(chain_rows[:, 1]), raw, out, floor, every
 
 
@@ -708,7 +711,7 @@ def main() -> None:
                                        parts=args.parts, window_frames=args.window, tiled=args.tiled == "yes"))
     output = "the forward pass's" if args.passes == 1 else "the fused passes'"
     print(f"\nsummary (time: median per frame, frames >= 1, whole forward chain, and CPU of all {args.passes} passes "
-          "(the forward chain's median plus the others'); accuracy of the pipeline's output, "
+          "(the forward chain's median plus the others', each times the share of the frames it covers); accuracy of the pipeline's output, "
           f"{output} smoothed trajectory, with the forward chain's own "
           "drift beside it, and the floor's: frame 0's body moved by the "
           "ground truth's own part motion)")
