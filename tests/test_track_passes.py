@@ -12,7 +12,7 @@ from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.track import passes as passes_mod
 from stages.track.nricp import AlignParams, run_align
-from stages.track.passes import (AgainParams, BackwardParams, backward_start, ends_tile, fuse_passes,
+from stages.track.passes import (STAGE, AgainParams, BackwardParams, backward_start, fuse_passes,
                                  inverted_alignment, journey_frames, pass_weights, run_again, run_backward)
 from stages.track.sihks import SihksParams, run as sihks_run
 from stages.track.smooth import SmoothParams, run as smooth_run
@@ -189,32 +189,27 @@ def test_the_backward_pass_covers_its_window_and_starts_at_its_last_frame():
         BackwardParams(window_frames=-1)
 
 
-def test_a_tiled_backward_pass_restarts_from_the_forward_fit_at_every_tile_end(monkeypatch):
-    """Tiled (the default): every frame has a state; the last frame of each window_frames
-    tile (chain_step 3, 7, 11 with 4) starts a journey from the forward pass's fit, whatever
-    the next frame's state; inside a tile the chain steps on from the next frame's state."""
+def test_a_tiled_backward_pass_covers_every_frame_in_journeys_the_runner_cuts(monkeypatch):
+    """Tiled (the default): after the first window the chain still steps on from the next
+    frame's state; its journeys are the runner's segments (journey_frames), which wire the
+    next frame's values as None at each tile's last frame, where it starts from the forward
+    pass's fit (pipeline.yaml end to end: tests/test_pipeline_yaml.py)."""
     model = make_toy_model()
     rng = np.random.default_rng(12)
-    fwd = {**_track_states(rng, 1)[0], "velocity": np.arange(75.0)}
+    fwd = _track_states(rng, 1)[0]
     nxt = {**_track_states(rng, 1)[0], "chain_step": np.asarray(2)}
     cloud = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-    args = dict(model=model, cloud=cloud, cloud_next=cloud, aligned_next=None, state_next=nxt)
     p = BackwardParams(window_frames=4)
-    for step in (3, 7, 11):
-        got = run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"]
-        np.testing.assert_array_equal(got["pose"], fwd["pose"])
-        assert int(got["chain_step"]) == 0 and np.array_equal(got["velocity"], -np.arange(75.0))
     calls = []
     monkeypatch.setattr(passes_mod, "_chain_step", lambda params, model, before, *a: calls.append(before) or {"stepped": 1})
-    for step in (2, 4, 50):  # inside a tile: a step from the next frame's state, also after the first window
-        assert run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, **args)["state"] == {"stepped": 1}
+    for step in (2, 4, 50):  # a step from the next frame's state, also after the first window
+        got = run_backward(p, forward={**fwd, "chain_step": np.asarray(step)}, model=model, cloud=cloud,
+                           cloud_next=cloud, aligned_next=None, state_next=nxt)["state"]
+        assert got == {"stepped": 1}
     assert len(calls) == 3 and all(c is nxt for c in calls)
-    # window 0: one journey, never restarted before the slice's last frame
-    assert not ends_tile({"chain_step": np.asarray(59)}, 0)
-    assert ends_tile({"chain_step": np.asarray(59)}, 60) and not ends_tile({}, 60)
-    # the runner's segments are the journeys (each wired None past its tile's last frame)
     assert journey_frames(p) == 4 and journey_frames(BackwardParams(window_frames=4, tiled=False)) == 0
     assert journey_frames(BackwardParams(enabled=False)) == 0 and journey_frames(BackwardParams(window_frames=0)) == 0
+    assert STAGE.segment is journey_frames
 
 
 def test_the_third_pass_stops_where_the_backward_pass_first_journey_ends(monkeypatch):

@@ -202,21 +202,13 @@ def in_window(forward: dict, window_frames: int) -> bool:
     return int(np.asarray(forward["chain_step"])) < window_frames
 
 
-def ends_tile(forward: dict, window_frames: int) -> bool:
-    """Whether a frame is the last of a ``window_frames`` tile of the slice (frames 0 ..
-    W-1, W .. 2W-1, ...; never with ``window_frames`` 0 or a state without ``chain_step``),
-    by its forward-pass state's ``chain_step``: where a tiled backward pass starts a
-    journey."""
-    if window_frames <= 0 or "chain_step" not in forward:
-        return False
-    return int(np.asarray(forward["chain_step"])) % window_frames == window_frames - 1
-
-
 def journey_frames(params: BackwardParams) -> int:
     """The backward pass's segments for the runner (``StageDef.segment``): its journeys'
-    length when it is ``tiled`` (each journey then waits on no other, and they run in
-    parallel, each as soon as the forward pass has passed its tile's last frame); 0 (one
-    chain) otherwise."""
+    length when it is ``tiled``, 0 (one chain) otherwise. At the last frame of every tile
+    of that many frames (counted from the slice's first) the runner wires the next frame's
+    values as None, so :func:`run_backward` starts a journey there from the forward pass's
+    fit, as at the slice's last frame; each journey waits on no other, and they run in
+    parallel, each as soon as the forward pass has passed its tile."""
     return params.window_frames if params.enabled and params.tiled else 0
 
 
@@ -236,18 +228,16 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     ``smooth`` outputs, is worse than either (pdance over 177 frames: H95 189 mm against
     the forward pass's 51). So the backward pass starts at the first window's last frame,
     from the forward pass's fit there. ``tiled``: it starts again, from the forward pass's
-    fit, at the last frame of every later tile of ``window_frames`` (:func:`ends_tile`;
-    and at the slice's last frame), so every journey is at most ``window_frames`` long and
-    ``smooth`` fuses it with the forward pass there, for the drift a mean of two passes
-    buys. Not ``tiled``: after the first window the output is the forward pass's. The
-    runner knows the journeys (``StageDef.segment``, :func:`journey_frames`): at a tile's
-    last frame it wires the next frame's values as None, so each journey waits only on
-    the forward pass, and the journeys run in parallel.
+    fit, at the last frame of every later tile of ``window_frames`` (the runner's segments,
+    :func:`journey_frames`: the next frame's values are None there), so every journey is
+    at most ``window_frames`` long and ``smooth`` fuses it with the forward pass there,
+    for the drift a mean of two passes buys. Not ``tiled``: after the first window the
+    output is the forward pass's.
 
     ``cloud`` is this frame's subsampled point-cloud mesh (camera frame, metres);
     ``cloud_next``, ``aligned_next`` (the ``align`` stage's result at the next frame: this
     cloud moved onto the next frame) and ``state_next`` are the next frame's (None at the
-    slice's last frame); ``forward`` is this frame's state in the forward pass
+    slice's last frame and, tiled, at each tile's last); ``forward`` is this frame's state in the forward pass
     (``track.state``), taken at the last frame (:func:`backward_start`); ``depth`` and
     ``meta`` give the free-space term its image, as the forward chain's. At every other
     frame the forward alignment is turned round (:func:`inverted_alignment`) and the
@@ -256,7 +246,7 @@ def run_backward(params: BackwardParams, *, model: dict, cloud: Mesh, cloud_next
     """
     if not params.enabled or not (params.tiled or in_window(forward, params.window_frames)):
         return {"state": None}
-    if state_next is None or cloud_next is None or ends_tile(forward, params.window_frames):
+    if state_next is None or cloud_next is None:
         return {"state": backward_start(forward)}
     aligned = inverted_alignment(cloud, cloud_next, aligned_next)
     return {"state": _chain_step(params, model, state_next, cloud_next, cloud, aligned, depth, meta, rig)}
