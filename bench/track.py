@@ -98,6 +98,7 @@ from stages.body.model import BodyModel  # noqa: E402
 from stages.body.names import BODY_PARTS, vertex_parts  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
 from stages.evaluate.metrics import mean_abs_drift, sequence_figures, sequence_hausdorff  # noqa: E402
+from stages.evaluate.report import SPREAD_WARN_M  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track.nricp import AlignParams, run_align  # noqa: E402
@@ -362,6 +363,7 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     drift, _ = mean_abs_drift(np.stack(bodies), np.stack(gt))
     h = sequence_hausdorff({"body": bodies}, gt, percentiles=(50, 95))["body"]
     out = {"drift": drift, "h50": float(h[:, 0].mean()), "h95": float(h[:, 1].mean()), "h95max": float(h[:, 1].max()),
+           "h95_frames": h[:, 1],
            "flagged": int(sum(bool(s["flagged"]) for s in states)), "joint": float("nan")}
     if seq.get("gt_params") is not None:
         truth = seq["gt_params"]["joints"]
@@ -391,6 +393,9 @@ def print_part_errors(errors: dict) -> None:
     for part in BODY_PARTS:
         e = errors[part]
         print(f"      {part:11s} {1e3 * np.mean(e):6.1f}   " + "  ".join(f"{1e3 * e[t]:6.1f}" for t in worst))
+
+
+BAD_FRAME_H95_M = 0.08  # a frame the spread should point at: its output's H95 over this
 
 
 ORDER = ("triangulate", "sihks", "align", "track (frame 0: init)", "track", "  track: coarse IK", "  track: fine NRICP",
@@ -587,6 +592,11 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
         out_bodies = [np.asarray(b.vertices, np.float64) for b in out["body"]]
         rows.append(("fused", accuracy(seq, out["state"], out_bodies)))
+        spread = np.array([float(s["pass_spread_m"]) for s in out["state"]])
+        far, bad = spread > SPREAD_WARN_M, rows[-1][1]["h95_frames"] > BAD_FRAME_H95_M
+        print(f"    passes' spread (pass_spread_m): over {SPREAD_WARN_M * 1e3:.0f} mm at {int(far.sum())} of "
+              f"{len(spread)} frames; at {int((far & bad).sum())} of the {int(bad.sum())} frames whose output H95 "
+              f"is over {BAD_FRAME_H95_M * 1e3:.0f} mm")
     if save is not None:
         init = "markers" if use_markers else "auto"
         save_states(save / f"{name}_s{seed or 0}_{init}.npz", run)

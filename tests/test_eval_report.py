@@ -240,3 +240,18 @@ def test_passes_line_says_which_passes_made_the_motion():
     two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan]}})
     assert "1.00 at the first frame, 0.90 at the last; after the first 2 frames" in two_w
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""
+
+
+def test_spread_lists_the_frames_where_the_fused_passes_disagree():
+    w = report.SPREAD_WARN_M
+    d = np.r_[0.01, w + 0.01, w + 0.02, 0.02, w + 0.005, np.nan]
+    page = report.spread_html({"params": {"pass_spread_m": d}})
+    assert "class='warn'" in page and "at 3 of 5 frames (1-2, 4)" in page
+    assert page.count("<svg") == 1 and page.count("class=\"series\"") >= 1
+    calm = report.spread_html({"params": {"pass_spread_m": np.r_[0.01, 0.012, np.nan]}})
+    assert "class='warn'" not in calm and "within 40 mm" in calm and "largest 12.0 mm" in calm
+    one = report.spread_html({"params": {"pass_spread_m": np.r_[w + 0.01]}})
+    assert "<svg" not in one and "at 1 of 1 frames (0)" in one  # no plot of a single point
+    # one pass, or an older run without the key: nothing to say
+    assert report.spread_html({"params": {"pass_spread_m": np.full(4, np.nan)}}) == ""
+    assert report.spread_html({"params": {}}) == "" and report.spread_html({}) == ""

@@ -454,3 +454,55 @@ def test_the_chains_visible_ids_do_not_outlive_its_own_fits():
                 smooth_run(SmoothParams(), state=tagged, model=model)["state"]):
         assert all("visible_ids" not in s and "visible_key" not in s for s in out)
         assert all("joints" in s for s in out)
+
+
+def test_pass_spread_is_how_far_apart_two_passes_hold_the_body():
+    """The RMS over the body's vertices of their distance between two passes: a pass moved
+    by a known translation lies exactly that far away, one rotated differs most where the
+    body is far from the turn, and posing in blocks changes nothing."""
+    from stages.body.model import BodyModel
+    from stages.track.smooth import pass_spread
+
+    bm = BodyModel.from_arrays(make_toy_model())
+    rng = np.random.default_rng(21)
+    first = _track_states(rng, 5)
+    moved = [{**s, "trans": np.asarray(s["trans"]) + np.array([0.03, 0.0, 0.04])} for s in first]
+    np.testing.assert_allclose(pass_spread(bm, first, first), 0.0, atol=1e-12)
+    np.testing.assert_allclose(pass_spread(bm, first, moved), 0.05, atol=1e-12)
+    turned = [{**s, "pose": np.asarray(s["pose"]) + np.r_[0.0, 0.3, 0.0, np.zeros(69)]} for s in first]
+    d = pass_spread(bm, first, turned)
+    assert np.all(d > 0.005)
+    np.testing.assert_allclose(pass_spread(bm, turned, first), d, atol=1e-12)
+    np.testing.assert_allclose(pass_spread(bm, first, turned, block=2), d, atol=1e-12)
+    with pytest.raises(ValueError, match="differ in length"):
+        pass_spread(bm, first, turned[:4])
+
+
+def test_smooth_records_how_far_apart_the_fused_passes_were():
+    """Each frame's spread is that of the two passes fused there, before the fusion: the
+    third and backward passes over the first journey, the forward and backward passes over
+    the later tiles (0 where a journey starts on the forward pass's fit); NaN with one pass;
+    params.npz carries it."""
+    from stages.body.model import BodyModel
+    from stages.evaluate.params import params_arrays
+    from stages.track.smooth import pass_spread
+
+    model = make_toy_model()
+    bm = BodyModel.from_arrays(model)
+    rng = np.random.default_rng(22)
+    T = 10
+    fwd, back, again = _track_states(rng, T), _track_states(rng, T), _track_states(rng, 4)
+    steps = [3, 2, 1, 0, 3, 2, 1, 0, 1, 0]
+    back = [{**(fwd[t] if c == 0 else b), "chain_step": np.asarray(c)} for t, (b, c) in enumerate(zip(back, steps))]
+    raw = SmoothParams(window=1, backward_weight=0.5, handover_frames=2, tile_ramp_frames=2)
+    st = smooth_run(raw, state=fwd, model=model, backward=back, again=again + [None] * (T - 4))["state"]
+    got = np.array([float(s["pass_spread_m"]) for s in st])
+    want = np.r_[pass_spread(bm, again, back[:4]), pass_spread(bm, fwd[4:], back[4:])]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert got[3] > 0.0 and got[7] == 0.0 and got[9] == 0.0  # frame 3: the third pass against the forward fit
+    assert np.all(got[[4, 5, 6, 8]] > 0.0)
+    alone = smooth_run(raw, state=fwd, model=model)["state"]
+    assert all(np.isnan(float(s["pass_spread_m"])) for s in alone)
+    exported = params_arrays(st, 30.0, "toy")["pass_spread_m"]
+    assert exported.shape == (T,) and exported.dtype == np.float64
+    np.testing.assert_allclose(exported, got)

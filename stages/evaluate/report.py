@@ -303,6 +303,36 @@ def passes_html(export: Mapping[str, Any]) -> str:
     return f"<p>{html.escape(text + after)}</p>"
 
 
+SPREAD_WARN_M = 0.04  # passes farther apart than this (RMS over the body's vertices) are listed
+
+
+def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str:
+    """Where the fused tracking passes disagree, from params.npz's ``pass_spread_m`` (T,)
+    (metres; NaN where one pass alone made the frame; absent in older runs): a plot per
+    frame and the frames farther apart than ``warn_m``. Where two passes hold the body
+    apart, at least one of them is wrong there, with or without ground truth."""
+    p = export.get("params")
+    if p is None or "pass_spread_m" not in p:
+        return ""
+    d = np.asarray(p["pass_spread_m"], np.float64)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return ""
+    plot = "" if ok.sum() < 2 else line_plot([Series("spread", range(len(d)), [1000.0 * v if np.isfinite(v) else None for v in d],
+                             COLORS["drift"])],
+                     "How far apart the fused tracking passes hold the body (RMS over its vertices)",
+                     "frame", "distance [mm]")
+    far = np.flatnonzero(ok & (d > warn_m)).tolist()
+    if far:
+        text = (f"<p class='warn'>the fused passes lie more than {1000 * warn_m:.0f} mm apart at {len(far)} of "
+                f"{int(ok.sum())} frames ({html.escape(_ranges(far))}): there at least one of them is wrong, often "
+                f"a limb held in two places, and their mean may hold it between them; check those frames</p>")
+    else:
+        text = (f"<p>the fused passes lie within {1000 * warn_m:.0f} mm of each other at every frame they share "
+                f"(largest {1000 * float(np.nanmax(d)):.1f} mm)</p>")
+    return (f"<div class='plots'>{plot}</div>" if plot else "") + text
+
+
 def leftovers_html(export: Mapping[str, Any]) -> str:
     """Segmentation leftovers from params.npz's ``leftover_px`` (T,) int: how many frames
     had pixels dropped by triangulate (pieces apart from the subject, the floor), and the
@@ -391,6 +421,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     parts.append(start_html(export))
     parts.append(flagged_html(export))
     parts.append(passes_html(export))
+    parts.append(spread_html(export))
     parts.append(leftovers_html(export))
     parts.append(warning_list(steps))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))

@@ -202,6 +202,37 @@ def handover_weights(n: int, weight: float, handover_frames: int) -> np.ndarray:
     return w
 
 
+def pass_spread(model: BodyModel, first: list[dict], second: list[dict], block: int = 64) -> np.ndarray:
+    """How far apart two tracking passes hold the body, frame by frame.
+
+    Parameters
+    ----------
+    model : BodyModel
+    first, second : T states each (``pose`` (72,), ``betas`` (10,), ``trans`` (3,)), frame t
+        of both the same frame in time
+    block : frames posed at a time (bounds the temporaries: block x N x 3 per pass)
+
+    Returns
+    -------
+    (T,) float64 metres: the RMS over the body's vertices of the distance between each
+    vertex in the two passes' posed bodies (camera frame). 0 where the passes agree; where
+    it is large, at least one of them is wrong (a lost limb), and their fused mean may hold
+    the limb between the two places.
+    """
+    if len(first) != len(second):
+        raise ValueError(f"pass_spread: the passes differ in length: {len(first)} and {len(second)} frames")
+    if block < 1:
+        raise ValueError(f"pass_spread: block must be >= 1, got {block}")
+    out = np.zeros(len(first))
+    for a in range(0, len(first), block):
+        v = [model.forward(np.stack([np.asarray(s["pose"], np.float64) for s in states[a:a + block]]),
+                           np.stack([np.asarray(s["betas"], np.float64) for s in states[a:a + block]]),
+                           np.stack([np.asarray(s["trans"], np.float64) for s in states[a:a + block]])).vertices
+             for states in (first, second)]
+        out[a:a + block] = np.sqrt(((v[0] - v[1]) ** 2).sum(axis=2).mean(axis=1))
+    return out
+
+
 def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None,
         again: list | None = None) -> dict:
     """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
@@ -228,15 +259,18 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     passes are fused, with :func:`tile_weights`; after the first window of one that is not
     tiled, the forward pass as it is. Without a backward pass the forward pass is smoothed
     as it is. Each state then carries ``backward_weight`` () (NaN without a backward pass
-    or where it has no state: where the forward pass alone is the output) and ``passes``
-    () int64 (how many passes were run: 1, 2 or 3), and no longer the chain's
-    ``visible_ids`` (``VISIBILITY_KEYS``).
+    or where it has no state: where the forward pass alone is the output),
+    ``pass_spread_m`` () (:func:`pass_spread` of the two passes fused at that frame,
+    before the fusion; NaN where one pass alone made it) and ``passes`` () int64 (how many
+    passes were run: 1, 2 or 3), and no longer the chain's ``visible_ids``
+    (``VISIBILITY_KEYS``).
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
     third = [] if again is None else list(again)
     T = len(state)
     w = np.full(T, np.nan)
+    spread = np.full(T, np.nan)
     passes = 1
     if any(b is not None for b in back):
         k = _covered(back, T, "backward")
@@ -249,16 +283,19 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
                                  f"and the third pass {n_third}; they must cover the same frames")
             w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
                      else np.full(n, params.backward_weight))
+            spread[:n] = pass_spread(bm, third[:n], back[:n])
             fused = fuse_passes(third[:n], back[:n], w[:n])
             state = [{**s, "pose": f["pose"], "trans": f["trans"], "flagged": f["flagged"]}
                      for s, f in zip(state[:n], fused)] + list(state[n:])
             passes = 3
         else:
             w[:n] = pass_weights(n, params.backward_weight, params.start_decay_frames)
+            spread[:n] = pass_spread(bm, state[:n], back[:n])
             state = fuse_passes(state[:n], back[:n], w[:n]) + list(state[n:])
             passes = 2
         for a, b in trips[1:]:  # a tiled backward pass's later journeys, fused with the forward pass
             w[a:b] = tile_weights(b - a, params.backward_weight, params.tile_ramp_frames)
+            spread[a:b] = pass_spread(bm, state[a:b], back[a:b])
             state = list(state[:a]) + fuse_passes(state[a:b], back[a:b], w[a:b]) + list(state[b:])
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
@@ -267,6 +304,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         body, joints = posed_mesh(bm, s["pose"], s["betas"], s["trans"])
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
+        s["pass_spread_m"] = np.asarray(spread[t], np.float64)
         s["passes"] = np.asarray(passes, np.int64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
