@@ -231,19 +231,28 @@ def test_the_third_pass_stops_where_the_backward_pass_first_journey_ends(monkeyp
     assert [int(g["chain_step"]) for g in got[:3]] == [0, 1, 2]
 
 
-def test_smooth_fuses_the_forward_pass_with_a_tiled_backward_pass_after_the_first_window():
-    """Journeys of 4 frames over 10 (by chain_step): the first fused with the third pass, its
-    last frames handing over; each later tile fused with the forward pass, the backward
-    pass's weight rising from 0 at the tile's first frame; the output is continuous where
-    the tiles meet (the backward pass is the forward pass's fit at each tile's last frame)."""
+def _tiled_passes(rng):
+    """Ten frames tracked three ways, the backward pass in journeys of 4 frames (by
+    chain_step; each journey starts on the forward pass's fit at its tile's last frame, frames
+    3, 7 and 9), the third pass over the first journey, smoothed without the time filter:
+    (model, forward, backward, third, SmoothParams, smoothed states)."""
     model = make_toy_model()
-    rng = np.random.default_rng(14)
     T = 10
     fwd, back, again = _track_states(rng, T), _track_states(rng, T), _track_states(rng, 4)
     steps = [3, 2, 1, 0, 3, 2, 1, 0, 1, 0]
     back = [{**(fwd[t] if c == 0 else b), "chain_step": np.asarray(c)} for t, (b, c) in enumerate(zip(back, steps))]
     raw = SmoothParams(window=1, backward_weight=0.5, handover_frames=2, tile_ramp_frames=2)
     st = smooth_run(raw, state=fwd, model=model, backward=back, again=again + [None] * (T - 4))["state"]
+    return model, fwd, back, again, raw, st
+
+
+def test_smooth_fuses_the_forward_pass_with_a_tiled_backward_pass_after_the_first_window():
+    """Journeys of 4 frames over 10 (by chain_step): the first fused with the third pass, its
+    last frames handing over; each later tile fused with the forward pass, the backward
+    pass's weight rising from 0 at the tile's first frame; the output is continuous where
+    the tiles meet (the backward pass is the forward pass's fit at each tile's last frame)."""
+    model, fwd, back, again, raw, st = _tiled_passes(np.random.default_rng(14))
+    T = len(fwd)
     w = np.array([float(s["backward_weight"]) for s in st])
     np.testing.assert_allclose(w, [0.5, 0.5, 0.75, 1.0, 0.0, 0.25, 0.5, 0.5, 0.0, 0.25])
     want = fuse_passes(again, back[:4], w[:4]) + fuse_passes(fwd[4:], back[4:], w[4:])
@@ -487,15 +496,9 @@ def test_smooth_records_how_far_apart_the_fused_passes_were():
     from stages.evaluate.params import params_arrays
     from stages.track.smooth import pass_spread
 
-    model = make_toy_model()
+    model, fwd, back, again, raw, st = _tiled_passes(np.random.default_rng(22))
     bm = BodyModel.from_arrays(model)
-    rng = np.random.default_rng(22)
-    T = 10
-    fwd, back, again = _track_states(rng, T), _track_states(rng, T), _track_states(rng, 4)
-    steps = [3, 2, 1, 0, 3, 2, 1, 0, 1, 0]
-    back = [{**(fwd[t] if c == 0 else b), "chain_step": np.asarray(c)} for t, (b, c) in enumerate(zip(back, steps))]
-    raw = SmoothParams(window=1, backward_weight=0.5, handover_frames=2, tile_ramp_frames=2)
-    st = smooth_run(raw, state=fwd, model=model, backward=back, again=again + [None] * (T - 4))["state"]
+    T = len(fwd)
     got = np.array([float(s["pass_spread_m"]) for s in st])
     want = np.r_[pass_spread(bm, again, back[:4]), pass_spread(bm, fwd[4:], back[4:])]
     np.testing.assert_allclose(got, want, atol=1e-12)
