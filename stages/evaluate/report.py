@@ -318,10 +318,12 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     ok = np.isfinite(d)
     if not ok.any():
         return ""
-    plot = "" if ok.sum() < 2 else line_plot([Series("spread", range(len(d)), [1000.0 * v if np.isfinite(v) else None for v in d],
-                             COLORS["drift"])],
-                     "How far apart the fused tracking passes hold the body (RMS over its vertices)",
-                     "frame", "distance [mm]")
+    plot = ""
+    if ok.sum() >= 2:  # a single point draws no line
+        mm = [1000.0 * v if np.isfinite(v) else None for v in d]
+        plot = line_plot([Series("spread", range(len(d)), mm, COLORS["drift"])],
+                         "How far apart the fused tracking passes hold the body (RMS over its vertices)",
+                         "frame", "distance [mm]")
     far = np.flatnonzero(ok & (d > warn_m)).tolist()
     if far:
         text = (f"<p class='warn'>the fused passes lie more than {1000 * warn_m:.0f} mm apart at {len(far)} of "
