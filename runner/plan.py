@@ -223,7 +223,7 @@ class Plan:
         spec = self.nodes[node]
         wires = self.seq_spec[seq].inputs if node == SOURCE else spec.inputs
         out = {}
-        seg = self.segment_frames(node) if node != SOURCE and spec.scope == "chain" else 0
+        seg = 0 if node == SOURCE else self.segment_frames(node)
         # a chain in segments: this frame's place in its segment, from the slice's first frame
         at = None if not seg or frame is None else (frame - self.frames[seq].start) % seg
         if node == SOURCE and self.seq_spec[seq].path is not None:
