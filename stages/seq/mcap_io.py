@@ -2,23 +2,29 @@
 
 Read: ``sensor_msgs/msg/Image`` (16UC1 millimetres, 32FC1 metres) with
 ``sensor_msgs/msg/CameraInfo`` through mcap-ros2-support, or ``foxglove.RawImage`` with
-``foxglove.CameraCalibration`` through mcap-protobuf-support. Written the same way (for
+``foxglove.CameraCalibration`` through mcap-protobuf-support (or in Foxglove's JSON
+encoding, decoded here: the standard library's json and base64). Written the same way (for
 tests, and for users converting their own data). Problems raise
 :class:`stages.seq.errors.SequenceError` naming the file.
 """
 
 from __future__ import annotations
 
+import base64
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
+from mcap.writer import Writer as McapWriter
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
@@ -77,7 +83,8 @@ class Recording:
     ----------
     depth_mm : T frames of (H, W) uint16 millimetres, 0 = none
     camera : intrinsics from the calibration topic
-    stamps_ns : (T,) int64, message log times, nanoseconds
+    stamps_ns : (T,) int64, nanoseconds: the images' capture stamps (ROS ``header.stamp``,
+        Foxglove ``timestamp``) when every image has one, else their log times
     """
 
     depth_mm: list
@@ -90,6 +97,35 @@ class Recording:
             return 30.0
         dt = float(np.median(np.diff(np.sort(self.stamps_ns)))) * 1e-9
         return 1.0 / dt if dt > 0 else 30.0
+
+
+class _FoxgloveJsonDecoderFactory(McapDecoderFactory):
+    """``foxglove.RawImage`` and ``foxglove.CameraCalibration`` in Foxglove's JSON encoding
+    (``jsonschema`` schemas, ``json`` messages, bytes fields in base64), decoded to objects
+    with the protobuf messages' field names (``data`` as bytes); other JSON channels are
+    not asked of it (:func:`read_mcap` decodes only the image and calibration channels)."""
+
+    def decoder_for(self, message_encoding: str, schema):
+        if message_encoding != "json" or schema is None or schema.name not in (FOX_IMAGE, FOX_INFO):
+            return None
+
+        def decode(data: bytes):
+            doc = json.loads(data)
+            if not isinstance(doc, dict):
+                raise ValueError(f"a {schema.name} JSON message is not an object")
+            if schema.name == FOX_IMAGE:
+                doc["data"] = base64.b64decode(doc.get("data", ""), validate=True)
+            stamp = doc.get("timestamp") or {}
+            doc["timestamp"] = SimpleNamespace(seconds=int(stamp.get("sec", 0)), nanos=int(stamp.get("nsec", 0)))
+            return SimpleNamespace(**doc)
+        return decode
+
+
+def _capture_ns(schema_name: str, msg) -> int:
+    """An image message's capture stamp in nanoseconds (0 when it has none)."""
+    if schema_name == ROS_IMAGE:
+        return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
+    return int(msg.timestamp.seconds) * 10**9 + int(msg.timestamp.nanos)
 
 
 def _image_to_mm(path: Path, idx: int, msg, little_endian: bool) -> np.ndarray:
@@ -112,6 +148,11 @@ def _image_to_mm(path: Path, idx: int, msg, little_endian: bool) -> np.ndarray:
 def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") -> Recording:
     """Read depth frames and intrinsics from an MCAP recording.
 
+    Only the image and calibration channels are decoded (ROS 2 CDR, or Foxglove's schemas
+    in protobuf or JSON); any other channel (diagnostics, transforms, in any encoding) is
+    skipped, and so is an image topic whose first message is not a depth encoding (a colour
+    stream). Chunk CRCs are checked: a damaged file is refused, never read as other depth.
+
     Parameters
     ----------
     path : the .mcap file
@@ -120,39 +161,69 @@ def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") 
 
     Returns
     -------
-    Recording, frames in log-time order.
+    Recording, frames in capture order (the images' own stamps when every image has one,
+    else log-time order).
     """
     path = Path(path)
     try:
         stream = open(path, "rb")
     except OSError as e:
         raise SequenceError(path, f"cannot open: {e.strerror or e}") from None
-    images: dict[str, list] = {}
+    factories = [Ros2DecoderFactory(), ProtobufDecoderFactory(), _FoxgloveJsonDecoderFactory()]
+    decoders: dict[int, object] = {}
+    encodings: dict[str, str] = {}  # image topic -> its first message's encoding
+    images: dict[str, list] = {}  # depth image topic -> [(schema name, log time, decoded)]
     infos: dict[str, list] = {}
+    unreadable: dict[str, str] = {}  # topic -> what its channel holds, no decoder for it
     with stream:
         try:
-            reader = make_reader(stream, decoder_factories=[Ros2DecoderFactory(), ProtobufDecoderFactory()])
-            for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
+            reader = make_reader(stream, validate_crcs=True)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
                 name = schema.name if schema is not None else ""
-                if name in (ROS_IMAGE, FOX_IMAGE):
+                is_image = name in (ROS_IMAGE, FOX_IMAGE)
+                if not (is_image or name in (ROS_INFO, FOX_INFO)):
+                    continue
+                if is_image and encodings.get(channel.topic, DEPTH_ENCODINGS[0]) not in DEPTH_ENCODINGS:
+                    continue  # a colour stream: its later messages are not decoded
+                if channel.id not in decoders:
+                    decoder = next((d for d in (f.decoder_for(channel.message_encoding, schema) for f in factories)
+                                    if d is not None), None)
+                    if decoder is None:  # said only if no other topic can stand in for it
+                        unreadable[channel.topic] = f"{name} in message encoding {channel.message_encoding!r}"
+                    decoders[channel.id] = decoder
+                if decoders[channel.id] is None:
+                    continue
+                decoded = decoders[channel.id](message.data)
+                if is_image:
+                    encodings.setdefault(channel.topic, str(decoded.encoding))
                     images.setdefault(channel.topic, []).append((name, message.log_time, decoded))
-                elif name in (ROS_INFO, FOX_INFO):
+                else:
                     infos.setdefault(channel.topic, []).append((name, decoded))
         except SequenceError:
             raise
         except Exception as e:  # the mcap readers raise many types for a damaged file
             raise SequenceError(path, f"not a readable MCAP recording ({type(e).__name__}: {e})") from None
-    depth_topics = {t: m for t, m in images.items() if str(m[0][2].encoding) in DEPTH_ENCODINGS}
+    depth_topics = {t: m for t, m in images.items() if encodings[t] in DEPTH_ENCODINGS}
+    cannot = (f"; cannot decode {unreadable} (readable: cdr, protobuf, and json for the Foxglove schemas)"
+              if unreadable else "")
     if topic:
-        if topic not in images:
-            raise SequenceError(path, f"no image topic {topic!r}; image topics: {sorted(images)}")
-        msgs = images[topic]
+        if topic not in encodings:
+            raise SequenceError(path, f"no image topic {topic!r}; image topics: {sorted(encodings)}{cannot}")
+        if topic not in depth_topics:
+            raise SequenceError(path, f"image topic {topic!r} has encoding {encodings[topic]!r}, expected one of "
+                                f"{DEPTH_ENCODINGS}")
+        msgs = depth_topics[topic]
     elif len(depth_topics) == 1:
         msgs = next(iter(depth_topics.values()))
+    elif not encodings:
+        raise SequenceError(path, f"holds no depth images (no {ROS_IMAGE} or {FOX_IMAGE} messages){cannot}")
+    elif not depth_topics:
+        raise SequenceError(path, f"holds no depth images: its image topics have encodings {encodings}, "
+                            f"expected one of {DEPTH_ENCODINGS}{cannot}")
     else:
         raise SequenceError(
             path, f"found {len(depth_topics)} depth image topics {sorted(depth_topics)} "
-            f"(of image topics {sorted(images)}); name one with the 'topic' parameter")
+            f"(of image topics {sorted(encodings)}); name one with the 'topic' parameter")
     if camera_topic:
         if camera_topic not in infos:
             raise SequenceError(path, f"no calibration topic {camera_topic!r}; calibration topics: {sorted(infos)}")
@@ -162,7 +233,7 @@ def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") 
     else:
         raise SequenceError(
             path, f"found {len(infos)} camera calibration topics {sorted(infos)} "
-            f"(expected {ROS_INFO} or {FOX_INFO}); name one with the 'camera_topic' parameter")
+            f"(expected {ROS_INFO} or {FOX_INFO}); name one with the 'camera_topic' parameter{cannot}")
     kind, info = info_msgs[0]
     k = np.asarray(info.k if kind == ROS_INFO else info.K, np.float64)
     if k.size != 9 or k[0] <= 0 or k[4] <= 0:
@@ -171,7 +242,7 @@ def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") 
         camera = Camera(int(info.width), int(info.height), k[0], k[4], k[2], k[5])
     except ValueError as e:
         raise SequenceError(path, f"camera calibration: {e}") from None
-    depth, stamps = [], []
+    depth, logged, captured = [], [], []
     for i, (name, stamp, msg) in enumerate(msgs):
         little = name == FOX_IMAGE or not bool(msg.is_bigendian)
         d = _image_to_mm(path, i, msg, little)
@@ -179,8 +250,14 @@ def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") 
             raise SequenceError(path, f"depth image {i} is {d.shape[1]}x{d.shape[0]}, calibration says "
                                 f"{camera.width}x{camera.height}")
         depth.append(d)
-        stamps.append(stamp)
-    return Recording(depth_mm=depth, camera=camera, stamps_ns=np.asarray(stamps, np.int64))
+        logged.append(stamp)
+        captured.append(_capture_ns(name, msg))
+    # capture order: log times are when a message was written (a recorder's queue can swap
+    # two frames), the image's own stamp is when it was taken; without one on every image,
+    # the log times
+    stamps = np.asarray(captured if all(c > 0 for c in captured) else logged, np.int64)
+    order = np.argsort(stamps, kind="stable")
+    return Recording(depth_mm=[depth[i] for i in order], camera=camera, stamps_ns=stamps[order])
 
 
 def _k(camera: Camera) -> list[float]:
@@ -210,11 +287,12 @@ def write_mcap(
     path : the .mcap file to write
     depth_mm : T frames of (H, W) uint16 millimetres, 0 = none
     camera, fps : intrinsics (one calibration message) and frame rate (message times)
-    schema : "ros2" (sensor_msgs Image + CameraInfo) or "foxglove" (RawImage + CameraCalibration)
+    schema : "ros2" (sensor_msgs Image + CameraInfo), "foxglove" (RawImage + CameraCalibration in
+        protobuf) or "foxglove_json" (the same in Foxglove's JSON encoding, bytes in base64)
     encoding : "16UC1" (millimetres) or "32FC1" (metres, 0 = none)
     """
-    if schema not in ("ros2", "foxglove"):
-        raise ValueError(f"schema must be 'ros2' or 'foxglove', got {schema!r}")
+    if schema not in ("ros2", "foxglove", "foxglove_json"):
+        raise ValueError(f"schema must be 'ros2', 'foxglove' or 'foxglove_json', got {schema!r}")
     if encoding not in ("16UC1", "32FC1"):
         raise ValueError(f"encoding must be '16UC1' or '32FC1', got {encoding!r}")
     path = Path(path)
@@ -245,6 +323,26 @@ def write_mcap(
                     "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": frame_id},
                     "height": camera.height, "width": camera.width, "encoding": encoding,
                     "is_bigendian": 0, "step": step, "data": data}, log_time=t, sequence=i)
+            w.finish()
+        elif schema == "foxglove_json":
+            w = McapWriter(f)
+            w.start(profile="", library="clothcap")
+            channels = {}
+            for name, t in ((FOX_INFO, camera_topic), (FOX_IMAGE, topic)):
+                sid = w.register_schema(name, "jsonschema", json.dumps({"title": name, "type": "object"}).encode())
+                channels[name] = w.register_channel(t, "json", sid)
+
+            def stamp(t: int) -> dict:
+                return {"sec": t // 10**9, "nsec": t % 10**9}
+            info = {"timestamp": stamp(t0), "frame_id": frame_id, "width": camera.width, "height": camera.height,
+                    "distortion_model": "plumb_bob", "D": [0.0] * 5, "K": _k(camera),
+                    "R": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], "P": _p(camera)}
+            w.add_message(channels[FOX_INFO], t0, json.dumps(info).encode(), t0)
+            for i, (d, t) in enumerate(zip(depth_mm, times)):
+                data, step = payload(d)
+                msg = {"timestamp": stamp(t), "frame_id": frame_id, "width": camera.width, "height": camera.height,
+                       "encoding": encoding, "step": step, "data": base64.b64encode(data).decode("ascii")}
+                w.add_message(channels[FOX_IMAGE], t, json.dumps(msg).encode(), t, sequence=i)
             w.finish()
         else:
             w = ProtobufWriter(f)
