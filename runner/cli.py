@@ -135,6 +135,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             try:
                 sched.run()
                 sched.save_index()
+                # from here files of the folder are replaced: no summary or report of an
+                # earlier run may stand beside a half-replaced folder (they come back at the end)
+                for name in ("run.json", *registry.finalizer_outputs):
+                    (out / name).unlink(missing_ok=True)
                 for _ in range(3):  # an artifact that fails its check at export is recomputed
                     res = export_all(plan, store, out)
                     if not res.corrupt:

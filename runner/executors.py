@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
+import os
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
 
@@ -33,7 +34,9 @@ class LocalExecutor:
     """``concurrent.futures.ProcessPoolExecutor`` with ``jobs`` workers (forkserver start).
 
     forkserver: workers never inherit the main process's threads (the live display)
-    or its open files; a broken pool (a worker died) is replaced on the next submit.
+    or its open files; a broken pool (a worker died) is replaced on the next submit. Each
+    worker ends itself when this process is gone (killed without clean-up:
+    :func:`runner.worker.init_worker`).
     """
 
     def __init__(self, jobs: int, registry_spec: str, sys_path: list[str]):
@@ -47,7 +50,7 @@ class LocalExecutor:
             ctx.set_forkserver_preload(["__main__", "runner.worker", self.registry_spec.partition(":")[0]])
             self._pool = cf.ProcessPoolExecutor(
                 max_workers=self.jobs, mp_context=ctx,
-                initializer=init_worker, initargs=(self.registry_spec, self.sys_path))
+                initializer=init_worker, initargs=(self.registry_spec, self.sys_path, os.getpid()))
         return self._pool
 
     def submit(self, batch: list[dict]) -> cf.Future:

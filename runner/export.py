@@ -17,7 +17,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from runner.codec import ArtifactError, atomic_write_bytes, canonical_json_bytes, decode, file_digest
+from runner.codec import ArtifactError, atomic_write_bytes, bytes_digest, canonical_json_bytes, decode, file_digest
 from runner.plan import RESOLVED_OK, Plan, Step
 from runner.spec import ExportSpec
 from runner.store import Store
@@ -32,6 +32,7 @@ class ExportResult:
     unchanged: int = 0
     corrupt: list[Step] | None = None
     errors: list[str] | None = None
+    removed: int = 0  # stale files of this run's sequences taken out
 
 
 def _place(src: Path, dest: Path) -> None:
@@ -92,7 +93,9 @@ def read_index(out_dir: Path) -> dict:
 
 
 def _targets(plan: Plan, spec: ExportSpec):
-    """(relative path, step, artifact entry) for every resolved artifact of an export."""
+    """(relative path, step, artifact entry, owner) for every resolved artifact of an export;
+    ``owner``: the sequence the file belongs to (a group result's member; None for a
+    run-wide one)."""
     for step in plan.steps:
         if step.node != spec.node or step.status not in RESOLVED_OK or not step.outputs:
             continue
@@ -103,12 +106,17 @@ def _targets(plan: Plan, spec: ExportSpec):
             r = plan.frames.get(step.seq, range(len(value)))
             for f in r:
                 if f < len(value) and value[f] is not None:
-                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f]
+                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f], step.seq
         elif step.group is not None and "sequence" in spec.fields:  # a group result, once per member
             for member in plan.members_of(step.node, step.group):
-                yield spec.pattern.format(sequence=member, group=step.group), step, value
+                yield spec.pattern.format(sequence=member, group=step.group), step, value, member
         else:
-            yield spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value
+            yield spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value, step.seq
+
+
+def _write_index(out_dir: Path, store: Store, files: dict, complete: bool) -> None:
+    index = {"cache": str(store.root.resolve()), "complete": complete, "files": dict(sorted(files.items()))}
+    atomic_write_bytes(out_dir / INDEX, json.dumps(index, indent=1, sort_keys=True).encode())
 
 
 def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
@@ -116,36 +124,53 @@ def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
 
     An artifact whose digest fails is deleted from the cache and its step returned in
     ``corrupt`` (the caller recomputes it and exports again).
+
+    - A file already in place from an earlier export of the same artifact is kept when its
+      own content digest (recorded in the index) still holds, else written again: a file
+      changed on disk is never passed over because its size and time look right.
+    - The index says ``"complete": false`` from before the first file is replaced until
+      the last is in place, so a folder left by an interrupted export reads as one.
+    - Files an earlier run exported for a sequence of this run that this run does not
+      export (frames beyond a shorter ``--frames`` slice, the results of a step that
+      failed this time) are removed, so a sequence's folder holds one run's results; a
+      file changed since the runner wrote it is left in place, out of the index. Other
+      sequences' files (earlier runs into the same folder) stay.
     """
     out_dir = Path(out_dir)
     if out_dir.exists():
         sweep_temps(out_dir)
     old = read_index(out_dir)["files"]
+    if old:
+        _write_index(out_dir, store, old, complete=False)
     files: dict[str, dict] = {}
     res = ExportResult(corrupt=[], errors=[])
     for spec in plan.pipeline.exports:
-        for rel, step, art in _targets(plan, spec):
+        for rel, step, art, owner in _targets(plan, spec):
             dest = out_dir / rel
             kind = plan.stage_of(step.node, step.seq).outputs[spec.port].kind
             entry = {"digest": art["d"], "ext": art["x"], "key": step.key, "node": step.node, "port": spec.port,
-                     "sequence": step.seq, "frame": step.frame, "group": step.group}
+                     "sequence": step.seq, "frame": step.frame, "group": step.group, "owner": owner}
             prev = old.get(rel)
-            if prev and prev.get("digest") == art["d"] and dest.exists():
-                st = dest.stat()
-                if [st.st_size, st.st_mtime_ns] == prev.get("stat"):
-                    entry["stat"] = prev["stat"]
-                    files[rel] = entry
-                    res.unchanged += 1
-                    continue
+            if prev and prev.get("digest") == art["d"] and prev.get("file") and dest.is_file():
+                with contextlib.suppress(ArtifactError):
+                    if file_digest(dest) == prev["file"]:
+                        st = dest.stat()
+                        entry.update(stat=[st.st_size, st.st_mtime_ns], file=prev["file"])
+                        files[rel] = entry
+                        res.unchanged += 1
+                        continue
             src = store.object_path(art["d"], art["x"])
             try:
                 if file_digest(src) != art["d"]:
                     raise ArtifactError(f"{src}: digest mismatch")
                 if kind == "json" and dest.suffix == ".json":
                     value = decode(Output("json"), src, art["d"])
-                    atomic_write_bytes(dest, canonical_json_bytes(value, indent=2) + b"\n")
+                    data = canonical_json_bytes(value, indent=2) + b"\n"
+                    atomic_write_bytes(dest, data)
+                    entry["file"] = bytes_digest(data)
                 else:
                     _place(src, dest)
+                    entry["file"] = art["d"]
             except ArtifactError:
                 with contextlib.suppress(OSError):
                     src.unlink()
@@ -158,8 +183,20 @@ def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
             entry["stat"] = [st.st_size, st.st_mtime_ns]
             files[rel] = entry
             res.written += 1
-    merged = {k: v for k, v in old.items() if k not in files and (out_dir / k).exists()}
+    ours = {s.name for s in plan.sequences}
+    merged = {}
+    for rel, e in old.items():
+        path = out_dir / rel
+        if rel in files or not path.exists():
+            continue
+        if e.get("owner", e.get("sequence")) not in ours:
+            merged[rel] = e  # another sequence's, from an earlier run into this folder
+            continue
+        with contextlib.suppress(OSError):
+            st = path.stat()
+            if [st.st_size, st.st_mtime_ns] == e.get("stat"):  # as the runner left it: a stale result
+                path.unlink()
+                res.removed += 1
     merged.update(files)
-    index = {"cache": str(store.root.resolve()), "files": dict(sorted(merged.items()))}
-    atomic_write_bytes(out_dir / INDEX, json.dumps(index, indent=1, sort_keys=True).encode())
+    _write_index(out_dir, store, merged, complete=True)
     return res

@@ -167,16 +167,21 @@ class Registry:
     """The stages a project offers. pipeline.yaml can name only these.
 
     ``finalizers`` are called after a run with the run summary and the output folder
-    (e.g. to write an HTML report over everything exported).
+    (e.g. to write an HTML report over everything exported). ``finalizer_outputs``: the
+    files they write, relative to the output folder; the runner removes them, with
+    ``run.json``, before an export replaces anything, so that a folder left by an
+    interrupted export holds no summary or report of an earlier run beside the mix.
     """
 
     stages: Mapping[str, StageDef]
     finalizers: tuple[Callable[..., None], ...] = field(default=())
+    finalizer_outputs: tuple[str, ...] = field(default=())
 
     @classmethod
-    def of(cls, *stages: StageDef, finalizers: tuple[Callable[..., None], ...] = ()) -> "Registry":
+    def of(cls, *stages: StageDef, finalizers: tuple[Callable[..., None], ...] = (),
+           finalizer_outputs: tuple[str, ...] = ()) -> "Registry":
         names = [s.name for s in stages]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ValueError(f"stage names registered twice: {dup}")
-        return cls(stages={s.name: s for s in stages}, finalizers=finalizers)
+        return cls(stages={s.name: s for s in stages}, finalizers=finalizers, finalizer_outputs=finalizer_outputs)

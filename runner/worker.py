@@ -68,9 +68,31 @@ def load_registry(spec: str, sys_path: list[str]) -> Registry:
     return reg
 
 
-def init_worker(spec: str, sys_path: list[str]) -> None:
-    """Process-pool initializer: import the registry once per worker."""
+def init_worker(spec: str, sys_path: list[str], runner_pid: int | None = None, poll_s: float = 1.0) -> None:
+    """Process-pool initializer: import the registry once per worker.
+
+    ``runner_pid``: the process that owns the pool. A watchdog thread ends this worker
+    (``os._exit``) within ``poll_s`` seconds of that process's end: a runner killed with
+    SIGKILL (or by the kernel's OOM killer) runs no clean-up, and its workers, children of
+    the fork server rather than of the runner, would otherwise wait on their task queue for
+    ever, holding their memory. Nothing is lost by ending them: a step that has not
+    finished leaves no record in the cache.
+    """
     load_registry(spec, sys_path)
+    if runner_pid is not None:
+        threading.Thread(target=_exit_when_gone, args=(runner_pid, poll_s), daemon=True,
+                         name="runner-watchdog").start()
+
+
+def _exit_when_gone(pid: int, poll_s: float) -> None:
+    while True:
+        time.sleep(poll_s)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except PermissionError:  # alive (another user's process: cannot be ours, but not gone)
+            pass
 
 
 class DecodedCache:

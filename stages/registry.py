@@ -33,4 +33,5 @@ REGISTRY = Registry.of(
     foxglove.STAGE,
     render.STAGE,
     finalizers=(report.write_report,),
+    finalizer_outputs=(report.REPORT_NAME,),
 )

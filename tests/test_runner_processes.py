@@ -114,6 +114,35 @@ def test_sigterm_to_the_runner_alone_stops_its_workers(tmp_path):
     assert done.returncode == 0, done.stderr
 
 
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
+def test_sigkill_to_the_runner_alone_ends_its_workers(tmp_path):
+    """SIGKILL to the runner process only (the OOM killer's way: no clean-up runs): its
+    workers, children of the fork server, see it gone and end within seconds instead of
+    waiting on their queue for ever; the next run finishes from the cache."""
+    pipe = _pipeline(tmp_path, sleep_s=0.5)
+    proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    steps = tmp_path / "cache" / "steps"
+    deadline = time.monotonic() + 60
+    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    workers = _descendants(proc.pid)
+    assert workers, "the run has no worker processes to check"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p in workers if _alive(p)]
+    for p in left:  # do not leave them to the machine
+        os.kill(p, signal.SIGKILL)
+    assert not left, "worker processes ran on after the runner was killed"
+    done = cli(tmp_path, pipe, "out", "cache")
+    assert done.returncode == 0, done.stderr
+
+
 def test_sigkill_at_random_points_then_rerun_is_byte_identical(tmp_path):
     pipe = _pipeline(tmp_path, sleep_s=0.02, pad_bytes=1_000_000)
     ref = cli(tmp_path, pipe, "ref_out", "ref_cache")

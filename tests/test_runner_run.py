@@ -337,3 +337,91 @@ def test_a_chain_reading_its_own_next_result_runs_backward_in_time(tmp_path):
     code, sliced = run(tmp_path, text, "--frames", "0:2", out="o2")
     assert code == 0
     assert json.loads((tmp_path / "o2" / "alpha" / "ends.json").read_text())["counts"] == [1, 0]
+
+
+def _index(out: Path) -> dict:
+    return json.loads((out / ".runner" / "exports.json").read_text())
+
+
+def test_a_shorter_slice_removes_the_longer_runs_frames_of_its_sequences_only(tmp_path):
+    """--frames 0:2 into the folder of a full run: alpha's frames 2 and 3 (another
+    trajectory's results) go, from the folder and the index; a file another run exported for
+    a sequence not in this one stays, and so does a stale file someone changed since."""
+    code, _ = run(tmp_path)
+    assert code == 0
+    out = tmp_path / "o"
+    assert (out / "alpha" / "mesh" / "000003.ply").exists()
+    # another run's sequence, exported into this folder before (as the runner indexes it)
+    index = _index(out)
+    other = out / "zeta" / "total.json"
+    other.parent.mkdir()
+    other.write_text("{}")
+    st = other.stat()
+    index["files"]["zeta/total.json"] = {**index["files"]["alpha/total.json"], "sequence": "zeta", "owner": "zeta",
+                                         "stat": [st.st_size, st.st_mtime_ns]}
+    (out / ".runner" / "exports.json").write_text(json.dumps(index))
+    edited = out / "gamma" / "mesh" / "000004.ply"  # a user's change to a file the next run drops
+    edited.write_bytes(edited.read_bytes() + b"\n")
+    code, _ = run(tmp_path, PIPELINE, "--frames", "0:2")
+    assert code == 0
+    files = _index(out)["files"]
+    for seq in ("alpha", "beta"):
+        assert sorted(p.name for p in (out / seq / "mesh").iterdir()) == ["000000.ply", "000001.ply"]
+        assert not [r for r in files if r.startswith(f"{seq}/mesh/") and r[-10:] not in ("000000.ply", "000001.ply")]
+    assert sorted(p.name for p in (out / "gamma" / "mesh").iterdir()) == ["000000.ply", "000001.ply", "000004.ply"]
+    assert edited.exists() and "gamma/mesh/000004.ply" not in files
+    assert other.exists() and "zeta/total.json" in files
+    assert _index(out)["complete"] is True
+
+
+def test_an_interrupted_export_leaves_no_summary_or_report_of_the_earlier_run(tmp_path, monkeypatch):
+    """Interrupted after replacing some files of an earlier run's folder: no run.json and no
+    finalizer output (they described the earlier run), and the index says incomplete; the
+    next run completes the folder."""
+    import runner.export as export
+
+    fin = "tests.toy_stages:REGISTRY_FIN"
+    code, _ = run(tmp_path, reg=fin)
+    assert code == 0 and (tmp_path / "o" / "finalized.json").exists()
+    placed = export._place
+    calls = {"n": 0}
+
+    def interrupted(src, dest):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        placed(src, dest)
+
+    monkeypatch.setattr(export, "_place", interrupted)
+    changed = edit(double={"scale": 3.0})
+    path = tmp_path / "pipeline.yaml"
+    path.write_text(changed)
+    code = main(["run", str(path), "--registry", fin, "--cache", str(tmp_path / "c"), "--jobs", "2",
+                 "--out", str(tmp_path / "o")])
+    out = tmp_path / "o"
+    assert code == 130 and calls["n"] == 3
+    assert not (out / "run.json").exists() and not (out / "finalized.json").exists()
+    assert _index(out)["complete"] is False
+    monkeypatch.setattr(export, "_place", placed)
+    code, summary = run(tmp_path, changed, reg=fin)
+    assert code == 0 and _index(out)["complete"] is True and (out / "finalized.json").exists()
+    assert statuses(summary) == {"cached": 46}
+
+
+def test_an_export_changed_on_disk_is_written_again_even_with_its_size_and_time(tmp_path):
+    """A byte flipped in exported files, their size and modification time kept (silent disk
+    corruption): the next run into the folder does not pass them over as unchanged. The
+    mesh is a hard link to its cache object, so that object is recomputed too."""
+    code, _ = run(tmp_path)
+    out = tmp_path / "o"
+    reference = tree_bytes(out)
+    for rel in ("alpha/mesh/000001.ply", "report.json"):
+        p = out / rel
+        st = p.stat()
+        data = bytearray(p.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        p.write_bytes(bytes(data))
+        os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+    code, again = run(tmp_path)
+    assert code == 0
+    assert tree_bytes(out) == reference

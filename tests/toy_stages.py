@@ -210,7 +210,7 @@ def broken_finalizer(summary: dict, out_dir: Path) -> None:
     raise OSError("toy finalizer failure")
 
 
-REGISTRY_FIN = Registry.of(*STAGES, finalizers=(write_counts,))
+REGISTRY_FIN = Registry.of(*STAGES, finalizers=(write_counts,), finalizer_outputs=("finalized.json",))
 REGISTRY_BADFIN = Registry.of(*STAGES, finalizers=(broken_finalizer, write_counts))
 
 PIPELINE = """\

@@ -303,6 +303,7 @@ def passes_html(export: Mapping[str, Any]) -> str:
     return f"<p>{html.escape(text + after)}</p>"
 
 
+REPORT_NAME = "report.html"  # in the output folder
 SPREAD_WARN_M = 0.04  # passes farther apart than this (RMS over the body's vertices) are listed
 
 
@@ -482,7 +483,7 @@ def write_report(summary: dict, out_dir: Path) -> Path:
     out_dir = Path(out_dir)
     names = list(dict.fromkeys(list(summary.get("sequences") or []) + list(summary.get("failed_sequences") or [])))
     exports = {n: load_export(out_dir / n) for n in names}
-    path = out_dir / "report.html"
+    path = out_dir / REPORT_NAME
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, render_html(summary, exports).encode("utf-8"))
     return path
