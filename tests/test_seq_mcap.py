@@ -136,7 +136,7 @@ def test_a_damaged_chunk_is_refused_not_read(tmp_path):
     assert at > 0
     data[at + 10:at + 20] = bytes(b ^ 0xFF for b in data[at + 10:at + 20])
     path.write_bytes(bytes(data))
-    with pytest.raises(SequenceError, match=r"bad\.mcap: not a readable MCAP recording \(CRCValidationError"):
+    with pytest.raises(SequenceError, match=r"bad\.mcap: damaged: its contents do not match their CRC"):
         read_mcap(path)
 
 

@@ -24,6 +24,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
+from mcap.stream_reader import CRCValidationError
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.writer import Writer as ProtobufWriter
@@ -201,6 +202,8 @@ def read_mcap(path: str | os.PathLike, topic: str = "", camera_topic: str = "") 
                     infos.setdefault(channel.topic, []).append((name, decoded))
         except SequenceError:
             raise
+        except CRCValidationError as e:
+            raise SequenceError(path, f"damaged: its contents do not match their CRC ({e})") from None
         except Exception as e:  # the mcap readers raise many types for a damaged file
             raise SequenceError(path, f"not a readable MCAP recording ({type(e).__name__}: {e})") from None
     depth_topics = {t: m for t, m in images.items() if encodings[t] in DEPTH_ENCODINGS}
