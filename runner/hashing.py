@@ -6,7 +6,8 @@ in this module that changes a key must be deliberate.
 
 Canonical values are type-tagged (STYLE.md B2): ``1``, ``1.0``, ``"1"`` and ``True``
 all differ; arrays are tagged by dtype, shape and bytes; a ``Path`` is tagged by the
-digest of its content (a file or a folder tree), not by its name.
+digest of its content (a file or a folder tree, :func:`tree_digest`), not by its name (an
+``--input``'s source step adds its base name: runner.keys).
 """
 
 from __future__ import annotations
@@ -37,11 +38,20 @@ def blake(data: bytes) -> str:
 
 
 def tree_digest(path: Path) -> str:
-    """Digest of a file or of a folder tree: relative names and file contents.
+    """Digest of a file or of a folder tree: every folder's and file's relative name, and
+    the files' contents.
+
+    What a reader of the tree can see enters the digest: folders (an empty one too: a
+    reader that finds ``depth/`` empty and one that finds no ``depth/`` behave differently),
+    and symbolic links followed, to files and to folders (a link's target is read through
+    it; a link that loops back to a folder above it is listed, not followed). Hidden
+    entries (names starting with ".": ``.DS_Store``, ``._*`` resource forks, editors'
+    swap files) are left out, so readers must skip them too. A link to nothing is listed
+    as such.
 
     Parameters
     ----------
-    path : Path to a file or folder. Hidden entries (names starting with ".") are ignored.
+    path : Path to a file or folder.
 
     Returns
     -------
@@ -53,11 +63,20 @@ def tree_digest(path: Path) -> str:
     if not path.is_dir():
         raise FileNotFoundError(f"no such file or folder: {path}")
     lines = []
-    for root, dirs, files in os.walk(path):
+    for root, dirs, files in os.walk(path, followlinks=True):
+        here = Path(root)
+        rel = here.relative_to(path)
+        above = {os.path.realpath(path / Path(*rel.parts[:i])) for i in range(len(rel.parts))}
+        if os.path.realpath(here) in above:  # a link back up the tree: named, not walked again
+            lines.append(f"{rel.as_posix()}/\tloop")
+            dirs[:] = []
+            continue
+        lines.append(f"{rel.as_posix()}/\tdir")
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         for name in sorted(f for f in files if not f.startswith(".")):
-            full = Path(root) / name
-            lines.append(f"{full.relative_to(path).as_posix()}\t{file_digest(full)}")
+            full = here / name
+            what = file_digest(full) if full.is_file() else ("dangling link" if full.is_symlink() else "special")
+            lines.append(f"{full.relative_to(path).as_posix()}\t{what}")
     return blake(("tree|" + "\n".join(lines)).encode())
 
 

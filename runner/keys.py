@@ -75,7 +75,9 @@ class StepKeys:
             return {k: self._digest(s) for k, s in sel[1].items()}
         if sel[1] not in self._trees:  # "path": an --input folder, hashed by content
             self._trees[sel[1]] = tree_digest(Path(sel[1]))
-        return ["path", self._trees[sel[1]]]
+        # and by its base name, which the reader makes the sequence's name (two copies of
+        # one folder are two sequences)
+        return ["path", Path(sel[1]).name, self._trees[sel[1]]]
 
     def _ref(self, sel: tuple) -> Any:
         """A selector -> the payload's reference (artifact kind, extension, digest)."""

@@ -62,6 +62,32 @@ def test_tree_digest_sees_content_and_names(tmp_path):
         tree_digest(tmp_path / "nope")
 
 
+def test_tree_digest_sees_what_a_reader_sees_folders_and_links(tmp_path):
+    """An empty folder differs from none; a folder or file reached through a symbolic link is
+    read through it (a change behind the link changes the digest); a link back up the tree
+    ends the walk; a dangling link is named."""
+    d = tmp_path / "seq"
+    d.mkdir()
+    (d / "sequence.json").write_text("{}")
+    none = tree_digest(d)
+    (d / "depth").mkdir()
+    empty = tree_digest(d)
+    assert empty != none
+    (d / "depth").rmdir()
+    elsewhere = tmp_path / "frames"
+    elsewhere.mkdir()
+    (elsewhere / "000000.png").write_bytes(b"a")
+    (d / "depth").symlink_to(elsewhere, target_is_directory=True)
+    linked = tree_digest(d)
+    assert linked not in (none, empty)
+    (elsewhere / "000000.png").write_bytes(b"b")
+    assert tree_digest(d) != linked
+    (d / "gt.ply").symlink_to(tmp_path / "gone.ply")  # dangling
+    dangling = tree_digest(d)
+    (d / "loop").symlink_to(d, target_is_directory=True)
+    assert tree_digest(d) not in (dangling,)  # and it ends
+
+
 def test_code_closure_follows_project_imports_only(tmp_path, monkeypatch):
     pkg = tmp_path / "cpkg"
     pkg.mkdir()

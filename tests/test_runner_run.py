@@ -425,3 +425,14 @@ def test_an_export_changed_on_disk_is_written_again_even_with_its_size_and_time(
     code, again = run(tmp_path)
     assert code == 0
     assert tree_bytes(out) == reference
+
+
+def test_copies_of_one_input_folder_are_two_sequences(tmp_path):
+    """The same content under two folder names: two source steps computed, each keyed by its
+    folder's name too (the reader names the sequence by it), not one taken from the other's
+    cache entry."""
+    seqs = [write_toy_sequence(tmp_path / "in" / n, 3, "ann", 1) for n in ("walk", "walk_copy")]
+    code, summary = run(tmp_path, PIPELINE, "--input", str(seqs[0]), "--input", str(seqs[1]))
+    assert code == 0
+    src = {s["sequence"]: (s["status"], s["key"]) for s in summary["steps"] if s["stage"] == "source"}
+    assert src["walk"][0] == src["walk_copy"][0] == "done" and src["walk"][1] != src["walk_copy"][1]
