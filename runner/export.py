@@ -104,9 +104,10 @@ def _targets(plan: Plan, spec: ExportSpec):
             continue
         if isinstance(value, list):  # a fanout: one file per frame of the slice
             r = plan.frames.get(step.seq, range(len(value)))
+            at = plan.fanout_start(step.node, step.seq) if step.seq in plan.frames else 0
             for f in r:
-                if f < len(value) and value[f] is not None:
-                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f], step.seq
+                if 0 <= f - at < len(value) and value[f - at] is not None:
+                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f - at], step.seq
         elif step.group is not None and "sequence" in spec.fields:  # a group result, once per member
             for member in plan.members_of(step.node, step.group):
                 yield spec.pattern.format(sequence=member, group=step.group), step, value, member

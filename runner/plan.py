@@ -198,14 +198,20 @@ class Plan:
         if pn.scope == "sequence":
             sid = self._sid(prod, seq, None, None)
             if self.stage_of(prod, seq).outputs[port].fanout:
+                r, at = self.frames[seq], self.fanout_start(prod, seq)
                 if frame is not None:
-                    return ("elem", sid, port, frame)
-                r = self.frames[seq]
-                return ("slice", sid, port, r.start, r.stop)
+                    return ("elem", sid, port, frame - at)
+                return ("slice", sid, port, r.start - at, r.stop - at)
             return ("one", sid, port)
         if frame is not None:
             return ("one", self._sid(prod, seq, frame, None), port)
         return ("list", [("one", self._sid(prod, seq, f, None), port) for f in self.frames[seq]])
+
+    def fanout_start(self, node: str, seq: str) -> int:
+        """The frame number of element 0 of a sequence node's fanout outputs: 0 for the
+        source (it reads the whole input), the slice's first frame for any other sequence
+        stage (it sees the slice only, so what it makes per frame is the slice's)."""
+        return 0 if node == SOURCE else self.frames[seq].start
 
     def segment_frames(self, node: str) -> int:
         """The length of a chain node's segments (``StageDef.segment`` of its params; 0: one

@@ -10,6 +10,8 @@ import pytest
 import yaml
 
 from runner.cli import main
+from runner.codec import decode
+from runner.types import Output
 from tests.toy_stages import PIPELINE, write_toy_sequence
 
 REG = "tests.toy_stages:REGISTRY"
@@ -436,3 +438,24 @@ def test_copies_of_one_input_folder_are_two_sequences(tmp_path):
     assert code == 0
     src = {s["sequence"]: (s["status"], s["key"]) for s in summary["steps"] if s["stage"] == "source"}
     assert src["walk"][0] == src["walk_copy"][0] == "done" and src["walk"][1] != src["walk_copy"][1]
+
+
+def test_a_sequence_stages_fanout_of_a_slice_is_the_slices_frames(tmp_path):
+    """--frames 2:4: a sequence stage's fanout output made from the slice (two elements) is
+    frames 2 and 3; a frame stage of frame 3 gets frame 3's element, and the export names
+    each file by its own frame."""
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["centred"] = {"inputs": {"xs": "double.x"}}
+    doc["stages"]["y_sum"] = {"inputs": {"y": "centred.y", "x": "double.x"}}
+    doc["exports"]["{sequence}/y/{frame:06d}.mcap"] = "centred.y"
+    doc["exports"]["{sequence}/check/{frame:06d}.json"] = "y_sum.check"
+    code, _ = run(tmp_path, yaml.safe_dump(doc), "--frames", "2:4")
+    assert code == 0
+    out = tmp_path / "o" / "gamma"
+    assert sorted(p.name for p in (out / "y").iterdir()) == ["000002.mcap", "000003.mcap"]
+    for f in (2, 3):
+        check = json.loads((out / "check" / f"{f:06d}.json").read_text())
+        assert check["y_sum"] == check["x_sum"]
+        x = decode(Output("arrays"), out / "x" / f"{f:06d}.mcap")
+        y = decode(Output("arrays"), out / "y" / f"{f:06d}.mcap")
+        assert float(y["sum"]) == float(x["x"].sum())

@@ -166,6 +166,19 @@ def segment_of(params: SegmentParams) -> int:
     return params.segment
 
 
+def centred(params: ShapeParams, *, xs: list) -> dict:
+    """A sequence stage with a fanout output made from its slice (as a smoother makes one):
+    each frame's x minus the slice's mean, one element per frame of the slice; carries its
+    input's sum so that a consumer can tell which frame it got."""
+    mean = float(np.mean([x["x"].mean() for x in xs]))
+    return {"y": [{"y": x["x"] - mean, "sum": np.asarray(float(x["x"].sum()))} for x in xs]}
+
+
+def y_sum(params: ShapeParams, *, y: dict, x: dict) -> dict:
+    """A frame stage reading a sequence fanout's element: its frame's sum and this frame's."""
+    return {"check": {"y_sum": float(y["sum"]), "x_sum": float(x["x"].sum())}}
+
+
 def const(params: ShapeParams) -> dict:
     return {"table": {"a": np.arange(5, dtype=np.int32)}}
 
@@ -191,6 +204,10 @@ STAGES = (
              outputs={"mesh": Output("mesh")}),
     StageDef(name="head_sum", fn=head_sum, scope="frame", inputs=("xs", "depths"), params=ShapeParams,
              outputs={"sums": Output("json")}),
+    StageDef(name="centred", fn=centred, scope="sequence", inputs=("xs",), params=ShapeParams,
+             outputs={"y": Output("arrays", fanout=True)}),
+    StageDef(name="y_sum", fn=y_sum, scope="frame", inputs=("y", "x"), params=ShapeParams,
+             outputs={"check": Output("json")}),
     StageDef(name="const", fn=const, scope="global", inputs=(), params=ShapeParams,
              outputs={"table": Output("npz")}),
     StageDef(name="accum_seg", fn=accum_seg, scope="chain", inputs=("x", "prev"), params=SegmentParams,
