@@ -91,9 +91,11 @@ stages:
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames
     group_by: source.meta.subject
+    members: succeeded   # a sequence of the subject that fails is left out (a warning), not the subject's mesh
     inputs: {state: smooth.state, meta: source.meta}
   fusion:
     group_by: source.meta.subject
+    members: succeeded
     inputs:
       cloud: triangulate.mesh
       state: smooth.state

@@ -18,13 +18,17 @@ already skipped.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 from runner.spec import CONTEXT_KEYWORDS, SOURCE, NodeSpec, Pipeline, SequenceSpec
 from runner.types import Registry, StageDef
+
+log = logging.getLogger("runner")
 
 PENDING, WAITING, READY, RUNNING, DONE, CACHED, FAILED, SKIPPED, WOULD_RUN = (
     "pending", "waiting", "ready", "running", "done", "cached", "failed", "skipped", "would-run")
@@ -40,7 +44,7 @@ class Step:
     """One unit of work as the scheduler holds it (no artifacts, only references)."""
 
     __slots__ = ("id", "node", "seq", "frame", "group", "inputs", "deps", "dependents", "waiting",
-                 "status", "key", "outputs", "error", "seconds", "reason", "attempts", "warnings")
+                 "status", "key", "outputs", "error", "seconds", "reason", "attempts", "warnings", "dropped")
 
     def __init__(self, sid: int, node: str, seq: str | None, frame: int | None, group: str | None):
         self.id, self.node, self.seq, self.frame, self.group = sid, node, seq, frame, group
@@ -56,6 +60,7 @@ class Step:
         self.reason: str | None = None
         self.attempts = 0
         self.warnings: list[str] = []  # what the stage logged as warnings when it ran
+        self.dropped: dict[str, str] = {}  # member -> why it was left out of this gathering step
 
     def partition_name(self) -> str:
         """File-safe partition id (for ``last/``)."""
@@ -175,6 +180,12 @@ class Plan:
                     bad.append(dep)
                 elif dep.status not in RESOLVED_OK:
                     waiting += 1
+            for b in [b for b in bad if b.status != WOULD_RUN]:
+                if b.id in step.deps:  # (dropping a member drops all of its deps at once)
+                    self.drop_member(step, b)
+            bad = [b for b in bad if b.id in step.deps]
+            if step.dropped:
+                waiting = sum(1 for d in step.deps if self.steps[d].status not in RESOLVED_OK)
             if missing is not None or bad:
                 step.status = SKIPPED if missing is not None or any(b.status != WOULD_RUN for b in bad) else WOULD_RUN
                 step.reason = missing or f"needs {bad[0].label()} ({bad[0].status})"
@@ -182,6 +193,36 @@ class Plan:
                 step.waiting = waiting
                 step.status = WAITING if waiting else READY
         return steps
+
+    def drop_member(self, step: Step, bad: Step) -> bool:
+        """Leave ``bad``'s sequence out of a gathering step whose node takes the members that
+        succeeded (``members: succeeded``): its element is taken out of every port that
+        gathers from sequence, frame or chain producers, and the step no longer depends on
+        what it read there. True when that was done and a member is left; False when the
+        node takes all members, ``bad`` is not one of its members, or none would be left
+        (the step is then skipped as any other). The caller updates ``waiting``."""
+        spec, member = self.nodes[step.node], bad.seq
+        if spec.members != "succeeded" or member is None or bad.id not in step.deps:
+            return False
+        gathered = [port for port, sel in step.inputs.items() if sel[0] == "dict"
+                    and self.nodes[spec.inputs[port].node].scope in ("sequence", "frame", "chain")]
+        if not any(member in step.inputs[p][1] for p in gathered):
+            return False
+        left = {m for p in gathered for m in step.inputs[p][1] if m != member}
+        if not left:
+            return False
+        for p in gathered:
+            step.inputs[p] = ("dict", {m: sel for m, sel in step.inputs[p][1].items() if m != member})
+        deps: set[int] = set()
+        for sel in step.inputs.values():
+            _deps_of(sel, deps)
+        for d in step.deps - deps:
+            with contextlib.suppress(ValueError):
+                self.steps[d].dependents.remove(step.id)
+        step.deps = deps
+        step.dropped[member] = f"{member} left out of {step.label()}: it needs {bad.label()} ({bad.status})"
+        log.warning("%s", step.dropped[member])
+        return True
 
     def _sid(self, node: str, seq: str | None, frame: int | None, group: str | None) -> int:
         sid = self.index.get((node, seq, frame, group))
@@ -270,8 +311,13 @@ class Plan:
         return out
 
     def members_of(self, node: str, group: str) -> list[str]:
-        """The sequences of ``group`` for a group-scope node, sorted by name."""
-        return self._members(self.nodes[node], group)
+        """The sequences of ``group`` for a group-scope node, sorted by name, less those any
+        step of the group left out (:meth:`drop_member`): a group result made without a
+        member is not that member's."""
+        spec = self.nodes[node]
+        dropped = {m for s in self.steps if s.group == group and s.dropped
+                   and self.nodes[s.node].group_by == spec.group_by for m in s.dropped}
+        return [m for m in self._members(spec, group) if m not in dropped]
 
     def _members(self, spec: NodeSpec, group: str | None) -> list[str]:
         if spec.scope == "global":

@@ -131,6 +131,8 @@ def summary_text(counts: dict[str, int], plan: Plan, extra_errors: list[str]) ->
     for s in plan.steps:
         if s.status == FAILED:
             lines.append(f"  FAILED {s.label()}: {s.error}")
+    for s in plan.steps:  # a gathering step that went on without a member (members: succeeded)
+        lines.extend(f"  PARTIAL {why}" for why in s.dropped.values())
     lines.extend(f"  ERROR {e}" for e in extra_errors)
     return "\n".join(lines)
 

@@ -101,17 +101,26 @@ class Scheduler:
             self._maybe_late()
 
     def _propagate_bad(self, step: Step) -> None:
-        stack = list(step.dependents)
+        stack = [(d, step) for d in step.dependents]
         mark = WOULD_RUN if step.status == WOULD_RUN else SKIPPED
         sources = []
         while stack:
-            ds = self.plan.steps[stack.pop()]
+            sid, parent = stack.pop()
+            ds = self.plan.steps[sid]
+            if ds.status in (WAITING, READY) and mark == SKIPPED and self.plan.drop_member(ds, parent):
+                # a gathering step that takes the members that succeeded goes on without this one
+                ds.waiting = sum(1 for d in ds.deps if self.plan.steps[d].status not in RESOLVED_OK)
+                if ds.status == WAITING and ds.waiting == 0:
+                    ds.status = READY
+                    self.ready.append(ds.id)
+                self.on_change(ds)
+                continue
             if ds.status in (WAITING, READY):
                 ds.status = mark
                 ds.reason = (f"upstream {step.node} will run" if mark == WOULD_RUN
                              else f"needs {step.label()} ({step.status})")
                 self.on_change(ds)
-                stack.extend(ds.dependents)
+                stack.extend((d, ds) for d in ds.dependents)
                 if ds.node == SOURCE:
                     sources.append(ds.seq)
         for seq in sources:
@@ -312,7 +321,8 @@ def summary_steps(plan: Plan) -> list[dict]:
                                               s.group or ""))
     return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
              "seconds": s.seconds, "error": s.error or (s.reason if s.status == SKIPPED else None),
-             "key": s.key, **({"warnings": s.warnings} if s.warnings else {})} for s in steps]
+             "key": s.key, **({"warnings": [*s.dropped.values(), *s.warnings]} if s.warnings or s.dropped else {})}
+            for s in steps]
 
 
 def counts(plan: Plan) -> dict[str, int]:

@@ -22,7 +22,8 @@ from runner.spec_model import (CONTEXT_KEYWORDS, SOURCE, ExportSpec, GroupBy, No
 from runner.types import Registry, StageDef
 
 _TOP_KEYS = {"stages", "source", "sequences", "exports"}
-_STAGE_KEYS = {"stage", "inputs", "params", "params_from", "group_by"}
+_STAGE_KEYS = {"stage", "inputs", "params", "params_from", "group_by", "members"}
+MEMBERS = ("all", "succeeded")
 _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
 _SEQ_KEYS = {"name", "generator", "params", "inputs"}
 _WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|(@next)|@head:([1-9]\d*))?$")
@@ -367,8 +368,15 @@ def load_pipeline(path: Path, registry: Registry, inputs: list[Path] | None = No
         if (sd.scope == "group") != (group_by is not None):
             problems.append(f"{where}: group_by is required for a group-scope stage and only allowed there "
                             f"(stage {sd.name!r} has scope {sd.scope!r})")
+        members = entry.get("members", "all")
+        if members not in MEMBERS:
+            problems.append(f"{where}.members: expected one of {list(MEMBERS)}, got {members!r}")
+        elif members != "all" and sd.scope not in ("group", "global"):
+            problems.append(f"{where}.members: only a group or global stage gathers members "
+                            f"(stage {sd.name!r} has scope {sd.scope!r})")
         nodes[name] = NodeSpec(name, sd.name, sd.scope, _wires(entry.get("inputs"), sd.inputs, f"{where}.inputs", problems),
-                               _params(sd, entry.get("params"), f"{where}.params", base, problems), group_by)
+                               _params(sd, entry.get("params"), f"{where}.params", base, problems), group_by,
+                               members if members in MEMBERS else "all")
 
     for node in nodes.values():
         for port, w in node.inputs.items():

@@ -63,6 +63,9 @@ class NodeSpec:
     inputs: Mapping[str, Wire]
     params: Any
     group_by: GroupBy | None = None
+    # group and global nodes: "all" (a member's failure skips the step) or "succeeded" (the
+    # step runs over the members whose inputs resolved; runner.plan.Plan.drop_member)
+    members: str = "all"
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,12 @@
 """The project's own pipeline.yaml: valid against the registry, and wired as docs/tracking.md says."""
 
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -99,3 +101,28 @@ def test_the_project_pipeline_runs_end_to_end_with_three_passes_two_and_one(tmp_
     with np.load(tmp_path / "forward" / "demo_motion" / "params.npz", allow_pickle=False) as p:
         assert np.all(np.isnan(p["backward_weight"])) and int(p["passes"]) == 1
     assert "one pass, forward in time" in (tmp_path / "forward" / "report.html").read_text()
+
+
+def test_a_sequence_that_fails_late_leaves_its_subjects_consensus_mesh_to_the_others(tmp_path):
+    """Two sequences of one subject; one has no points at all in frame 0 and no markers.json,
+    so its tracking start fails after ingest. The subject's consensus mesh is made from the
+    other (retrieve and fusion take ``members: succeeded``), which gets every export; the
+    failed one none; the run exits 1 and says what was left out."""
+    seqs = tmp_path / "in"
+    subprocess.run([sys.executable, "-m", "stages.seq.synth", str(seqs / "good"), "--motion", "kick", "--frames", "2",
+                    "--subject", "ann"], cwd=PIPELINE.parent, check=True, capture_output=True, timeout=300)
+    shutil.copytree(seqs / "good", seqs / "empty_start")
+    first = seqs / "empty_start" / "depth" / "000000.png"
+    cv2.imwrite(str(first), np.zeros_like(cv2.imread(str(first), cv2.IMREAD_UNCHANGED)))
+    (seqs / "empty_start" / "markers.json").unlink()
+    res = subprocess.run([sys.executable, "-m", "runner", "run", str(PIPELINE), "--input", str(seqs / "good"),
+                          "--input", str(seqs / "empty_start"), "--out", str(tmp_path / "out"),
+                          "--cache", str(tmp_path / "cache"), "--jobs", "2"],
+                         cwd=PIPELINE.parent, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 1, res.stderr[-3000:]
+    assert re.search(r"FAILED track\[empty_start #0\]: .*needs at least 50 points, got 0", res.stderr), res.stderr[-3000:]
+    assert "PARTIAL empty_start left out of retrieve[group ann]" in res.stderr
+    good = tmp_path / "out" / "good"
+    for name in ("params.npz", "metrics.json", "track.mcap", "render.png", "cmesh.ply", "cmesh_posed/000001.ply"):
+        assert (good / name).is_file(), f"good/{name} not exported"
+    assert not (tmp_path / "out" / "empty_start" / "cmesh.ply").exists()

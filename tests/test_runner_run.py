@@ -459,3 +459,44 @@ def test_a_sequence_stages_fanout_of_a_slice_is_the_slices_frames(tmp_path):
         x = decode(Output("arrays"), out / "x" / f"{f:06d}.mcap")
         y = decode(Output("arrays"), out / "y" / f"{f:06d}.mcap")
         assert float(y["sum"]) == float(x["x"].sum())
+
+
+def test_a_gathering_step_can_go_on_without_a_member_that_failed(tmp_path, capsys):
+    """beta fails at frame 1. With ``members: succeeded`` its group's step and the global step
+    run over the members that succeeded, exactly as if beta were not in the run at all (same
+    key, same result), a warning names what was left out, and alpha's results that need the
+    group's are made; the run still exits 1. With the default (all members), they are
+    skipped."""
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["double"]["params"].update(fail_frame=1, only_sequence="beta")
+    code, summary = run(tmp_path, yaml.safe_dump(doc), out="all", cache="c_all")
+    assert code == 1 and not (tmp_path / "all" / "alpha" / "mesh").exists()
+    assert {s["status"] for s in summary["steps"] if s["stage"] == "subject_shape" and s["group"] == "ann"} == {"skipped"}
+    for node in ("subject_shape", "overall"):
+        doc["stages"][node]["members"] = "succeeded"
+    capsys.readouterr()
+    code, summary = run(tmp_path, yaml.safe_dump(doc))
+    assert code == 1 and summary["failed_sequences"] == ["beta"]
+    assert "beta left out of subject_shape[group ann]" in capsys.readouterr().err
+    out = tmp_path / "o"
+    assert sorted(p.name for p in (out / "alpha" / "mesh").iterdir()) == [f"{f:06d}.ply" for f in range(4)]
+    assert json.loads((out / "report.json").read_text())["sequences"] == ["alpha", "gamma"]
+    shape = [s for s in summary["steps"] if s["stage"] == "subject_shape" and s["group"] == "ann"][0]
+    assert shape["status"] == "done" and any("beta left out" in w for w in shape["warnings"])
+    # the same as a run without beta
+    alone = dict(doc, sequences=[s for s in doc["sequences"] if s["name"] != "beta"])
+    code, without = run(tmp_path, yaml.safe_dump(alone), out="alone", cache="c_alone")
+    assert code == 0
+    assert [s["key"] for s in without["steps"] if s["stage"] == "subject_shape" and s["group"] == "ann"] == [shape["key"]]
+    assert (tmp_path / "alone" / "ann" / "shape.ply").read_bytes() == (out / "ann" / "shape.ply").read_bytes()
+
+
+def test_members_is_checked(tmp_path, capsys):
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["total"]["members"] = "succeeded"  # a sequence stage gathers nothing
+    doc["stages"]["subject_shape"]["members"] = "some"
+    code, _ = run(tmp_path, yaml.safe_dump(doc), command="status")
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "stages.total.members: only a group or global stage gathers members" in err
+    assert "stages.subject_shape.members: expected one of ['all', 'succeeded'], got 'some'" in err
