@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import trimesh
 
 from runner.types import Mesh
 from stages.seq.camera import Camera
@@ -185,6 +186,69 @@ def test_unreadable_gt(tmp_path):
     path = _seq(tmp_path, gt=gt)
     (path / "gt" / "000001.ply").write_bytes(b"ply\nformat nonsense\n")
     _refused(path, "gt/000001.ply: unreadable PLY")
+
+
+def _edit_json(path: Path, **changes) -> None:
+    """Rewrite a JSON file with top-level (or ``camera__key``) changes, NaN and Infinity
+    written as Python's json writes them (as some tools do)."""
+    doc = json.loads(path.read_text())
+    for k, v in changes.items():
+        if "__" in k:
+            outer, inner = k.split("__")
+            doc[outer][inner] = v
+        else:
+            doc[k] = v
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"camera__cx": float("nan")}, "'camera.cx' must be a finite number, got nan"),
+    ({"camera__fx": float("inf")}, "'camera.fx' must be a finite number, got inf"),
+    ({"camera__fx": "36.5"}, "'camera.fx' must be a finite number, got '36.5'"),
+    ({"camera__width": 40.5}, "'camera.width' must be a positive whole number of pixels, got 40.5"),
+    ({"camera__height": True}, "'camera.height' must be a positive whole number of pixels, got True"),
+    ({"depth_scale": float("inf")}, "'depth_scale' must be a positive finite number, got inf"),
+    ({"fps": "30"}, "'fps' must be a positive finite number, got '30'"),
+])
+def test_sequence_json_values_of_the_wrong_type_or_not_finite(tmp_path, change, fragment):
+    path = _seq(tmp_path)
+    _edit_json(path / "sequence.json", **change)
+    _refused(path, "sequence.json: " + fragment)
+
+
+def test_markers_not_finite(tmp_path):
+    path = _seq(tmp_path, markers={"frame": 0, "joints": {"pelvis": [0.0, 0.1, 2.5], "head": [0.0, -0.5, 2.5]}})
+    doc = json.loads((path / "markers.json").read_text())
+    doc["joints"]["head"][2] = float("nan")
+    (path / "markers.json").write_text(json.dumps(doc))
+    _refused(path, "markers.json: joint 'head' must be [x, y, z] in metres (finite numbers)")
+
+
+def test_hidden_files_are_not_frames(tmp_path):
+    """macOS leaves ``._000001.png`` beside each file it copies: not a frame, not an error."""
+    path = _seq(tmp_path)
+    (path / "depth" / "._000001.png").write_bytes(b"\x00\x05\x16\x07 resource fork")
+    (path / "depth" / ".DS_Store").write_bytes(b"\x00")
+    data = read_sequence_dir(path)
+    assert len(data.depth_mm) == 3 and all(np.array_equal(a, b) for a, b in zip(data.depth_mm, _frames(3)))
+
+
+def test_truncated_png_gets_one_message(tmp_path, capfd):
+    path = _seq(tmp_path)
+    png = path / "depth" / "000001.png"
+    png.write_bytes(png.read_bytes()[: len(png.read_bytes()) // 2])
+    _refused(path, "depth/000001.png: unreadable PNG: truncated")
+    assert "libpng" not in capfd.readouterr().err  # not a second line from the decoder
+    data = bytearray((path / "depth" / "000000.png").read_bytes())
+    data[60] ^= 0xFF  # a byte of the first chunks: their CRC no longer holds
+    (path / "depth" / "000000.png").write_bytes(bytes(data))
+    _refused(path, "depth/000000.png: unreadable PNG: damaged")
+
+
+def test_gt_point_cloud_is_refused_as_such(tmp_path):
+    path = _seq(tmp_path, gt=[Mesh(np.random.default_rng(0).random((20, 3)), np.array([[0, 1, 2]], np.int32))] * 3)
+    trimesh.PointCloud(np.random.default_rng(1).random((20, 3))).export(path / "gt" / "000001.ply")
+    _refused(path, "gt/000001.ply: PLY holds vertices but no faces")
 
 
 def test_mcap_needs_subject(tmp_path):

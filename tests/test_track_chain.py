@@ -340,3 +340,28 @@ def test_without_fine_steps_the_step_skips_nricp_and_the_ik_after_it(default_mod
         assert not bool(s1["flagged"])
         errs.append(np.linalg.norm(s1["joints"] - truth["joints"][6], axis=1).mean())
     assert errs[1] < 0.03, f"joint error {errs[1] * 1e3:.1f} mm without the fine steps ({errs[0] * 1e3:.1f} with)"
+
+
+def test_too_few_markers_are_set_aside_for_an_automatic_start(default_model_arrays, monkeypatch, caplog):
+    """markers.json naming two joints (the input contract's own example): too few to place and
+    turn the body, so frame 0 starts as without it, with a warning that says so."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=1), model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    asked = []
+    real = chain.initial_frame
+
+    def spy(model, cloud, markers, frame, params, view=None, camera=None):
+        asked.append(markers)  # the automatic start itself is tested above; here, a quick stand-in
+        return real(model, cloud, seq["markers"], frame, params, view, camera)
+
+    monkeypatch.setattr(chain, "initial_frame", spy)
+    two = {"frame": 0, "joints": {k: seq["markers"]["joints"][k] for k in ("pelvis", "head")}}
+    with caplog.at_level("WARNING"):
+        out = chain.run(chain.TrackParams(), model=default_model_arrays, markers=two, cloud=tri["mesh_sub"],
+                        cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=tri["depth"], meta=seq["meta"])
+    assert asked == [None] and "state" in out
+    assert "markers.json names 2 joint(s) (head, pelvis); a start from markers needs at least 3" in caplog.text
+    asked.clear()
+    chain.run(chain.TrackParams(), model=default_model_arrays, markers=seq["markers"], cloud=tri["mesh_sub"],
+              cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=tri["depth"], meta=seq["meta"])
+    assert asked == [seq["markers"]]

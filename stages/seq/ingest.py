@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +68,11 @@ def _read_json(path: Path) -> object:
         raise SequenceError(path, f"does not parse as JSON: {e}") from None
 
 
+def _finite_number(val: object) -> bool:
+    """A JSON number (not a bool, not a string) that is finite (json reads NaN and Infinity)."""
+    return not isinstance(val, bool) and isinstance(val, (int, float)) and math.isfinite(val)
+
+
 def read_sequence_json(path: Path) -> tuple[dict, Camera]:
     """Parse and check sequence.json; returns (the checked dict, its camera)."""
     doc = _read_json(path)
@@ -82,14 +90,21 @@ def read_sequence_json(path: Path) -> tuple[dict, Camera]:
     missing = [k for k in CAMERA_KEYS if k not in cam]
     if missing:
         raise SequenceError(path, f"'camera' lacks key(s) {missing}")
+    for key in CAMERA_KEYS:  # JSON types as the contract has them: no "365.0", no 512.9, no NaN
+        val = cam[key]
+        if key in ("width", "height"):
+            if isinstance(val, bool) or not isinstance(val, int) or val <= 0:
+                raise SequenceError(path, f"'camera.{key}' must be a positive whole number of pixels, got {val!r}")
+        elif not _finite_number(val):
+            raise SequenceError(path, f"'camera.{key}' must be a finite number, got {val!r}")
     try:
         camera = Camera(**{k: cam[k] for k in CAMERA_KEYS})
     except (TypeError, ValueError) as e:
         raise SequenceError(path, f"bad 'camera' {cam}: {e}") from None
     for key in ("depth_scale", "fps"):
         val = doc[key]
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0:
-            raise SequenceError(path, f"'{key}' must be a positive number, got {val!r}")
+        if not _finite_number(val) or not val > 0:
+            raise SequenceError(path, f"'{key}' must be a positive finite number, got {val!r}")
     if not isinstance(doc["subject"], str) or not doc["subject"]:
         raise SequenceError(path, f"'subject' must be a non-empty string, got {doc['subject']!r}")
     kind = doc.get("kind", "motion")
@@ -103,7 +118,9 @@ def _numbered(folder: Path, ext: str) -> list[Path]:
     """The frame files of a folder, checked to be numbered 000000.. without gaps."""
     if not folder.is_dir():
         raise SequenceError(folder, "missing folder")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ext)
+    # hidden entries (macOS "._000001.png" resource forks, editors' files) are not frames; the
+    # runner's input digest leaves them out too (runner.hashing.tree_digest)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() == ext and not p.name.startswith("."))
     if not files:
         raise SequenceError(folder, f"holds no {ext} frames")
     bad = [p.name for p in files if not _FRAME.match(p.stem)]
@@ -117,9 +134,41 @@ def _numbered(folder: Path, ext: str) -> list[Path]:
     return files
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG file's structure (its chunks' lengths and CRCs, up to IEND),
+    or None. Checked before decoding, so that a truncated or damaged file gets this one
+    message, not libpng's own line on stderr as well."""
+    if not data.startswith(_PNG_SIGNATURE):
+        return "not a PNG (no PNG signature)"
+    at = len(_PNG_SIGNATURE)
+    while True:
+        if at + 8 > len(data):
+            return "truncated (ends before its IEND chunk)"
+        length, kind = struct.unpack(">I4s", data[at:at + 8])
+        end = at + 8 + length + 4
+        if end > len(data):
+            return f"truncated (its {kind.decode('latin-1')!r} chunk runs past the end of the file)"
+        crc = struct.unpack(">I", data[end - 4:end])[0]
+        if zlib.crc32(data[at + 4:end - 4]) != crc:
+            return f"damaged (its {kind.decode('latin-1')!r} chunk's CRC does not match)"
+        if kind == b"IEND":
+            return None
+        at = end
+
+
 def read_png(path: Path, camera: Camera, dtype: type, what: str) -> np.ndarray:
     """Read one single-channel PNG of ``dtype`` and the camera's size, or refuse it."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise SequenceError(path, f"unreadable ({e.strerror or e})") from None
+    problem = _png_problem(data)
+    if problem is not None:
+        raise SequenceError(path, f"unreadable PNG: {problem}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise SequenceError(path, "unreadable (missing or not a PNG)")
     bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(img.dtype, img.dtype.itemsize * 8)
@@ -152,14 +201,30 @@ def read_markers(path: Path) -> dict:
         raise SequenceError(path, f"unknown joint name(s) {unknown}; expected SMPL joint names")
     joints = {}
     for name, p in doc["joints"].items():
-        a = np.asarray(p, dtype=object)
-        if a.shape != (3,) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p):
-            raise SequenceError(path, f"joint {name!r} must be [x, y, z] in metres, got {p!r}")
+        if not isinstance(p, list) or len(p) != 3 or not all(_finite_number(x) for x in p):
+            raise SequenceError(path, f"joint {name!r} must be [x, y, z] in metres (finite numbers), got {p!r}")
         joints[name] = [float(x) for x in p]
+
     frame = doc.get("frame", 0)
     if frame != 0:
         raise SequenceError(path, f"'frame' must be 0 (markers are for frame 0), got {frame!r}")
     return {"frame": 0, "joints": joints}
+
+
+def _ply_vertex_count(path: Path) -> int:
+    """The ``element vertex N`` of a PLY header (0 when there is none)."""
+    try:
+        with open(path, "rb") as fh:
+            for _ in range(64):
+                line = fh.readline()
+                if not line or line.strip() == b"end_header":
+                    break
+                words = line.split()
+                if words[:2] == [b"element", b"vertex"] and len(words) == 3 and words[2].isdigit():
+                    return int(words[2])
+    except OSError:
+        pass
+    return 0
 
 
 def read_ply(path: Path) -> Mesh:
@@ -170,7 +235,11 @@ def read_ply(path: Path) -> Mesh:
         raise SequenceError(path, f"unreadable PLY ({type(e).__name__}: {e})") from None
     v = np.asarray(tm.vertices, np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        if _ply_vertex_count(path) > 0:  # trimesh gives a mesh without faces no vertices
+            raise SequenceError(path, "PLY holds vertices but no faces: gt/ must hold surfaces (triangle meshes)")
         raise SequenceError(path, f"PLY holds no vertices (shape {v.shape})")
+    if not np.isfinite(v).all():
+        raise SequenceError(path, "PLY has non-finite vertex coordinates")
     return Mesh(vertices=v, faces=np.asarray(tm.faces, np.int32).reshape(-1, 3))
 
 

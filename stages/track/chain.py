@@ -815,6 +815,13 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
     weight = params.free_space_init_weight if first else params.free_space_weight
     if weight > 0 and depth is not None and meta is not None:
         view = depth_view(depth["depth_mm"], meta["camera"])
+    if first and markers is not None and len(markers.get("joints", {})) < track_init.MIN_MARKER_JOINTS:
+        # the contract's own example names two joints: too few to place and turn the body, so
+        # they are set aside and the start is made as without markers.json
+        log.warning("markers.json names %d joint(s) (%s); a start from markers needs at least %d: "
+                    "the first frame is initialised automatically instead", len(markers.get("joints", {})),
+                    ", ".join(sorted(markers.get("joints", {}))) or "none", track_init.MIN_MARKER_JOINTS)
+        markers = None
     if first:
         camera = None if meta is None else Camera.from_meta(meta["camera"])
         k = min(params.init_lookahead_frames, len(cloud_head or ()) - 1, len(aligned_head or ()) - 1)

@@ -49,6 +49,7 @@ SCREEN_KEEP = 4  # hypotheses fitted further (``refine_iters``) after the screen
 FINAL_KEEP = 2  # of those, fitted to convergence (FINAL_ITERS) before the choice
 FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.9  # another heading wins only with a two-sided residual below this x the told one's (0.8 kept side-on starts facing the camera)
+MIN_MARKER_JOINTS = 3  # markers.json joints that place and turn the body (from_markers)
 BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
 # Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
 # Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
@@ -464,8 +465,8 @@ def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...]) -> tupl
             raise ValueError(f"marker {name!r} must be [x, y, z], got {xyz.tolist()}")
         target[names.index(name)] = xyz
     known = ~np.isnan(target).any(axis=1)
-    if known.sum() < 3:
-        raise ValueError(f"markers need at least 3 joints, got {int(known.sum())}")
+    if known.sum() < MIN_MARKER_JOINTS:
+        raise ValueError(f"markers need at least {MIN_MARKER_JOINTS} joints, got {int(known.sum())}")
     R = _orientation(target, names)
     centre = np.nanmean(target, axis=0)
     pose, trans = place(model, np.zeros(72), R, centre - np.array([0.0, 0.0, BODY_HALF_DEPTH_M]))
