@@ -123,7 +123,7 @@ stages:
     inputs: {state: smooth.state, meta: source.meta, model: body_model.model}
   track_mcap:
     inputs:
-      cloud: triangulate.mesh_sub
+      cloud: triangulate.mesh   # the input point cloud at full resolution (outputs.md), not the ~2k subsample
       body: smooth.body
       cmesh_posed: surface.cmesh_posed
       state: smooth.state
@@ -138,6 +138,7 @@ exports:
   "{sequence}/cmesh_posed/{frame:06d}.ply": surface.cmesh_posed
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/parts.json": evaluate.parts   # where the tracked body is off, per body part (beyond outputs.md)
+  "{sequence}/fit.json": evaluate.fit       # without gt/: the fit residuals (metrics.json is for gt/ only)
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
   "{sequence}/cmesh.ply": poisson.cmesh   # the subject's consensus mesh, in each of its sequences

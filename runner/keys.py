@@ -103,7 +103,11 @@ class StepKeys:
         digests = {port: self._digest(sel) for port, sel in step.inputs.items()}
         context = {}
         for c in ctx_names:
-            context[c] = step.seq if c == "sequence" else step.frame if c == "frame" else step.group
+            if c == "first_frame":
+                r = self.plan.frames.get(step.seq) if step.seq is not None else None
+                context[c] = None if r is None else r.start
+            else:
+                context[c] = step.seq if c == "sequence" else step.frame if c == "frame" else step.group
         step.key = step_key_from(prefix, digests, context)
         return digests, context
 

@@ -7,7 +7,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 SOURCE = "source"
-CONTEXT_KEYWORDS = ("sequence", "frame", "group")
+# keywords a stage function may take besides its inputs: its step's sequence name, frame
+# number, group key, and (sequence and frame steps) the first frame of the sequence's slice
+CONTEXT_KEYWORDS = ("sequence", "frame", "group", "first_frame")
 
 
 class SpecError(Exception):

@@ -98,6 +98,14 @@ def test_track_mcap_is_deterministic_and_cmesh_optional():
     assert "/cmesh/mesh" not in {m.channel.topic for m in msgs}
 
 
+def test_a_slice_is_on_the_inputs_timeline():
+    """A --frames slice from frame 10: element i is at the input's time of frame 10 + i."""
+    inp = _inputs(np.random.default_rng(0), 3)
+    _, msgs = _read(foxglove.run(foxglove.TrackMcapParams(), **inp, first_frame=10)["mcap"])
+    times = [m.message.log_time for m in msgs if m.channel.topic == "/input/points"]
+    assert times == [round((10 + i) * 1e9 / 30.0) for i in range(3)]
+
+
 def test_track_mcap_rejects_mismatched_lengths():
     inp = _inputs(np.random.default_rng(2))
     inp["state"] = inp["state"][:2]

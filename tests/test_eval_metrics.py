@@ -252,7 +252,9 @@ def test_evaluate_stage_without_gt_reports_residuals():
     pts = np.array([[0.2, 0.3, 1.99], [0.5, 0.5, 1.99], [0.7, 0.1, 1.99]])
     cloud = [Mesh(pts, np.zeros((0, 3))), Mesh(np.zeros((0, 3)), np.zeros((0, 3)))]
     state = [{"residual_m": np.array(0.004)}, {"residual_m": np.array(0.006)}]
-    m = evaluate.run(evaluate.EvaluateParams(), body=[sq, sq], cmesh_posed=[sq, sq], gt=None, state=state, cloud=cloud)["metrics"]
+    out = evaluate.run(evaluate.EvaluateParams(), body=[sq, sq], cmesh_posed=[sq, sq], gt=None, state=state, cloud=cloud)
+    assert out["metrics"] is None and out["parts"] is None  # metrics.json is for sequences with gt/ (outputs.md)
+    m = out["fit"]
     json.dumps(m, allow_nan=False)
     assert m["body"]["fit_residual_m"] == pytest.approx(0.005)
     assert m["body"]["cloud_distance_m"]["95"] == pytest.approx(0.01, abs=1e-6)
@@ -260,7 +262,7 @@ def test_evaluate_stage_without_gt_reports_residuals():
     assert "hausdorff_m" not in m["body"]
     # the runner hands an absent optional fanout port over as an empty list
     m2 = evaluate.run(evaluate.EvaluateParams(), body=[sq, sq], cmesh_posed=[], gt=[], state=state, cloud=cloud)
-    assert list(m2["metrics"]) == ["frames", "body", "per_frame"]
+    assert list(m2["fit"]) == ["frames", "body", "per_frame"] and m2["metrics"] is None
 
 
 def test_strided_subsample_is_even_and_bounded():

@@ -102,6 +102,7 @@ exports:
   "{sequence}/body/{frame:06d}.ply": source.body
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/parts.json": evaluate.parts
+  "{sequence}/fit.json": evaluate.fit
   "{sequence}/params.npz": export_params.params
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
@@ -121,8 +122,9 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     bm = BodyModel.from_arrays(model)
     for seq in ("withgt", "nogt"):
         d = out / seq
-        assert sorted(p.name for p in d.iterdir()) == ["body", "metrics.json", "params.npz"] + \
-            (["parts.json"] if seq == "withgt" else []) + ["render.png", "track.mcap"]  # parts need gt
+        assert sorted(p.name for p in d.iterdir()) == sorted(
+            ["body", "params.npz", "render.png", "track.mcap"]
+            + (["metrics.json", "parts.json"] if seq == "withgt" else ["fit.json"]))  # metrics.json: with gt/ only
         with np.load(d / "params.npz", allow_pickle=False) as z:
             p = {k: z[k] for k in z.files}
         assert str(p["model"]) == params.model_tag(model, "toy")
@@ -135,7 +137,7 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     m = json.loads((out / "withgt" / "metrics.json").read_text())
     assert set(m) == {"frames", "body", "cmesh", "reduction_pct", "per_frame"}  # the export sorts keys
     assert m["cmesh"]["hausdorff_m"]["95"] < m["body"]["hausdorff_m"]["95"]
-    assert "fit_residual_m" in json.loads((out / "nogt" / "metrics.json").read_text())["body"]
+    assert "fit_residual_m" in json.loads((out / "nogt" / "fit.json").read_text())["body"]
     page = (out / "report.html").read_text(encoding="utf-8")
     assert "toy generator asked to fail &lt;on purpose&gt;" in page
     parts = json.loads((out / "withgt" / "parts.json").read_text())

@@ -74,7 +74,7 @@ def _export_run(out, rng, T=40):
     m = evaluate.evaluate_gt(body, cmesh, gt)
     (out / "seqA" / "metrics.json").write_text(json.dumps(m))
     m_b = evaluate.evaluate_residuals(spheres, None, spheres, state)
-    (out / "seqB" / "metrics.json").write_text(json.dumps(m_b))
+    (out / "seqB" / "fit.json").write_text(json.dumps(m_b))  # no gt/: fit.json, not metrics.json
     steps = [{"stage": "triangulate", "sequence": "seqA", "frame": t, "status": "cached" if t < 30 else "done",
               "seconds": 0.02, "error": None, "key": f"k{t}"} for t in range(T)]
     steps += [{"stage": "evaluate", "sequence": "seqA", "frame": None, "status": "done", "seconds": 1.5,
@@ -119,7 +119,7 @@ def test_report_survives_missing_exports(tmp_path):
     summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
                "steps": []}
     page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
-    assert "no metrics.json exported" in page and "flagged frames unknown" in page
+    assert "no metrics.json (or fit.json) exported" in page and "flagged frames unknown" in page
 
 
 def test_chromium_harness_detects_console_errors_and_missing_marker(tmp_path):

@@ -261,9 +261,13 @@ def _check_lengths(n: int, **lists: Sequence | None) -> None:
 
 def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
         state: list[dict], cloud: list[Mesh], model: Mapping[str, np.ndarray] | None = None) -> dict:
-    """Runner entry point (sequence scope): ``{"metrics": metrics.json dict, "parts": parts.json
-    dict or None}``; ``parts`` needs the ground truth and the body model's arrays (``model``,
-    for its skinning weights), else it is None (nothing exported)."""
+    """Runner entry point (sequence scope): ``{"metrics": metrics.json dict or None, "parts":
+    parts.json dict or None, "fit": fit.json dict or None}``. With ground truth, ``metrics``
+    (outputs.md's layout) and ``parts`` (which needs the body model's arrays, ``model``, for
+    its skinning weights); without it, ``fit`` alone: the fit residuals. outputs.md has
+    metrics.json only "when the sequence has gt/", so a consumer may take its presence to
+    mean the evaluation numbers (until 24 Dec, thirty-second, the fit figures went to
+    metrics.json, in another layout). None: nothing exported."""
     n = len(body)
     if n == 0:
         raise ValueError("evaluate: body has 0 frames")
@@ -272,8 +276,8 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     cmesh_posed = cmesh_posed if cmesh_posed else None
     _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud)
     if gt is None:
-        return {"metrics": evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points),
-                "parts": None}
+        return {"metrics": None, "parts": None,
+                "fit": evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points)}
     weights = None
     if model is not None:
         weights = np.asarray(model["weights"])
@@ -282,11 +286,12 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     metrics, parts = evaluate_gt_parts([m.vertices for m in body],
                                        None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
                                        [m.vertices for m in gt], weights)
-    return {"metrics": metrics, "parts": parts}
+    return {"metrics": metrics, "parts": parts, "fit": None}
 
 
 STAGE = StageDef(name="evaluate", fn=run, scope="sequence",
                  inputs=("body", "cmesh_posed", "gt", "state", "cloud", "model"),
-                 outputs={"metrics": Output("json"), "parts": Output("json", optional=True)}, params=EvaluateParams,
+                 outputs={"metrics": Output("json", optional=True), "parts": Output("json", optional=True),
+                          "fit": Output("json", optional=True)}, params=EvaluateParams,
                  libraries=("numpy", "pykdtree", "open3d"),
-                 doc="drift and percentile Hausdorff vs gt (or fit residuals), outputs.md metrics.json")
+                 doc="drift and percentile Hausdorff vs gt (outputs.md metrics.json), or without gt the fit residuals")

@@ -1,7 +1,7 @@
 """The ``track_mcap`` stage: ``track.mcap`` for Foxglove (``specs/outputs.md``).
 
-One timeline, frame i at ``round(i * 1e9 / fps)`` ns (log time, publish time and every
-message timestamp). Topics and schemas (protobuf, written by mcap-protobuf-support from
+One timeline, the input's: frame i at ``round(i * 1e9 / fps)`` ns (log time, publish time
+and every message timestamp; a ``--frames`` slice keeps its frames' own times). Topics and schemas (protobuf, written by mcap-protobuf-support from
 foxglove-schemas-protobuf):
 
 ==================  ======================  ==========================================
@@ -147,7 +147,7 @@ def parents_from_kintree(kintree_table: np.ndarray) -> np.ndarray:
 
 def write_track(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mesh] | None,
                 joints: Sequence[np.ndarray], parents: np.ndarray, fps: float,
-                params: TrackMcapParams = TrackMcapParams()) -> bytes:
+                params: TrackMcapParams = TrackMcapParams(), first_frame: int = 0) -> bytes:
     """track.mcap bytes.
 
     Parameters
@@ -158,6 +158,8 @@ def write_track(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mes
     joints : T arrays (J, 3), metres, camera frame
     parents : (J,) int, negative for the root
     fps : frames per second (timeline spacing)
+    first_frame : the input's frame number of element 0 (a ``--frames`` slice's start): element
+        i is at the input's frame time of frame ``first_frame + i``
     """
     n = len(body)
     for name, seq in (("cloud", cloud), ("joints", joints), ("cmesh_posed", cmesh)):
@@ -169,7 +171,7 @@ def write_track(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mes
     writer = Writer(buf)
     writer.write_message(TOPICS["tf"], static_transform(), log_time=0, publish_time=0)
     for i in range(n):
-        ns = frame_time_ns(i, fps)
+        ns = frame_time_ns(first_frame + i, fps)
         writer.write_message(TOPICS["points"], point_cloud(cloud[i].vertices, ns), log_time=ns, publish_time=ns)
         writer.write_message(TOPICS["body"], mesh_update(body[i], "body", params.body_rgba, ns),
                              log_time=ns, publish_time=ns)
@@ -183,8 +185,9 @@ def write_track(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mes
 
 
 def run(params: TrackMcapParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_posed: list[Mesh] | None,
-        state: list[Mapping[str, np.ndarray]], meta: dict, model: dict) -> dict:
-    """Runner entry point (sequence scope): ``{"mcap": track.mcap bytes}``."""
+        state: list[Mapping[str, np.ndarray]], meta: dict, model: dict, first_frame: int | None = 0) -> dict:
+    """Runner entry point (sequence scope): ``{"mcap": track.mcap bytes}``, on the input's
+    timeline (``first_frame``: the runner's slice start)."""
     if "fps" not in meta:
         raise ValueError(f"track_mcap: meta has no 'fps'; keys are {sorted(meta)}")
     parents = parents_from_kintree(model["kintree_table"])
@@ -193,7 +196,7 @@ def run(params: TrackMcapParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_p
         if j.shape != (len(parents), 3):
             raise ValueError(f"track_mcap: state[{t}]['joints'] must be ({len(parents)}, 3), got {j.shape}")
     cmesh = cmesh_posed if cmesh_posed else None  # an absent optional port: None or []
-    data = write_track(cloud, body, cmesh, joints, parents, float(meta["fps"]), params)
+    data = write_track(cloud, body, cmesh, joints, parents, float(meta["fps"]), params, int(first_frame or 0))
     return {"mcap": data}
 
 

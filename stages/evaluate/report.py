@@ -71,6 +71,8 @@ def load_export(seq_dir: Path) -> dict[str, Any]:
     """
     out: dict[str, Any] = {"metrics": None, "parts": None, "params": None, "render": None, "problems": []}
     m, p, r = seq_dir / "metrics.json", seq_dir / "params.npz", seq_dir / "render.png"
+    if not m.is_file():  # without ground truth: the fit figures, in the same top-level shape
+        m = seq_dir / "fit.json"
     pj = seq_dir / "parts.json"
     try:
         if pj.is_file():
@@ -419,7 +421,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
         if export.get("parts") is not None:
             parts.append(parts_html(export["parts"]))
     elif not failed:
-        parts.append("<p class='muted'>no metrics.json exported</p>")
+        parts.append("<p class='muted'>no metrics.json (or fit.json) exported</p>")
     parts.append(heading_html(export))
     parts.append(start_html(export))
     parts.append(flagged_html(export))
