@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except SpecError as exc:
-        print(f"pipeline.yaml: {len(exc.problems)} problem(s):", file=sys.stderr)
+        print(f"cannot run: {len(exc.problems)} problem(s) with pipeline.yaml or the command line:", file=sys.stderr)
         for prob in exc.problems:
             print(f"  - {prob}", file=sys.stderr)
         return 2

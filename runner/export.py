@@ -198,6 +198,13 @@ def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
             if [st.st_size, st.st_mtime_ns] == e.get("stat"):  # as the runner left it: a stale result
                 path.unlink()
                 res.removed += 1
+                for parent in path.parents:  # and the folders that held only such files
+                    if parent == out_dir or out_dir not in parent.parents:
+                        break
+                    try:
+                        parent.rmdir()
+                    except OSError:  # not empty
+                        break
     merged.update(files)
     _write_index(out_dir, store, merged, complete=True)
     return res

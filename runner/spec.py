@@ -28,7 +28,9 @@ _SOURCE_KEYS = {"stage", "input", "frames", "params", "inputs"}
 _SEQ_KEYS = {"name", "generator", "params", "inputs"}
 _WIRE = re.compile(r"^([A-Za-z_][\w-]*)\.([A-Za-z_]\w*)(?:(@prev)|(@next)|@head:([1-9]\d*))?$")
 _NAME = re.compile(r"^[A-Za-z_][\w-]*$")
-_SEQ_NAME = re.compile(r"^[\w.-]+$")
+# a sequence name becomes a folder under --out: letters, digits, '.', '_', '-' and inner spaces;
+# no path separator, not '.' or '..', no leading or trailing space
+_SEQ_NAME = re.compile(r"^(?!\.{1,2}$)[\w.-](?:[\w. -]*[\w.-])?$")
 
 
 def _mapping(value: Any, where: str, problems: list[str]) -> dict:
@@ -483,7 +485,7 @@ def _sequences(raw: dict, inputs: list[Path] | None, nodes: dict[str, NodeSpec],
         problems.append(f"sequence name {n!r} appears more than once (names are the folders' base names)")
     for n in names:
         if not _SEQ_NAME.match(n):
-            problems.append(f"sequence name {n!r}: use letters, digits, '.', '_' or '-'")
+            problems.append(f"sequence name {n!r}: use letters, digits, '.', '_', '-' and inner spaces")
     return seqs
 
 

@@ -374,6 +374,12 @@ def test_a_shorter_slice_removes_the_longer_runs_frames_of_its_sequences_only(tm
     assert edited.exists() and "gamma/mesh/000004.ply" not in files
     assert other.exists() and "zeta/total.json" in files
     assert _index(out)["complete"] is True
+    # a sequence whose results all go (it failed this time): no empty folders are left
+    doc = yaml.safe_load(PIPELINE)
+    doc["stages"]["double"]["params"].update(fail_frame=0, only_sequence="alpha")
+    code, _ = run(tmp_path, yaml.safe_dump(doc), "--frames", "0:2")
+    assert code == 1 and not (out / "alpha" / "mesh").exists()  # every mesh needs the skipped group shape
+    assert sorted(p.name for p in (out / "alpha" / "x").iterdir()) == ["000001.mcap"]  # frame 0 failed
 
 
 def test_an_interrupted_export_leaves_no_summary_or_report_of_the_earlier_run(tmp_path, monkeypatch):
@@ -500,3 +506,10 @@ def test_members_is_checked(tmp_path, capsys):
     assert code == 2
     assert "stages.total.members: only a group or global stage gathers members" in err
     assert "stages.subject_shape.members: expected one of ['all', 'succeeded'], got 'some'" in err
+
+
+def test_a_folder_name_with_spaces_is_a_sequence_name(tmp_path):
+    seq = write_toy_sequence(tmp_path / "in" / "take 2", 2, "ann", 1)
+    code, summary = run(tmp_path, PIPELINE, "--input", str(seq))
+    assert code == 0 and summary["sequences"] == ["take 2"]
+    assert sorted(p.name for p in (tmp_path / "o" / "take 2" / "mesh").iterdir()) == ["000000.ply", "000001.ply"]

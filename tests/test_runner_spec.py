@@ -101,7 +101,7 @@ def test_all_problems_reported_at_once(tmp_path, capsys):
         d["stages"].update(bogus={})
     code, err = _run_cli(tmp_path, capsys, _edit(many))
     assert code == 2
-    assert "pipeline.yaml: 4 problem(s):" in err
+    assert "cannot run: 4 problem(s) with pipeline.yaml or the command line:" in err
     for part in ("expected float", "unknown parameter 'nope'", "no stage produces ghost.meta", "unknown stage 'bogus'"):
         assert part in err
 

@@ -77,6 +77,11 @@ def test_missing_directory(tmp_path):
     _refused(tmp_path / "nope", "nope", "missing")
 
 
+def test_a_file_is_not_a_sequence_directory(tmp_path):
+    path = _seq(tmp_path)
+    _refused(path / "sequence.json", "sequence.json: is a file, not a sequence directory")
+
+
 def test_missing_sequence_json(tmp_path):
     path = _seq(tmp_path)
     (path / "sequence.json").unlink()

@@ -113,6 +113,22 @@ def test_lost_frame_is_flagged_and_tracking_goes_on(default_model_arrays):
     assert [int(s["chain_step"]) for s in (s0, s1, s2)] == [0, 1, 2]
 
 
+def test_a_lost_frame_is_said_as_it_happens(default_model_arrays, caplog):
+    """Through the stage entry point a flagged frame logs a warning (the runner keeps it in
+    run.json and the report) naming the frame and why."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, noise=False), model=default_model_arrays,
+                    sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    params = chain.TrackParams()
+    s0 = chain.initial_frame(BodyModel.from_arrays(default_model_arrays), tri["mesh_sub"], seq["markers"], 0, params)
+    few = Mesh(tri["mesh_sub"].vertices[:10], np.zeros((0, 3), np.int32))
+    with caplog.at_level("WARNING"):
+        out = chain.run(params, model=default_model_arrays, markers=None, cloud=few, cloud_prev=tri["mesh_sub"],
+                        aligned=None, state_prev=s0, frame=7)
+    assert bool(out["state"]["flagged"])
+    assert f"frame 7 flagged lost: 10 points (at least {params.min_points} needed)" in caplog.text
+
+
 def _kick_frame_5(arrays):
     """The body model, frames 5 and 6 of a 12-frame kick (triangulated), its ground truth, and
     frame 5's state at the true pose: a step of the chain from a known start."""

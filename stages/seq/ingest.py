@@ -246,6 +246,8 @@ def read_ply(path: Path) -> Mesh:
 def read_sequence_dir(directory: str | Path) -> SequenceData:
     """Read and check a sequence directory (``../shared/specs/sequence-format.md``)."""
     root = Path(directory)
+    if root.is_file():
+        raise SequenceError(root, "is a file, not a sequence directory (nor a .mcap recording)")
     if not root.is_dir():
         raise SequenceError(root, "not a sequence directory (missing)")
     meta, camera = read_sequence_json(root / "sequence.json")

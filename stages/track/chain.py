@@ -837,6 +837,11 @@ def run(params: TrackParams, *, model: dict, markers: dict | None, cloud: Mesh, 
             state = initial_frame(bm, cloud, markers, frame, params, view, camera)
     else:
         state = track_frame(bm, state_prev, cloud_prev, cloud, aligned, params, view, rig=made)
+        if bool(state["flagged"]):  # said as it happens (and in the run's warnings); the report lists them too
+            n = int(state["n_points"])
+            log.warning("frame %d flagged lost: %s; tracking goes on from the prediction", frame,
+                        f"{n} points (at least {params.min_points} needed)" if n < params.min_points
+                        else "the fit's residual is far above this sequence's typical one")
     if depth is not None and "leftover_px" in depth:  # what triangulate dropped (for the report)
         state = {**state, "leftover_px": np.asarray(int(np.asarray(depth["leftover_px"])), np.int64)}
     body, _ = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
