@@ -73,7 +73,7 @@ def test_run_gives_the_chain_the_frames_depth_view(toy, monkeypatch):
     from runner.types import Mesh
     from stages.track import chain
     seen, cams = [], []
-    state = {"pose": None, "betas": None, "trans": None}
+    state = {"pose": None, "betas": None, "trans": None, "flagged": np.asarray(False)}
     # initial_frame(model, cloud, markers, frame, params, view, camera)
     monkeypatch.setattr(chain, "initial_frame", lambda *a: cams.append(a[6]) or seen.append(("init", a[5])) or state)
     monkeypatch.setattr(chain, "track_frame", lambda *a, **k: seen.append(("track", a[6])) or state)
