@@ -86,30 +86,42 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _mid_run(tmp_path, pipe, stdout) -> tuple[subprocess.Popen, set[int]]:
+    """A run started in a session of its own, once it is mid-way (a step recorded), and its
+    worker processes."""
+    proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
+                            stdout=stdout, stderr=stdout, text=True, start_new_session=True)
+    steps = tmp_path / "cache" / "steps"
+    deadline = time.monotonic() + 60
+    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:  # mid-run, not before or after
+        time.sleep(0.05)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    workers = _descendants(proc.pid)
+    assert workers, "the run has no worker processes to check"
+    return proc, workers
+
+
+def _left_alive(workers: set[int], within_s: float = 20.0) -> list[int]:
+    """The processes of ``workers`` still running after up to ``within_s`` seconds."""
+    deadline = time.monotonic() + within_s
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return [p for p in workers if _alive(p)]
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
 def test_sigterm_to_the_runner_alone_stops_its_workers(tmp_path):
     """SIGTERM (a batch scheduler's stop, ``kill PID``) sent to the runner process only, not
     its process group: the run stops as an interrupted one does (exit 143, a message), its
     worker processes do not run on, and the next run finishes from the cache."""
     pipe = _pipeline(tmp_path, sleep_s=0.5)
-    proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    steps = tmp_path / "cache" / "steps"
-    deadline = time.monotonic() + 60
-    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:  # mid-run, not before or after
-        time.sleep(0.05)
-    time.sleep(0.3)
-    assert proc.poll() is None, "the run ended before it could be terminated"
-    workers = _descendants(proc.pid)
-    assert workers, "the run has no worker processes to check"
+    proc, workers = _mid_run(tmp_path, pipe, subprocess.PIPE)
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
     assert "terminated (SIGTERM)" in err
-    deadline = time.monotonic() + 20
-    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not [p for p in workers if _alive(p)], "worker processes ran on after the runner stopped"
+    assert not _left_alive(workers), "worker processes ran on after the runner stopped"
     done = cli(tmp_path, pipe, "out", "cache")
     assert done.returncode == 0, done.stderr
 
@@ -120,22 +132,10 @@ def test_sigkill_to_the_runner_alone_ends_its_workers(tmp_path):
     workers, children of the fork server, see it gone and end within seconds instead of
     waiting on their queue for ever; the next run finishes from the cache."""
     pipe = _pipeline(tmp_path, sleep_s=0.5)
-    proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    steps = tmp_path / "cache" / "steps"
-    deadline = time.monotonic() + 60
-    while not any(steps.rglob("*.json")) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)
-    assert proc.poll() is None, "the run ended before it could be killed"
-    workers = _descendants(proc.pid)
-    assert workers, "the run has no worker processes to check"
+    proc, workers = _mid_run(tmp_path, pipe, subprocess.DEVNULL)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    deadline = time.monotonic() + 20
-    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    left = [p for p in workers if _alive(p)]
+    left = _left_alive(workers)
     for p in left:  # do not leave them to the machine
         os.kill(p, signal.SIGKILL)
     assert not left, "worker processes ran on after the runner was killed"
