@@ -7,6 +7,8 @@ record not yet) keeps its objects.
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import os
 import time
@@ -85,4 +87,8 @@ def collect(store: Store, grace_s: float = 3600.0, dry_run: bool = False) -> GcR
         for p in locks.rglob("*.lock"):
             if old(p)[0] and (dry_run or store.try_remove_lock(p)):
                 res.locks_removed += 1
+        if not dry_run:  # the two-character folders emptied of their locks
+            for d in sorted((d for d in locks.iterdir() if d.is_dir()), reverse=True):
+                with contextlib.suppress(OSError):
+                    d.rmdir()
     return res

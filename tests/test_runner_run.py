@@ -254,6 +254,8 @@ def test_status_show_gc_and_dry_run(tmp_path, capsys):
     assert main(["gc", "--cache", str(tmp_path / "c"), "--grace", "0"]) == 0
     assert "removed 1 objects" in capsys.readouterr().out
     assert not orphan.exists() and not stale_tmp.exists()
+    locks = tmp_path / "c" / "locks"  # the lock files go, and the folders they were in
+    assert not locks.exists() or not any(p.is_dir() for p in locks.iterdir())
     code, again = run(tmp_path)
     assert code == 0 and statuses(again) == {"cached": 46}
 
