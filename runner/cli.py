@@ -159,6 +159,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
                "finished": datetime.now(timezone.utc).isoformat(),
                "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
+               "inputs": {s.name: None if s.path is None else str(s.path) for s in plan.sequences},
+               "groups": {gb: dict(sorted(m.items())) for gb, m in sorted(plan.groups.items())},
                "steps": summary_steps(plan)}
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps(summary, separators=(",", ":")))

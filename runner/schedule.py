@@ -321,7 +321,8 @@ def summary_steps(plan: Plan) -> list[dict]:
                                               s.group or ""))
     return [{"stage": s.node, "sequence": s.seq, "frame": s.frame, "group": s.group, "status": s.status,
              "seconds": s.seconds, "error": s.error or (s.reason if s.status == SKIPPED else None),
-             "key": s.key, **({"warnings": [*s.dropped.values(), *s.warnings]} if s.warnings or s.dropped else {})}
+             "key": s.key, **({"warnings": [*s.dropped.values(), *s.warnings]} if s.warnings or s.dropped else {}),
+             **({"left_out": sorted(s.dropped)} if s.dropped else {})}
             for s in steps]
 
 

@@ -115,6 +115,41 @@ def test_report_content_from_exports_and_summary(tmp_path):
     assert "default-src 'none'" in page
 
 
+def test_the_page_opens_with_each_sequences_status(tmp_path):
+    """The status table first: each sequence's input, ok / failed (its error in one line) /
+    partly processed (its subject's consensus mesh made without a member that failed), and
+    its warnings; Table 1 says why a row has no figures; the member left out is named in the
+    partly processed sequence's own section too."""
+    summary, _ = _export_run(tmp_path, np.random.default_rng(0))
+    summary["inputs"] = {"seqA": "/data/takes/seqA", "seqB": None, "seqC": "/data/takes/seqC"}
+    summary["groups"] = {"source.meta.subject": {"seqA": "ann", "seqB": "bob", "seqC": "ann"}}
+    summary["steps"].append({"stage": "retrieve", "sequence": None, "frame": None, "group": "ann", "status": "done",
+                             "seconds": 0.1, "error": None, "key": "r", "left_out": ["seqC"],
+                             "warnings": ["seqC left out of retrieve[group ann]: it needs smooth[seqC] (skipped)"]})
+    page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
+    table = page[page.index("<table class='status'>"):page.index("</table>", page.index("<table class='status'>"))]
+    rows = [table.index(f"<a href='#seq-{n}'>") for n in ("seqA", "seqB", "seqC")]
+    assert rows == sorted(rows)
+    assert "/data/takes/seqA" in table and "generated" in table
+    assert "partly</td><td>1</td><td>the consensus mesh of ann was made without seqC (failed)" in table
+    assert "failed</td><td>0</td><td>track frame 3: ValueError: bad &lt;frame&gt; &amp; worse" in table
+    assert "no ground truth (fit residuals only)" in table  # seqB
+    assert "1 failed: seqC, 1 partly processed: seqA" in page
+    assert "partly processed: the consensus mesh of ann (and the CMesh figures below) was made without seqC" in page
+    t1 = page[page.index("<table class='table1'>"):]
+    assert "<td class='muted'>no ground truth</td>" in t1 and "<td class='muted'>failed</td>" in t1
+    assert "started 2026-12-13 04:00:00 UTC" in page
+
+
+def test_frame_axes_tick_whole_frames():
+    from stages.evaluate.svgplot import Series, line_plot, nice_ticks
+    np.testing.assert_array_equal(nice_ticks(0, 2, 6, 1.0), [0, 1, 2])
+    np.testing.assert_array_equal(nice_ticks(0, 2, 6), [0, 0.5, 1, 1.5, 2])
+    svg = line_plot([Series("a", range(3), [1.0, 2.0, 3.0], "#000")], "t", "frame", "mm")
+    ticks = re.findall(r'text-anchor="middle">([^<]+)</text>', svg)
+    assert ticks[:3] == ["0", "1", "2"] and "0.5" not in ticks
+
+
 def test_report_survives_missing_exports(tmp_path):
     summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
                "steps": []}

@@ -264,7 +264,10 @@ def test_finalizers_get_the_summary(tmp_path, capsys):
     code, summary = run(tmp_path, reg="tests.toy_stages:REGISTRY_FIN")
     assert code == 0
     assert json.loads((tmp_path / "o" / "finalized.json").read_text()) == {"done": 46}
-    assert set(summary) == {"pipeline", "started", "finished", "sequences", "failed_sequences", "steps"}
+    assert set(summary) == {"pipeline", "started", "finished", "sequences", "failed_sequences", "inputs", "groups",
+                            "steps"}
+    assert summary["inputs"] == {"alpha": None, "beta": None, "gamma": None}  # generated, no --input
+    assert summary["groups"] == {"source.meta.subject": {"alpha": "ann", "beta": "ann", "gamma": "bob"}}
     assert set(summary["steps"][0]) >= {"stage", "sequence", "frame", "status", "seconds", "error", "key"}
     capsys.readouterr()
     code, _ = run(tmp_path, reg="tests.toy_stages:REGISTRY_BADFIN")
@@ -491,6 +494,7 @@ def test_a_gathering_step_can_go_on_without_a_member_that_failed(tmp_path, capsy
     assert json.loads((out / "report.json").read_text())["sequences"] == ["alpha", "gamma"]
     shape = [s for s in summary["steps"] if s["stage"] == "subject_shape" and s["group"] == "ann"][0]
     assert shape["status"] == "done" and any("beta left out" in w for w in shape["warnings"])
+    assert shape["left_out"] == ["beta"]
     # the same as a run without beta
     alone = dict(doc, sequences=[s for s in doc["sequences"] if s["name"] != "beta"])
     code, without = run(tmp_path, yaml.safe_dump(alone), out="alone", cache="c_alone")

@@ -136,7 +136,7 @@ def timing_table(steps: Sequence[Mapping[str, Any]]) -> str:
                 f"<td>{tot['failed']}</td><td>{tot['skipped']}</td><td>{tot['cached']}/{ran}</td>"
                 f"<td>{tot['seconds']:.2f}</td></tr>")
     return ("<table class='timing'><thead><tr><th>stage</th><th>steps</th><th>done</th><th>cached</th>"
-            "<th>failed</th><th>skipped</th><th>cache hits</th><th>seconds</th></tr></thead><tbody>"
+            "<th>failed</th><th>skipped</th><th>cache hits</th><th>seconds (summed over steps)</th></tr></thead><tbody>"
             + "".join(body) + "</tbody></table>")
 
 
@@ -273,7 +273,9 @@ def flagged_html(export: Mapping[str, Any]) -> str:
     n = len(p["flagged"])
     if not idx:
         return f"<p>flagged frames: none of {n}</p>"
-    return f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}</p>"
+    return (f"<p class='warn'>flagged frames ({len(idx)} of {n}): {html.escape(_ranges(idx))}: the tracker lost "
+            "them (too few points, or a fit far worse than the sequence's usual one) and carried the body on "
+            "from its prediction; check those frames' input</p>")
 
 
 def passes_html(export: Mapping[str, Any]) -> str:
@@ -398,13 +400,16 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
 
 
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],
-                     failed: bool) -> str:
-    """One sequence's part of the page."""
+                     failed: bool, left_out: Sequence[tuple[str, list[str]]] = ()) -> str:
+    """One sequence's part of the page (``left_out``: :func:`left_out_of`)."""
     anchor = "seq-" + "".join(c if c.isalnum() else "-" for c in name)
     parts = [f"<section class='sequence' id='{html.escape(anchor)}'><h2>{html.escape(name)}"
              + (" <span class='badge failed'>failed</span>" if failed else "") + "</h2>"]
     if failed:
         parts.append(error_list(steps) or "<p class='warn'>the sequence failed; no step recorded an error</p>")
+    for group, members in left_out or ():
+        parts.append(f"<p class='warn'>partly processed: the consensus mesh of {html.escape(group)} (and the CMesh "
+                     f"figures below) was made without {html.escape(', '.join(members))}, which failed</p>")
     for problem in export.get("problems", []):
         parts.append(f"<p class='warn'>unreadable export {html.escape(problem)}</p>")
     if export.get("render") is not None:
@@ -434,6 +439,67 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     return "".join(parts)
 
 
+def left_out_of(name: str, summary: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
+    """The group results of sequence ``name``'s groups that were made without some member
+    (the runner's ``members: succeeded``): [(group key, the members left out)], one per group."""
+    mine = {str(m[name]) for m in (summary.get("groups") or {}).values() if name in m}
+    found: dict[str, set[str]] = {}
+    for s in summary.get("steps") or ():
+        if s.get("left_out") and str(s.get("group")) in mine:
+            found.setdefault(str(s["group"]), set()).update(str(m) for m in s["left_out"])
+    return [(g, sorted(ms - {name})) for g, ms in sorted(found.items()) if ms - {name}]
+
+
+def _first_error(steps: Sequence[Mapping[str, Any]]) -> str:
+    for s in steps:
+        if s.get("status") == "failed":
+            where = str(s["stage"]) + ("" if s.get("frame") is None else f" frame {int(s['frame'])}")
+            first = str(s.get("error") or "no error message").strip().splitlines()
+            return f"{where}: {first[-1] if first else ''}"
+    skipped = [s for s in steps if s.get("status") == "skipped"]
+    return f"{skipped[0]['stage']}: {skipped[0].get('error') or 'skipped'}" if skipped else "failed"
+
+
+def status_table(summary: Mapping[str, Any], names: Sequence[str], failed: Sequence[str],
+                 exports: Mapping[str, Mapping[str, Any]]) -> str:
+    """The page's first table: per sequence its input, whether it succeeded, failed (and
+    why, in one line) or was only partly processed (its group's consensus mesh made without
+    a member that failed), and how many warnings its steps logged."""
+    steps = list(summary.get("steps") or [])
+    inputs = summary.get("inputs") or {}
+    rows = []
+    for n in names:
+        own = [s for s in steps if s.get("sequence") == n]
+        warns = sum(len(s.get("warnings") or ()) for s in own)
+        partial = left_out_of(n, summary)
+        if n in failed:
+            status, note, cls = "failed", _first_error(own), "warn"
+        elif partial:
+            status, cls = "partly", "warn"
+            note = "; ".join(f"the consensus mesh of {html.escape(g)} was made without {', '.join(ms)} (failed)"
+                             for g, ms in partial)
+        else:
+            status, note, cls = "ok", "", ""
+        if n not in failed and exports.get(n, {}).get("metrics") is not None \
+                and "hausdorff_m" not in exports[n]["metrics"].get("body", {}):
+            note = (note + "; " if note else "") + "no ground truth (fit residuals only)"
+        anchor = "seq-" + "".join(c if c.isalnum() else "-" for c in n)
+        rows.append(f"<tr><td><a href='#{html.escape(anchor)}'>{html.escape(n)}</a></td>"
+                    f"<td class='path'>{html.escape(str(inputs.get(n) or 'generated'))}</td>"
+                    f"<td{f' class={cls!r}' if cls else ''}>{status}</td><td>{warns}</td><td>{note if status == 'partly' else html.escape(note)}"
+                    "</td></tr>")
+    return ("<table class='status'><thead><tr><th>sequence</th><th>input</th><th>status</th><th>warnings</th>"
+            "<th>note</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>")
+
+
+def _when(stamp: Any) -> str:
+    """An ISO time to the second, UTC (the summary keeps microseconds)."""
+    try:
+        return datetime.fromisoformat(str(stamp)).strftime("%Y-%m-%d %H:%M:%S %Z").strip()
+    except ValueError:
+        return str(stamp)
+
+
 def _duration(summary: Mapping[str, Any]) -> str:
     try:
         dt = datetime.fromisoformat(summary["finished"]) - datetime.fromisoformat(summary["started"])
@@ -450,19 +516,27 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
     rows = []
     for n in names:
         m = exports.get(n, {}).get("metrics")
-        cells = table1_row(m) if m is not None else ["–"] * 4
-        rows.append(f"<tr><td>{html.escape(n)}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+        gt = m is not None and "hausdorff_m" in m.get("body", {})
+        cells = table1_row(m) if gt else ["–"] * 4
+        why = "" if gt else "failed" if n in failed else "no ground truth" if m is not None else "no metrics exported"
+        rows.append(f"<tr><td>{html.escape(n)}</td>" + "".join(f"<td>{c}</td>" for c in cells)
+                    + f"<td class='muted'>{why}</td></tr>")
     table1 = ("<table class='table1'><thead><tr><th>Sequence</th><th>ε̄t</th><th>d̄95</th><th>d̄75</th><th>d̄50</th>"
-              "</tr></thead><tbody>" + "".join(rows) + "</tbody></table><p class='muted'>Percentage error "
-              "reduction of the reposed CMesh with respect to SMPL tracking (the paper's Table 1).</p>")
+              "<th></th></tr></thead><tbody>" + "".join(rows) + "</tbody></table><p class='muted'>Percentage error "
+              "reduction of the reposed CMesh with respect to SMPL tracking (the paper's Table 1): 100 (body - CMesh) "
+              "/ body for the mean absolute drift ε̄t and the mean 95th, 75th and 50th percentile Hausdorff distances "
+              "d̄; positive: the CMesh is closer to the ground truth.</p>")
     run_steps = [s for s in steps if s.get("sequence") not in names]
+    partly = [n for n in names if n not in failed and left_out_of(n, summary)]
     head = (f"<h1>Run report: {html.escape(str(summary.get('pipeline', '')))}</h1><p>started "
-            f"{html.escape(str(summary.get('started', '–')))}, finished "
-            f"{html.escape(str(summary.get('finished', '–')))}"
+            f"{html.escape(_when(summary.get('started', '–')))}, finished "
+            f"{html.escape(_when(summary.get('finished', '–')))}"
             f" ({_duration(summary)}); {len(names)} sequence(s), {len(failed)} failed"
-            + (": " + html.escape(", ".join(failed)) if failed else "") + "</p>")
-    secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed)
-            for n in names]
+            + (": " + html.escape(", ".join(failed)) if failed else "")
+            + (f", {len(partly)} partly processed: " + html.escape(", ".join(partly)) if partly else "") + "</p>"
+            + status_table(summary, names, failed, exports))
+    secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed,
+                             left_out_of(n, summary)) for n in names]
     run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps)
                 + warning_list(run_steps) + "</section>" if run_steps else "")
     csp = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"

@@ -21,6 +21,7 @@ svg.plot .empty { font-size: 13px; fill: #999; }
 svg.plot .frame { fill: none; stroke: #888; stroke-width: 1; }
 svg.plot .grid { stroke: #e4e4e4; stroke-width: 1; }
 section.sequence { margin-top: 28px; }
+table.status td { text-align: left; } td.path { font-family: monospace; font-size: 12px; color: #555; }
 """
 
 # Sets #report-status[data-ready] to "1" once every non-empty plot has drawn lines (non-zero

@@ -25,15 +25,16 @@ class Series:
     dashed: bool = False
 
 
-def nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
-    """(K,) float64 round tick values (1, 2 or 5 times a power of ten apart) covering [lo, hi]."""
+def nice_ticks(lo: float, hi: float, n: int = 5, min_step: float = 0.0) -> np.ndarray:
+    """(K,) float64 round tick values (1, 2 or 5 times a power of ten apart, at least
+    ``min_step``) covering [lo, hi]."""
     if not np.isfinite(lo) or not np.isfinite(hi):
         raise ValueError(f"nice_ticks needs finite bounds, got {lo!r}, {hi!r}")
     if hi <= lo:
         hi = lo + (abs(lo) if lo else 1.0)
     raw = (hi - lo) / max(n, 1)
     mag = 10.0 ** np.floor(np.log10(raw))
-    step = mag * min((m for m in (1.0, 2.0, 5.0, 10.0) if m * mag >= raw), default=10.0)
+    step = max(mag * min((m for m in (1.0, 2.0, 5.0, 10.0) if m * mag >= raw), default=10.0), min_step)
     start = np.floor(lo / step) * step
     stop = np.ceil(hi / step) * step
     return start + step * np.arange(int(round((stop - start) / step)) + 1)
@@ -76,7 +77,8 @@ def line_plot(series: Sequence[Series], title: str, xlabel: str, ylabel: str,
     if len(ys) == 0:
         out.append(f'<text x="{left + 10}" y="{top + ph / 2}" class="empty">no data</text></svg>')
         return "".join(out)
-    xt = nice_ticks(float(xs.min()), float(xs.max()), 6)
+    whole = bool(np.all(xs == np.round(xs)))  # frame numbers: no tick between two frames
+    xt = nice_ticks(float(xs.min()), float(xs.max()), 6, 1.0 if whole else 0.0)
     yt = nice_ticks(min(0.0, float(ys.min())), float(ys.max()), 5)
     x0, x1, y0, y1 = xt[0], xt[-1], yt[0], yt[-1]
 
