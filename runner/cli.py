@@ -82,6 +82,8 @@ def parse_frames(text: str | None) -> FrameSlice:
         raise UsageError(f"--frames must be START:STOP (either may be empty), got {text!r}") from None
     if (fs.start is not None and fs.start < 0) or (fs.stop is not None and fs.stop < 0):
         raise UsageError(f"--frames must not be negative, got {text!r}")
+    if fs.start is not None and fs.stop is not None and fs.stop <= fs.start:
+        raise UsageError(f"--frames {text!r} is empty: STOP must be greater than START (frames START..STOP-1)")
     return fs
 
 
@@ -98,16 +100,42 @@ def _context(args: argparse.Namespace):
 def _run_config(args, root, spec, dry):
     from runner.schedule import RunConfig
 
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     jobs = args.jobs or os.cpu_count() or 1
-    if jobs < 1:
-        raise UsageError(f"--jobs must be at least 1, got {jobs}")
     cache = Path(args.cache).resolve()
     return RunConfig(cache=cache, registry_spec=spec, sys_path=(str(root),), project_root=root,
                      jobs=jobs, dry_run=dry)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def _writable_folder(path: Path, option: str, given: str) -> None:
+    """Make ``path`` (with its parents) and check that files can be made in it, or say why
+    not as a usage error: before any work, not as a traceback at the first write."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{option} {given}: not a folder this run can write to ({exc.strerror or exc})") from None
+
+
+def _executor(args, cfg, spec):
+    """The run's executor; a Dask set-up that cannot start is a usage error (exit 2)."""
     from runner.executors import DaskExecutor, LocalExecutor
+
+    if args.executor != "dask":
+        return LocalExecutor(cfg.jobs, spec, list(cfg.sys_path))
+    try:
+        return DaskExecutor(cfg.jobs, args.scheduler)
+    except ImportError as exc:
+        raise UsageError(f"--executor dask needs dask[distributed] installed ({exc})") from None
+    except (OSError, ValueError, TimeoutError) as exc:
+        where = f"--scheduler {args.scheduler}" if args.scheduler else "a local Dask cluster"
+        raise UsageError(f"{where}: cannot connect ({type(exc).__name__}: {exc})") from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
     from runner.export import export_all
     from runner.progress import Progress
     from runner.report import failed_sequences, summary_text
@@ -120,13 +148,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _run_config(args, root, spec, args.dry_run)
     if args.dry_run:
         return _status(args, root, spec, registry, pipeline, frames)
-    store = Store(cfg.cache)
-    store.root.mkdir(parents=True, exist_ok=True)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {args.out}: is a file, not a folder")
+    store = Store(cfg.cache)
+    _writable_folder(store.root, "--cache", args.cache)
     plan = Plan(pipeline, registry, pipeline.sequences, frames)
     started = datetime.now(timezone.utc)
-    executor = (DaskExecutor(cfg.jobs, args.scheduler) if args.executor == "dask"
-                else LocalExecutor(cfg.jobs, spec, list(cfg.sys_path)))
+    executor = _executor(args, cfg, spec)
     extra: list[str] = []
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
@@ -171,6 +200,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             extra.append(f"finalizer {getattr(fin, '__qualname__', fin)}: {type(exc).__name__}: {exc}")
     c = counts(plan)
     print(summary_text(c, plan, extra), file=sys.stderr)
+    took = (datetime.now(timezone.utc) - started).total_seconds()
+    made = ", ".join(("run.json", *registry.finalizer_outputs))
+    print(f"results in {out}{os.sep} ({made}), {took:.0f} s", file=sys.stderr)
     bad = c.get("failed", 0) or c.get("skipped", 0) or summary["failed_sequences"] or extra
     return 1 if bad else 0
 
@@ -243,7 +275,10 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m runner", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m runner", description=__doc__.splitlines()[0],
+                                epilog="exit status: 0 every sequence succeeded; 1 a step, export or finalizer "
+                                       "failed (the rest finished); 2 a usage or pipeline.yaml error; 130 "
+                                       "interrupted; 143 terminated")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp, inputs=True):
@@ -255,13 +290,15 @@ def _parser() -> argparse.ArgumentParser:
             sp.add_argument("--cache", default=".cache", help="cache folder (default .cache)")
             sp.add_argument("--jobs", type=int, default=None, help="workers (default: the number of cores)")
             sp.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE",
-                            help="override a stage parameter of pipeline.yaml (repeatable), "
-                                 "e.g. --set source.subject=alice for an MCAP recording")
+                            help="override a stage parameter of pipeline.yaml (repeatable; VALUE read as YAML, "
+                                 "a text parameter as typed), e.g. --set track.refine_iters=20, or "
+                                 "--set source.subject=alice for an MCAP recording")
 
     r = sub.add_parser("run", help="run the pipeline and export its results")
     common(r)
     r.add_argument("--out", default="out", help="output folder (default out)")
-    r.add_argument("--executor", choices=("local", "dask"), default="local")
+    r.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local process pool (default) or Dask distributed")
     r.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (default: a LocalCluster)")
     r.add_argument("--dry-run", action="store_true", help="show what would run, run nothing")
     r.set_defaults(func=cmd_run)
@@ -270,15 +307,16 @@ def _parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_status)
     d = sub.add_parser("dag", help="the stage graph")
     common(d, inputs=False)
-    d.add_argument("--format", choices=("dot", "mermaid"), default="dot")
+    d.add_argument("--format", choices=("dot", "mermaid"), default="dot", help="graph language (default dot)")
     d.set_defaults(func=cmd_dag)
     sh = sub.add_parser("show", help="provenance of an exported file")
-    sh.add_argument("path")
+    sh.add_argument("path", help="a file under a run's --out folder (listed in its .runner/exports.json)")
     sh.set_defaults(func=cmd_show)
     g = sub.add_parser("gc", help="remove cache objects nothing refers to")
-    g.add_argument("--cache", default=".cache")
-    g.add_argument("--grace", type=float, default=3600.0, help="keep files younger than this (seconds)")
-    g.add_argument("--dry-run", action="store_true")
+    g.add_argument("--cache", default=".cache", help="cache folder (default .cache)")
+    g.add_argument("--grace", type=float, default=3600.0,
+                   help="keep files younger than this, seconds (default 3600: a run in progress may still need them)")
+    g.add_argument("--dry-run", action="store_true", help="say what would be removed, remove nothing")
     g.set_defaults(func=cmd_gc)
     return p
 

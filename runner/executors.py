@@ -98,7 +98,12 @@ class DaskExecutor:
     """
 
     def __init__(self, jobs: int, address: str | None):
+        import logging
+
         from distributed import Client, LocalCluster
+
+        # distributed's INFO lines (worker start and stop, connections) would outnumber the run's own
+        logging.getLogger("distributed").setLevel(logging.WARNING)
 
         self._cluster = None
         if address:

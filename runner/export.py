@@ -93,9 +93,9 @@ def read_index(out_dir: Path) -> dict:
 
 
 def _targets(plan: Plan, spec: ExportSpec):
-    """(relative path, step, artifact entry, owner) for every resolved artifact of an export;
-    ``owner``: the sequence the file belongs to (a group result's member; None for a
-    run-wide one)."""
+    """(relative path, step, artifact entry, owner, frame) for every resolved artifact of an
+    export; ``owner``: the sequence the file belongs to (a group result's member; None for
+    a run-wide one); ``frame``: the frame the file is of (a fanout's element too), or None."""
     for step in plan.steps:
         if step.node != spec.node or step.status not in RESOLVED_OK or not step.outputs:
             continue
@@ -107,12 +107,13 @@ def _targets(plan: Plan, spec: ExportSpec):
             at = plan.fanout_start(step.node, step.seq) if step.seq in plan.frames else 0
             for f in r:
                 if 0 <= f - at < len(value) and value[f - at] is not None:
-                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f - at], step.seq
+                    yield spec.pattern.format(sequence=step.seq, frame=f), step, value[f - at], step.seq, f
         elif step.group is not None and "sequence" in spec.fields:  # a group result, once per member
             for member in plan.members_of(step.node, step.group):
-                yield spec.pattern.format(sequence=member, group=step.group), step, value, member
+                yield spec.pattern.format(sequence=member, group=step.group), step, value, member, None
         else:
-            yield spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value, step.seq
+            yield (spec.pattern.format(sequence=step.seq, frame=step.frame, group=step.group), step, value, step.seq,
+                   step.frame)
 
 
 def _write_index(out_dir: Path, store: Store, files: dict, complete: bool) -> None:
@@ -146,11 +147,11 @@ def export_all(plan: Plan, store: Store, out_dir: Path) -> ExportResult:
     files: dict[str, dict] = {}
     res = ExportResult(corrupt=[], errors=[])
     for spec in plan.pipeline.exports:
-        for rel, step, art, owner in _targets(plan, spec):
+        for rel, step, art, owner, frame in _targets(plan, spec):
             dest = out_dir / rel
             kind = plan.stage_of(step.node, step.seq).outputs[spec.port].kind
             entry = {"digest": art["d"], "ext": art["x"], "key": step.key, "node": step.node, "port": spec.port,
-                     "sequence": step.seq, "frame": step.frame, "group": step.group, "owner": owner}
+                     "sequence": step.seq, "frame": frame, "group": step.group, "owner": owner}
             prev = old.get(rel)
             if prev and prev.get("digest") == art["d"] and prev.get("file") and dest.is_file():
                 with contextlib.suppress(ArtifactError):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 import time
 from collections import defaultdict
 from typing import Any
@@ -34,8 +35,9 @@ class Progress:
         self.resolved: dict[tuple[str, str], int] = defaultdict(int)
         self.finished = 0
         self.heartbeat_s = heartbeat_s
-        self._last_beat = time.monotonic()
         self._live: Any = None
+        self._stop = threading.Event()
+        self._beat: threading.Thread | None = None
 
     def __enter__(self) -> "Progress":
         if self.live:
@@ -45,12 +47,25 @@ class Progress:
             self._live = Live(self._table(), console=Console(stderr=True), refresh_per_second=4,
                               get_renderable=self._table, transient=False)
             self._live.__enter__()
+        elif self.heartbeat_s > 0:  # a log line every heartbeat_s, also while one long step runs
+            self._beat = threading.Thread(target=self._heartbeat, daemon=True, name="progress-heartbeat")
+            self._beat.start()
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        if self._beat is not None:
+            self._beat.join(timeout=1.0)
+            self._beat = None
         if self._live is not None:
             self._live.__exit__(*exc)
             self._live = None
+
+    def _heartbeat(self) -> None:
+        start = time.monotonic()
+        while not self._stop.wait(self.heartbeat_s):
+            log.info("progress: %d of %d steps resolved, %.0f s in", self.finished, sum(self.total.values()),
+                     time.monotonic() - start)
 
     def new(self, steps: list[Step]) -> None:
         for s in steps:
@@ -74,11 +89,6 @@ class Progress:
         if self.resolved[k] == self.total[k]:
             parts = ", ".join(f"{v} {n}" for n, v in sorted(c.items()) if v)
             log.info("%s / %s: %s", k[0], k[1], parts)
-        if self.finished % 256 == 0:
-            now = time.monotonic()
-            if now - self._last_beat > self.heartbeat_s:
-                self._last_beat = now
-                log.info("progress: %d of %d steps resolved so far", self.finished, sum(self.total.values()))
 
     def _table(self) -> Any:
         from rich.table import Table

@@ -150,6 +150,19 @@ def test_frame_axes_tick_whole_frames():
     assert ticks[:3] == ["0", "1", "2"] and "0.5" not in ticks
 
 
+def test_one_outlying_frame_does_not_flatten_the_other_lines():
+    from stages.evaluate.svgplot import Series, line_plot
+    y = [10.0 + (t % 3) for t in range(30)]
+    y[12] = 400.0  # one lost frame
+    svg = line_plot([Series("a", range(30), y, "#000")], "t", "frame", "mm")
+    yticks = [float(v) for v in re.findall(r'text-anchor="end">([^<]+)</text>', svg)]
+    assert max(yticks) < 50 and "axis cut at" in svg and ">values up to 400<" in svg
+    tops = [float(b) for a, b in re.findall(r"(\d+\.\d),(\d+\.\d)", svg)]
+    assert min(tops) >= 28.0  # nothing drawn above the plot's frame (top = 28 px)
+    plain = line_plot([Series("a", range(30), [10.0 + (t % 3) for t in range(30)], "#000")], "t", "frame", "mm")
+    assert "axis cut" not in plain
+
+
 def test_report_survives_missing_exports(tmp_path):
     summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["s"], "failed_sequences": [],
                "steps": []}

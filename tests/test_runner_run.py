@@ -246,6 +246,10 @@ def test_status_show_gc_and_dry_run(tmp_path, capsys):
     shown = json.loads(capsys.readouterr().out)
     assert shown["node"] == "frame_mesh" and shown["frame"] == 1 and shown["file_matches_artifact"] is True
     assert shown["record"]["stage"] == "frame_mesh" and shown["record"]["partition"]["sequence"] == "alpha"
+    # a sequence step's fanout element (here the source's depth of frame 2): its own frame, too
+    assert main(["show", str(tmp_path / "o" / "alpha" / "depth" / "000002.mcap")]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["node"] == "source" and shown["frame"] == 2
     assert "tests.toy_stages" in shown["record"]["modules"]
     orphan = tmp_path / "c" / "objects" / ("0" * 32 + ".mcap")
     orphan.write_bytes(b"orphan")

@@ -239,3 +239,22 @@ def test_params_from_takes_the_other_nodes_parameters(tmp_path):
     (tmp_path / "plain.yaml").write_text(PIPELINE)
     plain = load_pipeline(tmp_path / "plain.yaml", REGISTRY, overrides=["double.scale=7"])
     assert plain.nodes["accum"].params.scale == 2.0  # without params_from, nothing is shared
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--frames", "5:2"], "--frames '5:2' is empty: STOP must be greater than START"),
+    (["--frames", "2:2"], "--frames '2:2' is empty"),
+    (["--jobs", "0"], "--jobs must be at least 1, got 0"),
+])
+def test_usage_errors_before_any_work(tmp_path, capsys, extra, fragment):
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, *extra)
+    assert code == 2 and fragment in err, err
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").rglob("*.json"))  # nothing ran
+
+
+def test_out_must_be_a_folder_and_the_cache_writable(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--out", str(tmp_path / "afile"))
+    assert code == 2 and "afile: is a file, not a folder" in err, err
+    code, err = _run_cli(tmp_path, capsys, PIPELINE, "--cache", str(tmp_path / "afile" / "cache"))
+    assert code == 2 and "not a folder this run can write to" in err, err

@@ -188,3 +188,15 @@ def test_decoded_cache_drops_the_least_recently_used_beyond_its_budget():
     assert cache.get("b") is None and cache.get("a") is not None and cache.get("d") is not None
     cache.put("huge", {"x": np.zeros(1000)})  # over the whole budget: not kept, nothing dropped
     assert cache.get("huge") is None and cache.get("c") is not None
+
+
+def test_progress_logs_a_heartbeat_while_a_long_step_runs(caplog):
+    """Not on a terminal, a progress line comes every heartbeat_s even when no step finishes."""
+    import time as _time
+
+    from runner.progress import Progress
+
+    with caplog.at_level("INFO", logger="runner"):
+        with Progress(live=False, heartbeat_s=0.05):
+            _time.sleep(0.3)
+    assert caplog.text.count("progress: 0 of 0 steps resolved") >= 3

@@ -51,15 +51,25 @@ def _segments(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
     return [np.stack([x[a:b], y[a:b]], axis=1) for a, b in zip(edges[::2], edges[1::2])]
 
 
+CLIP_RATIO = 4.0  # a y axis is cut when the largest value is this many times the 90th percentile
+
+
 def line_plot(series: Sequence[Series], title: str, xlabel: str, ylabel: str,
-              width: int = 600, height: int = 280) -> str:
+              width: int = 600, height: int = 280, clip: bool = True) -> str:
     """An ``<svg class="plot">`` element with one ``<polyline class="series">`` per run of finite points.
+
+    With ``clip``, a few outlying values (the largest over ``CLIP_RATIO`` times the 90th
+    percentile of all) do not set the y axis: it stops at 1.5 times that percentile, the
+    points above are drawn on its top edge, and a note under the title gives the largest
+    value, so that the other lines stay readable (one lost frame at 400 mm otherwise flattens
+    every 10 mm line onto the axis).
 
     Parameters
     ----------
     series : the lines; x and y in the units the labels name
     title, xlabel, ylabel : text (escaped here)
     width, height : size in CSS pixels
+    clip : cut the y axis above outliers (see above)
 
     Returns
     -------
@@ -79,8 +89,16 @@ def line_plot(series: Sequence[Series], title: str, xlabel: str, ylabel: str,
         return "".join(out)
     whole = bool(np.all(xs == np.round(xs)))  # frame numbers: no tick between two frames
     xt = nice_ticks(float(xs.min()), float(xs.max()), 6, 1.0 if whole else 0.0)
-    yt = nice_ticks(min(0.0, float(ys.min())), float(ys.max()), 5)
+    q90, top_value = float(np.percentile(ys, 90)), float(ys.max())
+    cut = clip and q90 > 0 and top_value > CLIP_RATIO * q90
+    yt = nice_ticks(min(0.0, float(ys.min())), 1.5 * q90 if cut else top_value, 5)
     x0, x1, y0, y1 = xt[0], xt[-1], yt[0], yt[-1]
+    if cut:  # the note goes in the legend column, under the series' entries
+        data = [(s, x, np.minimum(y, y1)) for s, x, y in data]
+        ny = top + 8 + 18 * len(data) + 10
+        out.append(f'<text x="{left + pw + 12}" y="{ny}" class="tick">axis cut at {_fmt(y1)};</text>'
+                   f'<text x="{left + pw + 12}" y="{ny + 14}" class="tick">values up to {_fmt(top_value)}</text>'
+                   f'<text x="{left + pw + 12}" y="{ny + 28}" class="tick">drawn on its top edge</text>')
 
     def px(x: np.ndarray) -> np.ndarray:
         return left + (x - x0) / (x1 - x0) * pw
