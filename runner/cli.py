@@ -108,6 +108,24 @@ def _run_config(args, root, spec, dry):
                      jobs=jobs, dry_run=dry)
 
 
+def _code_version(root: Path) -> str | None:
+    """The project's git commit (with ``+modified`` when its tracked files differ from it), or
+    None outside a git checkout: which code made a run's results (the steps' keys say it
+    exactly; this says it to a person)."""
+    import subprocess
+
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                             text=True, timeout=10)
+        if sha.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+        return sha.stdout.strip() + ("+modified" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
 def _writable_folder(path: Path, option: str, given: str) -> None:
     """Make ``path`` (with its parents) and check that files can be made in it, or say why
     not as a usage error: before any work, not as a traceback at the first write."""
@@ -188,6 +206,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
                "finished": datetime.now(timezone.utc).isoformat(),
                "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
+               "command": ["python", "-m", "runner", *getattr(args, "argv", [])], "code": _code_version(root),
                "inputs": {s.name: None if s.path is None else str(s.path) for s in plan.sequences},
                "groups": {gb: dict(sorted(m.items())) for gb, m in sorted(plan.groups.items())},
                "steps": summary_steps(plan)}
@@ -324,6 +343,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
     args = _parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return args.func(args)
     except SpecError as exc:

@@ -139,6 +139,9 @@ def test_the_page_opens_with_each_sequences_status(tmp_path):
     t1 = page[page.index("<table class='table1'>"):]
     assert "<td class='muted'>no ground truth</td>" in t1 and "<td class='muted'>failed</td>" in t1
     assert "started 2026-12-13 04:00:00 UTC" in page
+    summary["command"], summary["code"] = ["python", "-m", "runner", "run", "p.yaml", "--set", "a.b=c d"], "0123abcd"
+    page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
+    assert "command: <code>python -m runner run p.yaml --set &#x27;a.b=c d&#x27;</code>; code 0123abcd" in page
 
 
 def test_frame_axes_tick_whole_frames():

@@ -268,8 +268,9 @@ def test_finalizers_get_the_summary(tmp_path, capsys):
     code, summary = run(tmp_path, reg="tests.toy_stages:REGISTRY_FIN")
     assert code == 0
     assert json.loads((tmp_path / "o" / "finalized.json").read_text()) == {"done": 46}
-    assert set(summary) == {"pipeline", "started", "finished", "sequences", "failed_sequences", "inputs", "groups",
-                            "steps"}
+    assert set(summary) == {"pipeline", "started", "finished", "sequences", "failed_sequences", "command", "code",
+                            "inputs", "groups", "steps"}
+    assert summary["command"][:4] == ["python", "-m", "runner", "run"] and "--registry" in summary["command"]
     assert summary["inputs"] == {"alpha": None, "beta": None, "gamma": None}  # generated, no --input
     assert summary["groups"] == {"source.meta.subject": {"alpha": "ann", "beta": "ann", "gamma": "bob"}}
     assert set(summary["steps"][0]) >= {"stage", "sequence", "frame", "status", "seconds", "error", "key"}

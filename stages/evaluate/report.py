@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import shlex
 import zipfile
 from datetime import datetime
 from pathlib import Path
@@ -534,6 +535,9 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
             f" ({_duration(summary)}); {len(names)} sequence(s), {len(failed)} failed"
             + (": " + html.escape(", ".join(failed)) if failed else "")
             + (f", {len(partly)} partly processed: " + html.escape(", ".join(partly)) if partly else "") + "</p>"
+            + (f"<p class='muted'>command: <code>{html.escape(shlex.join(map(str, summary['command'])))}</code>"
+               + (f"; code {html.escape(str(summary['code']))}" if summary.get("code") else "") + "</p>"
+               if summary.get("command") else "")
             + status_table(summary, names, failed, exports))
     secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed,
                              left_out_of(n, summary)) for n in names]
