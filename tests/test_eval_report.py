@@ -241,7 +241,9 @@ def test_parts_table_marks_the_worst_parts_and_plots_them():
         assert f"<tr class='warn'><td>{name}</td>" in page
     assert "<td>left hand</td><td>150.00</td><td>300.00</td><td>1</td>" in page
     assert "right foot" not in page  # no vertices, no figure
-    assert page.count('<svg class="plot"') == 1 and "(left hand, right hand, torso)" in page
+    assert page.count('<svg class="plot"') == 1
+    legend = re.findall(r'class="legend">([^<]+)</text>', page)
+    assert legend == ["left hand", "right hand", "torso"]  # the plotted parts, named by the legend
     assert report.parts_html({"frames": 3, "parts": rows[-1:]}) == ""
 
 
@@ -271,6 +273,19 @@ def test_heading_warning_only_when_front_and_back_fit_alike():
     # the threshold is the tracker's
     below, above = report.HEADING_WARN_MARGIN - 1e-3, report.HEADING_WARN_MARGIN + 1e-3
     assert "class='warn'" in page(below) and "class='warn'" not in page(above)
+
+
+def test_the_heading_warning_says_which_way_was_kept_and_the_other_setting():
+    from scipy.spatial.transform import Rotation
+
+    from stages.track.init import R_CAM_FROM_MODEL_AWAY, R_CAM_FROM_MODEL_FACING
+    for R, kept, other in ((R_CAM_FROM_MODEL_FACING, "facing the camera", "away"),
+                           (R_CAM_FROM_MODEL_AWAY, "its back to the camera", "facing")):
+        turn = Rotation.from_euler("y", 20, degrees=True).as_matrix()  # not exactly square to the camera
+        poses = np.zeros((2, 72))
+        poses[0, :3] = Rotation.from_matrix(R @ turn).as_rotvec()
+        text = report.heading_html({"params": {"heading_margin": np.array(1.01), "poses": poses}})
+        assert f"kept {kept}; turned the other way round" in text and f"init_heading={other}</code>" in text
 
 
 def test_passes_line_says_which_passes_made_the_motion():

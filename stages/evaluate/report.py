@@ -259,8 +259,8 @@ def parts_html(parts: Mapping[str, Any], worst: int = 3) -> str:
     series = [Series(str(r["name"]), range(len(r["per_frame_m"])),
                      [None if v is None else 1000.0 * v for v in r["per_frame_m"]], PART_COLORS[i % len(PART_COLORS)])
               for i, r in enumerate(ranked)]
-    plot = line_plot(series, "Body parts farthest from the ground truth, per frame (" +
-                     ", ".join(r["name"] for r in ranked) + ")", "frame", "mean distance [mm]")
+    plot = line_plot(series, "Body parts farthest from the ground truth, per frame (legend: which)", "frame",
+                     "mean distance [mm]")  # the parts' names in the title ran past the plot's width
     return ("<h3>Where the tracked body is off: each part's vertices to the nearest ground-truth vertex</h3>"
             + table + "<div class='plots'>" + plot + "</div>")
 
@@ -393,11 +393,32 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
     if not np.isfinite(m):
         return ""
     words = html.escape(heading_words(m))
+    kept = kept_heading(p)
+    said = "" if kept is None else f"kept {'facing the camera' if kept == 'facing' else 'its back to the camera'}; "
     if m < warn_margin:
-        return (f"<p class='warn'>frame 0: heading uncertain: turned the other way round, the body {words} on "
-                "the first frame, so front and back may be swapped; <code>--set track.init_heading=away</code> "
-                "(or <code>facing</code>), or a markers.json for frame 0, settles it</p>")
-    return f"<p>frame 0 heading: turned the other way round, the body {words}</p>"
+        other = {"facing": "away", "away": "facing"}.get(kept or "")
+        fix = (f"if the subject had {'its back to' if other == 'away' else 'its front to'} the camera, "
+               f"<code>--set track.init_heading={other}</code>" if other else
+               "<code>--set track.init_heading=away</code> (or <code>facing</code>)")
+        return (f"<p class='warn'>frame 0: heading uncertain: {said}turned the other way round, the body {words} "
+                f"on the first frame, so front and back may be swapped; {fix}, or a markers.json for frame 0, "
+                "settles it</p>")
+    return f"<p>frame 0 heading: {said}turned the other way round, the body {words}</p>"
+
+
+def kept_heading(params: Mapping[str, Any]) -> str | None:
+    """"facing" or "away": which way frame 0's body was turned (params.npz ``poses`` row 0's
+    root rotation: the body model's front, +z in its own frame, toward the camera (camera -z)
+    or away from it); None without poses."""
+    if "poses" not in params or np.asarray(params["poses"]).ndim != 2 or len(params["poses"]) == 0:
+        return None
+    r = np.asarray(params["poses"], np.float64)[0, :3]
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return "away"  # the rest orientation: the model's front along camera +z
+    k = r / angle  # Rodrigues: the z component of R @ [0, 0, 1]
+    front_z = np.cos(angle) + k[2] * k[2] * (1.0 - np.cos(angle))
+    return "facing" if front_z < 0 else "away"
 
 
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],
