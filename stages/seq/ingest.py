@@ -138,8 +138,8 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _png_problem(data: bytes) -> str | None:
-    """What is wrong with a PNG file's structure (its chunks' lengths and CRCs, up to IEND),
-    or None. Checked before decoding, so that a truncated or damaged file gets this one
+    """What is wrong with a PNG file's structure (its chunks' lengths, and its critical
+    chunks' CRCs, up to IEND), or None. Checked before decoding, so that a truncated or damaged file gets this one
     message, not libpng's own line on stderr as well."""
     if not data.startswith(_PNG_SIGNATURE):
         return "not a PNG (no PNG signature)"
@@ -152,7 +152,9 @@ def _png_problem(data: bytes) -> str | None:
         if end > len(data):
             return f"truncated (its {kind.decode('latin-1')!r} chunk runs past the end of the file)"
         crc = struct.unpack(">I", data[end - 4:end])[0]
-        if zlib.crc32(data[at + 4:end - 4]) != crc:
+        # a critical chunk (IHDR, PLTE, IDAT, IEND: upper-case first letter) must be intact; an
+        # ancillary one (text, time, colour profile) with a bad CRC is skipped, as libpng does
+        if kind[:1].isupper() and zlib.crc32(data[at + 4:end - 4]) != crc:
             return f"damaged (its {kind.decode('latin-1')!r} chunk's CRC does not match)"
         if kind == b"IEND":
             return None
