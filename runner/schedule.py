@@ -80,6 +80,16 @@ class Scheduler:
 
     def _finish(self, step: Step, status: str, outputs: dict | None = None, error: str | None = None,
                 seconds: float = 0.0) -> None:
+        if step.node == SOURCE and status in RESOLVED_OK:
+            n = len((outputs or {}).get(self.plan.pipeline.frames_port) or [])
+            r = self.plan.frame_slice.frames(n)
+            fs = self.plan.frame_slice
+            if not len(r):  # a sequence shorter than the slice's start: nothing of it to run
+                status, error = FAILED, (f"--frames {'' if fs.start is None else fs.start}:"
+                                         f"{'' if fs.stop is None else fs.stop} selects none of its {n} frames")
+            elif fs.stop is not None and fs.stop > n:
+                log.info("%s: --frames ends at %d, the sequence at %d: frames %d..%d", step.seq, fs.stop, n,
+                         r.start, r.stop - 1)
         step.status, step.outputs, step.error, step.seconds = status, outputs, error, seconds
         self.on_change(step)
         if status in RESOLVED_OK:

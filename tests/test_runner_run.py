@@ -524,3 +524,16 @@ def test_a_folder_name_with_spaces_is_a_sequence_name(tmp_path):
     code, summary = run(tmp_path, PIPELINE, "--input", str(seq))
     assert code == 0 and summary["sequences"] == ["take 2"]
     assert sorted(p.name for p in (tmp_path / "o" / "take 2" / "mesh").iterdir()) == ["000000.ply", "000001.ply"]
+
+
+def test_a_slice_past_a_sequences_end_fails_that_sequence_with_a_message(tmp_path, capsys):
+    """--frames 4:6: gamma (5 frames) runs its frame 4; alpha (4) and beta (3) have none of
+    the slice and fail with one line that says so, instead of their later steps failing on
+    empty lists."""
+    code, summary = run(tmp_path, PIPELINE, "--frames", "4:6")
+    err = capsys.readouterr().err
+    assert code == 1 and sorted(summary["failed_sequences"]) == ["alpha", "beta"]
+    assert "FAILED source[alpha]: --frames 4:6 selects none of its 4 frames" in err
+    assert "FAILED source[beta]: --frames 4:6 selects none of its 3 frames" in err
+    assert sum(1 for ln in err.splitlines() if ln.startswith("  FAILED")) == 2  # nothing else failed
+    assert sorted(p.name for p in (tmp_path / "o" / "gamma" / "mesh").iterdir()) == ["000004.ply"]

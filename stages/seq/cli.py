@@ -85,8 +85,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="keep the BVH file's leading reference frames (T pose, blend); --bvh-start then counts from frame 0")
     ap.add_argument("--model", type=Path, help="SMPL-layout body model .npz/.pkl")
     ap.add_argument("--toy-model", action="store_true", help="use the tiny test model")
-    ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing sequence directory")
     args = ap.parse_args(argv)
+    taken = [args.out / n for n in DEMO] if args.demo else [args.out]
+    for t in taken:
+        if t.exists() and not args.overwrite:
+            ap.error(f"{t}: already exists (--overwrite replaces it)")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     model = _model(args)
     if args.demo:
