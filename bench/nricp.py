@@ -117,8 +117,9 @@ def main() -> None:
     ap.add_argument("--pairs", nargs="+", default=["mesh", "depth"], choices=["mesh", "depth"])
     ap.add_argument("--frames", type=int, nargs=2, default=[0, 2])
     args = ap.parse_args()
-    if not PDANCE.exists():
-        raise SystemExit(f"needs {PDANCE}")
+    if not PDANCE.exists():  # skipped, as the other benchmarks skip what needs ../shared (make bench goes on)
+        print(f"nricp: {PDANCE} absent, skipped")
+        return
     data = np.load(PDANCE, allow_pickle=False)
     f = data["faces"].astype(np.int64)
     ref = data["vertices"][args.frames[0]]

@@ -41,7 +41,9 @@ def _chromium(url, tmp_path, *mode):
 
 
 def _console_lines(stderr):
-    return [ln for ln in stderr.splitlines() if ":CONSOLE" in ln]
+    """The page's console lines; Chromium's own pages (``chrome://``, e.g. its "slow network"
+    notice on a host with no network at all) are not the report's."""
+    return [ln for ln in stderr.splitlines() if ":CONSOLE" in ln and "chrome://" not in ln]
 
 
 def _status(dom):
