@@ -286,9 +286,10 @@ def cmd_gc(args: argparse.Namespace) -> int:
     store = Store(Path(args.cache).resolve())
     if not store.root.exists():
         raise UsageError(f"--cache {args.cache}: no such folder")
-    r = collect(store, grace_s=args.grace, dry_run=args.dry_run)
+    r = collect(store, grace_s=args.grace, dry_run=args.dry_run, prune_records=args.prune_records)
     verb = "would remove" if args.dry_run else "removed"
-    print(f"gc: {verb} {r.objects_removed} objects ({r.bytes_removed} bytes), {r.temps_removed} temp files, "
+    records = f"{r.records_removed} step records, " if args.prune_records else ""
+    print(f"gc: {verb} {records}{r.objects_removed} objects ({r.bytes_removed} bytes), {r.temps_removed} temp files, "
           f"{r.locks_removed} lock files; kept {r.objects_kept} objects")
     return 0
 
@@ -336,6 +337,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--grace", type=float, default=3600.0,
                    help="keep files younger than this, seconds (default 3600: a run in progress may still need them)")
     g.add_argument("--dry-run", action="store_true", help="say what would be removed, remove nothing")
+    g.add_argument("--prune-records", action="store_true",
+                   help="also remove step records that are neither the last computed for their stage and "
+                        "sequence/frame nor used by the last run of any pipeline (older than --grace), and so the "
+                        "results only they kept: old parameter variants and code versions")
     g.set_defaults(func=cmd_gc)
     return p
 

@@ -2,13 +2,14 @@
 
 An object is kept when any step record lists it. Files younger than ``grace_s`` are
 never removed, so a step that a concurrent run is writing (its outputs exist, its
-record not yet) keeps its objects.
+record not yet) keeps its objects. With ``prune_records``, step records no run is likely
+to want again go first (:func:`in_use`), and with them the objects only they listed: the
+results of parameter variants and code versions left behind.
 """
 
 from __future__ import annotations
 
 import contextlib
-
 import json
 import os
 import time
@@ -25,15 +26,40 @@ class GcResult:
     temps_removed: int = 0
     locks_removed: int = 0
     objects_kept: int = 0
+    records_removed: int = 0
 
 
-def referenced(store: Store) -> set[str]:
-    """Object file names (``<digest><ext>``) that some step record lists."""
+def in_use(store: Store) -> set[str]:
+    """Step keys a later run may want: each (node, partition)'s last computed one
+    (``last/``: every sequence's and frame's latest result, whatever run made it), and
+    every step the last run of each pipeline resolved (``index/``: also a variant that run
+    took from the cache after another was computed)."""
+    keys: set[str] = set()
+    last = store.root / "last"
+    if last.exists():
+        for p in last.rglob("*.json"):
+            with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+                keys.add(str(json.loads(p.read_text())["key"]))
+    index = store.root / "index"
+    if index.exists():
+        for p in index.glob("*.json"):
+            with contextlib.suppress(OSError, ValueError):
+                data = json.loads(p.read_bytes())
+                if isinstance(data, dict):
+                    keys.update(str(k) for k in data)
+    return keys
+
+
+def referenced(store: Store, leaving: set[Path] = frozenset()) -> set[str]:
+    """Object file names (``<digest><ext>``) that some step record lists (those in
+    ``leaving`` not counted: records about to be removed)."""
     names: set[str] = set()
     steps = store.root / "steps"
     if not steps.exists():
         return names
     for path in steps.rglob("*.json"):
+        if path in leaving:
+            continue
         try:
             rec = json.loads(path.read_bytes())
         except (OSError, ValueError):
@@ -45,11 +71,11 @@ def referenced(store: Store) -> set[str]:
     return names
 
 
-def collect(store: Store, grace_s: float = 3600.0, dry_run: bool = False) -> GcResult:
-    """Remove what no record refers to (older than ``grace_s``); returns counts."""
+def collect(store: Store, grace_s: float = 3600.0, dry_run: bool = False, prune_records: bool = False) -> GcResult:
+    """Remove what no record refers to (older than ``grace_s``); with ``prune_records``,
+    first the step records not :func:`in_use` (older than ``grace_s``); returns counts."""
     res = GcResult()
     now = time.time()
-    keep = referenced(store)
 
     def old(p: Path) -> tuple[bool, int]:
         try:
@@ -57,6 +83,17 @@ def collect(store: Store, grace_s: float = 3600.0, dry_run: bool = False) -> GcR
         except OSError:
             return False, 0
         return now - st.st_mtime > grace_s, st.st_size
+
+    leaving: set[Path] = set()
+    if prune_records and (store.root / "steps").exists():
+        wanted = in_use(store)
+        leaving = {p for p in (store.root / "steps").rglob("*.json")
+                   if not p.name.startswith(".") and p.stem not in wanted and old(p)[0]}
+        res.records_removed = len(leaving)
+        if not dry_run:
+            for p in leaving:
+                p.unlink(missing_ok=True)
+    keep = referenced(store, leaving)
 
     if store.objects.exists():
         for entry in os.scandir(store.objects):

@@ -537,3 +537,29 @@ def test_a_slice_past_a_sequences_end_fails_that_sequence_with_a_message(tmp_pat
     assert "FAILED source[beta]: --frames 4:6 selects none of its 3 frames" in err
     assert sum(1 for ln in err.splitlines() if ln.startswith("  FAILED")) == 2  # nothing else failed
     assert sorted(p.name for p in (tmp_path / "o" / "gamma" / "mesh").iterdir()) == ["000004.ply"]
+
+
+def test_gc_prunes_the_records_of_variants_no_run_wants(tmp_path, capsys):
+    """Run at scale 2, then 3: gc --prune-records removes the scale-2 steps' records (not the
+    last computed of their partitions, not in the last run) and the objects only they kept;
+    the scale-3 run stays whole in the cache, and the steps both runs share stay too."""
+    code, first = run(tmp_path)
+    changed = edit(double={"scale": 3.0})
+    code, second = run(tmp_path, changed)
+    assert code == 0
+    redone = {s["key"] for s in second["steps"] if s["status"] == "done"}
+    shared = {s["key"] for s in first["steps"]} & {s["key"] for s in second["steps"]}
+    gone = {s["key"] for s in first["steps"]} - shared
+    assert gone and shared and redone
+    steps = tmp_path / "c" / "steps"
+    capsys.readouterr()
+    assert main(["gc", "--cache", str(tmp_path / "c"), "--grace", "0", "--prune-records", "--dry-run"]) == 0
+    assert f"would remove {len(gone)} step records" in capsys.readouterr().out
+    assert all((steps / k[:2] / f"{k}.json").exists() for k in gone)  # a dry run removes nothing
+    assert main(["gc", "--cache", str(tmp_path / "c"), "--grace", "0", "--prune-records"]) == 0
+    assert not any((steps / k[:2] / f"{k}.json").exists() for k in gone)
+    assert all((steps / k[:2] / f"{k}.json").exists() for k in shared | redone)
+    code, again = run(tmp_path, changed)
+    assert code == 0 and statuses(again) == {"cached": 46}
+    code, back = run(tmp_path)  # scale 2 again: its own steps are computed again, the shared ones are cached
+    assert code == 0 and {s["key"] for s in back["steps"] if s["status"] == "done"} == gone
