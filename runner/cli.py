@@ -227,13 +227,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _status(args, root, spec, registry, pipeline, frames) -> int:
-    from runner.report import explain, status_lines
+    from runner.report import explain, params_change, status_lines
     from runner.schedule import Scheduler
 
     cfg = _run_config(args, root, spec, True)
     store = Store(cfg.cache)
     plan = Plan(pipeline, registry, pipeline.sequences, frames)
-    sched = Scheduler(plan, store, cfg, None, explainer=lambda step, p: explain(store, plan, step, p))
+    sched = Scheduler(plan, store, cfg, None, explainer=lambda step, p: explain(store, plan, step, p),
+                      params_explainer=lambda node, part, plain: params_change(store, node, part, plain))
     sched.run()
     unexpanded = [s.name for s in plan.sequences if s.name not in plan.frames]
     for line in status_lines(plan, unexpanded):

@@ -97,6 +97,10 @@ class StepKeys:
             return ["list", [None if a is None else ["a", kind, a["x"], a["d"]] for a in art]]
         return None if art is None else ["a", kind, art["x"], art["d"]]
 
+    def plain_params(self, step: Step) -> dict:
+        """The step's parameters as its record keeps them (``params_plain``)."""
+        return self._static(step)[3]
+
     def key(self, step: Step) -> tuple[dict, dict]:
         """Set ``step.key``; returns (input digests, context)."""
         _, prefix, _, _, _, ctx_names = self._static(step)

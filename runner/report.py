@@ -31,6 +31,22 @@ def _producers(plan: Plan, sel: tuple, acc: set[str]) -> set[str]:
     return acc
 
 
+def _param_diffs(rec: dict, plain: dict) -> list[str]:
+    old_p = rec.get("params_plain") or {}
+    return [f"{k}: {_short(old_p.get(k))} -> {_short(plain.get(k))}"
+            for k in sorted(set(old_p) | set(plain)) if old_p.get(k) != plain.get(k)]
+
+
+def params_change(store: Store, node: str, partition: str, plain: dict) -> str:
+    """"params changed (...)" when a step's parameters differ from those of the key last
+    computed for its partition, else "": said also of a step that cannot be keyed yet
+    because a step upstream will run first."""
+    last = store.read_last(node, partition)
+    rec = store.read_record(last) if last else None
+    diffs = [] if rec is None else _param_diffs(rec, plain)
+    return f"params changed ({'; '.join(diffs[:MAX_DIFFS])})" if diffs else ""
+
+
 def explain(store: Store, plan: Plan, step: Step, payload: dict) -> str:
     """Why a not-cached step would run, from the key last computed for its partition."""
     last = store.read_last(payload["node"], payload["last"])
@@ -50,9 +66,7 @@ def explain(store: Store, plan: Plan, step: Step, payload: dict) -> str:
         old, new = rec.get("modules") or {}, payload["extra"]["modules"]
         changed = sorted(m for m in set(old) | set(new) if old.get(m) != new.get(m))
         reasons.append(f"code changed ({', '.join(changed) or 'modules'})")
-    old_p, new_p = rec.get("params_plain") or {}, payload["params"]
-    diffs = [f"{k}: {_short(old_p.get(k))} -> {_short(new_p.get(k))}"
-             for k in sorted(set(old_p) | set(new_p)) if old_p.get(k) != new_p.get(k)]
+    diffs = _param_diffs(rec, payload["params"])
     if diffs or rec.get("params") != comps["params"]:
         reasons.append(f"params changed ({'; '.join(diffs[:MAX_DIFFS]) or 'types'})")
     old_i, new_i = rec.get("inputs") or {}, comps["inputs"]

@@ -9,6 +9,8 @@ skips only the steps that depend on it.
 
 from __future__ import annotations
 
+import contextlib
+
 import logging
 import math
 from collections import deque
@@ -59,8 +61,10 @@ class Scheduler:
     def __init__(self, plan: Plan, store: Store, cfg: RunConfig, executor: Executor | None,
                  on_change: Callable[[Step], None] = lambda s: None,
                  on_new: Callable[[list[Step]], None] = lambda s: None,
-                 explainer: Callable[[Step, dict], str] | None = None):
+                 explainer: Callable[[Step, dict], str] | None = None,
+                 params_explainer: Callable[[str, str, dict], str] | None = None):
         self.explainer = explainer
+        self.params_explainer = params_explainer  # (node, partition, plain params) -> "params changed (...)" or ""
         self.plan, self.store, self.cfg, self.executor = plan, store, cfg, executor
         self.on_change, self.on_new = on_change, on_new
         self.ready: deque[int] = deque()
@@ -129,6 +133,10 @@ class Scheduler:
                 ds.status = mark
                 ds.reason = (f"upstream {step.node} will run" if mark == WOULD_RUN
                              else f"needs {step.label()} ({step.status})")
+                if mark == WOULD_RUN and self.params_explainer is not None:
+                    with contextlib.suppress(Exception):  # a reason's detail never fails a status
+                        own = self.params_explainer(ds.node, ds.partition_name(), self.keys.plain_params(ds))
+                        ds.reason += f"; {own}" if own else ""
                 self.on_change(ds)
                 stack.extend((d, ds) for d in ds.dependents)
                 if ds.node == SOURCE:

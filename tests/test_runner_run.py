@@ -102,6 +102,11 @@ def test_param_change_reruns_the_stage_and_its_dependents_only(tmp_path, capsys)
     assert run(tmp_path, changed, command="status")[0] == 0
     status = capsys.readouterr().out
     assert "params changed (scale: 2.0 -> 3.0)" in status
+    # a stage whose own parameter changed too, downstream of one that will run: both said
+    both = edit(double={"scale": 3.0}, frame_mesh={"offset": 1.0})
+    assert run(tmp_path, both, command="status")[0] == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "frame_mesh" in ln and ln.startswith("alpha")]
+    assert lines and "upstream double will run; params changed (offset: 0.0 -> 1.0)" in lines[0], lines
     assert "upstream double will run" in status  # accum's steps
     assert any(line.startswith("alpha") and "source" in line and "UP-TO-DATE" in line for line in status.splitlines())
     code, second = run(tmp_path, changed)
