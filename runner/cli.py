@@ -145,7 +145,7 @@ def _executor(args, cfg, spec):
     if args.executor != "dask":
         return LocalExecutor(cfg.jobs, spec, list(cfg.sys_path))
     try:
-        return DaskExecutor(cfg.jobs, args.scheduler)
+        return DaskExecutor(cfg.jobs, args.scheduler, spec, list(cfg.sys_path))
     except ImportError as exc:
         raise UsageError(f"--executor dask needs dask[distributed] installed ({exc})") from None
     except (OSError, ValueError, TimeoutError) as exc:

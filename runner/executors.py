@@ -90,14 +90,37 @@ class LocalExecutor:
             self._pool = None
 
 
+def _registry_plugin(registry_spec: str, sys_path: list[str]):
+    """A Dask worker plugin that imports the project's registry when a worker starts, in
+    the worker's main thread (its event loop's), before any task runs."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class ImportRegistry(WorkerPlugin):
+        # Dask runs tasks in a thread of its own. A native library first loaded there can
+        # corrupt the heap at the process's exit: pymeshlab imported in a thread beside
+        # open3d or scipy.sparse.linalg makes glibc abort the worker as it closes
+        # ("malloc_consolidate(): unaligned fastbin chunk detected", signal 6), reproduced
+        # outside Dask with two imports in a threading.Thread. Loaded in the main thread
+        # first, they do not.
+        name = "clothcap-runner-registry"
+
+        def setup(self, worker) -> None:
+            init_worker(registry_spec, sys_path)
+
+    return ImportRegistry()
+
+
 class DaskExecutor:
     """Dask distributed: ``address`` of a running scheduler, or a LocalCluster on loopback.
 
     The cache folder must be a path every worker sees (a shared filesystem), and the
     workers must be able to import the project (the payload's ``sys_path`` is added).
+    Each worker imports the project's registry as it starts, in its main thread
+    (:func:`_registry_plugin`).
     """
 
-    def __init__(self, jobs: int, address: str | None):
+    def __init__(self, jobs: int, address: str | None, registry_spec: str | None = None,
+                 sys_path: list[str] | None = None):
         import logging
 
         from distributed import Client, LocalCluster
@@ -112,6 +135,8 @@ class DaskExecutor:
             self._cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
                                          host="127.0.0.1", dashboard_address=None)
             self._client = Client(self._cluster)
+        if registry_spec is not None:
+            self._client.register_plugin(_registry_plugin(registry_spec, list(sys_path or [])))
 
     def submit(self, batch: list[dict]) -> Any:
         return self._client.submit(run_batch, batch, pure=False)

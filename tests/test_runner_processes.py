@@ -242,6 +242,30 @@ def test_dask_executor_matches_local_pool(tmp_path):
     assert local_keys == dask_keys
 
 
+DASK_CLOSE = """
+import sys
+from runner.executors import DaskExecutor
+from runner.worker import init_worker
+spec, root, preload = sys.argv[1], sys.argv[2], sys.argv[3] == "1"
+ex = DaskExecutor(1, None, spec if preload else None, [root])
+# a task loading the project's registry in Dask's task thread, as run_batch does for its payload
+print(ex.result(ex._client.submit(lambda: init_worker(spec, [root]) or "loaded", pure=False)))
+ex.close()
+"""
+
+
+def test_dask_workers_close_cleanly_with_the_projects_native_libraries(tmp_path):
+    """The project's registry (pymeshlab beside open3d and scipy) first imported in Dask's
+    task thread makes glibc abort the worker as it closes (on this machine, every time:
+    "malloc_consolidate(): unaligned fastbin chunk detected"); the executor has each worker
+    import it in its main thread at start, and then it closes cleanly. The script's last
+    argument 0 runs it without that (the abort then shows in its stderr)."""
+    res = subprocess.run([sys.executable, "-c", DASK_CLOSE, "stages.registry:REGISTRY", str(REPO), "1"], cwd=REPO,
+                         env=_env(), capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0 and "loaded" in res.stdout, res.stderr[-2000:]
+    assert "malloc" not in res.stderr and "signal 6" not in res.stderr, res.stderr[-2000:]
+
+
 def _sigint_default() -> None:
     """In the child before exec: SIGINT as a terminal user's Ctrl-C finds it. A test suite run
     as a background job (``make test &``) has SIGINT ignored, the child would inherit that,
