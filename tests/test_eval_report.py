@@ -316,6 +316,7 @@ def test_spread_lists_the_frames_where_the_fused_passes_disagree():
     page = report.spread_html({"params": {"pass_spread_m": d}})
     assert "class='warn'" in page and "at 3 of 5 frames (1-2, 4)" in page
     assert page.count("<svg") == 1 and page.count("class=\"series\"") >= 1
+    assert ">warn: 40 mm</text>" in page and 'stroke-dasharray="5 4"' in page  # the threshold drawn
     calm = report.spread_html({"params": {"pass_spread_m": np.r_[0.01, 0.012, np.nan]}})
     assert "class='warn'" not in calm and "within 40 mm" in calm and "largest 12.0 mm" in calm
     one = report.spread_html({"params": {"pass_spread_m": np.r_[w + 0.01]}})

@@ -327,7 +327,9 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     plot = ""
     if ok.sum() >= 2:  # a single point draws no line
         mm = [1000.0 * v if np.isfinite(v) else None for v in d]
-        plot = line_plot([Series("spread", range(len(d)), mm, COLORS["drift"])],
+        warn = [1000.0 * warn_m] * len(d)  # the threshold the text below lists frames by
+        plot = line_plot([Series("spread", range(len(d)), mm, COLORS["drift"]),
+                          Series(f"warn: {1000 * warn_m:.0f} mm", range(len(d)), warn, "#999999", dashed=True)],
                          "How far apart the fused tracking passes hold the body (RMS over its vertices)",
                          "frame", "distance [mm]")
     far = np.flatnonzero(ok & (d > warn_m)).tolist()
