@@ -10,6 +10,7 @@ is in the cache, and the next run resumes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -19,7 +20,7 @@ import tomllib
 from datetime import datetime, timezone
 from pathlib import Path
 
-from runner.codec import file_digest
+from runner.codec import atomic_write_bytes, file_digest
 from runner.plan import FrameSlice, Plan
 from runner.spec import SpecError, load_pipeline
 from runner.store import Store
@@ -154,7 +155,7 @@ def _executor(args, cfg, spec):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from runner.export import export_all
+    from runner.export import export_all, out_lock
     from runner.progress import Progress
     from runner.report import failed_sequences, summary_text
     from runner.schedule import Scheduler, counts, reset_for_recompute, summary_steps
@@ -175,55 +176,58 @@ def cmd_run(args: argparse.Namespace) -> int:
     started = datetime.now(timezone.utc)
     executor = _executor(args, cfg, spec)
     extra: list[str] = []
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        with Progress() as progress:
-            sched = Scheduler(plan, store, cfg, executor, on_change=progress.change, on_new=progress.new)
-            try:
-                sched.run()
-                sched.save_index()
-                # from here files of the folder are replaced: no summary or report of an
-                # earlier run may stand beside a half-replaced folder (they come back at the end)
-                for name in ("run.json", *registry.finalizer_outputs):
-                    (out / name).unlink(missing_ok=True)
-                for _ in range(3):  # an artifact that fails its check at export is recomputed
-                    res = export_all(plan, store, out)
-                    if not res.corrupt:
-                        break
-                    reset_for_recompute(sched, res.corrupt)
-                    sched.run_more()
-                    sched.save_index()
-            except KeyboardInterrupt as exc:
-                what, code = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
-                print(f"{what}: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
-                return code
-        extra.extend(res.errors)
-        extra.extend(f"export: {s.label()} failed its digest check again" for s in res.corrupt)
-        extra.extend(sched.group_errors)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        executor.close()
-    summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
-               "finished": datetime.now(timezone.utc).isoformat(),
-               "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
-               "command": ["python", "-m", "runner", *getattr(args, "argv", [])], "code": _code_version(root),
-               "inputs": {s.name: None if s.path is None else str(s.path) for s in plan.sequences},
-               "groups": {gb: dict(sorted(m.items())) for gb, m in sorted(plan.groups.items())},
-               "steps": summary_steps(plan)}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "run.json").write_text(json.dumps(summary, separators=(",", ":")))
-    for fin in registry.finalizers:
+    with contextlib.ExitStack() as held:  # the --out folder's lock, from the export to the end
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
         try:
-            fin(summary, out)
-        except Exception as exc:  # a finalizer's failure is reported, the run exits 1
-            extra.append(f"finalizer {getattr(fin, '__qualname__', fin)}: {type(exc).__name__}: {exc}")
-    c = counts(plan)
-    print(summary_text(c, plan, extra), file=sys.stderr)
-    took = (datetime.now(timezone.utc) - started).total_seconds()
-    made = ", ".join(("run.json", *registry.finalizer_outputs))
-    print(f"results in {out}{os.sep} ({made}), {took:.0f} s", file=sys.stderr)
-    bad = c.get("failed", 0) or c.get("skipped", 0) or summary["failed_sequences"] or extra
-    return 1 if bad else 0
+            with Progress() as progress:
+                sched = Scheduler(plan, store, cfg, executor, on_change=progress.change, on_new=progress.new)
+                try:
+                    sched.run()
+                    sched.save_index()
+                    # one run at a time exports into a folder (a second waits), and from here
+                    # files of it are replaced: no summary or report of an earlier run may stand
+                    # beside a half-replaced folder (they come back at the end)
+                    held.enter_context(out_lock(out))
+                    for name in ("run.json", *registry.finalizer_outputs):
+                        (out / name).unlink(missing_ok=True)
+                    for _ in range(3):  # an artifact that fails its check at export is recomputed
+                        res = export_all(plan, store, out)
+                        if not res.corrupt:
+                            break
+                        reset_for_recompute(sched, res.corrupt)
+                        sched.run_more()
+                        sched.save_index()
+                except KeyboardInterrupt as exc:
+                    what, code = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+                    print(f"{what}: running steps were stopped; nothing partial is in the cache", file=sys.stderr)
+                    return code
+            extra.extend(res.errors)
+            extra.extend(f"export: {s.label()} failed its digest check again" for s in res.corrupt)
+            extra.extend(sched.group_errors)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            executor.close()
+        summary = {"pipeline": str(pipeline.path), "started": started.isoformat(),
+                   "finished": datetime.now(timezone.utc).isoformat(),
+                   "sequences": [s.name for s in plan.sequences], "failed_sequences": failed_sequences(plan),
+                   "command": ["python", "-m", "runner", *getattr(args, "argv", [])], "code": _code_version(root),
+                   "inputs": {s.name: None if s.path is None else str(s.path) for s in plan.sequences},
+                   "groups": {gb: dict(sorted(m.items())) for gb, m in sorted(plan.groups.items())},
+                   "steps": summary_steps(plan)}
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "run.json", json.dumps(summary, separators=(",", ":")).encode())
+        for fin in registry.finalizers:
+            try:
+                fin(summary, out)
+            except Exception as exc:  # a finalizer's failure is reported, the run exits 1
+                extra.append(f"finalizer {getattr(fin, '__qualname__', fin)}: {type(exc).__name__}: {exc}")
+        c = counts(plan)
+        print(summary_text(c, plan, extra), file=sys.stderr)
+        took = (datetime.now(timezone.utc) - started).total_seconds()
+        made = ", ".join(("run.json", *registry.finalizer_outputs))
+        print(f"results in {out}{os.sep} ({made}), {took:.0f} s", file=sys.stderr)
+        bad = c.get("failed", 0) or c.get("skipped", 0) or summary["failed_sequences"] or extra
+        return 1 if bad else 0
 
 
 def _status(args, root, spec, registry, pipeline, frames) -> int:

@@ -10,7 +10,9 @@ exported path to its artifact digest and step key (``python -m runner show PATH`
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
+import logging
 import os
 import secrets
 import shutil
@@ -23,7 +25,10 @@ from runner.spec import ExportSpec
 from runner.store import Store
 from runner.types import Output
 
+log = logging.getLogger("runner")
+
 INDEX = Path(".runner") / "exports.json"
+LOCK = Path(".runner") / "lock"
 
 
 @dataclass
@@ -82,6 +87,26 @@ def sweep_temps(out_dir: Path) -> int:
                 p.unlink()
                 removed += 1
     return removed
+
+
+@contextlib.contextmanager
+def out_lock(out_dir: Path):
+    """Hold the output folder's lock (``.runner/lock``, an exclusive flock) while a run
+    exports into it and writes its summary: two runs into one ``--out`` then export one after
+    the other, never interleaved. A run that has to wait says so; the kernel drops a killed
+    holder's lock."""
+    path = Path(out_dir) / LOCK
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+b") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("%s: another run is exporting into it; waiting", out_dir)
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def read_index(out_dir: Path) -> dict:

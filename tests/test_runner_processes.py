@@ -292,3 +292,25 @@ def test_interrupt_cancels_cleanly(tmp_path, sig):
     assert "interrupted" in err
     done = cli(tmp_path, pipe, "out", "cache")
     assert done.returncode == 0, done.stderr
+
+
+def test_a_run_waits_for_another_runs_export_into_the_same_folder(tmp_path):
+    """While another run holds the --out folder's lock (exporting), a run computes its steps,
+    then waits, says so, and exports only once the lock is free: never interleaved."""
+    from runner.export import out_lock
+
+    pipe = _pipeline(tmp_path)
+    out = tmp_path / "out"
+    with out_lock(out):
+        proc = subprocess.Popen(_argv(tmp_path, pipe, "out", "cache"), cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        seen = []
+        for line in proc.stderr:  # its log, until it says it waits
+            seen.append(line)
+            if "another run is exporting into it; waiting" in line:
+                break
+        assert any("waiting" in ln for ln in seen), "".join(seen[-20:])
+        assert proc.poll() is None and not (out / "run.json").exists() and not (out / "alpha").exists()
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert (out / "run.json").exists() and (out / "alpha" / "mesh").is_dir()
