@@ -568,4 +568,3 @@ def test_gc_prunes_the_records_of_variants_no_run_wants(tmp_path, capsys):
     assert code == 0 and statuses(again) == {"cached": 46}
     code, back = run(tmp_path)  # scale 2 again: its own steps are computed again, the shared ones are cached
     assert code == 0 and {s["key"] for s in back["steps"] if s["status"] == "done"} == gone
-
