@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from runner.codec import atomic_write_bytes
+from stages.body.model import facing
 from stages.evaluate.svgplot import Series, line_plot
 from stages.evaluate.style import PAGE_CSS, PAGE_SCRIPT
 from stages.track.chain import CANDIDATE_WORDS, HEADING_WARN_MARGIN, heading_words
@@ -409,18 +410,12 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
 
 
 def kept_heading(params: Mapping[str, Any]) -> str | None:
-    """"facing" or "away": which way frame 0's body was turned (params.npz ``poses`` row 0's
-    root rotation: the body model's front, +z in its own frame, toward the camera (camera -z)
-    or away from it); None without poses."""
+    """"facing" or "away": which way frame 0's body was turned (params.npz ``poses`` row 0:
+    the body's front, :func:`stages.body.model.facing`, toward the camera, camera -z, or
+    away from it); None without poses."""
     if "poses" not in params or np.asarray(params["poses"]).ndim != 2 or len(params["poses"]) == 0:
         return None
-    r = np.asarray(params["poses"], np.float64)[0, :3]
-    angle = float(np.linalg.norm(r))
-    if angle < 1e-12:
-        return "away"  # the rest orientation: the model's front along camera +z
-    k = r / angle  # Rodrigues: the z component of R @ [0, 0, 1]
-    front_z = np.cos(angle) + k[2] * k[2] * (1.0 - np.cos(angle))
-    return "facing" if front_z < 0 else "away"
+    return "facing" if facing(np.asarray(params["poses"], np.float64)[0])[2] < 0 else "away"
 
 
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],
@@ -485,7 +480,8 @@ def _first_error(steps: Sequence[Mapping[str, Any]]) -> str:
 
 
 def status_table(summary: Mapping[str, Any], names: Sequence[str], failed: Sequence[str],
-                 exports: Mapping[str, Mapping[str, Any]]) -> str:
+                 exports: Mapping[str, Mapping[str, Any]],
+                 left_out: Mapping[str, Sequence[tuple[str, list[str]]]]) -> str:
     """The page's first table: per sequence its input, whether it succeeded, failed (and
     why, in one line) or was only partly processed (its group's consensus mesh made without
     a member that failed), and how many warnings its steps logged."""
@@ -495,7 +491,7 @@ def status_table(summary: Mapping[str, Any], names: Sequence[str], failed: Seque
     for n in names:
         own = [s for s in steps if s.get("sequence") == n]
         warns = sum(len(s.get("warnings") or ()) for s in own)
-        partial = left_out_of(n, summary)
+        partial = left_out.get(n, ())
         if n in failed:
             status, note, cls = "failed", _first_error(own), "warn"
         elif partial:
@@ -551,7 +547,8 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
               "/ body for the mean absolute drift ε̄t and the mean 95th, 75th and 50th percentile Hausdorff distances "
               "d̄; positive: the CMesh is closer to the ground truth.</p>")
     run_steps = [s for s in steps if s.get("sequence") not in names]
-    partly = [n for n in names if n not in failed and left_out_of(n, summary)]
+    left_out = {n: left_out_of(n, summary) for n in names}
+    partly = [n for n in names if n not in failed and left_out[n]]
     head = (f"<h1>Run report: {html.escape(str(summary.get('pipeline', '')))}</h1><p>started "
             f"{html.escape(_when(summary.get('started', '–')))}, finished "
             f"{html.escape(_when(summary.get('finished', '–')))}"
@@ -561,9 +558,9 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
             + (f"<p class='muted'>command: <code>{html.escape(shlex.join(map(str, summary['command'])))}</code>"
                + (f"; code {html.escape(str(summary['code']))}" if summary.get("code") else "") + "</p>"
                if summary.get("command") else "")
-            + status_table(summary, names, failed, exports))
+            + status_table(summary, names, failed, exports, left_out))
     secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed,
-                             left_out_of(n, summary)) for n in names]
+                             left_out[n]) for n in names]
     run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps)
                 + warning_list(run_steps) + "</section>" if run_steps else "")
     csp = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"

@@ -213,32 +213,16 @@ def read_markers(path: Path) -> dict:
     return {"frame": 0, "joints": joints}
 
 
-def _ply_vertex_count(path: Path) -> int:
-    """The ``element vertex N`` of a PLY header (0 when there is none)."""
-    try:
-        with open(path, "rb") as fh:
-            for _ in range(64):
-                line = fh.readline()
-                if not line or line.strip() == b"end_header":
-                    break
-                words = line.split()
-                if words[:2] == [b"element", b"vertex"] and len(words) == 3 and words[2].isdigit():
-                    return int(words[2])
-    except OSError:
-        pass
-    return 0
-
-
 def read_ply(path: Path) -> Mesh:
     """Read a ground-truth PLY (vertex order kept) as a Mesh."""
     try:
-        tm = trimesh.load(str(path), file_type="ply", process=False, force="mesh")
+        tm = trimesh.load(str(path), file_type="ply", process=False)
     except Exception as e:  # trimesh raises several types for a damaged PLY
         raise SequenceError(path, f"unreadable PLY ({type(e).__name__}: {e})") from None
-    v = np.asarray(tm.vertices, np.float64)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        if _ply_vertex_count(path) > 0:  # trimesh gives a mesh without faces no vertices
-            raise SequenceError(path, "PLY holds vertices but no faces: gt/ must hold surfaces (triangle meshes)")
+    if isinstance(tm, trimesh.PointCloud) and len(tm.vertices):  # trimesh's reading of a PLY without faces
+        raise SequenceError(path, "PLY holds vertices but no faces: gt/ must hold surfaces (triangle meshes)")
+    v = np.asarray(getattr(tm, "vertices", np.zeros((0, 3))), np.float64)
+    if not isinstance(tm, trimesh.Trimesh) or v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
         raise SequenceError(path, f"PLY holds no vertices (shape {v.shape})")
     if not np.isfinite(v).all():
         raise SequenceError(path, "PLY has non-finite vertex coordinates")
