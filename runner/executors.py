@@ -132,8 +132,12 @@ class DaskExecutor:
         if address:
             self._client = Client(address)
         else:
+            # The scheduler always serves HTTP (health routes; the dashboard when bokeh is
+            # installed), on 8787 unless told otherwise, None included: a second run on the
+            # machine, or a notebook's cluster, then makes distributed warn "Port 8787 is
+            # already in use". Any free loopback port instead.
             self._cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                                         host="127.0.0.1", dashboard_address=None)
+                                         host="127.0.0.1", dashboard_address="127.0.0.1:0")
             self._client = Client(self._cluster)
         if registry_spec is not None:
             self._client.register_plugin(_registry_plugin(registry_spec, list(sys_path or [])))

@@ -266,6 +266,28 @@ def test_dask_workers_close_cleanly_with_the_projects_native_libraries(tmp_path)
     assert "malloc" not in res.stderr and "signal 6" not in res.stderr, res.stderr[-2000:]
 
 
+DASK_PORT = """
+import socket
+from runner.executors import DaskExecutor
+held = socket.socket()
+try:  # another cluster on the machine holds distributed's default HTTP port
+    held.bind(("127.0.0.1", 8787))
+    held.listen()
+except OSError:
+    pass  # already held by someone else: the same situation
+ex = DaskExecutor(1, None)
+print("link", ex._cluster.dashboard_link)
+ex.close()
+"""
+
+
+def test_a_local_dask_cluster_does_not_fight_over_the_default_http_port():
+    res = subprocess.run([sys.executable, "-c", DASK_PORT], cwd=REPO, env=_env(), capture_output=True, text=True,
+                         timeout=240)
+    assert res.returncode == 0 and "link http://127.0.0.1:" in res.stdout, res.stderr[-2000:]
+    assert ":8787/" not in res.stdout and "already in use" not in res.stderr, res.stderr[-2000:]
+
+
 def _sigint_default() -> None:
     """In the child before exec: SIGINT as a terminal user's Ctrl-C finds it. A test suite run
     as a background job (``make test &``) has SIGINT ignored, the child would inherit that,
