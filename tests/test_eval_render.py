@@ -67,8 +67,8 @@ def test_render_stage_contact_sheet_rows_columns_and_png():
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     assert img is not None and img.shape[0] > 4 * 26 and img.shape[1] > 3 * 4
     np.testing.assert_array_equal(render.key_frames(T, 4), [0, 2, 3, 5])
-    tile_h = img.shape[0] // 4
-    assert img.shape[0] == 4 * tile_h
+    tile_h = (img.shape[0] - render.COLOUR_BAR_PX) // 4  # four rows over the depth legend
+    assert img.shape[0] == 4 * tile_h + render.COLOUR_BAR_PX
     # three columns of equal width plus two 4-px gaps
     tile_w = (img.shape[1] - 8) // 3
     assert img.shape[1] == 3 * tile_w + 8
@@ -80,6 +80,23 @@ def test_render_stage_contact_sheet_rows_columns_and_png():
     two = render.run(render.RenderParams(n_key_frames=2), cloud=cloud, body=body, cmesh_posed=None, meta=META)
     img2 = cv2.imdecode(np.frombuffer(two["sheet"], np.uint8), cv2.IMREAD_COLOR)
     assert img2.shape[1] == 2 * ((img2.shape[1] - 4) // 2) + 4
+
+
+def test_the_input_tiles_share_one_depth_scale_drawn_under_the_sheet():
+    # two frames of a wall, at 2.0 and 2.5 m: on one scale the near one is blue, the far one red
+    body = [_sphere([0, 0, 2.0]), _sphere([0, 0, 2.0])]
+    cloud = [_plane(2.0), _plane(2.5)]
+    png = render.run(render.RenderParams(n_key_frames=2, margin_px=0), cloud=cloud, body=body, cmesh_posed=None,
+                     meta=META)["sheet"]
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    tile_h = (img.shape[0] - render.COLOUR_BAR_PX) // 2
+    near, far = img[26 + tile_h // 2 - 13, 10], img[tile_h + 26 + tile_h // 2 - 13, 10]
+    assert near[0] > near[2] + 100 and far[2] > far[0] + 100  # BGR
+    bar = img[-render.COLOUR_BAR_PX:]
+    assert bar[10, 8][0] > bar[10, 8][2] + 100 and bar[10, -8][2] > bar[10, -8][0] + 100  # the ramp, near to far
+    assert render.depth_range([np.full((2, 2), np.inf)]) is None
+    lo, hi = render.depth_range([np.full((3, 3), 2.0, np.float32), np.full((3, 3), 2.5, np.float32)])
+    assert lo == pytest.approx(2.0) and hi == pytest.approx(2.5)
 
 
 def test_render_rejects_missing_camera_keys():

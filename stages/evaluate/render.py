@@ -4,7 +4,8 @@ Offscreen, no display: open3d's ``RaycastingScene`` casts one ray per pixel of t
 camera (pixel (u, v) looks along ((u - cx) / fx, (v - cy) / fy, 1), the back-projection
 of sequence-format.md, so ``t_hit`` is the depth z in metres). Meshes are shaded with a
 headlight (Lambert on the vertex normals interpolated over the hit triangle); the input is colour coded by depth
-(blue = near, red = far, as the paper's Figure 5). An input without faces (a bare point
+(blue = near, red = far, as the paper's Figure 5), on one scale for the whole sheet, drawn
+under it with its near and far depth in metres. An input without faces (a bare point
 set) is splatted with a z-buffer instead. Rows are key frames, columns input / body /
 consensus mesh; every tile is cropped to the union of what any tile shows.
 """
@@ -26,6 +27,7 @@ BACKGROUND = 245  # grey level of empty pixels
 # Tile colours, BGR in [0, 1] (OpenCV's channel order).
 BODY_BGR = np.array([0.95, 0.72, 0.55])
 CMESH_BGR = np.array([0.45, 0.70, 0.95])
+COLOUR_BAR_PX = 40  # height of the depth legend under the sheet
 
 
 @dataclass(frozen=True)
@@ -115,27 +117,61 @@ def splat_depth(points: np.ndarray, cam: Camera) -> np.ndarray:
     return depth.reshape(cam.height, cam.width)
 
 
-def depth_colour(depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 BGR: jet colour map over the 2-98th depth percentile (blue near, red far)."""
+def depth_range(depths: Sequence[np.ndarray]) -> tuple[float, float] | None:
+    """(near, far) metres: the 2nd and 98th percentile of the depth over all the frames' hits
+    (one colour scale for every input tile of a sheet), or None when nothing was hit."""
+    hits = [d[np.isfinite(d)] for d in depths]
+    hits = np.concatenate(hits) if hits else np.zeros(0)
+    if not len(hits):
+        return None
+    lo, hi = np.percentile(hits, (2, 98))
+    return float(lo), float(max(hi, lo + 1e-6))
+
+
+def depth_colour(depth: np.ndarray, span: tuple[float, float] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 BGR: jet colour map (blue near, red far) over ``span`` (near, far)
+    metres, clipped; by default the image's own :func:`depth_range`."""
     img = np.full((*depth.shape, 3), BACKGROUND, np.uint8)
     hit = np.isfinite(depth)
-    if not hit.any():
+    span = depth_range([depth]) if span is None else span
+    if not hit.any() or span is None:
         return img
-    lo, hi = np.percentile(depth[hit], (2, 98))
+    lo, hi = span
     scaled = np.clip((depth[hit] - lo) / max(hi - lo, 1e-6), 0, 1)
     img[hit] = cv2.applyColorMap((255 * scaled).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
     return img
 
 
-def render_input(cloud: Mesh, cam: Camera) -> np.ndarray:
-    """(H, W, 3) uint8 BGR of the input: depth-coloured raycast, or z-buffer splat when it has no faces."""
+def colour_bar(width: int, span: tuple[float, float], height: int = COLOUR_BAR_PX) -> np.ndarray:
+    """(height, width, 3) uint8 BGR legend of the input tiles' colours: the jet ramp from
+    ``span``'s near to its far depth (metres), labelled at both ends."""
+    bar = np.full((height, width, 3), 255, np.uint8)
+    x0, x1 = 6, max(width - 6, 7)
+    ramp = np.linspace(0, 255, x1 - x0).astype(np.uint8).reshape(1, -1)
+    bar[4:16, x0:x1] = cv2.applyColorMap(np.repeat(ramp, 12, axis=0), cv2.COLORMAP_JET)
+    lo, hi = span
+    left, right = f"input depth: {lo:.2f} m (near)", f"{hi:.2f} m (far)"
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.45
+    cv2.putText(bar, left, (x0, height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
+    tw = cv2.getTextSize(right, font, scale, 1)[0][0]
+    cv2.putText(bar, right, (max(x1 - tw, x0), height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
+    return bar
+
+
+def input_depth(cloud: Mesh, cam: Camera) -> np.ndarray:
+    """(H, W) float32 metres (inf where nothing) of the input: raycast, or a z-buffer splat
+    (grown by a pixel) when it has no faces."""
     if len(cloud.faces):
         depth, _ = raycast(cloud, cam)
-    else:
-        depth = splat_depth(cloud.vertices, cam)
-        grown = cv2.erode(np.where(np.isfinite(depth), depth, 1e9).astype(np.float32), np.ones((3, 3), np.uint8))
-        depth = np.where(grown < 1e9, grown, np.inf).astype(np.float32)
-    return depth_colour(depth)
+        return depth
+    depth = splat_depth(cloud.vertices, cam)
+    grown = cv2.erode(np.where(np.isfinite(depth), depth, 1e9).astype(np.float32), np.ones((3, 3), np.uint8))
+    return np.where(grown < 1e9, grown, np.inf).astype(np.float32)
+
+
+def render_input(cloud: Mesh, cam: Camera, span: tuple[float, float] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 BGR of the input, colour coded by depth over ``span`` (:func:`depth_colour`)."""
+    return depth_colour(input_depth(cloud, cam), span)
 
 
 def render_mesh(mesh: Mesh, cam: Camera, bgr: np.ndarray) -> np.ndarray:
@@ -192,13 +228,18 @@ def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Me
             raise ValueError(f"render: {name} has {len(seq)} frames, body has {n}")
     keys = key_frames(n, params.n_key_frames)
     cols = ["input", "body"] + ([] if cmesh is None else ["CMesh"])
+    depths = [input_depth(cloud[k], cam) for k in keys]
+    span = depth_range(depths)  # one colour scale for every input tile, shown under the sheet
     tiles = []
-    for k in keys:
-        row = [render_input(cloud[k], cam), render_mesh(body[k], cam, BODY_BGR)]
+    for k, d in zip(keys, depths):
+        row = [depth_colour(d, span), render_mesh(body[k], cam, BODY_BGR)]
         if cmesh is not None:
             row.append(render_mesh(cmesh[k], cam, CMESH_BGR))
         tiles.append(row)
-    return contact_sheet(tiles, [f"frame {k}" for k in keys], cols, params.margin_px)
+    sheet = contact_sheet(tiles, [f"frame {k}" for k in keys], cols, params.margin_px)
+    if span is None:
+        return sheet
+    return np.concatenate([sheet, colour_bar(sheet.shape[1], span)], axis=0)
 
 
 def encode_png(img: np.ndarray) -> bytes:
