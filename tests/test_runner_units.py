@@ -65,6 +65,46 @@ def test_plan_waves_and_selectors(plan):
     assert list(shapes["ann"].inputs["summaries"][1]) == ["alpha"]
 
 
+def test_a_member_already_failed_when_its_group_is_wired_is_left_out(tmp_path):
+    """``members: succeeded`` where the member's failure is known before the gathering step
+    exists (``Plan._wire``, not the scheduler's propagation): the step is made without the
+    member, waits on the others alone, and names what it left out; with the default (all
+    members) it is made skipped."""
+    def late_steps(members: str) -> dict:
+        doc = yaml.safe_load(PIPELINE)
+        for node in ("subject_shape", "overall"):
+            doc["stages"][node]["members"] = members
+        path = tmp_path / f"{members}.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        p = load_pipeline(path, REGISTRY)
+        plan = Plan(p, REGISTRY, p.sequences, FrameSlice())
+        plan.initial()
+        for seq, n in (("alpha", 4), ("beta", 3), ("gamma", 5)):
+            plan.expand_sequence(seq, n)
+        for s in plan.steps:
+            if s.node == "total" and s.seq == "beta":
+                s.status = "failed"
+            elif s.status in (READY, WAITING):
+                s.status = "done"
+        assert plan.late_ready()
+        late = plan.expand_late({"source.meta.subject": {"alpha": "ann", "beta": "ann", "gamma": "bob"}})
+        return plan, {(s.node, s.group): s for s in late}
+
+    plan, by = late_steps("all")
+    assert by[("subject_shape", "ann")].status == SKIPPED and "beta" in by[("subject_shape", "ann")].reason
+    assert by[("subject_shape", "bob")].status == READY
+    plan, by = late_steps("succeeded")
+    ann, overall = by[("subject_shape", "ann")], by[("overall", None)]
+    assert ann.status == READY and list(ann.inputs["summaries"][1]) == ["alpha"]
+    assert list(ann.dropped) == ["beta"] and "beta left out of subject_shape" in ann.dropped["beta"]
+    beta_total = plan.index[("total", "beta", None, None)]
+    assert beta_total not in ann.deps and ann.id not in plan.steps[beta_total].dependents
+    # the global step leaves beta out of its gathered summaries and waits on both groups' shapes
+    assert overall.status == WAITING and sorted(overall.inputs["summaries"][1]) == ["alpha", "gamma"]
+    assert overall.waiting == 2 and list(overall.dropped) == ["beta"]
+    assert plan.members_of("subject_shape", "ann") == ["alpha"]
+
+
 def test_a_chain_in_segments_waits_on_no_other_segment(tmp_path):
     """A chain stage with segments (StageDef.segment): at a segment's first frame the
     ``@prev`` wire is None and the step does not depend on the segment before; a segment
