@@ -119,6 +119,8 @@ stages:
       state: smooth.state
       cloud: triangulate.mesh
       model: body_model.model
+      depth: triangulate.depth   # where the camera saw empty space: fit.json's free_space_share
+      meta: source.meta
   export_params:
     inputs: {state: smooth.state, meta: source.meta, model: body_model.model}
   track_mcap:
@@ -138,7 +140,7 @@ exports:
   "{sequence}/cmesh_posed/{frame:06d}.ply": surface.cmesh_posed
   "{sequence}/metrics.json": evaluate.metrics
   "{sequence}/parts.json": evaluate.parts   # where the tracked body is off, per body part (beyond outputs.md)
-  "{sequence}/fit.json": evaluate.fit       # without gt/: the fit residuals (metrics.json is for gt/ only)
+  "{sequence}/fit.json": evaluate.fit       # the figures that need no gt/: residuals, free-space share
   "{sequence}/track.mcap": track_mcap.mcap
   "{sequence}/render.png": render.sheet
   "{sequence}/cmesh.ply": poisson.cmesh   # the subject's consensus mesh, in each of its sequences

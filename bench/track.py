@@ -96,6 +96,7 @@ sys.path.insert(0, str(REPO))
 from stages.body.build_default import load_or_build_default  # noqa: E402
 from stages.body.model import BodyModel  # noqa: E402
 from stages.body.names import BODY_PARTS, vertex_parts  # noqa: E402
+from stages.evaluate.conflict import free_space_share  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
 from stages.evaluate.metrics import mean_abs_drift, sequence_figures, sequence_hausdorff  # noqa: E402
 from stages.evaluate.report import SPREAD_WARN_M  # noqa: E402
@@ -106,6 +107,7 @@ from stages.track.passes import BackwardParams, backward_start, inverted_alignme
 from stages.track.rig import RigParams, run as rig_run  # noqa: E402
 from stages.track.sihks import SihksParams, run as sihks_run  # noqa: E402
 from stages.track.smooth import SmoothParams, journeys, run as smooth_run  # noqa: E402
+from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MESHSEQ_DIR = REPO.parent / "shared" / "data" / "meshseq"
@@ -371,6 +373,18 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     return out
 
 
+def free_space_shares(model: dict, seq: dict, bodies: list, tri_params: TriangulateParams) -> np.ndarray:
+    """(T,) each frame's share of the body's in-image surface that lies in seen free space
+    (``stages.evaluate.conflict.free_space_share``, against triangulate's depth image, as the
+    pipeline's evaluate step computes it)."""
+    faces = np.asarray(model["f"])
+    out = []
+    for t, v in enumerate(bodies):
+        depth = tri_run(tri_params, depth=seq["depth"][t], meta=seq["meta"])["depth"]["depth_mm"]
+        out.append(free_space_share(depth_view(depth, seq["meta"]["camera"]), v, faces))
+    return np.array(out)
+
+
 def part_errors(model: dict, seq: dict, bodies: list) -> dict:
     """Where a tracked body is wrong, per body part (``stages.body.names.BODY_PARTS``):
     {part: (T,) metres}, each frame's mean distance from the part's body vertices to the
@@ -597,6 +611,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         print(f"    passes' spread (pass_spread_m): over {SPREAD_WARN_M * 1e3:.0f} mm at {int(far.sum())} of "
               f"{len(spread)} frames; at {int((far & bad).sum())} of the {int(bad.sum())} frames whose output H95 "
               f"is over {BAD_FRAME_H95_M * 1e3:.0f} mm")
+    share = free_space_shares(model, seq, out_bodies, tri_params)
+    print(f"    free-space share of the output (evaluate's fit.json): median {100 * np.median(share):.2f} %, "
+          f"worst {100 * share.max():.2f} % (frame {int(np.argmax(share))}); frames over 1 / 2 / 5 %: "
+          f"{int((share > 0.01).sum())} / {int((share > 0.02).sum())} / {int((share > 0.05).sum())}")
     if save is not None:
         init = "markers" if use_markers else "auto"
         save_states(save / f"{name}_s{seed or 0}_{init}.npz", run)

@@ -303,3 +303,34 @@ def test_metrics_on_a_real_mesh_sequence():
         h = m[name]["hausdorff_m"]
         assert 0 < h["50"] <= h["75"] <= h["95"]
     assert all(m["reduction_pct"][k] > 0 for k in ("drift", "50", "75", "95"))
+
+
+def test_evaluate_stage_fit_figures_with_depth_and_with_gt():
+    # A square 10 cm in front of a wall the camera measured at 2 m, in frame 1 only on it.
+    cam = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32.0, "cy": 24.0}
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    sq = [Mesh(np.array([[-0.3, -0.2, z], [0.3, -0.2, z], [0.3, 0.2, z], [-0.3, 0.2, z]]), f) for z in (1.9, 2.0)]
+    depth = [{"depth_mm": np.full((48, 64), 2000, np.uint16)}] * 2
+    cloud = [Mesh(np.array([[0.0, 0.0, 2.0]]), np.zeros((0, 3)))] * 2
+    state = [{"residual_m": np.array(0.01)}] * 2
+    out = evaluate.run(evaluate.EvaluateParams(), body=sq, cmesh_posed=None, gt=sq, state=state, cloud=cloud,
+                       depth=depth, meta={"camera": cam})
+    assert out["metrics"] is not None and out["fit"] is not None  # fit.json with gt/ too
+    fit = out["fit"]
+    json.dumps(fit, allow_nan=False)
+    assert fit["per_frame"]["body"]["free_space_share"] == [pytest.approx(1.0), 0.0]
+    assert fit["body"]["free_space_share"] == pytest.approx(0.5)
+    assert fit["body"]["free_space_share_max"] == pytest.approx(1.0)
+    assert fit["free_space_tol_m"] == evaluate.EvaluateParams().free_space_tol_m
+    # a tolerance over the 10 cm: nothing in free space
+    wide = evaluate.run(evaluate.EvaluateParams(free_space_tol_m=0.12), body=sq, cmesh_posed=None, gt=None,
+                        state=state, cloud=cloud, depth=depth, meta={"camera": cam})["fit"]
+    assert wide["per_frame"]["body"]["free_space_share"] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="meta camera"):
+        evaluate.run(evaluate.EvaluateParams(), body=sq, cmesh_posed=None, gt=None, state=state, cloud=cloud,
+                     depth=depth, meta={})
+    with pytest.raises(ValueError, match="depth has 1 frames"):
+        evaluate.run(evaluate.EvaluateParams(), body=sq, cmesh_posed=None, gt=None, state=state, cloud=cloud,
+                     depth=depth[:1], meta={"camera": cam})
+    with pytest.raises(ValueError, match="free_space_tol_m"):
+        evaluate.EvaluateParams(free_space_tol_m=-0.01)

@@ -51,7 +51,7 @@ def gen(p: GenParams, *, model: dict) -> dict:
     bm = BodyModel.from_arrays(model)
     rng = np.random.default_rng(p.seed)
     betas = rng.normal(scale=0.3, size=10)
-    out = {k: [] for k in ("body", "gt", "cmesh", "cloud", "state")}
+    out = {k: [] for k in ("body", "gt", "cmesh", "cloud", "state", "depth")}
     for t in range(p.n_frames):
         pose = rng.normal(scale=0.15, size=72)
         trans = np.array([0.0, 0.1, 2.5]) + 0.01 * t
@@ -61,6 +61,14 @@ def gen(p: GenParams, *, model: dict) -> dict:
         out["gt"].append(Mesh(v + [0.01, 0.0, 0.0], bm.faces))
         out["cmesh"].append(Mesh(v + [0.004, 0.0, 0.0], bm.faces))
         out["cloud"].append(Mesh(v[v[:, 2] < trans[2]], np.zeros((0, 3))))
+        # with gt/, a depth frame the body agrees with (a surface nearer than all of it, which hides it);
+        # without, one that contradicts it (the subject in the image's corner alone: the body in free space)
+        d = np.zeros((CAMERA["height"], CAMERA["width"]), np.uint16)
+        if p.with_gt:
+            d[:] = int(1000 * (v[:, 2].min() - 0.05))
+        else:
+            d[:4, :4] = 2500
+        out["depth"].append({"depth_mm": d})
         out["state"].append({"pose": pose, "betas": betas, "trans": trans, "joints": fw.joints[0],
                              "flagged": np.array(t == 3), "residual_m": np.array(0.002)})
     if not p.with_gt:
@@ -75,7 +83,7 @@ def ingest(p: NoParams, *, source: Path, model: dict) -> dict:
 
 _OUTS = {"body": Output("mesh", fanout=True), "gt": Output("mesh", fanout=True, optional=True),
          "cmesh": Output("mesh", fanout=True), "cloud": Output("mesh", fanout=True),
-         "state": Output("arrays", fanout=True), "meta": Output("json")}
+         "state": Output("arrays", fanout=True), "depth": Output("arrays", fanout=True), "meta": Output("json")}
 REGISTRY = Registry.of(
     StageDef(name="toy_model", fn=toy_model, scope="global", inputs=(), outputs={"model": Output("npz")}),
     StageDef(name="gen", fn=gen, scope="sequence", inputs=("model",), outputs=_OUTS, params=GenParams),
@@ -88,7 +96,7 @@ source: {stage: ingest, input: source, frames: body, inputs: {model: toy_model.m
 stages:
   toy_model: {}
   evaluate: {inputs: {body: source.body, cmesh_posed: source.cmesh, gt: source.gt, state: source.state,
-                      cloud: source.cloud, model: toy_model.model}}
+                      cloud: source.cloud, model: toy_model.model, depth: source.depth, meta: source.meta}}
   export_params: {inputs: {state: source.state, meta: source.meta, model: toy_model.model},
                   params: {model_name: toy}}
   track_mcap: {inputs: {cloud: source.cloud, body: source.body, cmesh_posed: source.cmesh, state: source.state,
@@ -123,8 +131,8 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     for seq in ("withgt", "nogt"):
         d = out / seq
         assert sorted(p.name for p in d.iterdir()) == sorted(
-            ["body", "params.npz", "render.png", "track.mcap"]
-            + (["metrics.json", "parts.json"] if seq == "withgt" else ["fit.json"]))  # metrics.json: with gt/ only
+            ["body", "fit.json", "params.npz", "render.png", "track.mcap"]
+            + (["metrics.json", "parts.json"] if seq == "withgt" else []))  # metrics.json: with gt/ only
         with np.load(d / "params.npz", allow_pickle=False) as z:
             p = {k: z[k] for k in z.files}
         assert str(p["model"]) == params.model_tag(model, "toy")
@@ -145,5 +153,12 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     assert sum(r["vertices"] for r in parts["parts"]) == len(model["v_template"])
     assert "Where the tracked body is off" in page
     # Figure 6's two plots and the worst parts' for withgt, the residuals' for nogt
-    assert page.count("data:image/png;base64,") == 2 and page.count('<svg class="plot"') == 4
+    # and the free-space shares' of both
+    assert page.count("data:image/png;base64,") == 2 and page.count('<svg class="plot"') == 6
+    fit = {s: json.loads((out / s / "fit.json").read_text()) for s in ("withgt", "nogt")}
+    assert fit["withgt"]["body"]["free_space_share_max"] == 0.0
+    assert fit["nogt"]["body"]["free_space_share"] > 0.9
+    assert "the tracked body agrees with the depth" in page
+    assert "the depth contradicts the tracked body at 5 of 5 frames (0-4;" in page
+    assert "the depth contradicts the tracked body at 5 frames" in page  # the status table's note
     assert "flagged frames (1 of 5): 3" in page

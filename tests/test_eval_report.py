@@ -324,3 +324,40 @@ def test_spread_lists_the_frames_where_the_fused_passes_disagree():
     # one pass, or an older run without the key: nothing to say
     assert report.spread_html({"params": {"pass_spread_m": np.full(4, np.nan)}}) == ""
     assert report.spread_html({"params": {}}) == "" and report.spread_html({}) == ""
+
+
+def test_free_space_lists_the_frames_where_the_depth_contradicts_the_body():
+    w = report.FREE_SPACE_WARN
+
+    def export(body, cmesh=None):
+        pf = {"body": {"free_space_share": body}}
+        if cmesh is not None:
+            pf["cmesh"] = {"free_space_share": cmesh}
+        return {"fit": {"frames": len(body), "free_space_tol_m": 0.03, "body": {}, "per_frame": pf}}
+
+    page = report.free_space_html(export([0.0, w + 0.1, w + 0.01, 0.001, None, w * 2], [0.0] * 6))
+    assert "class='warn'" in page and f"at 3 of 5 frames (1-2, 5; worst {100 * (w + 0.1):.1f} % at frame 1)" in page
+    assert "more than 30 mm in front" in page
+    assert page.count("<svg") == 1 and f">warn: {100 * w:.0f} %</text>" in page
+    calm = report.free_space_html(export([0.0, 0.004, w]))  # at the threshold is not over it
+    assert "class='warn'" not in calm and "agrees with the depth" in calm and f"at most {100 * w:.1f} % " in calm
+    assert "at 1 of 1 frames (0;" in report.free_space_html(export([0.5]))
+    assert "<svg" not in report.free_space_html(export([0.5]))  # no plot of a single point
+    assert "no frame's body projects into the image" in report.free_space_html(export([None, None]))
+    # an older run's fit.json, metrics.json alone, or nothing: nothing to say
+    assert report.free_space_html({"fit": {"body": {}, "per_frame": {"body": {}}}}) == ""
+    assert report.free_space_html({}) == ""
+
+
+def test_fit_json_is_read_beside_metrics_json(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "metrics.json").write_text(json.dumps({"frames": 1, "body": {"hausdorff_m": {}}, "per_frame": {}}))
+    (d / "fit.json").write_text(json.dumps({"frames": 1, "body": {}, "per_frame": {"body": {"free_space_share": [0.5]}}}))
+    e = report.load_export(d)
+    assert "hausdorff_m" in e["metrics"]["body"] and e["fit"]["per_frame"]["body"]["free_space_share"] == [0.5]
+    (d / "metrics.json").unlink()  # without ground truth the fit figures stand for the metrics
+    assert report.load_export(d)["metrics"] == report.load_export(d)["fit"]
+    (d / "fit.json").write_text("[1, 2]")
+    e = report.load_export(d)
+    assert e["fit"] is None and e["metrics"] is None and e["problems"] == ["fit.json: not a fit.json layout (got list)"]

@@ -1,11 +1,14 @@
-"""The ``evaluate`` stage: metrics.json as ``specs/outputs.md`` lays it out.
+"""The ``evaluate`` stage: metrics.json as ``specs/outputs.md`` lays it out, and fit.json.
 
 With ground truth (``gt``): drift and 50/75/95 percentile Hausdorff distance of the
 tracked body, and of the posed consensus mesh when there is one, per frame and per
-sequence, plus ``reduction_pct`` (the paper's Table 1). Without ground truth, the
-fit residuals instead (layout in docs/outputs.md): the tracker's own ``residual_m`` per
-frame, and percentiles of the distance from the input points (an even subsample of at most
-``EvaluateParams.residual_points``) to the tracked surface.
+sequence, plus ``reduction_pct`` (the paper's Table 1). For every sequence, with ground
+truth or not, the fit figures (fit.json, layout in docs/outputs.md): the tracker's own
+``residual_m`` per frame, percentiles of the distance from the input points (an even
+subsample of at most ``EvaluateParams.residual_points``) to the tracked surface, and the
+share of the surface that lies where the depth frame saw empty space
+(``stages.evaluate.conflict``): the residuals miss a limb fitted where the subject has
+none, as long as the points lie near some part of the body; the free-space share does not.
 
 Per-frame lists: ``hausdorff_m`` and residual lists have one entry per frame;
 ``drift_m`` has one entry per transition (T - 1 entries; entry t is frame t -> t+1).
@@ -28,8 +31,10 @@ import numpy as np
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.names import BODY_PARTS, vertex_parts
+from stages.evaluate.conflict import FREE_SPACE_TOL_M, free_space_share
 from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, sequence_figures
 from stages.o3d import o3d
+from stages.track.freespace import DepthView, depth_view
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
 ZERO_M = 1e-12  # figures below this (metres) are numerical zeros
@@ -37,15 +42,20 @@ ZERO_M = 1e-12  # figures below this (metres) are numerical zeros
 
 @dataclass(frozen=True)
 class EvaluateParams:
-    """residual_points: without ground truth, at most this many input points per frame enter the
+    """residual_points: at most this many input points per frame enter fit.json's
     cloud-to-surface percentiles (an even stride over the cloud's vertex order, deterministic;
-    point-to-triangle distance costs about 4 us a point, so all of a 25k-point frame would dominate)."""
+    point-to-triangle distance costs about 4 us a point, so all of a 25k-point frame would dominate).
+    free_space_tol_m: metres; fit.json's ``free_space_share`` counts the surface that lies
+    deeper than this in the space the depth frame saw empty (``stages.evaluate.conflict``)."""
 
     residual_points: int = 2000
+    free_space_tol_m: float = FREE_SPACE_TOL_M
 
     def __post_init__(self) -> None:
         if self.residual_points < 1:
             raise ValueError(f"residual_points must be >= 1, got {self.residual_points}")
+        if not self.free_space_tol_m >= 0:
+            raise ValueError(f"free_space_tol_m must be >= 0, got {self.free_space_tol_m}")
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -187,8 +197,9 @@ def strided(points: np.ndarray, max_points: int) -> np.ndarray:
 
 
 def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud: Sequence[Mesh],
-                       state: Sequence[Mapping[str, np.ndarray]], max_points: int = 2000) -> dict:
-    """metrics.json without ground truth: fit residuals (docs/outputs.md).
+                       state: Sequence[Mapping[str, np.ndarray]], max_points: int = 2000,
+                       views: Sequence[DepthView] | None = None, free_space_tol_m: float = FREE_SPACE_TOL_M) -> dict:
+    """fit.json: the fit figures, which need no ground truth (docs/outputs.md).
 
     Parameters
     ----------
@@ -197,23 +208,38 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     cloud : T Mesh, input point clouds (vertices used), camera frame, metres
     state : T dicts with ``residual_m`` 0-d float, metres (the tracker's own figure)
     max_points : at most this many input points per frame (see :func:`strided`)
+    views : T DepthView (``stages.track.freespace.depth_view`` of each segmented depth
+        frame), or None: then no ``free_space_share``
+    free_space_tol_m : metres, see :func:`stages.evaluate.conflict.free_space_mask`
 
     Returns
     -------
-    JSON-able dict: frames, body/cmesh {"fit_residual_m"?, "cloud_distance_m": {50, 75, 95}},
-    per_frame likewise (lists of T; ``null`` for a frame whose cloud is empty)
+    JSON-able dict: frames, body/cmesh {"fit_residual_m"?, "cloud_distance_m": {50, 75, 95},
+    "free_space_share"?: mean and "free_space_share_max": worst frame's}, per_frame likewise
+    (lists of T; ``null`` for a frame whose cloud is empty, whose mesh has no faces, or
+    whose surface lies wholly outside the image), and ``free_space_tol_m`` with the shares
     """
+    if views is not None and len(views) != len(body):
+        raise ValueError(f"evaluate: {len(views)} depth frames for {len(body)} body frames")
     out: dict = {"frames": len(body)}
+    if views is not None:
+        out["free_space_tol_m"] = float(free_space_tol_m)
     per_frame: dict = {}
     tracked = {"body": body} if cmesh is None else {"body": body, "cmesh": cmesh}
     for name, meshes in tracked.items():
         pct = np.full((len(meshes), len(PERCENTILES)), np.nan)
         for t, (m, c) in enumerate(zip(meshes, cloud)):
-            if len(c.vertices):
+            if len(c.vertices) and len(m.faces):  # a point set (no faces) has no surface to measure to
                 pct[t] = np.percentile(cloud_to_surface(strided(c.vertices, max_points), m), PERCENTILES)
         summary = {"cloud_distance_m": {k: _finite_or_none(np.nanmean(pct[:, i])) if np.isfinite(pct[:, i]).any()
                                         else None for i, k in enumerate(KEYS)}}
         frames = {"cloud_distance_m": {k: [_finite_or_none(x) for x in pct[:, i]] for i, k in enumerate(KEYS)}}
+        if views is not None:
+            share = np.array([free_space_share(v, m.vertices, m.faces, free_space_tol_m) for v, m in zip(views, meshes)])
+            some = np.isfinite(share).any()
+            summary["free_space_share"] = _finite_or_none(np.nanmean(share)) if some else None
+            summary["free_space_share_max"] = _finite_or_none(np.nanmax(share)) if some else None
+            frames["free_space_share"] = [_finite_or_none(x) for x in share]
         if name == "body":
             res = np.array([float(s["residual_m"]) for s in state], np.float64)
             summary = {"fit_residual_m": _finite_or_none(res.mean()), **summary}
@@ -260,24 +286,36 @@ def _check_lengths(n: int, **lists: Sequence | None) -> None:
 
 
 def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | None, gt: list[Mesh] | None,
-        state: list[dict], cloud: list[Mesh], model: Mapping[str, np.ndarray] | None = None) -> dict:
+        state: list[dict], cloud: list[Mesh], model: Mapping[str, np.ndarray] | None = None,
+        depth: list[Mapping[str, np.ndarray]] | None = None, meta: Mapping | None = None) -> dict:
     """Runner entry point (sequence scope): ``{"metrics": metrics.json dict or None, "parts":
-    parts.json dict or None, "fit": fit.json dict or None}``. With ground truth, ``metrics``
+    parts.json dict or None, "fit": fit.json dict}``. With ground truth, ``metrics``
     (outputs.md's layout) and ``parts`` (which needs the body model's arrays, ``model``, for
-    its skinning weights); without it, ``fit`` alone: the fit residuals. outputs.md has
+    its skinning weights); ``fit`` always: the figures that need no ground truth (the
+    residuals, and with ``depth`` and ``meta`` the free-space share). outputs.md has
     metrics.json only "when the sequence has gt/", so a consumer may take its presence to
     mean the evaluation numbers (until 24 Dec, thirty-second, the fit figures went to
-    metrics.json, in another layout). None: nothing exported."""
+    metrics.json, in another layout; until 25 Dec, thirty-third, fit.json was written only
+    without gt/). None: nothing exported.
+
+    ``depth``: T {"depth_mm": (H, W) uint16} segmented depth frames (triangulate's, the
+    leftovers dropped, as the tracker saw them); ``meta``: the sequence's, for its camera."""
     n = len(body)
     if n == 0:
         raise ValueError("evaluate: body has 0 frames")
     # An absent optional fanout port may arrive as None or as an empty list.
     gt = gt if gt else None
     cmesh_posed = cmesh_posed if cmesh_posed else None
-    _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud)
+    depth = depth if depth else None
+    _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud, depth=depth)
+    views = None
+    if depth is not None:
+        if meta is None or "camera" not in meta:
+            raise ValueError("evaluate: depth frames given without the sequence's meta camera")
+        views = [depth_view(d["depth_mm"], meta["camera"]) for d in depth]
+    fit = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points, views, params.free_space_tol_m)
     if gt is None:
-        return {"metrics": None, "parts": None,
-                "fit": evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points)}
+        return {"metrics": None, "parts": None, "fit": fit}
     weights = None
     if model is not None:
         weights = np.asarray(model["weights"])
@@ -286,12 +324,13 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     metrics, parts = evaluate_gt_parts([m.vertices for m in body],
                                        None if cmesh_posed is None else [m.vertices for m in cmesh_posed],
                                        [m.vertices for m in gt], weights)
-    return {"metrics": metrics, "parts": parts, "fit": None}
+    return {"metrics": metrics, "parts": parts, "fit": fit}
 
 
 STAGE = StageDef(name="evaluate", fn=run, scope="sequence",
-                 inputs=("body", "cmesh_posed", "gt", "state", "cloud", "model"),
+                 inputs=("body", "cmesh_posed", "gt", "state", "cloud", "model", "depth", "meta"),
                  outputs={"metrics": Output("json", optional=True), "parts": Output("json", optional=True),
                           "fit": Output("json", optional=True)}, params=EvaluateParams,
                  libraries=("numpy", "pykdtree", "open3d"),
-                 doc="drift and percentile Hausdorff vs gt (outputs.md metrics.json), or without gt the fit residuals")
+                 doc="drift and percentile Hausdorff vs gt (outputs.md metrics.json); the fit residuals and "
+                     "the free-space share (fit.json), which need no gt")

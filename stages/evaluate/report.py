@@ -1,11 +1,13 @@
 """The report finalizer: ``<out>/report.html``, one self-contained page over a run.
 
 ``write_report(summary, out_dir)`` reads what the run exported (docs/outputs.md, "What
-the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/parts.json``,
-``<out>/<seq>/params.npz`` and ``<out>/<seq>/render.png``, each optional, plus the runner's
-summary dict. Per sequence it shows the key-frame renders, the paper's Figure 6 (drift and
-50/75/95 percentile Hausdorff per frame, SMPL body dotted, CMesh solid) or, without ground
-truth, the fit residuals, a Table-1 style table, where the tracked body is off per body
+the report reads"): ``<out>/<seq>/metrics.json``, ``<out>/<seq>/fit.json``,
+``<out>/<seq>/parts.json``, ``<out>/<seq>/params.npz`` and ``<out>/<seq>/render.png``, each
+optional, plus the runner's summary dict. Per sequence it shows the key-frame renders, the
+paper's Figure 6 (drift and 50/75/95 percentile Hausdorff per frame, SMPL body dotted, CMesh
+solid) or, without ground truth, the fit residuals, where the fit contradicts the depth
+(fit.json's free-space share per frame, with or without ground truth), a Table-1 style
+table, where the tracked body is off per body
 part (parts.json: each part's mean distance to the ground truth, and the worst parts per
 frame), a warning when frame 0's automatic start hardly told front from back (params.npz
 ``heading_margin``), flagged frames, the segmentation leftovers
@@ -39,6 +41,7 @@ from stages.track.chain import CANDIDATE_WORDS, HEADING_WARN_MARGIN, heading_wor
 KEYS = ("95", "75", "50")
 COLORS = {"95": "#d62728", "75": "#1f4fd6", "50": "#c000c0", "drift": "#222222"}
 STATUSES = ("done", "cached", "failed", "skipped")
+FREE_SPACE_WARN = 0.05  # a frame whose body has more of its in-image surface in seen free space is listed
 
 
 def _mm(v: float | None) -> str:
@@ -67,32 +70,37 @@ def load_export(seq_dir: Path) -> dict[str, Any]:
 
     Returns
     -------
-    {"metrics": dict | None, "parts": dict | None, "params": {key: array} | None,
-     "render": PNG bytes | None, "problems": [str]}: a file that is present but unreadable
-    is None and named in problems (the page says so instead of failing the whole report)
+    {"metrics": dict | None, "parts": dict | None, "fit": dict | None, "params": {key: array} |
+     None, "render": PNG bytes | None, "problems": [str]}: a file that is present but
+    unreadable is None and named in problems (the page says so instead of failing the whole
+    report). ``metrics`` is metrics.json, or without it (no ground truth) fit.json.
     """
-    out: dict[str, Any] = {"metrics": None, "parts": None, "params": None, "render": None, "problems": []}
-    m, p, r = seq_dir / "metrics.json", seq_dir / "params.npz", seq_dir / "render.png"
-    if not m.is_file():  # without ground truth: the fit figures, in the same top-level shape
-        m = seq_dir / "fit.json"
-    pj = seq_dir / "parts.json"
-    try:
-        if pj.is_file():
-            parts = json.loads(pj.read_text(encoding="utf-8"))
-            if not isinstance(parts, dict) or not isinstance(parts.get("parts"), list):
-                raise ValueError("not a parts.json layout (no list of parts)")
-            out["parts"] = parts
-    except (OSError, ValueError) as exc:
-        out["problems"].append(f"{pj.name}: {exc}")
-    try:
-        if m.is_file():
-            metrics = json.loads(m.read_text(encoding="utf-8"))
-            if not isinstance(metrics, dict) or "per_frame" not in metrics or "body" not in metrics:
-                got = sorted(metrics) if isinstance(metrics, dict) else type(metrics).__name__
-                raise ValueError(f"not a metrics.json layout (got {got})")
-            out["metrics"] = metrics
-    except (OSError, ValueError) as exc:
-        out["problems"].append(f"{m.name}: {exc}")
+    out: dict[str, Any] = {"metrics": None, "parts": None, "fit": None, "params": None, "render": None,
+                           "problems": []}
+    p, r = seq_dir / "params.npz", seq_dir / "render.png"
+
+    def figures_layout(d: Any) -> str | None:  # metrics.json's and fit.json's top-level shape
+        if isinstance(d, dict) and "per_frame" in d and "body" in d:
+            return None
+        return f"got {sorted(d) if isinstance(d, dict) else type(d).__name__}"
+
+    def parts_layout(d: Any) -> str | None:
+        return None if isinstance(d, dict) and isinstance(d.get("parts"), list) else "no list of parts"
+
+    for key, name, problem in (("fit", "fit.json", figures_layout), ("parts", "parts.json", parts_layout),
+                               ("metrics", "metrics.json", figures_layout)):  # metrics.json: with ground truth
+        f = seq_dir / name
+        try:
+            if f.is_file():
+                data = json.loads(f.read_text(encoding="utf-8"))
+                wrong = problem(data)
+                if wrong is not None:
+                    raise ValueError(f"not a {name} layout ({wrong})")
+                out[key] = data
+        except (OSError, ValueError) as exc:
+            out["problems"].append(f"{name}: {exc}")
+    if not (seq_dir / "metrics.json").is_file() and out["fit"] is not None:
+        out["metrics"] = out["fit"]  # without ground truth: the fit figures, in the same shape
     try:
         if p.is_file():
             with np.load(p, allow_pickle=False) as z:
@@ -344,6 +352,60 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     return (f"<div class='plots'>{plot}</div>" if plot else "") + text
 
 
+def free_space_shares(export: Mapping[str, Any]) -> np.ndarray | None:
+    """(T,) float, fit.json's per-frame ``free_space_share`` of the tracked body (NaN where
+    null), or None when the export has none."""
+    fit = export.get("fit") or {}
+    shares = fit.get("per_frame", {}).get("body", {}).get("free_space_share")
+    if not isinstance(shares, list):
+        return None
+    return np.array([np.nan if v is None else float(v) for v in shares], np.float64)
+
+
+def free_space_html(export: Mapping[str, Any], warn: float = FREE_SPACE_WARN) -> str:
+    """Where the fit contradicts the depth, from fit.json's per-frame ``free_space_share``
+    (``stages.evaluate.conflict``; absent in older runs): a plot per frame (SMPL body
+    dotted, CMesh solid) and the frames where more than ``warn`` of the tracked body's
+    surface in the image lies in seen free space. Such a frame is wrong whatever its
+    residuals say (a limb fitted where the subject has none); it needs no ground truth."""
+    body = free_space_shares(export)
+    if body is None:
+        return ""
+    fit = export["fit"]
+    pf = fit["per_frame"]
+    tol = fit.get("free_space_tol_m")
+    deep = f"more than {1000 * float(tol):.0f} mm " if isinstance(tol, (int, float)) else ""
+    ok = np.isfinite(body)
+    if not ok.any():
+        return "<p class='muted'>free-space check: no frame's body projects into the image</p>"
+    plot = ""
+    if ok.sum() >= 2:
+        series = []
+        for n, lab in (("body", "S"), ("cmesh", "C")):
+            if "free_space_share" in pf.get(n, {}):
+                v = [None if x is None else 100.0 * float(x) for x in pf[n]["free_space_share"]]
+                series.append(Series(lab, range(len(v)), v, COLORS["95"] if n == "body" else COLORS["75"],
+                                     dashed=n == "body"))
+        series.append(Series(f"warn: {100 * warn:.0f} %", range(len(body)), [100.0 * warn] * len(body), "#999999",
+                             dashed=True))
+        plot = line_plot(series, "Surface in seen free space (S dotted, C solid): where the fit contradicts the depth",
+                         "frame", "share of the surface in the image [%]")
+    bad = np.flatnonzero(ok & (body > warn)).tolist()
+    worst = int(np.nanargmax(body))
+    if bad:
+        text = (f"<p class='warn'>the depth contradicts the tracked body at {len(bad)} of {int(ok.sum())} frames "
+                f"({html.escape(_ranges(bad))}; worst {100 * body[worst]:.1f} % at frame {worst}): that share of its "
+                f"surface in the image lies where the camera saw empty space, {deep}in front of the measured "
+                f"surface or outside the subject's outline. A limb is fitted where the subject has none (drawn up "
+                f"into the picture, held out, lost), however small the residuals; check those frames in "
+                f"track.mcap</p>")
+    else:
+        text = (f"<p>the tracked body agrees with the depth: at most {100 * body[worst]:.1f} % of its surface in "
+                f"the image lies in the space the camera saw empty (frame {worst}; the warning is at "
+                f"{100 * warn:.0f} %)</p>")
+    return (f"<div class='plots'>{plot}</div>" if plot else "") + text
+
+
 def leftovers_html(export: Mapping[str, Any]) -> str:
     """Segmentation leftovers from params.npz's ``leftover_px`` (T,) int: how many frames
     had pixels dropped by triangulate (pieces apart from the subject, the floor), and the
@@ -451,6 +513,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     parts.append(flagged_html(export))
     parts.append(passes_html(export))
     parts.append(spread_html(export))
+    parts.append(free_space_html(export))
     parts.append(leftovers_html(export))
     parts.append(warning_list(steps))
     parts.append("<h3>Time per stage and cache hits</h3>" + timing_table(steps))
@@ -503,6 +566,10 @@ def status_table(summary: Mapping[str, Any], names: Sequence[str], failed: Seque
         if n not in failed and exports.get(n, {}).get("metrics") is not None \
                 and "hausdorff_m" not in exports[n]["metrics"].get("body", {}):
             note = (note + "; " if note else "") + "no ground truth (fit residuals only)"
+        share = None if n in failed else free_space_shares(exports.get(n, {}))
+        if share is not None and (share > FREE_SPACE_WARN).any():
+            k = int((share > FREE_SPACE_WARN).sum())
+            note = (note + "; " if note else "") + f"the depth contradicts the tracked body at {k} frame{'s' * (k > 1)}"
         anchor = "seq-" + "".join(c if c.isalnum() else "-" for c in n)
         rows.append(f"<tr><td><a href='#{html.escape(anchor)}'>{html.escape(n)}</a></td>"
                     f"<td class='path'>{html.escape(str(inputs.get(n) or 'generated'))}</td>"

@@ -82,6 +82,32 @@ def depth_view(depth_mm: np.ndarray, camera: Camera | dict, close_px: int = 2, w
                      outside_px=dist.astype(np.float32), near_m=near)
 
 
+def pixels_of(camera: Camera, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels the vertices project to, for those in front of the camera and inside the image.
+
+    Parameters
+    ----------
+    camera : Camera
+    vertices : (K, 3) float, camera frame, metres
+
+    Returns
+    -------
+    ids : (M,) int64 indices into ``vertices`` of those vertices
+    rows, cols : (M,) int64 their pixel (the one the projection falls in)
+    z : (M,) float64 their depth, metres
+    """
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    z = v[:, 2]
+    ok = z > 1e-3
+    uv = np.full((len(v), 2), -1.0)
+    uv[ok] = camera.project(v[ok])
+    c = np.floor(uv[:, 0]).astype(np.int64)
+    r = np.floor(uv[:, 1]).astype(np.int64)
+    ok &= (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    ids = np.flatnonzero(ok)
+    return ids, r[ids], c[ids], z[ids]
+
+
 def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.02,
                        margin_px: float = 1.5, max_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """The vertices that lie in seen free space, and where each should be.
@@ -108,15 +134,7 @@ def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.0
     """
     v = np.asarray(vertices, np.float64)
     cam = view.camera
-    z = v[:, 2]
-    ok = z > 1e-3
-    uv = np.full((len(v), 2), -1.0)
-    uv[ok] = cam.project(v[ok])
-    c = np.floor(uv[:, 0]).astype(np.int64)
-    r = np.floor(uv[:, 1]).astype(np.int64)
-    ok &= (c >= 0) & (c < cam.width) & (r >= 0) & (r < cam.height)
-    ids = np.flatnonzero(ok)
-    r, c, zz = r[ids], c[ids], z[ids]
+    ids, r, c, zz = pixels_of(cam, v)
     off = view.outside_px[r, c]
     out = (off > margin_px) & (off * zz / cam.fx <= max_m) & np.isfinite(off)  # (inf: no silhouette at all)
     near = view.near_m[r, c]
