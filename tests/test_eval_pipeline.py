@@ -161,4 +161,6 @@ def test_stages_under_the_runner_export_and_report(tmp_path):
     assert "the tracked body agrees with the depth" in page
     assert "the depth contradicts the tracked body at 5 of 5 frames (0-4;" in page
     assert "the depth contradicts the tracked body at 5 frames" in page  # the status table's note
+    worst = 100 * fit["nogt"]["body"]["free_space_share_max"]
+    assert f"<td>surface in seen free space, worst frame</td><td>{worst:.1f} %</td>" in page  # nogt's figures table
     assert "flagged frames (1 of 5): 3" in page

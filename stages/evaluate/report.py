@@ -242,6 +242,13 @@ def figures_table(metrics: Mapping[str, Any]) -> str:
             b = metrics["body"]["cloud_distance_m"][k]
             cells = [_mm(b)] + ([_mm(metrics["cmesh"]["cloud_distance_m"][k]), "–"] if has_c else [])
             rows.append(f"<tr><td>input to surface p{k}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+        if "free_space_share_max" in metrics["body"]:
+            def share(n: str) -> str:
+                v = metrics[n].get("free_space_share_max")
+                return "–" if v is None else f"{100 * v:.1f} %"
+            cells = [share("body")] + ([share("cmesh"), "–"] if has_c else [])
+            rows.append("<tr><td>surface in seen free space, worst frame</td>"
+                        + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     head = "<th>figure</th><th>SMPL body [mm]</th>" + ("<th>CMesh [mm]</th><th>reduction</th>" if has_c else "")
     return f"<table class='figures'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
 
