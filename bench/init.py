@@ -3,19 +3,26 @@
 Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v2 noise,
 512x424) of the default body model: standing stances of the procedural motions (the
 peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees; standing
-so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head; with the
+so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head; 1.0 and
+1.1 m from a camera aimed at the chest, the image ending at the waist (``upper_*``); with the
 segmentation bled onto the floor around the feet, ``noise.floor_bleed``), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
 uses, and pdance's first frame side-on to the camera, as its own frames have it. For each: the chain's frame-0 state without markers.json (``chain.initial_frame``:
 the hypotheses, the heading search, the limb search and the final refinement), its mean
-joint error against the true joints (body-model starts), the angle between the fitted and
+joint error against the true joints (body-model starts; ``seen``: over the true joints
+inside the image alone), the angle between the fitted and
 the true facing direction, the 50 / 95 percentile Hausdorff distance of the body against
 the clothed ground truth (specs/outputs.md), the CPU time, and the heading margin (the
 other told heading's two-sided residual over the chosen one's: near 1, front and back were
-hard to tell apart; NaN when another heading won). A start counts as failed
-when its mean joint error is over 60 mm.
+hard to tell apart; NaN when another heading won), the fit's residual, and its free-space
+share (``stages.evaluate.conflict``: the share of the body in the image that the depth frame
+says is empty; fit.json's figure, which the report warns of over 5 %). A start counts as
+failed when its mean joint error is over 60 mm. Also the 12 real Kinect v1 frames of
+../shared/data/kinect_v1 (``kinect_v1_00`` ...; 640x480, upper body only, 1.2-1.4 m; frames
+10 and 11 hold a second person beside the first, whom the segmentation kept): no ground truth,
+so only their residual and free-space share.
 
     nice -n 5 .venv/bin/python bench/init.py [--starts kick arm_raise ...]
     nice -n 5 .venv/bin/python bench/init.py --headings   # the A-pose start at 12 headings
@@ -48,16 +55,20 @@ sys.path.insert(0, str(REPO / "bench"))
 import track as bench_track  # noqa: E402
 from stages.body.limits import load_joint_limits  # noqa: E402
 from stages.body.model import BodyModel, facing  # noqa: E402
+from stages.evaluate.conflict import free_space_share  # noqa: E402
+from stages.evaluate.report import FREE_SPACE_WARN  # noqa: E402
 from stages.evaluate.metrics import sequence_hausdorff  # noqa: E402
 from stages.seq.camera import Camera  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
 from stages.track import init as track_init  # noqa: E402
-from stages.track.bodyfit import make_sub_body, posed_mesh  # noqa: E402
+from stages.track.bodyfit import in_view, make_sub_body, posed_mesh  # noqa: E402
 from stages.track.freespace import depth_view  # noqa: E402
 from stages.track.triangulate import TriangulateParams, run as tri_run  # noqa: E402
 
 MOTION = REPO.parent / "shared" / "data" / "motion"
+KINECT_V1 = REPO.parent / "shared" / "data" / "kinect_v1" / "skeltrack_depth.npz"
+KINECT_V1_CAMERA = {"width": 640, "height": 480, "fx": 585.0, "fy": 585.0, "cx": 320.0, "cy": 240.0}  # data/README.md
 FAIL_M = 0.06
 
 
@@ -85,6 +96,10 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         # standing close: the image border cuts off the feet and the top of the head
         "close_1.3m": (SynthParams(motion="demo", n_frames=3, seed=3, distance_m=1.3), 0),
         "close_1.2m": (SynthParams(motion="demo", n_frames=3, seed=4, distance_m=1.2), 0),
+        # a close camera aimed at the chest (the principal point below the image: the image
+        # ends at the waist, as the real Kinect v1 frames of ../shared/data/kinect_v1 see)
+        "upper_1.0m": (SynthParams(motion="demo", n_frames=3, seed=3, distance_m=1.0, cy=470.0), 0),
+        "upper_arms_up": (SynthParams(motion="arm_raise", n_frames=3, seed=4, distance_m=1.1, cy=470.0), 1),
         # the segmentation bled onto the floor around the feet, 4 and 12 pixels wide
         "floor_4px": (SynthParams(motion="demo", n_frames=3, seed=3, floor_bleed_px=4), 0),
         "floor_12px": (SynthParams(motion="demo", n_frames=3, seed=4, floor_bleed_px=12), 0),
@@ -96,6 +111,11 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
                                      **opts), 0)
     for name in ("pdance", "pdance_front", "pjump"):
         out[name] = (None, 0)
+    # the real Kinect v1 frames (no ground truth: their figures are the residual and the free-space share)
+    if KINECT_V1.is_file():
+        with np.load(KINECT_V1, allow_pickle=False) as z:
+            for i in range(len(z["depth_mm"])):
+                out[f"kinect_v1_{i:02d}"] = (None, i)
     # pdance's first frame as its own frames have it: side-on to the camera (the first frame
     # of bench/cmesh.py's pdance turntable and motion)
     pdance = bench_track.MESHSEQ_DIR / "pdance.npz"
@@ -109,6 +129,11 @@ def start_frame(table: dict, name: str, model: dict, tri_params: TriangulatePara
     """Start ``name`` of ``table`` (:func:`starts`): (its synthesised sequence, the frame
     index, that frame's triangulate result), or None when its mesh sequence is absent."""
     params, k = table[name]
+    if name.startswith("kinect_v1_"):
+        with np.load(KINECT_V1, allow_pickle=False) as z:
+            depth = {"depth_mm": z["depth_mm"][k]}
+        seq = {"depth": {k: depth}, "meta": {"camera": KINECT_V1_CAMERA, "fps": 30.0}, "gt": None}
+        return seq, k, tri_run(tri_params, depth=depth, meta=seq["meta"])
     seq = synth_run(params, model=model, sequence=name) if params is not None else \
         bench_track.synthesise(name, 1, model)
     if seq is None:
@@ -171,8 +196,9 @@ def main() -> None:
         print(f"TrackParams overrides: {overrides}")
     if args.triangulate_set:
         print(f"TriangulateParams overrides: {tri_params}")
-    print(f"{'start':14s} {'joint mm':>8s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s}")
-    errors, cpus = [], []
+    print(f"{'start':14s} {'joint mm':>8s} {'seen mm':>7s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s} "
+          f"{'resid mm':>8s} {'fs %':>5s}")
+    errors, cpus, shares = [], [], {}
     for name in names:
         frame = start_frame(table, name, model, tri_params)
         if frame is None:
@@ -184,22 +210,37 @@ def main() -> None:
         state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, track_params, view)
         cpu = time.process_time() - c0
         body, joints = posed_mesh(bm, state["pose"], state["betas"], state["trans"])
-        h = sequence_hausdorff({"b": [body.vertices]}, [np.asarray(seq["gt"][k].vertices, np.float64)],
-                               percentiles=(50, 95))["b"][0]
-        joint = heading = float("nan")
+        h = np.full(2, np.nan)
+        if seq.get("gt") is not None:
+            h = sequence_hausdorff({"b": [body.vertices]}, [np.asarray(seq["gt"][k].vertices, np.float64)],
+                                   percentiles=(50, 95))["b"][0]
+        # the share of the body in the image that the depth says is empty (evaluate's fit.json figure)
+        fs = free_space_share(depth_view(tri["depth"]["depth_mm"], seq["meta"]["camera"]), body.vertices, bm.faces)
+        shares[name] = fs
+        joint = heading = seen = float("nan")
         if seq.get("gt_params") is not None:
-            joint = float(np.linalg.norm(joints - seq["gt_params"]["joints"][k], axis=1).mean())
+            true_joints = seq["gt_params"]["joints"][k]
+            joint_err = np.linalg.norm(joints - true_joints, axis=1)
+            joint = float(joint_err.mean())
+            inside = in_view(Camera.from_meta(seq["meta"]["camera"]), true_joints)
+            seen = float(joint_err[inside].mean()) if inside.any() else float("nan")
             true_front, front = facing(seq["gt_params"]["pose"][k]), facing(state["pose"])
             heading = float(np.degrees(np.arccos(np.clip(true_front @ front, -1.0, 1.0))))
             errors.append(joint)
         cpus.append(cpu)
-        print(f"{name:14s} {joint * 1e3:8.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f} "
-              f"{float(state['heading_margin']):6.3f}", flush=True)
+        print(f"{name:14s} {joint * 1e3:8.0f} {seen * 1e3:7.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f} "
+              f"{float(state['heading_margin']):6.3f} {float(state['residual_m']) * 1e3:8.1f} {100 * fs:5.1f}",
+              flush=True)
     if errors:
         e = np.array(errors)
         print(f"\nbody-model starts: median joint error {np.median(e) * 1e3:.0f} mm, "
               f"failed (> {FAIL_M * 1e3:.0f} mm) {int((e > FAIL_M).sum())} of {len(e)}; "
               f"median CPU {np.median(cpus):.1f} s per start")
+    real = [v for n, v in shares.items() if n.startswith("kinect_v1_")]
+    if real:
+        r = np.array(real)
+        print(f"real Kinect v1 frames: free-space share median {100 * np.median(r):.1f} %, over "
+              f"{100 * FREE_SPACE_WARN:.0f} % (the report's warning) at {int((r > FREE_SPACE_WARN).sum())} of {len(r)}")
 
 
 if __name__ == "__main__":

@@ -204,6 +204,31 @@ def test_place_puts_the_body_where_its_depth_points_are(default_model_arrays, dr
     assert abs(err[2] - (BODY_HALF_DEPTH_M - 0.06)) < 0.015, f"placed {err * 1000} mm off"
 
 
+def test_place_with_the_camera_centres_the_part_in_the_image(default_model_arrays):
+    """A subject 1 m from a camera aimed at its chest (the image ends at the waist): the
+    points are of the upper body alone, and centring the whole body on them put the hips
+    at the chest, about 30 cm too high. With the camera, the part of the body in the image
+    is centred on them; a body wholly in the image is placed exactly as without it."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    cam = Camera()
+    true_trans = np.array([0.0, 0.55, 1.0])
+    pose = arms_pose(bm, 45.0)
+    pose[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
+    body = bm.forward(pose, np.zeros(10), true_trans).vertices[0]
+    assert 0.3 < in_view(cam, body).mean() < 0.8  # the legs are out of the image
+    depth = render_depth(body, bm.faces, cam).depth_m
+    meta = {"camera": cam.to_json(), "depth_scale": 1000.0}
+    pts = np.asarray(tri_run(TriangulateParams(), depth={"depth_mm": depth_to_mm(depth)}, meta=meta)["mesh"].vertices)
+    _, whole = place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0))
+    _, seen = place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0), cam)
+    assert whole[1] - true_trans[1] < -0.2, f"without the camera {(whole - true_trans) * 1000} mm off"
+    assert np.abs(seen - true_trans)[:2].max() < 0.05, f"with the camera {(seen - true_trans) * 1000} mm off"
+    # far away, wholly in the image: the same placement to the bit
+    far = pts.mean(axis=0) + np.array([0.0, -0.55, 1.5])
+    np.testing.assert_array_equal(place(bm, pose, R_CAM_FROM_MODEL_FACING, far, cam)[1],
+                                  place(bm, pose, R_CAM_FROM_MODEL_FACING, far)[1])
+
+
 def _side_on_a_pose(bm: BodyModel, far_arm_down: bool) -> tuple[np.ndarray, np.ndarray]:
     """A pose turned 90 degrees (the subject's left side away from the camera), 2.5 m off;
     optionally the far (left) arm hanging at the side instead: (pose, trans)."""
@@ -321,6 +346,25 @@ def test_automatic_init_of_a_subject_cut_off_by_the_image(default_model_arrays):
     err = np.linalg.norm(out["state"]["joints"] - seq["gt_params"]["joints"][0], axis=1)
     assert np.median(err) < 0.03 and err.mean() < 0.06, f"joint error median {np.median(err) * 1e3:.0f} mm, " \
                                                         f"mean {err.mean() * 1e3:.0f} mm"
+
+
+@pytest.mark.slow
+def test_automatic_init_of_a_subject_seen_from_the_waist_up(default_model_arrays):
+    """1 m from a camera aimed at the chest (the image ends at the waist, as the real
+    Kinect v1 frames have it): the hypotheses were centred on the points by their whole
+    surface, the hips at the chest, and the start drew a leg up into the picture (mean
+    error over the joints in the image 259 mm). The joints the image holds are now fitted;
+    the legs outside it are not scored."""
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, distance_m=1.0, cy=470.0),
+                    model=default_model_arrays, sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    out = chain.run(chain.TrackParams(), model=default_model_arrays, markers=None, cloud=tri["mesh_sub"],
+                    cloud_prev=None, aligned=None, state_prev=None, frame=0, depth=seq["depth"][0], meta=seq["meta"])
+    truth = seq["gt_params"]["joints"][0]
+    seen = in_view(Camera.from_meta(seq["meta"]["camera"]), truth)
+    assert 8 <= seen.sum() <= 20  # the legs are out of the image
+    err = np.linalg.norm(out["state"]["joints"] - truth, axis=1)[seen]
+    assert err.mean() < 0.04, f"joints in the image {err.mean() * 1e3:.0f} mm off (mean)"
 
 
 @pytest.mark.slow

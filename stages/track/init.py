@@ -51,6 +51,8 @@ FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.9  # another heading wins only with a two-sided residual below this x the told one's (0.8 kept side-on starts facing the camera)
 MIN_MARKER_JOINTS = 3  # markers.json joints that place and turn the body (from_markers)
 BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
+PLACE_ROUNDS = 10  # centre_in_view: at most this many re-placements (which faces are in the image moves with it)
+PLACE_APART_M = 0.02  # placements: the part in the image centred is a second start when this far from the first
 # Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
 # Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
 # right), +x bends either knee backwards.
@@ -97,7 +99,8 @@ def arms_pose(model: BodyModel, drop_deg: float) -> np.ndarray:
     return pose
 
 
-def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray) -> tuple:
+def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray,
+          camera: Camera | None = None) -> tuple:
     """Root rotation and translation putting the model's surface centre behind the points' centroid.
 
     The centre is the area-weighted centroid of the body's surface (``surface_centroid``):
@@ -107,13 +110,69 @@ def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, cent
     samples it instead, each visible vertex weighted by its solid angle, was tried: worse
     on 3 of 13 synthetic starts, better on 2.)
 
+    With the frame's ``camera``, only the part of the surface that falls inside the image
+    is centred (:func:`centre_in_view`): the points are of that part alone. A body wholly
+    in the image is placed as without the camera. (:func:`placements` gives both.)
+
     Returns pose (72,) with the root set, trans (3,), metres, camera frame.
+    """
+    return placements(model, pose, R_cam_from_model, centroid, camera)[-1]
+
+
+def placements(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray,
+               camera: Camera | None = None, min_apart_m: float = PLACE_APART_M) -> list[tuple]:
+    """Where a hypothesis starts: [(pose (72,), trans (3,))], the whole surface's centre
+    on the points (:func:`place` without a camera), then, with the frame's ``camera``
+    and when it lies more than ``min_apart_m`` from that, the part in the image centred
+    on them (:func:`centre_in_view`).
+
+    When the image cuts the subject off on one side (a close camera aimed at the chest:
+    the image ends at the waist), the points are of the upper body alone, and centring the
+    whole body on them put the hips at the chest; the brief fits then drew the legs up into
+    the picture (the real Kinect v1 frames of ../shared/data/kinect_v1: 8-32 % of the fitted
+    body in the space the depth saw empty, docs/tracking.md). When it cuts the head and the
+    feet alike (standing close, centred), the whole surface's centre is the better start
+    as often: the fits of both are compared by their residual, as every hypothesis is.
     """
     pose = np.array(pose, np.float64)
     pose[:3] = Rotation.from_matrix(R_cam_from_model).as_rotvec()
     body = model.forward(pose, np.zeros(10), np.zeros(3)).vertices[0]
     target = np.asarray(centroid, np.float64) + np.array([0.0, 0.0, BODY_HALF_DEPTH_M])
-    return pose, target - surface_centroid(body, model.faces)
+    whole = target - surface_centroid(body, model.faces)
+    out = [(pose, whole)]
+    if camera is not None:
+        seen = centre_in_view(body, model.faces, target, whole, camera)
+        if np.linalg.norm(seen - whole) > min_apart_m:
+            out.append((pose.copy(), seen))
+    return out
+
+
+def centre_in_view(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray, trans: np.ndarray,
+                   camera: Camera, max_rounds: int = PLACE_ROUNDS, tol_m: float = 1e-3) -> np.ndarray:
+    """(3,) translation that puts the area-weighted centroid of the mesh's faces inside the
+    image (``bodyfit.in_view`` of each face's centroid, once translated) on ``target``.
+
+    Which faces are in the image depends on the translation, so it is found by rounds:
+    from ``trans`` (the whole surface's centroid on ``target``), centre the faces in the
+    image, then those of the new placement, until it moves less than ``tol_m`` or after
+    ``max_rounds``. ``vertices`` (N, 3) untranslated, camera frame, metres; ``target`` (3,).
+    Returns ``trans`` itself when every face, or none, is in the image.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    _, area = face_normals(v, f)
+    centres = v[f].mean(axis=1)
+    trans = np.asarray(trans, np.float64)
+    for _ in range(max_rounds):
+        seen = in_view(camera, centres + trans)
+        if seen.all() or not seen.any():
+            break
+        new = target - (area[seen, None] * centres[seen]).sum(axis=0) / area[seen].sum()
+        moved = float(np.linalg.norm(new - trans))
+        trans = new
+        if moved < tol_m:
+            break
+    return trans
 
 
 def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -382,7 +441,8 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     heading : "auto" (the search above), or "facing" / "away": the user's word for it, and
         then only that told heading is fitted (the one fit returned)
     camera : the frame's Camera, or None: the fits are compared by :func:`two_sided_residual`
-        with it (body parts outside the image say nothing)
+        with it (body parts outside the image say nothing), and a hypothesis cut off by the
+        image also starts from its part in the image centred on the points (:func:`placements`)
 
     Returns
     -------
@@ -405,22 +465,29 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
         out = []
         for heading in headings:
             for drop in ARM_DROPS_DEG:
-                pose, trans = place(model, arms_pose(model, drop), r_cam_from_model(heading), centroid)
-                out.append(fit(pose, np.zeros(10), trans, iters))
+                for kind, (pose, trans) in enumerate(placements(model, arms_pose(model, drop),
+                                                                 r_cam_from_model(heading), centroid, camera)):
+                    out.append(fit(pose, np.zeros(10), trans, iters) + (kind,))
         return out
+
+    def best_converged(cands):
+        # the best brief fit of each placement (the whole surface centred, the part in the
+        # image centred) fitted to convergence, the better kept: after the brief fits one
+        # placement's best can still score better and end worse
+        best = [min((c for c in cands if c[-1] == k), key=lambda c: c[0]) for k in sorted({c[-1] for c in cands})]
+        return min((fit(*c[1:4], FINAL_ITERS) for c in best), key=lambda c: c[0])
 
     # 1. what users are told: facing the camera or turned away, each arm hypothesis; the
     # best of each heading is fitted to convergence before the two are compared (after the
     # brief fits a mirror image can still score better than the right heading)
     told_deg = TOLD_HEADINGS_DEG if heading == "auto" else (HEADING_CHOICES[heading],)
-    heads = [min(fit_all((deg,), refine_iters), key=lambda c: c[0]) for deg in told_deg]
-    told = sorted((fit(*c[1:], FINAL_ITERS) for c in heads), key=lambda c: c[0])
+    told = sorted((best_converged(fit_all((deg,), refine_iters)) for deg in told_deg), key=lambda c: c[0])
     if heading != "auto":
         return [told[0][1:]]
     # 2. any other heading, screened very briefly; the best few fitted further, two to convergence
     screened = fit_all(OTHER_HEADINGS_DEG, min(SCREEN_ITERS, refine_iters))
     order = np.argsort([c[0] for c in screened], kind="stable")[:SCREEN_KEEP]
-    kept = sorted((fit(*screened[i][1:], refine_iters) for i in order), key=lambda c: c[0])[:FINAL_KEEP]
+    kept = sorted((fit(*screened[i][1:4], refine_iters) for i in order), key=lambda c: c[0])[:FINAL_KEEP]
     best_other = min((fit(*c[1:], FINAL_ITERS) for c in kept), key=lambda c: c[0])
     # 3. another heading only when it fits clearly better than the told ones, both converged
     # (a mirror image seen from the other side can fit nearly as well: the told poses get
