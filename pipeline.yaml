@@ -131,8 +131,9 @@ stages:
       state: smooth.state
       meta: source.meta
       model: body_model.model
-  render:
-    inputs: {cloud: triangulate.mesh, body: smooth.body, cmesh_posed: surface.cmesh_posed, meta: source.meta}
+  render:                # key frames; the meshes' vertices in seen free space drawn red (evaluate's free_space_share)
+    inputs: {cloud: triangulate.mesh, body: smooth.body, cmesh_posed: surface.cmesh_posed, meta: source.meta,
+             depth: triangulate.depth}
 
 exports:
   "{sequence}/params.npz": export_params.params

@@ -101,7 +101,8 @@ stages:
                   params: {model_name: toy}}
   track_mcap: {inputs: {cloud: source.cloud, body: source.body, cmesh_posed: source.cmesh, state: source.state,
                         meta: source.meta, model: toy_model.model}}
-  render: {inputs: {cloud: source.cloud, body: source.body, cmesh_posed: source.cmesh, meta: source.meta}}
+  render: {inputs: {cloud: source.cloud, body: source.body, cmesh_posed: source.cmesh, meta: source.meta,
+                    depth: source.depth}}
 sequences:
   - {name: withgt, generator: gen, inputs: {model: toy_model.model}}
   - {name: nogt, generator: gen, params: {with_gt: false, seed: 1}, inputs: {model: toy_model.model}}

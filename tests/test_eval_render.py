@@ -99,6 +99,35 @@ def test_the_input_tiles_share_one_depth_scale_drawn_under_the_sheet():
     assert lo == pytest.approx(2.0) and hi == pytest.approx(2.5)
 
 
+def test_vertices_in_seen_free_space_are_drawn_red():
+    """A sphere 2 m away before a wall measured at 2.5 m (the sphere lies in front of it: in
+    the space the camera saw empty), and behind a wall at 1.5 m (hidden: consistent)."""
+    body = [_sphere([0, 0, 2.0]), _sphere([0, 0, 2.0])]
+    cloud = [_plane(2.5), _plane(1.5)]
+    walls = [np.full((CAM.height, CAM.width), 2500, np.uint16), np.full((CAM.height, CAM.width), 1500, np.uint16)]
+
+    def red(img):  # pixels drawn in MARK_BGR (shaded): red well above green and blue
+        b, g, r = (img[..., i].astype(int) for i in range(3))
+        return (r > g + 80) & (r > b + 80)
+
+    marked = render.render_mesh(body[0], CAM, render.BODY_BGR,
+                                np.asarray(body[0].vertices)[:, 2] < 2.5 - 0.03)
+    plain = render.render_mesh(body[0], CAM, render.BODY_BGR)
+    assert red(marked).sum() > 0.9 * (marked != render.BACKGROUND).any(-1).sum() and not red(plain).any()
+    png = render.run(render.RenderParams(n_key_frames=2), cloud=cloud, body=body, cmesh_posed=None, meta=META,
+                     depth=[{"depth_mm": w} for w in walls])["sheet"]
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    tile_h = (img.shape[0] - render.COLOUR_BAR_PX) // 2
+    tile_w = (img.shape[1] - 4) // 2
+    front, hidden = img[26:tile_h, tile_w + 4:], img[tile_h + 26:2 * tile_h, tile_w + 4:]
+    assert red(front).sum() > 100 and not red(hidden).any()
+    # without depth frames nothing is red
+    plain_png = render.run(render.RenderParams(n_key_frames=2), cloud=cloud, body=body, cmesh_posed=None,
+                           meta=META)["sheet"]
+    plain_img = cv2.imdecode(np.frombuffer(plain_png, np.uint8), cv2.IMREAD_COLOR)
+    assert not red(plain_img[:-render.COLOUR_BAR_PX, tile_w + 4:]).any()
+
+
 def test_render_rejects_missing_camera_keys():
     with pytest.raises(ValueError, match=r"\['fx'\]"):
         render.Camera.from_meta({"width": 1, "height": 1, "fy": 1, "cx": 0, "cy": 0})

@@ -20,13 +20,16 @@ import numpy as np
 import trimesh
 
 from runner.types import Mesh, Output, StageDef
+from stages.evaluate.conflict import free_space_mask
 from stages.o3d import o3d
 from stages.seq.camera import Camera
+from stages.track.freespace import depth_view
 
 BACKGROUND = 245  # grey level of empty pixels
 # Tile colours, BGR in [0, 1] (OpenCV's channel order).
 BODY_BGR = np.array([0.95, 0.72, 0.55])
 CMESH_BGR = np.array([0.45, 0.70, 0.95])
+MARK_BGR = np.array([0.15, 0.15, 0.95])  # a mesh's vertices in seen free space (stages.evaluate.conflict), red
 COLOUR_BAR_PX = 40  # height of the depth legend under the sheet
 
 
@@ -61,7 +64,7 @@ def vertex_normals(mesh: Mesh) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def raycast(mesh: Mesh, cam: Camera, smooth: bool = True, hits: bool = False) -> tuple:
     """Depth and normals of a triangle mesh seen from the input camera.
 
     Parameters
@@ -69,11 +72,14 @@ def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, n
     mesh : Mesh with (F, 3) faces, vertices in metres, camera frame
     cam : the input camera
     smooth : interpolate vertex normals over the hit triangle (barycentric); else its face normal
+    hits : also return which triangle each pixel hit, and where
 
     Returns
     -------
     depth : (H, W) float32, metres, inf where no surface
     normals : (H, W, 3) float32, unit, camera frame (zero where no surface)
+    (with ``hits``) (triangle (H, W) int64 face index, uv (H, W, 2) float64 barycentric
+    coordinates of the hit's second and third vertex); meaningless where depth is inf
     """
     scene = o3d.t.geometry.RaycastingScene()
     if len(mesh.faces):
@@ -91,17 +97,22 @@ def raycast(mesh: Mesh, cam: Camera, smooth: bool = True) -> tuple[np.ndarray, n
         n = np.einsum("pk,pki->pi", w, vn[tri])
         normals = normals.copy()
         normals[ok] = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    if hits:
+        tri = np.where(ok, hit["primitive_ids"].numpy().astype(np.int64), 0)
+        return depth, normals, (tri, hit["primitive_uvs"].numpy().astype(np.float64))
     return depth, normals
 
 
 def shade(depth: np.ndarray, normals: np.ndarray, cam: Camera, bgr: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 BGR: headlight Lambert shading, 0.25 ambient + 0.75 |n . view|."""
+    """(H, W, 3) uint8 BGR: headlight Lambert shading, 0.25 ambient + 0.75 |n . view|.
+    ``bgr``: (3,) one colour, or (H, W, 3) a colour per pixel, in [0, 1]."""
     d = cam.rays()
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     lam = np.abs((normals * d).sum(-1))
     img = np.full((*depth.shape, 3), BACKGROUND, np.float64)
     hit = np.isfinite(depth)
-    img[hit] = 255.0 * (0.25 + 0.75 * lam[hit])[:, None] * bgr[None, :]
+    colour = np.broadcast_to(np.asarray(bgr, np.float64), (*depth.shape, 3))
+    img[hit] = 255.0 * (0.25 + 0.75 * lam[hit])[:, None] * colour[hit]
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -142,9 +153,11 @@ def depth_colour(depth: np.ndarray, span: tuple[float, float] | None = None) -> 
     return img
 
 
-def colour_bar(width: int, span: tuple[float, float], height: int = COLOUR_BAR_PX) -> np.ndarray:
+def colour_bar(width: int, span: tuple[float, float], height: int = COLOUR_BAR_PX,
+               note: str | None = None) -> np.ndarray:
     """(height, width, 3) uint8 BGR legend of the input tiles' colours: the jet ramp from
-    ``span``'s near to its far depth (metres), labelled at both ends."""
+    ``span``'s near to its far depth (metres), labelled at both ends; ``note``, in the
+    middle under the ramp (in ``MARK_BGR``) when it fits."""
     bar = np.full((height, width, 3), 255, np.uint8)
     x0, x1 = 6, max(width - 6, 7)
     ramp = np.linspace(0, 255, x1 - x0).astype(np.uint8).reshape(1, -1)
@@ -155,6 +168,12 @@ def colour_bar(width: int, span: tuple[float, float], height: int = COLOUR_BAR_P
     cv2.putText(bar, left, (x0, height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
     tw = cv2.getTextSize(right, font, scale, 1)[0][0]
     cv2.putText(bar, right, (max(x1 - tw, x0), height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
+    if note:
+        lw = cv2.getTextSize(left, font, scale, 1)[0][0]
+        nw = cv2.getTextSize(note, font, scale, 1)[0][0]
+        if lw + nw + tw + 40 <= x1 - x0:
+            mark = tuple(int(c) for c in np.round(255 * MARK_BGR))
+            cv2.putText(bar, note, ((x0 + x1 - nw) // 2, height - 8), font, scale, mark, 1, cv2.LINE_AA)
     return bar
 
 
@@ -174,10 +193,20 @@ def render_input(cloud: Mesh, cam: Camera, span: tuple[float, float] | None = No
     return depth_colour(input_depth(cloud, cam), span)
 
 
-def render_mesh(mesh: Mesh, cam: Camera, bgr: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 BGR of a shaded mesh (background where it has no faces)."""
-    depth, normals = raycast(mesh, cam)
-    return shade(depth, normals, cam, bgr)
+def render_mesh(mesh: Mesh, cam: Camera, bgr: np.ndarray, marked: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 BGR of a shaded mesh (background where it has no faces). ``marked``:
+    (N,) bool, vertices drawn in ``MARK_BGR`` instead (each pixel takes the colour of the hit
+    triangle's vertex nearest to it)."""
+    depth, normals, (tri, uv) = raycast(mesh, cam, hits=True)
+    if marked is None or not np.any(marked):
+        return shade(depth, normals, cam, bgr)
+    colour = np.broadcast_to(np.asarray(bgr, np.float64), (*depth.shape, 3)).copy()
+    ok = np.isfinite(depth)
+    w = np.column_stack([1.0 - uv[ok].sum(1), uv[ok, 0], uv[ok, 1]])
+    nearest = np.asarray(mesh.faces, np.int64)[tri[ok]][np.arange(ok.sum()), np.argmax(w, axis=1)]
+    pix = np.flatnonzero(ok.ravel())[np.asarray(marked, bool)[nearest]]
+    colour.reshape(-1, 3)[pix] = MARK_BGR
+    return shade(depth, normals, cam, colour)
 
 
 def _label(img: np.ndarray, text: str, height: int = 26) -> np.ndarray:
@@ -220,10 +249,16 @@ def contact_sheet(tiles: Sequence[Sequence[np.ndarray]], row_labels: Sequence[st
 
 
 def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Mesh] | None,
-                 cam: Camera, params: RenderParams = RenderParams()) -> np.ndarray:
-    """(H', W', 3) uint8 BGR contact sheet: key-frame rows of input / body / [consensus mesh]."""
+                 cam: Camera, params: RenderParams = RenderParams(),
+                 depth: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """(H', W', 3) uint8 BGR contact sheet: key-frame rows of input / body / [consensus mesh].
+
+    ``depth``: T (H, W) segmented depth frames (millimetres, 0 = none), or None: then the
+    body's and the consensus mesh's vertices that lie in the space the frame saw empty
+    (``stages.evaluate.conflict.free_space_mask``, fit.json's free-space share) are drawn
+    red, and the legend says so."""
     n = len(body)
-    for name, seq in (("cloud", cloud), ("cmesh_posed", cmesh)):
+    for name, seq in (("cloud", cloud), ("cmesh_posed", cmesh), ("depth", depth)):
         if seq is not None and len(seq) != n:
             raise ValueError(f"render: {name} has {len(seq)} frames, body has {n}")
     keys = key_frames(n, params.n_key_frames)
@@ -232,14 +267,20 @@ def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Me
     span = depth_range(depths)  # one colour scale for every input tile, shown under the sheet
     tiles = []
     for k, d in zip(keys, depths):
-        row = [depth_colour(d, span), render_mesh(body[k], cam, BODY_BGR)]
+        view = None if depth is None else depth_view(depth[k], cam)
+
+        def marks(mesh: Mesh) -> np.ndarray | None:
+            return None if view is None else free_space_mask(view, mesh.vertices)[1]
+
+        row = [depth_colour(d, span), render_mesh(body[k], cam, BODY_BGR, marks(body[k]))]
         if cmesh is not None:
-            row.append(render_mesh(cmesh[k], cam, CMESH_BGR))
+            row.append(render_mesh(cmesh[k], cam, CMESH_BGR, marks(cmesh[k])))
         tiles.append(row)
     sheet = contact_sheet(tiles, [f"frame {k}" for k in keys], cols, params.margin_px)
     if span is None:
         return sheet
-    return np.concatenate([sheet, colour_bar(sheet.shape[1], span)], axis=0)
+    note = None if depth is None else "red: in the space the depth saw empty"
+    return np.concatenate([sheet, colour_bar(sheet.shape[1], span, note=note)], axis=0)
 
 
 def encode_png(img: np.ndarray) -> bytes:
@@ -251,16 +292,19 @@ def encode_png(img: np.ndarray) -> bytes:
 
 
 def run(params: RenderParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_posed: list[Mesh] | None,
-        meta: dict) -> dict:
-    """Runner entry point (sequence scope): ``{"sheet": PNG bytes}``."""
+        meta: dict, depth: list[dict] | None = None) -> dict:
+    """Runner entry point (sequence scope): ``{"sheet": PNG bytes}``. ``depth``: T
+    {"depth_mm": (H, W)} segmented depth frames (triangulate's), or None: then the meshes'
+    vertices in seen free space are drawn red (:func:`render_sheet`)."""
     if "camera" not in meta:
         raise ValueError(f"render: meta has no 'camera'; keys are {sorted(meta)}")
     cam = Camera.from_meta(meta["camera"])
     cmesh = cmesh_posed if cmesh_posed else None  # an absent optional port: None or []
-    return {"sheet": encode_png(render_sheet(cloud, body, cmesh, cam, params))}
+    frames = [np.asarray(d["depth_mm"]) for d in depth] if depth else None
+    return {"sheet": encode_png(render_sheet(cloud, body, cmesh, cam, params, frames))}
 
 
-STAGE = StageDef(name="render", fn=run, scope="sequence", inputs=("cloud", "body", "cmesh_posed", "meta"),
+STAGE = StageDef(name="render", fn=run, scope="sequence", inputs=("cloud", "body", "cmesh_posed", "meta", "depth"),
                  outputs={"sheet": Output("file", ext=".png")}, params=RenderParams,
                  libraries=("numpy", "open3d", "opencv-python-headless", "trimesh"),
                  doc="key-frame contact sheet: input / body / posed consensus mesh (offscreen raycasting)")
