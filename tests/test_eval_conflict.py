@@ -76,6 +76,12 @@ def test_only_the_part_in_the_image_is_weighed():
     assert np.isnan(conflict.free_space_share(view, v, f))
 
 
+def test_an_empty_frame_says_nothing():
+    view = depth_view(np.zeros((CAM.height, CAM.width), np.uint16), CAM)
+    v, f = grid(2.0)
+    assert np.isnan(conflict.free_space_share(view, v, f))
+
+
 def test_inputs_are_not_mutated():
     view = depth_view(wall(2.0), CAM)
     v, f = grid(1.9)

@@ -70,7 +70,9 @@ def free_space_share(view: DepthView, vertices: np.ndarray, faces: np.ndarray,
     """Share (0-1) of the surface's in-image area that lies in seen free space
     (:func:`free_space_mask`), each vertex weighted by its area (:func:`vertex_areas`: the
     body model's head and hands hold most of its vertices, not of its surface); NaN when no
-    part of the surface projects into the image.
+    part of the surface projects into the image, or when the frame holds no subject at all
+    (an empty frame, which the tracker flags as lost, says where nothing is, not where the
+    subject is).
 
     Parameters
     ----------
@@ -79,6 +81,8 @@ def free_space_share(view: DepthView, vertices: np.ndarray, faces: np.ndarray,
     faces : (F, 3) int, the surface's triangles
     tol_m : see :func:`free_space_mask`
     """
+    if not view.inside.any():  # no subject in the frame (a lost frame): nothing to compare with
+        return float("nan")
     area = vertex_areas(vertices, faces)
     in_image, conflict = free_space_mask(view, vertices, tol_m)
     seen = float(area[in_image].sum())
