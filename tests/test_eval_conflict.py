@@ -76,6 +76,49 @@ def test_only_the_part_in_the_image_is_weighed():
     assert np.isnan(conflict.free_space_share(view, v, f))
 
 
+def test_the_sideways_distance_takes_each_axis_focal_length():
+    # fx 50, fy 100 px: at 1 m a row is 1 cm, a column 2 cm; the subject fills the top half
+    cam = Camera(width=64, height=48, fx=50.0, fy=100.0, cx=32.0, cy=24.0)
+    d = np.zeros((48, 64), np.uint16)
+    d[:24] = 1000
+    view = depth_view(d, cam)
+    # vertices at 1 m below the silhouette's last row (23) by 1, 2, 3 and 5 rows: 1, 2, 3, 5 cm
+    rows = np.array([24, 25, 26, 28])
+    v = np.stack([np.zeros(4), (rows - cam.cy) / cam.fy, np.ones(4)], axis=1)
+    _, hit = conflict.free_space_mask(view, v, tol_m=0.03)
+    np.testing.assert_array_equal(hit, [False, False, False, True])
+    # across the columns the same offsets in pixels are twice as far: 2, 4, 6, 10 cm
+    d2 = np.zeros((48, 64), np.uint16)
+    d2[:, :32] = 1000
+    cols = np.array([32, 33, 34, 36])
+    v2 = np.stack([(cols - cam.cx) / cam.fx, np.zeros(4), np.ones(4)], axis=1)
+    _, hit2 = conflict.free_space_mask(depth_view(d2, cam), v2, tol_m=0.03)
+    np.testing.assert_array_equal(hit2, [False, True, True, True])
+
+
+def test_a_vertex_projects_to_the_pixel_whose_centre_is_nearest():
+    # the depth's own back-projected points land on their own pixels (Camera.rays: centres at integers)
+    d = np.full((CAM.height, CAM.width), 2000, np.uint16)
+    pts = CAM.unproject(d / 1000.0).reshape(-1, 3)
+    from stages.track.freespace import pixels_of
+    ids, r, c, _ = pixels_of(CAM, pts, nearest=True)
+    rr, cc = np.divmod(np.arange(CAM.height * CAM.width), CAM.width)
+    assert len(ids) == len(pts)
+    np.testing.assert_array_equal(r, rr)
+    np.testing.assert_array_equal(c, cc)
+
+
+def test_a_non_finite_vertex_is_left_out_not_the_frame():
+    view = depth_view(wall(2.0), CAM)
+    v, f = grid(1.9)
+    v[5] = np.nan
+    v[7, 2] = np.inf
+    in_image, hit = conflict.free_space_mask(view, v)
+    assert not in_image[[5, 7]].any() and not hit[[5, 7]].any()
+    share = conflict.free_space_share(view, v, f)
+    assert np.isfinite(share) and share == pytest.approx(1.0)
+
+
 def test_an_empty_frame_says_nothing():
     view = depth_view(np.zeros((CAM.height, CAM.width), np.uint16), CAM)
     v, f = grid(2.0)

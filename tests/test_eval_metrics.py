@@ -332,5 +332,6 @@ def test_evaluate_stage_fit_figures_with_depth_and_with_gt():
     with pytest.raises(ValueError, match="depth has 1 frames"):
         evaluate.run(evaluate.EvaluateParams(), body=sq, cmesh_posed=None, gt=None, state=state, cloud=cloud,
                      depth=depth[:1], meta={"camera": cam})
-    with pytest.raises(ValueError, match="free_space_tol_m"):
-        evaluate.EvaluateParams(free_space_tol_m=-0.01)
+    for bad in (-0.01, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="free_space_tol_m"):
+            evaluate.EvaluateParams(free_space_tol_m=bad)

@@ -152,3 +152,24 @@ def test_smooth_normals_follow_the_sphere():
     err_f = 1 - np.abs((flat[hit] * radial).sum(1))
     assert err_s.mean() < 0.5 * err_f.mean()
     np.testing.assert_allclose(np.linalg.norm(smooth[hit], axis=1), 1.0, atol=1e-5)
+
+
+def test_the_legend_keeps_its_labels_apart_on_a_narrow_sheet():
+    def ink(bar, y0, y1):  # dark text pixels on a line
+        return (bar[y0:y1].astype(int).sum(-1) < 400).sum()
+
+    def red(bar):
+        b, g, r = (bar[..., i].astype(int) for i in range(3))
+        return ((r > g + 80) & (r > b + 80))[20:].sum()  # under the ramp
+
+    wide = render.colour_bar(800, (1.8, 2.6), "red: in the space the depth saw empty")
+    assert wide.shape == (render.COLOUR_BAR_PX, 800, 3)
+    assert ink(wide, 22, 38) > 0 and ink(wide, 40, 58) == 0 and red(wide) > 0  # one line: near, note, far
+    narrow = render.colour_bar(240, (1.8, 2.6), "red: in the space the depth saw empty")
+    assert ink(narrow, 40, 58) > 0  # the far label moved under the near one
+    # each line's text within the bar, the far label right-aligned on the second line
+    cols = np.flatnonzero((narrow[40:58].astype(int).sum(-1) < 400).any(axis=0))
+    assert cols.max() < 240 - 4 and cols.min() > 240 // 3
+    assert red(render.colour_bar(200, (1.8, 2.6), "red: in the space the depth saw empty")) == 0  # no room
+    for w in (7, 60, 131):  # any width draws without error
+        assert render.colour_bar(w, (1.0, 1.0), "note").shape == (render.COLOUR_BAR_PX, w, 3)

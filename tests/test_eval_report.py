@@ -361,3 +361,39 @@ def test_fit_json_is_read_beside_metrics_json(tmp_path):
     (d / "fit.json").write_text("[1, 2]")
     e = report.load_export(d)
     assert e["fit"] is None and e["metrics"] is None and e["problems"] == ["fit.json: not a fit.json layout (got list)"]
+
+
+@pytest.mark.parametrize("fit", [
+    {"frames": 2, "body": {}, "per_frame": {"body": {"free_space_share": ["oops", {}]}}},
+    {"frames": 2, "body": {"free_space_share_max": "x", "cloud_distance_m": {"50": "a", "75": [1], "95": None}},
+     "per_frame": {"body": {"free_space_share": [0.5, True]}, "cmesh": {"free_space_share": 3}}},
+    {"frames": 2, "body": {}, "per_frame": {"body": [1, 2]}},
+    {"frames": 2, "body": [], "per_frame": {}},
+    {"frames": 2, "body": {}, "per_frame": [], "free_space_tol_m": float("nan")},
+])
+def test_a_malformed_fit_json_does_not_cost_the_page(tmp_path, fit):
+    """A readable fit.json in another layout (hand-edited, another tool's, another version):
+    the page is written, the other sequence's section is whole, and the file's own figures
+    show as missing or the problem is named."""
+    for name in ("bad", "good"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "bad" / "fit.json").write_text(json.dumps(fit))
+    cd = {"50": 0.01, "75": 0.02, "95": 0.03}
+    good = {"frames": 2, "free_space_tol_m": 0.03,
+            "body": {"fit_residual_m": 0.01, "cloud_distance_m": cd, "free_space_share": 0.25,
+                     "free_space_share_max": 0.5},
+            "per_frame": {"body": {"fit_residual_m": [0.01, 0.01], "cloud_distance_m": {k: [v, v] for k, v in cd.items()},
+                                   "free_space_share": [0.0, 0.5]}}}
+    (tmp_path / "good" / "fit.json").write_text(json.dumps(good))
+    summary = {"pipeline": "p", "started": "x", "finished": "y", "sequences": ["bad", "good"],
+               "failed_sequences": [], "steps": []}
+    page = report.write_report(summary, tmp_path).read_text(encoding="utf-8")
+    assert "the depth contradicts the tracked body at 1 of 2 frames (1;" in page  # the good sequence's section
+    assert "<h2>bad</h2>" in page or "<h2>bad " in page
+    assert "inf %" not in page and "nan mm" not in page
+
+
+def test_member_names_in_the_status_note_are_escaped():
+    summary = {"steps": [], "inputs": {}}
+    html_ = report.status_table(summary, ["ok1"], [], {}, {"ok1": [("ann", ["<img src=x onerror=alert(1)>"])]})
+    assert "<img" not in html_ and "&lt;img src=x onerror=alert(1)&gt;" in html_

@@ -30,10 +30,13 @@ FREE_SPACE_TOL_M = 0.03  # deeper into seen free space than this counts (sensor 
 
 
 def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N,) float64 square metres: a third of the area of every face around each vertex."""
+    """(N,) float64 square metres: a third of the area of every face around each vertex (a
+    face with a non-finite vertex counts 0)."""
     v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    _, area = face_normals(v, f)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    with np.errstate(invalid="ignore", over="ignore"):
+        _, area = face_normals(v, f)
+    area = np.where(np.isfinite(area), area, 0.0)
     return np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(v))
 
 
@@ -51,13 +54,20 @@ def free_space_mask(view: DepthView, vertices: np.ndarray,
 
     Returns
     -------
-    in_image : (N,) bool, the vertex is in front of the camera and projects into the image
+    in_image : (N,) bool, the vertex is finite, in front of the camera and projects into
+        the image (onto the pixel whose centre is nearest, ``pixels_of(nearest=True)``)
     conflict : (N,) bool, a subset of ``in_image``: the vertex lies in seen free space
+    (a frame without any subject: every vertex in the image)
     """
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
-    ids, r, c, zz = pixels_of(view.camera, v)
-    off_m = view.outside_px[r, c].astype(np.float64) * zz / view.camera.fx  # inf: no silhouette at all
-    outside = off_m > tol_m
+    cam = view.camera
+    ids, r, c, zz = pixels_of(cam, v, nearest=True)
+    if view.inside.any():
+        # sideways at the vertex's depth, to the nearest silhouette pixel (rows by fy, columns by fx)
+        nr, nc = view.nearest[0, r, c], view.nearest[1, r, c]
+        outside = np.hypot((c - nc) / cam.fx, (r - nr) / cam.fy) * zz > tol_m
+    else:
+        outside = np.ones(len(ids), bool)
     front = view.inside[r, c] & (zz < view.near_m[r, c] - tol_m)
     in_image, conflict = np.zeros(len(v), bool), np.zeros(len(v), bool)
     in_image[ids] = True

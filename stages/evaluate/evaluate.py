@@ -34,7 +34,8 @@ from stages.body.names import BODY_PARTS, vertex_parts
 from stages.evaluate.conflict import FREE_SPACE_TOL_M, free_space_share
 from stages.evaluate.metrics import PERCENTILES, mean_abs_drift, sequence_figures
 from stages.o3d import o3d
-from stages.track.freespace import DepthView, depth_view
+from stages.seq.camera import Camera
+from stages.track.freespace import depth_view
 
 KEYS: tuple[str, ...] = tuple(str(p) for p in PERCENTILES)
 ZERO_M = 1e-12  # figures below this (metres) are numerical zeros
@@ -54,8 +55,8 @@ class EvaluateParams:
     def __post_init__(self) -> None:
         if self.residual_points < 1:
             raise ValueError(f"residual_points must be >= 1, got {self.residual_points}")
-        if not self.free_space_tol_m >= 0:
-            raise ValueError(f"free_space_tol_m must be >= 0, got {self.free_space_tol_m}")
+        if not (np.isfinite(self.free_space_tol_m) and self.free_space_tol_m >= 0):
+            raise ValueError(f"free_space_tol_m must be finite and >= 0, got {self.free_space_tol_m}")
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -198,7 +199,8 @@ def strided(points: np.ndarray, max_points: int) -> np.ndarray:
 
 def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud: Sequence[Mesh],
                        state: Sequence[Mapping[str, np.ndarray]], max_points: int = 2000,
-                       views: Sequence[DepthView] | None = None, free_space_tol_m: float = FREE_SPACE_TOL_M) -> dict:
+                       depth: Sequence[np.ndarray] | None = None, camera: Camera | None = None,
+                       free_space_tol_m: float = FREE_SPACE_TOL_M) -> dict:
     """fit.json: the fit figures, which need no ground truth (docs/outputs.md).
 
     Parameters
@@ -208,8 +210,9 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     cloud : T Mesh, input point clouds (vertices used), camera frame, metres
     state : T dicts with ``residual_m`` 0-d float, metres (the tracker's own figure)
     max_points : at most this many input points per frame (see :func:`strided`)
-    views : T DepthView (``stages.track.freespace.depth_view`` of each segmented depth
-        frame), or None: then no ``free_space_share``
+    depth : T (H, W) segmented depth frames (millimetres, 0 = none), or None: then no
+        ``free_space_share``
+    camera : the frames' Camera (needed with ``depth``)
     free_space_tol_m : metres, see :func:`stages.evaluate.conflict.free_space_mask`
 
     Returns
@@ -219,13 +222,20 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
     (lists of T; ``null`` for a frame whose cloud is empty, whose mesh has no faces, or
     whose surface lies wholly outside the image), and ``free_space_tol_m`` with the shares
     """
-    if views is not None and len(views) != len(body):
-        raise ValueError(f"evaluate: {len(views)} depth frames for {len(body)} body frames")
+    if depth is not None and len(depth) != len(body):
+        raise ValueError(f"evaluate: {len(depth)} depth frames for {len(body)} body frames")
+    if depth is not None and camera is None:
+        raise ValueError("evaluate: depth frames given without their camera")
     out: dict = {"frames": len(body)}
-    if views is not None:
+    if depth is not None:
         out["free_space_tol_m"] = float(free_space_tol_m)
     per_frame: dict = {}
     tracked = {"body": body} if cmesh is None else {"body": body, "cmesh": cmesh}
+    shares = {name: np.full(len(body), np.nan) for name in tracked}
+    for t in range(len(body) if depth is not None else 0):
+        view = depth_view(depth[t], camera)  # one frame's at a time (3.7 MB at 512x424)
+        for name, meshes in tracked.items():
+            shares[name][t] = free_space_share(view, meshes[t].vertices, meshes[t].faces, free_space_tol_m)
     for name, meshes in tracked.items():
         pct = np.full((len(meshes), len(PERCENTILES)), np.nan)
         for t, (m, c) in enumerate(zip(meshes, cloud)):
@@ -234,8 +244,8 @@ def evaluate_residuals(body: Sequence[Mesh], cmesh: Sequence[Mesh] | None, cloud
         summary = {"cloud_distance_m": {k: _finite_or_none(np.nanmean(pct[:, i])) if np.isfinite(pct[:, i]).any()
                                         else None for i, k in enumerate(KEYS)}}
         frames = {"cloud_distance_m": {k: [_finite_or_none(x) for x in pct[:, i]] for i, k in enumerate(KEYS)}}
-        if views is not None:
-            share = np.array([free_space_share(v, m.vertices, m.faces, free_space_tol_m) for v, m in zip(views, meshes)])
+        if depth is not None:
+            share = shares[name]
             some = np.isfinite(share).any()
             summary["free_space_share"] = _finite_or_none(np.nanmean(share)) if some else None
             summary["free_space_share_max"] = _finite_or_none(np.nanmax(share)) if some else None
@@ -308,12 +318,13 @@ def run(params: EvaluateParams, *, body: list[Mesh], cmesh_posed: list[Mesh] | N
     cmesh_posed = cmesh_posed if cmesh_posed else None
     depth = depth if depth else None
     _check_lengths(n, cmesh_posed=cmesh_posed, gt=gt, state=state, cloud=cloud, depth=depth)
-    views = None
+    frames = camera = None
     if depth is not None:
         if meta is None or "camera" not in meta:
             raise ValueError("evaluate: depth frames given without the sequence's meta camera")
-        views = [depth_view(d["depth_mm"], meta["camera"]) for d in depth]
-    fit = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points, views, params.free_space_tol_m)
+        frames, camera = [np.asarray(d["depth_mm"]) for d in depth], Camera.from_meta(meta["camera"])
+    fit = evaluate_residuals(body, cmesh_posed, cloud, state, params.residual_points, frames, camera,
+                             params.free_space_tol_m)
     if gt is None:
         return {"metrics": None, "parts": None, "fit": fit}
     weights = None

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from runner.types import Mesh, Output, StageDef
-from stages.evaluate.conflict import free_space_mask
+from stages.evaluate.conflict import FREE_SPACE_TOL_M, free_space_mask
 from stages.o3d import o3d
 from stages.seq.camera import Camera
 from stages.track.freespace import depth_view
@@ -30,15 +30,22 @@ BACKGROUND = 245  # grey level of empty pixels
 BODY_BGR = np.array([0.95, 0.72, 0.55])
 CMESH_BGR = np.array([0.45, 0.70, 0.95])
 MARK_BGR = np.array([0.15, 0.15, 0.95])  # a mesh's vertices in seen free space (stages.evaluate.conflict), red
-COLOUR_BAR_PX = 40  # height of the depth legend under the sheet
+COLOUR_BAR_PX = 60  # height of the depth legend under the sheet (a ramp and two lines of text)
 
 
 @dataclass(frozen=True)
 class RenderParams:
-    """n_key_frames: rows of the sheet (evenly spaced, first and last included); margin_px: crop margin."""
+    """n_key_frames: rows of the sheet (evenly spaced, first and last included); margin_px: crop margin;
+    free_space_tol_m: metres, how deep in seen free space a vertex is drawn red (keep it
+    equal to ``evaluate.free_space_tol_m``, whose figure the marks show)."""
 
     n_key_frames: int = 4
     margin_px: int = 12
+    free_space_tol_m: float = FREE_SPACE_TOL_M
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.free_space_tol_m) and self.free_space_tol_m >= 0):
+            raise ValueError(f"free_space_tol_m must be finite and >= 0, got {self.free_space_tol_m}")
 
 
 def _o3d_rays(cam: Camera) -> np.ndarray:
@@ -153,27 +160,34 @@ def depth_colour(depth: np.ndarray, span: tuple[float, float] | None = None) -> 
     return img
 
 
-def colour_bar(width: int, span: tuple[float, float], height: int = COLOUR_BAR_PX,
-               note: str | None = None) -> np.ndarray:
-    """(height, width, 3) uint8 BGR legend of the input tiles' colours: the jet ramp from
-    ``span``'s near to its far depth (metres), labelled at both ends; ``note``, in the
-    middle under the ramp (in ``MARK_BGR``) when it fits."""
-    bar = np.full((height, width, 3), 255, np.uint8)
+def colour_bar(width: int, span: tuple[float, float], note: str | None = None) -> np.ndarray:
+    """(COLOUR_BAR_PX, width, 3) uint8 BGR legend of the input tiles' colours: the jet ramp
+    from ``span``'s near to its far depth (metres), labelled at both ends, and ``note``
+    centred (in ``MARK_BGR``). Two lines of text: the far label goes under the near one when
+    they do not fit side by side, the note on whichever line has room for it, and it is left
+    out on a sheet too narrow for it (about 300 px)."""
+    bar = np.full((COLOUR_BAR_PX, width, 3), 255, np.uint8)
     x0, x1 = 6, max(width - 6, 7)
     ramp = np.linspace(0, 255, x1 - x0).astype(np.uint8).reshape(1, -1)
     bar[4:16, x0:x1] = cv2.applyColorMap(np.repeat(ramp, 12, axis=0), cv2.COLORMAP_JET)
     lo, hi = span
     left, right = f"input depth: {lo:.2f} m (near)", f"{hi:.2f} m (far)"
-    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.45
-    cv2.putText(bar, left, (x0, height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
-    tw = cv2.getTextSize(right, font, scale, 1)[0][0]
-    cv2.putText(bar, right, (max(x1 - tw, x0), height - 8), font, scale, (40, 40, 40), 1, cv2.LINE_AA)
+    font, scale, gap = cv2.FONT_HERSHEY_SIMPLEX, 0.45, 16
+    size = {t: cv2.getTextSize(t, font, scale, 1)[0][0] for t in (left, right, note) if t}
+    ys = (34, 52)  # the two lines' baselines
+    right_line = 0 if size[left] + gap + size[right] <= x1 - x0 else 1
+    grey = (40, 40, 40)
+    cv2.putText(bar, left, (x0, ys[0]), font, scale, grey, 1, cv2.LINE_AA)
+    cv2.putText(bar, right, (max(x1 - size[right], x0), ys[right_line]), font, scale, grey, 1, cv2.LINE_AA)
     if note:
-        lw = cv2.getTextSize(left, font, scale, 1)[0][0]
-        nw = cv2.getTextSize(note, font, scale, 1)[0][0]
-        if lw + nw + tw + 40 <= x1 - x0:
-            mark = tuple(int(c) for c in np.round(255 * MARK_BGR))
-            cv2.putText(bar, note, ((x0 + x1 - nw) // 2, height - 8), font, scale, mark, 1, cv2.LINE_AA)
+        start = (x0 + x1 - size[note]) // 2
+        for line in (0, 1):
+            before = x0 + size[left] + gap if line == 0 else x0  # what the line holds left and right of the note
+            after = x1 - size[right] - gap if right_line == line else x1
+            if before <= start and start + size[note] <= after:
+                mark = tuple(int(c) for c in np.round(255 * MARK_BGR))
+                cv2.putText(bar, note, (start, ys[line]), font, scale, mark, 1, cv2.LINE_AA)
+                break
     return bar
 
 
@@ -253,10 +267,10 @@ def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Me
                  depth: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """(H', W', 3) uint8 BGR contact sheet: key-frame rows of input / body / [consensus mesh].
 
-    ``depth``: T (H, W) segmented depth frames (millimetres, 0 = none), or None: then the
+    ``depth``: T (H, W) segmented depth frames (millimetres, 0 = none); with them the
     body's and the consensus mesh's vertices that lie in the space the frame saw empty
-    (``stages.evaluate.conflict.free_space_mask``, fit.json's free-space share) are drawn
-    red, and the legend says so."""
+    (``stages.evaluate.conflict.free_space_mask`` at ``params.free_space_tol_m``, fit.json's
+    free-space share) are drawn red, and the legend says so; None: no marks."""
     n = len(body)
     for name, seq in (("cloud", cloud), ("cmesh_posed", cmesh), ("depth", depth)):
         if seq is not None and len(seq) != n:
@@ -270,7 +284,7 @@ def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Me
         view = None if depth is None else depth_view(depth[k], cam)
 
         def marks(mesh: Mesh) -> np.ndarray | None:
-            return None if view is None else free_space_mask(view, mesh.vertices)[1]
+            return None if view is None else free_space_mask(view, mesh.vertices, params.free_space_tol_m)[1]
 
         row = [depth_colour(d, span), render_mesh(body[k], cam, BODY_BGR, marks(body[k]))]
         if cmesh is not None:
@@ -280,7 +294,7 @@ def render_sheet(cloud: Sequence[Mesh], body: Sequence[Mesh], cmesh: Sequence[Me
     if span is None:
         return sheet
     note = None if depth is None else "red: in the space the depth saw empty"
-    return np.concatenate([sheet, colour_bar(sheet.shape[1], span, note=note)], axis=0)
+    return np.concatenate([sheet, colour_bar(sheet.shape[1], span, note)], axis=0)
 
 
 def encode_png(img: np.ndarray) -> bytes:
@@ -294,8 +308,8 @@ def encode_png(img: np.ndarray) -> bytes:
 def run(params: RenderParams, *, cloud: list[Mesh], body: list[Mesh], cmesh_posed: list[Mesh] | None,
         meta: dict, depth: list[dict] | None = None) -> dict:
     """Runner entry point (sequence scope): ``{"sheet": PNG bytes}``. ``depth``: T
-    {"depth_mm": (H, W)} segmented depth frames (triangulate's), or None: then the meshes'
-    vertices in seen free space are drawn red (:func:`render_sheet`)."""
+    {"depth_mm": (H, W)} segmented depth frames (triangulate's): with them the meshes'
+    vertices in seen free space are drawn red (:func:`render_sheet`); None: no marks."""
     if "camera" not in meta:
         raise ValueError(f"render: meta has no 'camera'; keys are {sorted(meta)}")
     cam = Camera.from_meta(meta["camera"])

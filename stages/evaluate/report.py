@@ -44,11 +44,13 @@ STATUSES = ("done", "cached", "failed", "skipped")
 FREE_SPACE_WARN = 0.05  # a frame whose body has more of its in-image surface in seen free space is listed
 
 
-def _mm(v: float | None) -> str:
+def _mm(v: Any) -> str:
+    v = _num(v)
     return "–" if v is None else f"{1000.0 * v:.2f}"
 
 
-def _pct(v: float | None) -> str:
+def _pct(v: Any) -> str:
+    v = _num(v)
     return "–" if v is None else f"{v:.2f}%"
 
 
@@ -80,8 +82,10 @@ def load_export(seq_dir: Path) -> dict[str, Any]:
     p, r = seq_dir / "params.npz", seq_dir / "render.png"
 
     def figures_layout(d: Any) -> str | None:  # metrics.json's and fit.json's top-level shape
-        if isinstance(d, dict) and "per_frame" in d and "body" in d:
+        if isinstance(d, dict) and isinstance(d.get("per_frame"), dict) and isinstance(d.get("body"), dict):
             return None
+        if isinstance(d, dict) and "per_frame" in d and "body" in d:
+            return "body and per_frame must be objects"
         return f"got {sorted(d) if isinstance(d, dict) else type(d).__name__}"
 
     def parts_layout(d: Any) -> str | None:
@@ -244,7 +248,7 @@ def figures_table(metrics: Mapping[str, Any]) -> str:
             rows.append(f"<tr><td>input to surface p{k}</td>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
         if "free_space_share_max" in metrics["body"]:
             def share(n: str) -> str:
-                v = metrics[n].get("free_space_share_max")
+                v = _num(metrics[n].get("free_space_share_max")) if isinstance(metrics.get(n), dict) else None
                 return "–" if v is None else f"{100 * v:.1f} %"
             cells = [share("body")] + ([share("cmesh"), "–"] if has_c else [])
             rows.append("<tr><td>surface in seen free space, worst frame</td>"
@@ -359,14 +363,28 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     return (f"<div class='plots'>{plot}</div>" if plot else "") + text
 
 
-def free_space_shares(export: Mapping[str, Any]) -> np.ndarray | None:
-    """(T,) float, fit.json's per-frame ``free_space_share`` of the tracked body (NaN where
-    null), or None when the export has none."""
-    fit = export.get("fit") or {}
-    shares = fit.get("per_frame", {}).get("body", {}).get("free_space_share")
+def _num(x: Any) -> float | None:
+    """A finite JSON number as a float, else None (null, text, true/false, lists, NaN)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+        return None
+    return float(x)
+
+
+def _shares(fit: Any, name: str) -> np.ndarray | None:
+    """(T,) float64 fit.json's per-frame ``free_space_share`` of ``name`` ("body" or
+    "cmesh"; NaN where it is not a finite number), or None when there is no such list."""
+    pf = fit.get("per_frame") if isinstance(fit, dict) else None
+    part = pf.get(name) if isinstance(pf, dict) else None
+    shares = part.get("free_space_share") if isinstance(part, dict) else None
     if not isinstance(shares, list):
         return None
-    return np.array([np.nan if v is None else float(v) for v in shares], np.float64)
+    return np.array([np.nan if _num(v) is None else _num(v) for v in shares], np.float64)
+
+
+def free_space_shares(export: Mapping[str, Any]) -> np.ndarray | None:
+    """(T,) float, fit.json's per-frame ``free_space_share`` of the tracked body (NaN where
+    null or not a number), or None when the export has none."""
+    return _shares(export.get("fit"), "body")
 
 
 def free_space_html(export: Mapping[str, Any], warn: float = FREE_SPACE_WARN) -> str:
@@ -379,9 +397,8 @@ def free_space_html(export: Mapping[str, Any], warn: float = FREE_SPACE_WARN) ->
     if body is None:
         return ""
     fit = export["fit"]
-    pf = fit["per_frame"]
-    tol = fit.get("free_space_tol_m")
-    deep = f"more than {1000 * float(tol):.0f} mm " if isinstance(tol, (int, float)) else ""
+    tol = _num(fit.get("free_space_tol_m"))
+    deep = f"more than {1000 * tol:.0f} mm " if tol is not None else ""
     ok = np.isfinite(body)
     if not ok.any():
         return "<p class='muted'>free-space check: no frame's body projects into the image</p>"
@@ -389,8 +406,9 @@ def free_space_html(export: Mapping[str, Any], warn: float = FREE_SPACE_WARN) ->
     if ok.sum() >= 2:
         series = []
         for n, lab in (("body", "S"), ("cmesh", "C")):
-            if "free_space_share" in pf.get(n, {}):
-                v = [None if x is None else 100.0 * float(x) for x in pf[n]["free_space_share"]]
+            got = _shares(fit, n)
+            if got is not None:
+                v = [100.0 * x if np.isfinite(x) else None for x in got]
                 series.append(Series(lab, range(len(v)), v, COLORS["95"] if n == "body" else COLORS["75"],
                                      dashed=n == "body"))
         series.append(Series(f"warn: {100 * warn:.0f} %", range(len(body)), [100.0 * warn] * len(body), "#999999",
@@ -528,6 +546,18 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     return "".join(parts)
 
 
+def _section_or_problem(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]], failed: bool,
+                        left_out: Sequence[tuple[str, list[str]]]) -> str:
+    """:func:`sequence_section`, or, when an export it reads is readable but not of the
+    layout it expects (a hand-edited or foreign metrics.json, fit.json or params.npz), a
+    section that says so: one such file does not cost the page."""
+    try:
+        return sequence_section(name, export, steps, failed, left_out)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        return (f"<section class='sequence'><h2>{html.escape(name)}</h2><p class='warn'>this sequence's exports "
+                f"could not be shown: {html.escape(type(exc).__name__)}: {html.escape(str(exc))}</p></section>")
+
+
 def left_out_of(name: str, summary: Mapping[str, Any]) -> list[tuple[str, list[str]]]:
     """The group results of sequence ``name``'s groups that were made without some member
     (the runner's ``members: succeeded``): [(group key, the members left out)], one per group."""
@@ -566,8 +596,8 @@ def status_table(summary: Mapping[str, Any], names: Sequence[str], failed: Seque
             status, note, cls = "failed", _first_error(own), "warn"
         elif partial:
             status, cls = "partly", "warn"
-            note = "; ".join(f"the consensus mesh of {html.escape(g)} was made without {', '.join(ms)} (failed)"
-                             for g, ms in partial)
+            note = "; ".join(f"the consensus mesh of {html.escape(g)} was made without "
+                             f"{html.escape(', '.join(ms))} (failed)" for g, ms in partial)
         else:
             status, note, cls = "ok", "", ""
         if n not in failed and exports.get(n, {}).get("metrics") is not None \
@@ -633,8 +663,8 @@ def render_html(summary: Mapping[str, Any], exports: Mapping[str, Mapping[str, A
                + (f"; code {html.escape(str(summary['code']))}" if summary.get("code") else "") + "</p>"
                if summary.get("command") else "")
             + status_table(summary, names, failed, exports, left_out))
-    secs = [sequence_section(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed,
-                             left_out[n]) for n in names]
+    secs = [_section_or_problem(n, exports.get(n, {}), [s for s in steps if s.get("sequence") == n], n in failed,
+                                left_out[n]) for n in names]
     run_part = ("<section><h2>Run-wide steps</h2>" + timing_table(run_steps) + error_list(run_steps)
                 + warning_list(run_steps) + "</section>" if run_steps else "")
     csp = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'"

@@ -82,25 +82,34 @@ def depth_view(depth_mm: np.ndarray, camera: Camera | dict, close_px: int = 2, w
                      outside_px=dist.astype(np.float32), near_m=near)
 
 
-def pixels_of(camera: Camera, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The pixels the vertices project to, for those in front of the camera and inside the image.
+def pixels_of(camera: Camera, vertices: np.ndarray,
+              nearest: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels the vertices project to, for those finite, in front of the camera and
+    inside the image.
 
     Parameters
     ----------
     camera : Camera
     vertices : (K, 3) float, camera frame, metres
+    nearest : the pixel whose centre is nearest the projection, pixel (r, c) centred on
+        (u, v) = (c, r) as ``Camera.rays`` and the depth frames have it; else (the free-space
+        term's own convention) the pixel (floor(v), floor(u)), as if pixel c spanned
+        [c, c + 1): half a pixel off the depth's own centres (at 2.4 m about 3 mm, against the
+        term's 2 cm tolerance), kept because every tracking figure was measured with it
 
     Returns
     -------
     ids : (M,) int64 indices into ``vertices`` of those vertices
-    rows, cols : (M,) int64 their pixel (the one the projection falls in)
+    rows, cols : (M,) int64 their pixel
     z : (M,) float64 their depth, metres
     """
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
     z = v[:, 2]
-    ok = z > 1e-3
+    ok = np.isfinite(v).all(axis=1) & (z > 1e-3)
     uv = np.full((len(v), 2), -1.0)
     uv[ok] = camera.project(v[ok])
+    if nearest:
+        uv[ok] += 0.5
     c = np.floor(uv[:, 0]).astype(np.int64)
     r = np.floor(uv[:, 1]).astype(np.int64)
     ok &= (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
