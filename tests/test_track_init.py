@@ -20,14 +20,17 @@ from stages.track.init import (
     R_CAM_FROM_MODEL_FACING,
     SCORE_VERTICES,
     _SubBodyScore,
+    FINAL_ITERS,
     arms_pose,
     automatic_finalists,
+    centre_in_view,
     limb_candidates,
     limb_hypotheses,
     limb_search,
     mirror_hidden_limbs,
     mirrored,
     place,
+    placements,
     r_cam_from_model,
     two_sided_residual,
 )
@@ -227,6 +230,65 @@ def test_place_with_the_camera_centres_the_part_in_the_image(default_model_array
     far = pts.mean(axis=0) + np.array([0.0, -0.55, 1.5])
     np.testing.assert_array_equal(place(bm, pose, R_CAM_FROM_MODEL_FACING, far, cam)[1],
                                   place(bm, pose, R_CAM_FROM_MODEL_FACING, far)[1])
+
+
+def _upper_body_points(bm: BodyModel) -> tuple[np.ndarray, np.ndarray, Camera]:
+    """An A pose 1 m from a camera aimed at its chest: (points (P, 3), true trans, camera)."""
+    cam = Camera()
+    true_trans = np.array([0.0, 0.55, 1.0])
+    pose = arms_pose(bm, 45.0)
+    pose[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
+    body = bm.forward(pose, np.zeros(10), true_trans).vertices[0]
+    meta = {"camera": cam.to_json(), "depth_scale": 1000.0}
+    depth = depth_to_mm(render_depth(body, bm.faces, cam).depth_m)
+    return np.asarray(tri_run(TriangulateParams(), depth={"depth_mm": depth}, meta=meta)["mesh"].vertices), true_trans, cam
+
+
+def test_centre_in_view_settles_or_says_there_is_none(default_model_arrays):
+    """The rounds stop when a round moves the placement less than a millimetre; a mesh no
+    face of which is in the image, one whose faces in it have no area, and rounds that do
+    not settle give no placement (None), not wherever the last round stopped."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    pts, _, cam = _upper_body_points(bm)
+    pose = arms_pose(bm, 45.0)
+    pose[:3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING).as_rotvec()
+    v = bm.forward(pose, np.zeros(10), np.zeros(3)).vertices[0]
+    (_, whole), (_, seen) = placements(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0), cam)
+    target = pts.mean(axis=0) + np.array([0.0, 0.0, BODY_HALF_DEPTH_M])
+    # settled: one more round from it moves it less than the tolerance
+    again = centre_in_view(v, bm.faces, target, seen, cam, max_rounds=1)
+    assert again is not None and np.linalg.norm(again - seen) < 1e-3
+    assert centre_in_view(v, bm.faces, target, whole, cam, max_rounds=1) is None  # one round does not settle it
+    blind = Camera(width=512, height=424, fx=365.0, fy=365.0, cx=-5000.0, cy=212.0)
+    assert centre_in_view(v, bm.faces, target, whole, blind) is None
+    flat = np.array([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.2, 0.0, 2.0], [5.0, 0.0, 2.0], [5.0, 1.0, 2.0],
+                     [6.0, 0.0, 2.0]])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])  # in the image: a face of no area
+    with np.errstate(all="raise"):
+        assert centre_in_view(flat, faces, np.array([0.0, 0.0, 2.0]), np.zeros(3), cam) is None
+
+
+def test_each_placement_of_a_cut_off_start_is_converged(default_model_arrays, monkeypatch):
+    """A start the image cuts off has two placements per hypothesis; each placement's best
+    brief fit is fitted to convergence for each told heading (4 converged fits, and the
+    other headings' best two: 6), where a subject wholly in view has 2 + 2, as before."""
+    import stages.track.init as init_mod
+    bm = BodyModel.from_arrays(default_model_arrays)
+    pts, _, cam = _upper_body_points(bm)
+    calls = []
+    real = init_mod.refine
+
+    def counted(model, points, pose, betas, trans, params):
+        calls.append(params.max_iter)
+        return real(model, points, pose, betas, trans, params)
+
+    monkeypatch.setattr(init_mod, "refine", counted)
+    sample = pts[:: max(1, len(pts) // 400)]
+    automatic_finalists(bm, sample, refine_iters=1, camera=cam)
+    assert calls.count(FINAL_ITERS) == 6
+    calls.clear()
+    automatic_finalists(bm, sample, refine_iters=1)  # without the camera: one placement each
+    assert calls.count(FINAL_ITERS) == 4
 
 
 def _side_on_a_pose(bm: BodyModel, far_arm_down: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -51,7 +51,7 @@ FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.9  # another heading wins only with a two-sided residual below this x the told one's (0.8 kept side-on starts facing the camera)
 MIN_MARKER_JOINTS = 3  # markers.json joints that place and turn the body (from_markers)
 BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
-PLACE_ROUNDS = 10  # centre_in_view: at most this many re-placements (which faces are in the image moves with it)
+PLACE_ROUNDS = 10  # centre_in_view: rounds to settle in (which faces are in the image moves with the placement)
 PLACE_APART_M = 0.02  # placements: the part in the image centred is a second start when this far from the first
 # Limb search: (root joint, middle joint, pose component of the middle joint's bend, sign).
 # Bends by the limits table's conventions: -y bends the left forearm forwards (+y the
@@ -142,21 +142,26 @@ def placements(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray,
     out = [(pose, whole)]
     if camera is not None:
         seen = centre_in_view(body, model.faces, target, whole, camera)
-        if np.linalg.norm(seen - whole) > min_apart_m:
+        if seen is not None and np.isfinite(seen).all() and np.linalg.norm(seen - whole) > min_apart_m:
             out.append((pose.copy(), seen))
     return out
 
 
 def centre_in_view(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray, trans: np.ndarray,
-                   camera: Camera, max_rounds: int = PLACE_ROUNDS, tol_m: float = 1e-3) -> np.ndarray:
+                   camera: Camera, max_rounds: int = PLACE_ROUNDS, tol_m: float = 1e-3) -> np.ndarray | None:
     """(3,) translation that puts the area-weighted centroid of the mesh's faces inside the
-    image (``bodyfit.in_view`` of each face's centroid, once translated) on ``target``.
+    image (``bodyfit.in_view`` of each face's centroid, once translated) on ``target``, or
+    None when there is none to be had.
 
     Which faces are in the image depends on the translation, so it is found by rounds:
     from ``trans`` (the whole surface's centroid on ``target``), centre the faces in the
-    image, then those of the new placement, until it moves less than ``tol_m`` or after
-    ``max_rounds``. ``vertices`` (N, 3) untranslated, camera frame, metres; ``target`` (3,).
-    Returns ``trans`` itself when every face, or none, is in the image.
+    image, then those of the new placement, until a round moves it less than ``tol_m``.
+    ``vertices`` (N, 3) untranslated, camera frame, metres; ``target`` (3,). Returns
+    ``trans`` itself when every face is in the image; None when none is (or those in it
+    have no area), and when the rounds do not settle within ``max_rounds``: where the
+    image holds little of the body (the legs alone) each round can move it about as far
+    as the last, or two placements can alternate, and where the rounds stop then would be
+    chance, not a placement.
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -165,14 +170,17 @@ def centre_in_view(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray, 
     trans = np.asarray(trans, np.float64)
     for _ in range(max_rounds):
         seen = in_view(camera, centres + trans)
-        if seen.all() or not seen.any():
-            break
-        new = target - (area[seen, None] * centres[seen]).sum(axis=0) / area[seen].sum()
+        if seen.all():
+            return trans
+        weight = float(area[seen].sum())
+        if not weight > 0:
+            return None
+        new = target - (area[seen, None] * centres[seen]).sum(axis=0) / weight
         moved = float(np.linalg.norm(new - trans))
         trans = new
         if moved < tol_m:
-            break
-    return trans
+            return trans
+    return None
 
 
 def surface_centroid(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
