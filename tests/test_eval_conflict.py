@@ -6,6 +6,7 @@ import pytest
 from stages.evaluate import conflict
 from stages.seq.camera import Camera
 from stages.track.freespace import depth_view
+from stages.track.meshops import cotangent_laplacian, vertex_areas
 
 CAM = Camera(width=64, height=48, fx=50.0, fy=50.0, cx=32.0, cy=24.0)
 
@@ -26,9 +27,11 @@ def wall(z_m: float, cols: slice = slice(None)) -> np.ndarray:
     return d
 
 
-def test_vertex_areas_sum_to_the_surface_area():
+def test_vertex_areas_sum_to_the_surface_area_and_are_the_laplacians_mass():
     v, f = grid(2.0)
-    np.testing.assert_allclose(conflict.vertex_areas(v, f).sum(), 0.8 * 0.6, rtol=1e-12)
+    area = vertex_areas(v, f)
+    np.testing.assert_allclose(area.sum(), 0.8 * 0.6, rtol=1e-12)
+    np.testing.assert_array_equal(area, cotangent_laplacian(v, f)[1])
 
 
 def test_a_surface_on_the_depth_or_behind_it_is_consistent():
@@ -58,7 +61,7 @@ def test_the_part_outside_the_silhouette_counts_by_its_area():
     col = np.floor(v[:, 0] * CAM.fx / 1.0 + CAM.cx)
     np.testing.assert_array_equal(hit, (col >= 32) & ((col - 31) * 1.0 / CAM.fx > 0.03))
     assert hit[col == 34].all() and (col == 34).any() and not hit[col == 32].any() and (col == 32).any()
-    area = conflict.vertex_areas(v, f)
+    area = vertex_areas(v, f)
     assert conflict.free_space_share(view, v, f) == pytest.approx(area[hit].sum() / area.sum())
     assert 0.4 < conflict.free_space_share(view, v, f) < 0.5
 

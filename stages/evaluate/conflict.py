@@ -24,20 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from stages.track.freespace import DepthView, pixels_of
-from stages.track.meshops import face_normals
+from stages.track.meshops import vertex_areas
 
 FREE_SPACE_TOL_M = 0.03  # deeper into seen free space than this counts (sensor noise, outlines)
-
-
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N,) float64 square metres: a third of the area of every face around each vertex (a
-    face with a non-finite vertex counts 0)."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64).reshape(-1, 3)
-    with np.errstate(invalid="ignore", over="ignore"):
-        _, area = face_normals(v, f)
-    area = np.where(np.isfinite(area), area, 0.0)
-    return np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(v))
 
 
 def free_space_mask(view: DepthView, vertices: np.ndarray,

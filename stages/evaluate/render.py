@@ -202,11 +202,6 @@ def input_depth(cloud: Mesh, cam: Camera) -> np.ndarray:
     return np.where(grown < 1e9, grown, np.inf).astype(np.float32)
 
 
-def render_input(cloud: Mesh, cam: Camera, span: tuple[float, float] | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 BGR of the input, colour coded by depth over ``span`` (:func:`depth_colour`)."""
-    return depth_colour(input_depth(cloud, cam), span)
-
-
 def render_mesh(mesh: Mesh, cam: Camera, bgr: np.ndarray, marked: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 BGR of a shaded mesh (background where it has no faces). ``marked``:
     (N,) bool, vertices drawn in ``MARK_BGR`` instead (each pixel takes the colour of the hit

@@ -378,7 +378,7 @@ def _shares(fit: Any, name: str) -> np.ndarray | None:
     shares = part.get("free_space_share") if isinstance(part, dict) else None
     if not isinstance(shares, list):
         return None
-    return np.array([np.nan if _num(v) is None else _num(v) for v in shares], np.float64)
+    return np.array([_num(v) for v in shares], np.float64)  # None -> NaN
 
 
 def free_space_shares(export: Mapping[str, Any]) -> np.ndarray | None:

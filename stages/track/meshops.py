@@ -341,8 +341,24 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr
     off = sp.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
     diag = np.bincount(i, w, minlength=n) + np.bincount(j, w, minlength=n)
     L = (off + sp.diags(diag)).tocsr()
-    mass = np.bincount(f.ravel(), np.repeat(area / 3.0, 3), minlength=n)
-    return L, mass
+    return L, _lumped(f, area, n)
+
+
+def _lumped(faces: np.ndarray, area: np.ndarray, n: int) -> np.ndarray:
+    """(n,) a third of each face's ``area`` summed onto its three vertices."""
+    return np.bincount(faces.ravel(), np.repeat(area / 3.0, 3), minlength=n)
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) float64 square metres: the lumped (barycentric) mass of :func:`cotangent_laplacian`,
+    a third of the area of the faces around each vertex; faces of no area, or with a
+    non-finite vertex, count 0."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    with np.errstate(invalid="ignore", over="ignore"):
+        _, area = face_normals(v, f)
+    keep = area > 0  # False for NaN too
+    return _lumped(f[keep], area[keep], len(v))
 
 
 def visible_vertex_mask(
