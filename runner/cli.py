@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.metadata
 import json
 import logging
 import os
@@ -49,14 +50,31 @@ def project_root(pipeline: Path) -> Path:
     return here if (here / "pyproject.toml").exists() else Path.cwd().resolve()
 
 
+REGISTRY_ENTRY_POINTS = "runner.registries"
+
+
+def installed_registries() -> dict[str, str]:
+    """Installed packages' registries: entry point name -> ``module:attr``, from the entry
+    point group ``runner.registries`` (a package declares its registry there in its
+    pyproject.toml, ``[project.entry-points."runner.registries"]``)."""
+    return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=REGISTRY_ENTRY_POINTS)}
+
+
 def registry_spec(root: Path, option: str | None) -> str:
+    """The registry's ``module:attr``: ``--registry``, else ``[tool.runner] registry`` of the
+    project's pyproject.toml, else the one installed package's registry entry point."""
     if option:
         return option
     py = root / "pyproject.toml"
     try:
         spec = tomllib.loads(py.read_text())["tool"]["runner"]["registry"]
     except (OSError, KeyError, tomllib.TOMLDecodeError):
-        raise UsageError(f"no registry: give --registry module:attr or set [tool.runner] registry in {py}") from None
+        installed = installed_registries()
+        if len(installed) == 1:
+            return next(iter(installed.values()))
+        which = (f"; installed packages declare several ({', '.join(sorted(installed))}), so name one"
+                 if installed else "")
+        raise UsageError(f"no registry: give --registry module:attr or set [tool.runner] registry in {py}{which}") from None
     if not isinstance(spec, str) or ":" not in spec:
         raise UsageError(f"{py}: [tool.runner] registry must be 'module:attr', got {spec!r}")
     return spec

@@ -228,6 +228,18 @@ def _module_file(name: str) -> tuple[Path, bool] | None:
     return path, is_pkg
 
 
+def _distribution_packages(top: str, memo: dict) -> frozenset[str]:
+    """The top-level packages of the installed distribution that provides package ``top``
+    (empty when none does, as for a project run from its source tree): an installed
+    project's modules lie inside the interpreter's prefix, and still count as its code."""
+    key = ("distribution packages", top)  # not a module name: memo's module keys are str
+    if key not in memo:
+        by_top = importlib.metadata.packages_distributions()
+        dists = by_top.get(top, [])
+        memo[key] = frozenset(t for t, ds in by_top.items() if set(ds) & set(dists))
+    return memo[key]
+
+
 def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict[str, str]:
     """Source digests of a module and, transitively, the project modules it imports.
 
@@ -235,7 +247,9 @@ def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict
     ----------
     module_name : the stage function's ``__module__``.
     root : the project root; an imported module counts when its file lies under it and
-        not inside the interpreter's prefix (a ``.venv`` under the root is excluded).
+        not inside the interpreter's prefix (a ``.venv`` under the root is excluded), or
+        when it belongs to the installed distribution that provides the stage's module (a
+        project installed as a package: its modules lie inside the prefix).
     memo : optional dict reused across calls of one run (module name -> parsed facts).
 
     Returns
@@ -245,6 +259,7 @@ def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict
     root = Path(root).resolve()
     excluded = _excluded_roots()
     memo = {} if memo is None else memo
+    own = _distribution_packages(module_name.partition(".")[0], memo)
     out: dict[str, str] = {}
     todo = [module_name]
     while todo:
@@ -253,14 +268,14 @@ def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict
             continue
         if name not in memo:
             found = _module_file(name)
-            inside = found is not None and _under(found[0], root) and not any(_under(found[0], ex) for ex in excluded)
-            memo[name] = (found, inside, None)
-        found, inside, facts = memo[name]
-        if found is None or not (inside or name == module_name):
+            in_root = found is not None and _under(found[0], root) and not any(_under(found[0], ex) for ex in excluded)
+            memo[name] = (found, in_root, None)
+        found, in_root, facts = memo[name]
+        if found is None or not (in_root or name == module_name or name.partition(".")[0] in own):
             continue
         if facts is None:
             facts = _module_facts(name, *found)
-            memo[name] = (found, inside, facts)
+            memo[name] = (found, in_root, facts)
         digest, imports = facts
         out[name] = digest
         todo.extend(sorted(imports - out.keys()))

@@ -107,6 +107,43 @@ def test_code_closure_follows_project_imports_only(tmp_path, monkeypatch):
     assert code_digest(code_closure("cpkg.stage", tmp_path)) != before
 
 
+def _installed(site: Path, name: str, tops: list[str], entry_points: str = "") -> None:
+    """A minimal installed distribution's metadata in ``site`` (a folder on sys.path)."""
+    info = site / f"{name}-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 1.0\n")
+    (info / "top_level.txt").write_text("".join(f"{t}\n" for t in tops))
+    if entry_points:
+        (info / "entry_points.txt").write_text(entry_points)
+
+
+def test_code_closure_of_an_installed_package(tmp_path, monkeypatch):
+    """A project installed as a package lies outside the run's root (and inside the
+    interpreter's prefix for a real install): its own modules still count, on every top-level
+    package of its distribution, and another distribution's do not."""
+    site = tmp_path / "site"
+    for pkg, files in {"ipkg": {"stage.py": "from ipkg.helper import f\nimport ilib.core\nimport other.x\n",
+                                "helper.py": "def f():\n    return 1\n"},
+                       "ilib": {"core.py": "Z = 1\n"}, "other": {"x.py": "W = 1\n"}}.items():
+        (site / pkg).mkdir(parents=True)
+        (site / pkg / "__init__.py").write_text("")
+        for fname, text in files.items():
+            (site / pkg / fname).write_text(text)
+    _installed(site, "ipkg_dist", ["ipkg", "ilib"])
+    _installed(site, "other_dist", ["other"])
+    monkeypatch.syspath_prepend(str(site))
+    root = tmp_path / "run_here"  # the folder the user runs from: none of the code is under it
+    root.mkdir()
+    closure = code_closure("ipkg.stage", root)
+    assert set(closure) == {"ipkg.stage", "ipkg.helper", "ilib.core"}
+    before = code_digest(closure)
+    (site / "ilib" / "core.py").write_text("Z = 2\n")
+    assert code_digest(code_closure("ipkg.stage", root)) != before
+    (site / "other" / "x.py").write_text("W = 2\n")  # another distribution: its version is a library's
+    after = code_digest(code_closure("ipkg.stage", root))
+    assert code_digest(code_closure("ipkg.stage", root)) == after
+
+
 def test_library_versions():
     v = library_versions(("numpy", "surely-not-installed-xyz"))
     assert v["numpy"] == np.__version__ and v["surely-not-installed-xyz"] == "absent"

@@ -122,6 +122,28 @@ def test_not_yaml_and_no_registry(tmp_path, capsys, monkeypatch):
     assert "no registry" in capsys.readouterr().err
 
 
+def test_registry_from_an_installed_package(tmp_path, capsys, monkeypatch):
+    """With no pyproject.toml beside pipeline.yaml or in the cwd, the one installed package
+    that declares a ``runner.registries`` entry point gives the registry; with two, the
+    error names both."""
+    from runner.cli import registry_spec
+    from tests.test_runner_hashing import _installed
+
+    site = tmp_path / "site"
+    _installed(site, "one_dist", ["one"], "[runner.registries]\nfirst = one.registry:REGISTRY\n")
+    monkeypatch.syspath_prepend(str(site))
+    root = tmp_path / "here"
+    root.mkdir()
+    assert registry_spec(root, None) == "one.registry:REGISTRY"
+    assert registry_spec(root, "mine:R") == "mine:R"
+    _installed(site, "two_dist", ["two"], "[runner.registries]\nsecond = two.registry:REGISTRY\n")
+    monkeypatch.chdir(root)
+    (root / "pipeline.yaml").write_text(PIPELINE)
+    assert main(["run", "pipeline.yaml"]) == 2
+    err = capsys.readouterr().err
+    assert "no registry" in err and "several (first, second)" in err
+
+
 def test_signature_checked_against_declared_inputs():
     def fn(params, *, a, c):
         return {}

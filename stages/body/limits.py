@@ -1,5 +1,8 @@
 """Joint limits: the documented table ``data/joint_limits.csv`` as (72,) bounds in radians.
 
+The package reads it as ``stages/body/joint_limits.csv``, a link to ``data/`` in the
+repository and the file itself in the built wheel (pyproject.toml's package data).
+
 A bound applies to one component of one joint's axis-angle vector (see the table's header
 for the axes and signs). Used by IK (a step that leaves the bounds is rejected) and by
 refinement (the paper's E2 = sum |theta - clamp(theta)|^2).
@@ -15,7 +18,7 @@ import numpy as np
 
 from stages.body.names import JOINT_INDEX, N_JOINTS, N_POSE
 
-DEFAULT_LIMITS_CSV = Path(__file__).resolve().parents[2] / "data" / "joint_limits.csv"
+DEFAULT_LIMITS_CSV = Path(__file__).resolve().with_name("joint_limits.csv")
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
