@@ -104,7 +104,7 @@ def test_a_vertex_projects_to_the_pixel_whose_centre_is_nearest():
     d = np.full((CAM.height, CAM.width), 2000, np.uint16)
     pts = CAM.unproject(d / 1000.0).reshape(-1, 3)
     from stages.track.freespace import pixels_of
-    ids, r, c, _ = pixels_of(CAM, pts, nearest=True)
+    ids, r, c, _ = pixels_of(CAM, pts)
     rr, cc = np.divmod(np.arange(CAM.height * CAM.width), CAM.width)
     assert len(ids) == len(pts)
     np.testing.assert_array_equal(r, rr)

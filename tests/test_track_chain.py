@@ -47,18 +47,22 @@ def test_chain_stays_on_track_with_and_without_markers(default_model_arrays):
         assert max(float(s["residual_m"]) for s in states) < 0.03
 
 
+@pytest.mark.slow
 def test_automatic_init_tells_front_from_back(default_model_arrays):
-    # the heading is told by automatic_finalists and the refined finalists' two-sided residuals;
-    # the limb search (tested in test_track_init.py) re-aims limbs after it and costs three
-    # quarters of the time here, so it is left out (init_limb_rounds=0)
+    # the heading is told by automatic_finalists, the refined finalists' two-sided residuals
+    # and, after each told heading's limb search, the lower final residual (init_pick_final):
+    # the pipeline's own settings, limb search included. Without the limb search
+    # (init_limb_rounds=0, a quarter of the time) this draw turned away was fitted facing the
+    # camera, at a margin of 1.12, since the free-space term reads the depth at the pixel
+    # whose centre is nearest (12 draws of it: this one wrong, every other right)
     bm = BodyModel.from_arrays(default_model_arrays)
-    quick = replace(chain.TrackParams(), init_limb_rounds=0)
+    params = chain.TrackParams()
     for yaw, expected in ((0.0, R_CAM_FROM_MODEL_FACING), (180.0, R_CAM_FROM_MODEL_AWAY)):
         seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=3, yaw_deg=yaw), model=default_model_arrays,
                         sequence="t")
         tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
         view = depth_view(seq["depth"][0]["depth_mm"], seq["meta"]["camera"])  # as chain.run makes it
-        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, quick, view)
+        state = chain.initial_frame(bm, tri["mesh_sub"], None, 0, params, view)
         front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]  # model Z (front) in the camera frame
         assert front @ expected[:, 2] > 0.7, f"yaw {yaw}: front axis {front}"
         err = np.linalg.norm(state["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()

@@ -44,13 +44,13 @@ def free_space_mask(view: DepthView, vertices: np.ndarray,
     Returns
     -------
     in_image : (N,) bool, the vertex is finite, in front of the camera and projects into
-        the image (onto the pixel whose centre is nearest, ``pixels_of(nearest=True)``)
+        the image (onto the pixel whose centre is nearest, ``pixels_of``)
     conflict : (N,) bool, a subset of ``in_image``: the vertex lies in seen free space
     (a frame without any subject: every vertex in the image)
     """
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
     cam = view.camera
-    ids, r, c, zz = pixels_of(cam, v, nearest=True)
+    ids, r, c, zz = pixels_of(cam, v)
     if view.inside.any():
         # sideways at the vertex's depth, to the nearest silhouette pixel (rows by fy, columns by fx)
         nr, nc = view.nearest[0, r, c], view.nearest[1, r, c]

@@ -82,20 +82,15 @@ def depth_view(depth_mm: np.ndarray, camera: Camera | dict, close_px: int = 2, w
                      outside_px=dist.astype(np.float32), near_m=near)
 
 
-def pixels_of(camera: Camera, vertices: np.ndarray,
-              nearest: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def pixels_of(camera: Camera, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The pixels the vertices project to, for those finite, in front of the camera and
-    inside the image.
+    inside the image: each the pixel whose centre is nearest its projection, pixel (r, c)
+    centred on (u, v) = (c, r) as ``Camera.rays`` and the depth frames have it.
 
     Parameters
     ----------
     camera : Camera
     vertices : (K, 3) float, camera frame, metres
-    nearest : the pixel whose centre is nearest the projection, pixel (r, c) centred on
-        (u, v) = (c, r) as ``Camera.rays`` and the depth frames have it; else (the free-space
-        term's own convention) the pixel (floor(v), floor(u)), as if pixel c spanned
-        [c, c + 1): half a pixel off the depth's own centres (at 2.4 m about 3 mm, against the
-        term's 2 cm tolerance), kept because every tracking figure was measured with it
 
     Returns
     -------
@@ -107,9 +102,7 @@ def pixels_of(camera: Camera, vertices: np.ndarray,
     z = v[:, 2]
     ok = np.isfinite(v).all(axis=1) & (z > 1e-3)
     uv = np.full((len(v), 2), -1.0)
-    uv[ok] = camera.project(v[ok])
-    if nearest:
-        uv[ok] += 0.5
+    uv[ok] = camera.project(v[ok]) + 0.5  # floor(u + 0.5): the nearest whole coordinate
     c = np.floor(uv[:, 0]).astype(np.int64)
     r = np.floor(uv[:, 1]).astype(np.int64)
     ok &= (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
@@ -151,7 +144,7 @@ def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.0
     tgt = np.empty((len(ids), 3))
     if out.any():
         nr, nc = view.nearest[0, r[out], c[out]], view.nearest[1, r[out], c[out]]
-        ray = cam.rays_at(nr, nc, du=np.full(len(nr), 0.5, np.float32), dv=np.full(len(nr), 0.5, np.float32))
+        ray = cam.rays_at(nr, nc)  # through the silhouette pixel's centre
         tgt[out] = ray.astype(np.float64) * zz[out, None]
     if front.any():
         tgt[front] = v[ids[front]] * ((near[front] - tol_m) / zz[front])[:, None]
