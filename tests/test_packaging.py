@@ -30,13 +30,24 @@ def _declared() -> dict[str, set[str]]:
     for group, reqs in groups.items():
         names = set()
         for r in map(Requirement, reqs):
-            names.add(_norm(r.name))
-            for extra in r.extras:
-                for sub in map(Requirement, importlib.metadata.requires(r.name) or []):
-                    if sub.marker is not None and sub.marker.evaluate({"extra": extra}):
-                        names.add(_norm(sub.name))
+            names |= _installs(r)
         out[group] = names
     return out
+
+
+def _installs(req) -> set[str]:
+    """The distributions a requirement installs by name: its own and, for ``name[extra]``,
+    those the extra adds (a requirement whose marker holds with the extra and not without
+    it; dask's own dependencies, markers on the Python version or none, are not named)."""
+    from packaging.requirements import Requirement
+
+    names = {_norm(req.name)}
+    for extra in req.extras:
+        for sub in map(Requirement, importlib.metadata.requires(req.name) or []):
+            if (sub.marker is not None and sub.marker.evaluate({"extra": extra})
+                    and not sub.marker.evaluate({"extra": ""})):
+                names.add(_norm(sub.name))
+    return names
 
 
 def _imported_tops(folder: Path) -> dict[str, str]:
@@ -71,6 +82,19 @@ def test_every_third_party_import_is_a_declared_dependency():
             elif not dists & allowed:
                 missing.append(f"{where}: imports {top!r} from {sorted(dists)}, not declared in pyproject.toml")
     assert not missing, "\n".join(missing)
+
+
+def test_every_declared_run_time_dependency_is_imported():
+    """The run-time list holds what stages/ and runner/ import, and no more (a tool only the
+    benchmarks use goes in the ``bench`` extra)."""
+    from packaging.requirements import Requirement
+
+    by_top = importlib.metadata.packages_distributions()
+    used = {_norm(d) for folder in ("stages", "runner") for top in _imported_tops(REPO / folder)
+            for d in by_top.get(top, [])}
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    unused = [r for r in meta["dependencies"] if not _installs(Requirement(r)) & used]
+    assert not unused, f"declared but not imported by stages/ or runner/: {unused}"
 
 
 def test_declared_dependencies_are_pinned_in_the_lock():

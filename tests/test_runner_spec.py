@@ -113,7 +113,17 @@ def test_missing_input_folder_and_bad_frames(tmp_path, capsys):
     assert code == 2 and "--frames must be START:STOP" in err
 
 
+def _entry_points_of(monkeypatch, site):
+    """Let ``runner.cli`` see the distributions in ``site`` alone (not, say, this project
+    itself when it is installed: ``pip install .``, or the egg-info a wheel build leaves)."""
+    import importlib.metadata as md
+
+    monkeypatch.setattr(md, "entry_points", lambda group: md.EntryPoints(
+        ep for d in md.distributions(path=[str(site)]) for ep in d.entry_points if ep.group == group))
+
+
 def test_not_yaml_and_no_registry(tmp_path, capsys, monkeypatch):
+    _entry_points_of(monkeypatch, tmp_path / "no_site")
     code, err = _run_cli(tmp_path, capsys, "stages: [unclosed")
     assert code == 2 and "not valid YAML" in err
     monkeypatch.chdir(tmp_path)
@@ -131,7 +141,7 @@ def test_registry_from_an_installed_package(tmp_path, capsys, monkeypatch):
 
     site = tmp_path / "site"
     _installed(site, "one_dist", ["one"], "[runner.registries]\nfirst = one.registry:REGISTRY\n")
-    monkeypatch.syspath_prepend(str(site))
+    _entry_points_of(monkeypatch, site)
     root = tmp_path / "here"
     root.mkdir()
     assert registry_spec(root, None) == "one.registry:REGISTRY"

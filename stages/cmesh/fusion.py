@@ -125,7 +125,7 @@ def integrate_depths(depths: list[np.ndarray], camera: Camera, params: FusionPar
         block_count=params.block_count, device=device)
     # open3d's integration looks a projected voxel up in pixel floor(u); pixel u's ray is
     # through u itself, so shift the principal point by half a pixel (measured here: without
-    # it a sphere's fused surface is offset by half a pixel towards -x, -y)
+    # it a sphere's fused surface is offset by about half a pixel towards +x, +y)
     K = core.Tensor(np.array([[camera.fx, 0, camera.cx + 0.5], [0, camera.fy, camera.cy + 0.5], [0, 0, 1]]))
     T_cam_from_world = core.Tensor(np.eye(4))
     n_integrated = 0
