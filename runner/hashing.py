@@ -259,7 +259,10 @@ def code_closure(module_name: str, root: Path, memo: dict | None = None) -> dict
     root = Path(root).resolve()
     excluded = _excluded_roots()
     memo = {} if memo is None else memo
-    own = _distribution_packages(module_name.partition(".")[0], memo)
+    stage_file = _module_file(module_name)
+    in_tree = stage_file is not None and _under(stage_file[0], root) and not any(_under(stage_file[0], ex) for ex in excluded)
+    # a stage in the project's tree: its code is the tree's (skip the ~0.1 s metadata scan)
+    own = frozenset() if in_tree else _distribution_packages(module_name.partition(".")[0], memo)
     out: dict[str, str] = {}
     todo = [module_name]
     while todo:
