@@ -207,7 +207,7 @@ def test_place_puts_the_body_where_its_depth_points_are(default_model_arrays, dr
     assert abs(err[2] - (BODY_HALF_DEPTH_M - 0.06)) < 0.015, f"placed {err * 1000} mm off"
 
 
-def test_place_with_the_camera_centres_the_part_in_the_image(default_model_arrays):
+def test_placements_with_the_camera_centre_the_part_in_the_image(default_model_arrays):
     """A subject 1 m from a camera aimed at its chest (the image ends at the waist): the
     points are of the upper body alone, and centring the whole body on them put the hips
     at the chest, about 30 cm too high. With the camera, the part of the body in the image
@@ -222,14 +222,16 @@ def test_place_with_the_camera_centres_the_part_in_the_image(default_model_array
     depth = render_depth(body, bm.faces, cam).depth_m
     meta = {"camera": cam.to_json(), "depth_scale": 1000.0}
     pts = np.asarray(tri_run(TriangulateParams(), depth={"depth_mm": depth_to_mm(depth)}, meta=meta)["mesh"].vertices)
-    _, whole = place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0))
-    _, seen = place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0), cam)
+    starts = placements(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0), cam)
+    assert len(starts) == 2
+    (_, whole), (_, seen) = starts
+    np.testing.assert_array_equal(whole, place(bm, arms_pose(bm, 45.0), R_CAM_FROM_MODEL_FACING, pts.mean(axis=0))[1])
     assert whole[1] - true_trans[1] < -0.2, f"without the camera {(whole - true_trans) * 1000} mm off"
     assert np.abs(seen - true_trans)[:2].max() < 0.05, f"with the camera {(seen - true_trans) * 1000} mm off"
-    # far away, wholly in the image: the same placement to the bit
+    # far away, wholly in the image: the one placement, as without the camera, to the bit
     far = pts.mean(axis=0) + np.array([0.0, -0.55, 1.5])
-    np.testing.assert_array_equal(place(bm, pose, R_CAM_FROM_MODEL_FACING, far, cam)[1],
-                                  place(bm, pose, R_CAM_FROM_MODEL_FACING, far)[1])
+    (only,) = placements(bm, pose, R_CAM_FROM_MODEL_FACING, far, cam)
+    np.testing.assert_array_equal(only[1], place(bm, pose, R_CAM_FROM_MODEL_FACING, far)[1])
 
 
 def _upper_body_points(bm: BodyModel) -> tuple[np.ndarray, np.ndarray, Camera]:

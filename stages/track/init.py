@@ -99,8 +99,7 @@ def arms_pose(model: BodyModel, drop_deg: float) -> np.ndarray:
     return pose
 
 
-def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray,
-          camera: Camera | None = None) -> tuple:
+def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray) -> tuple:
     """Root rotation and translation putting the model's surface centre behind the points' centroid.
 
     The centre is the area-weighted centroid of the body's surface (``surface_centroid``):
@@ -110,13 +109,11 @@ def place(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, cent
     samples it instead, each visible vertex weighted by its solid angle, was tried: worse
     on 3 of 13 synthetic starts, better on 2.)
 
-    With the frame's ``camera``, only the part of the surface that falls inside the image
-    is centred (:func:`centre_in_view`): the points are of that part alone. A body wholly
-    in the image is placed as without the camera. (:func:`placements` gives both.)
+    :func:`placements` adds a second start for a body the image cuts off.
 
     Returns pose (72,) with the root set, trans (3,), metres, camera frame.
     """
-    return placements(model, pose, R_cam_from_model, centroid, camera)[-1]
+    return placements(model, pose, R_cam_from_model, centroid)[0]
 
 
 def placements(model: BodyModel, pose: np.ndarray, R_cam_from_model: np.ndarray, centroid: np.ndarray,
