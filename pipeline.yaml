@@ -88,6 +88,8 @@ stages:
       backward: track_back.state
       again: track_again.state
       model: body_model.model
+      depth: triangulate.depth   # the free-space gate: where the passes' mean lies in seen empty space
+      meta: source.meta
 
   retrieve:              # consensus mesh, one per subject: front/back canonical frames
     group_by: source.meta.subject

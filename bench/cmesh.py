@@ -137,7 +137,8 @@ def sequence(model: dict, name: str, params: SynthParams) -> dict:
     s = synth_run(params, model=model, sequence=name)
     tri = [tri_run(TriangulateParams(), depth=d, meta=s["meta"]) for d in s["depth"]]
     return {"meta": s["meta"], "markers": s["markers"], "gt": s["gt"], "gt_params": s["gt_params"],
-            "cloud": [t["mesh"] for t in tri], "cloud_sub": [t["mesh_sub"] for t in tri], "depth": s["depth"]}
+            "cloud": [t["mesh"] for t in tri], "cloud_sub": [t["mesh_sub"] for t in tri], "depth": s["depth"],
+            "segmented": [t["depth"] for t in tri]}
 
 
 def true_states(seq: dict) -> list[dict]:
@@ -163,7 +164,8 @@ def tracked_states(seq: dict, model: dict, passes: int = 3) -> tuple[list[dict],
     later = replace(chain.TrackParams(), **bench_track.later_pass_params())  # as pipeline.yaml sets them
     back = bench_track.backward_pass(model, seq, states, alignments, later, window_frames=window)[0] if passes >= 2 else None
     again = bench_track.again_pass(model, seq, back, alignments, marked, later)[0] if passes >= 3 else None
-    out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back, again=again)["state"]
+    out = smooth.run(smooth.SmoothParams(), state=states, model=model, backward=back, again=again,
+                     depth=seq["segmented"], meta=seq["meta"])["state"]  # as pipeline.yaml wires smooth
     return out, float(np.median([c for _, c in clock.rows["chain, frames >= 1"]]))
 
 

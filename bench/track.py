@@ -373,16 +373,19 @@ def accuracy(seq: dict, states: list, bodies: list) -> dict:
     return out
 
 
-def free_space_shares(model: dict, seq: dict, bodies: list, tri_params: TriangulateParams) -> np.ndarray:
+def segmented_depth(seq: dict, tri_params: TriangulateParams) -> list[dict]:
+    """triangulate's depth output per frame ({"depth_mm": (H, W) uint16}, the leftovers
+    dropped), as the pipeline hands it to smooth's free-space gate and to evaluate."""
+    return [tri_run(tri_params, depth=d, meta=seq["meta"])["depth"] for d in seq["depth"]]
+
+
+def free_space_shares(model: dict, seq: dict, bodies: list, depth: list[dict]) -> np.ndarray:
     """(T,) each frame's share of the body's in-image surface that lies in seen free space
-    (``stages.evaluate.conflict.free_space_share``, against triangulate's depth image, as the
-    pipeline's evaluate step computes it)."""
+    (``stages.evaluate.conflict.free_space_share``, against triangulate's depth image
+    ``depth`` (:func:`segmented_depth`), as the pipeline's evaluate step computes it)."""
     faces = np.asarray(model["f"])
-    out = []
-    for t, v in enumerate(bodies):
-        depth = tri_run(tri_params, depth=seq["depth"][t], meta=seq["meta"])["depth"]["depth_mm"]
-        out.append(free_space_share(depth_view(depth, seq["meta"]["camera"]), v, faces))
-    return np.array(out)
+    return np.array([free_space_share(depth_view(d["depth_mm"], seq["meta"]["camera"]), v, faces)
+                     for d, v in zip(depth, bodies)])
 
 
 def part_errors(model: dict, seq: dict, bodies: list) -> dict:
@@ -602,8 +605,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         run["again"], cpus["again"] = again_pass(model, seq, run["backward"], alignments, use_markers, later, tri_params)
         rows.append((f"again{part}", accuracy(window_seq(seq, n_win), *smoothed(model, run["again"][:n_win])[:2])))
     out_bodies = s_bodies
-    if passes >= 2:  # as the pipeline's smooth fuses them
-        out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"))
+    depth = segmented_depth(seq, tri_params)
+    if passes >= 2:  # as the pipeline's smooth fuses them (the free-space gate reading the depth)
+        out = smooth_run(SmoothParams(), state=states, model=model, backward=run["backward"], again=run.get("again"),
+                         depth=depth, meta=seq["meta"])
         out_bodies = [np.asarray(b.vertices, np.float64) for b in out["body"]]
         rows.append(("fused", accuracy(seq, out["state"], out_bodies)))
         spread = np.array([float(s["pass_spread_m"]) for s in out["state"]])
@@ -611,7 +616,10 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         print(f"    passes' spread (pass_spread_m): over {SPREAD_WARN_M * 1e3:.0f} mm at {int(far.sum())} of "
               f"{len(spread)} frames; at {int((far & bad).sum())} of the {int(bad.sum())} frames whose output H95 "
               f"is over {BAD_FRAME_H95_M * 1e3:.0f} mm")
-    share = free_space_shares(model, seq, out_bodies, tri_params)
+        gated = np.flatnonzero([bool(s["gated"]) for s in out["state"]])
+        print(f"    free-space gate (smooth.gate_margin): one pass alone at {len(gated)} frames"
+              + (f" ({', '.join(map(str, gated.tolist()))})" if len(gated) else ""))
+    share = free_space_shares(model, seq, out_bodies, depth)
     print(f"    free-space share of the output (evaluate's fit.json): median {100 * np.median(share):.2f} %, "
           f"worst {100 * share.max():.2f} % (frame {int(np.argmax(share))}); frames over 1 / 2 / 5 %: "
           f"{int((share > 0.01).sum())} / {int((share > 0.02).sum())} / {int((share > 0.05).sum())}")

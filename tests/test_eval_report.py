@@ -305,6 +305,12 @@ def test_passes_line_says_which_passes_made_the_motion():
                                            "passes": np.array(3)}})
     assert "after the first 3 frames" in tiled and "restarted from its fit every 3 frames" in tiled
     assert "forward pass alone" not in tiled
+    # a gated frame (weight 0 or 1) is not a tile's start, and the line names the gated frames
+    gated = report.passes_html({"params": {"backward_weight": np.r_[0.5, 0.25, 0.0, 0.0, 0.25, 0.5],
+                                           "pass_gated": np.r_[False, False, True, True, False, False],
+                                           "passes": np.array(3)}})
+    assert "restarted" not in gated and "the free-space gate" in gated and "2 frames (2-3)" in gated
+    assert "the free-space gate" not in tiled
     two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan]}})
     assert "1.00 at the first frame, 0.90 at the last; after the first 2 frames" in two_w
     assert report.passes_html({"params": {}}) == "" and report.passes_html({}) == ""

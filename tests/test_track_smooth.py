@@ -103,3 +103,106 @@ def test_run_recomputes_joints_and_bodies(default_model_arrays):
     fk = bm.forward(out["state"][4]["pose"], np.zeros(10), out["state"][4]["trans"])
     np.testing.assert_allclose(out["state"][4]["joints"], fk.joints[0], atol=1e-12)
     np.testing.assert_allclose(out["body"][4].vertices, fk.vertices[0], atol=1e-9)
+
+
+# The free-space gate (gated_weights): the toy body 2.5 m from the camera, its left arm
+# (shoulder, joint 16) pointing at the camera in truth. A pass that holds the arm pointing
+# away (hidden behind the true arm, a small free-space share) and the true pass fuse, at
+# half weight, to the arm held out sideways, in space the camera saw empty.
+GATE_CAM = {"width": 160, "height": 120, "fx": 120.0, "fy": 120.0, "cx": 80.0, "cy": 60.0}
+
+
+def _arm_pose(ry: float) -> np.ndarray:
+    p = np.zeros(72)
+    p[:3] = [np.pi, 0.0, 0.0]  # y down: upside up, facing the camera
+    p[16 * 3:16 * 3 + 3] = [0.0, ry, 0.0]  # -90 degrees: the arm to the front, +90: to the back
+    return p
+
+
+@pytest.fixture(scope="module")
+def gate_scene():
+    from stages.body.model import BodyModel
+    from stages.body.toy import make_toy_model
+    from stages.seq.camera import Camera
+    from stages.seq.render import depth_to_mm, render_depth
+    from stages.track.freespace import depth_view
+
+    arrays = make_toy_model()
+    toy = BodyModel.from_arrays(arrays)
+    v = toy.forward(_arm_pose(-np.pi / 2), np.zeros(10), np.array([0.0, 0.0, 2.5])).vertices[0]
+    depth_mm = depth_to_mm(render_depth(v, toy.faces, Camera.from_meta(GATE_CAM)).depth_m)
+    return arrays, toy, depth_mm, depth_view(depth_mm, GATE_CAM)
+
+
+def _arm_states(ry: np.ndarray) -> list[dict]:
+    pose = np.stack([_arm_pose(r) for r in ry])
+    return _states(pose, np.tile([0.0, 0.0, 2.5], (len(ry), 1)))
+
+
+def _gate(toy, view, first_ry, second_ry, params=SmoothParams()):
+    from stages.track.smooth import gated_weights, pass_spread
+
+    first, second = _arm_states(first_ry), _arm_states(second_ry)
+    planned = np.full(len(first), 0.5)
+    spread = pass_spread(toy, first, second)
+    w, moved = gated_weights(toy, first, second, planned, spread, [view] * len(first), params)
+    assert np.array_equal(planned, np.full(len(first), 0.5))  # the input is not modified
+    return w, moved
+
+
+def test_the_gate_takes_the_pass_the_camera_can_have_seen(gate_scene):
+    _, toy, _, view = gate_scene
+    true, away = np.full(12, -np.pi / 2), np.full(12, -np.pi / 2)
+    away[4:8] = np.pi / 2  # frames 4-7: one pass holds the arm to the back
+    for first, second, target in ((true, away, 0.0), (away, true, 1.0)):  # either pass can be the right one
+        w, moved = _gate(toy, view, first, second)
+        assert moved.tolist() == [False] * 4 + [True] * 4 + [False] * 4
+        np.testing.assert_allclose(w[4:8], target)
+        # back to the planned 0.5 over 3 frames on each side
+        ramp = target + (0.5 - target) * np.array([0.25, 0.5, 0.75])
+        np.testing.assert_allclose(w[[3, 2, 1]], ramp)
+        np.testing.assert_allclose(w[[8, 9, 10]], ramp)
+        assert w[0] == w[11] == 0.5
+    # off, and a lone frame (under gate_min_frames): the weights as planned
+    assert np.all(_gate(toy, view, true, away, SmoothParams(gate_margin=float("inf")))[0] == 0.5)
+    lone = true.copy()
+    lone[5] = np.pi / 2
+    w, moved = _gate(toy, view, true, lone)
+    assert not moved.any() and np.all(w == 0.5)
+    assert _gate(toy, view, true, lone, SmoothParams(gate_min_frames=1))[0][5] == 0.0
+
+
+def test_the_gate_leaves_a_fusion_that_is_no_worse_than_both_passes(gate_scene):
+    """Two passes 18 degrees apart, both with the arm to the front: their mean lies between
+    them, in free space no more than the worse of them; and passes that agree are not tested."""
+    _, toy, _, view = gate_scene
+    a = np.full(8, -np.pi / 2)
+    b = a.copy()
+    b[2:6] = -0.4 * np.pi
+    w, moved = _gate(toy, view, a, b, SmoothParams(gate_spread_m=0.0))
+    assert not moved.any() and np.all(w == 0.5)
+    w, moved = _gate(toy, view, a, a)
+    assert not moved.any() and np.all(w == 0.5)
+
+
+def test_run_gates_with_the_depth_frames(gate_scene):
+    arrays, toy, depth_mm, _ = gate_scene
+    true, away = np.full(10, -np.pi / 2), np.full(10, -np.pi / 2)
+    away[3:7] = np.pi / 2
+    depth = [{"depth_mm": depth_mm}] * 10
+    meta = {"camera": GATE_CAM}
+    params = SmoothParams(window=1, start_decay_frames=0.0)  # no smoothing, the backward pass at 0.5 throughout
+    out = run(params, state=_arm_states(true), backward=_arm_states(away), model=arrays,
+              depth=depth, meta=meta)
+    assert [bool(s["gated"]) for s in out["state"]] == [False] * 3 + [True] * 4 + [False] * 3
+    for t in range(3, 7):  # the gated frames are the forward pass's, the true arm
+        assert _angle_deg(out["state"][t]["pose"], _arm_pose(-np.pi / 2)).max() < 1e-6
+        assert float(out["state"][t]["backward_weight"]) == 0.0
+    plain = run(params, state=_arm_states(true), backward=_arm_states(away), model=arrays)
+    assert not any(bool(s["gated"]) for s in plain["state"])
+    assert _angle_deg(plain["state"][4]["pose"], _arm_pose(0.0)).max() < 1e-6  # the mean: the arm out sideways
+    with pytest.raises(ValueError, match="9 depth frames for 10"):
+        run(SmoothParams(), state=_arm_states(true), backward=_arm_states(away), model=arrays, depth=depth[:9],
+            meta=meta)
+    with pytest.raises(ValueError, match="without the sequence's meta camera"):
+        run(SmoothParams(), state=_arm_states(true), backward=_arm_states(away), model=arrays, depth=depth)

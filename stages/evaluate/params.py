@@ -95,7 +95,8 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
      motion, ``smooth``; NaN without a backward pass and after its window, where the forward
      pass alone made the frame), "pass_spread_m": (T,) float64 (how far apart the two
      fused passes held the body, metres, RMS over its vertices, ``smooth``; NaN where one
-     pass alone made the frame), "passes": () int64 (how many tracking
+     pass alone made the frame), "pass_gated": (T,) bool (the free-space gate took one pass
+     alone there, ``smooth``; its ``backward_weight`` is then 0 or 1), "passes": () int64 (how many tracking
      passes ran: 1 forward, 2 and backward, 3 and forward again; 0 when the state does not say),
      ["frame_betas": (T, 10) float64]}
     """
@@ -121,6 +122,7 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
         "init_start": np.array(int(np.asarray(state[0].get("init_start", -1))), np.int64),
         "backward_weight": np.array([float(np.asarray(s.get("backward_weight", np.nan))) for s in state], np.float64),
         "pass_spread_m": np.array([float(np.asarray(s.get("pass_spread_m", np.nan))) for s in state], np.float64),
+        "pass_gated": np.array([bool(np.asarray(s.get("gated", False))) for s in state], bool),
         "passes": np.array(int(np.asarray(state[0].get("passes", 0))), np.int64),
     }
     if not np.array_equal(betas, np.broadcast_to(betas[0], betas.shape)):

@@ -303,29 +303,39 @@ def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
     (NaN: no backward pass, or after its window, where the forward pass alone made the
     frame; 0 after frame 0 where a tile of a tiled backward pass starts, its weight rising
-    from there) and ``passes`` () (3: the third pass too; absent in older runs)."""
+    from there), ``passes`` () (3: the third pass too; absent in older runs) and
+    ``pass_gated`` (T,) (the free-space gate took one pass alone at those frames, its weight
+    0 or 1 there; absent in older runs)."""
     p = export.get("params")
     if p is None or "backward_weight" not in p:
         return ""
     w = np.asarray(p["backward_weight"], np.float64)
+    gated = np.asarray(p.get("pass_gated", np.zeros(len(w), bool)), bool).reshape(-1)
+    if gated.shape != w.shape:
+        gated = np.zeros(len(w), bool)
     if not len(w) or not np.isfinite(w[0]):
         return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
                 "backward pass is fused with it)</p>")
     n = int(np.argmin(np.isfinite(w))) if not np.isfinite(w).all() else len(w)  # the fused frames
     after = (f"; after the first {n} frames (track_back.window_frames), the forward pass alone"
              if n < len(w) else "")
-    tile = np.flatnonzero((w[1:n] == 0.0) & (w[:n - 1] > 0.0))  # where the second tile starts
+    tile = np.flatnonzero((w[1:n] == 0.0) & (w[:n - 1] > 0.0) & ~gated[1:n])  # where the second tile starts
     if tile.size:
         n = int(tile[0]) + 1
         after = (f"; after the first {n} frames (track_back.window_frames), the forward pass fused with the "
                  f"backward pass restarted from its fit every {n} frames (track_back.tiled)") + after
+    gate = ""
+    if gated.any():
+        frames = np.flatnonzero(gated)
+        gate = (f"; where the passes' mean lay in space the camera saw empty, one pass alone (the free-space gate, "
+                f"smooth.gate_margin): {len(frames)} frames ({_ranges(frames.tolist())})")
     if int(np.asarray(p.get("passes", 0))) == 3:
         text = (f"tracking: three passes (forward, backward, forward again from the backward pass's first frame); "
                 f"the last two fused, the backward pass's weight {w[0]:.2f}{after}")
-        return f"<p>{html.escape(text)}</p>"
+        return f"<p>{html.escape(text + gate)}</p>"
     text = f"tracking: forward and backward passes, fused; the backward pass's weight {w[0]:.2f} at the first frame"
     text += f", {w[n - 1]:.2f} at the last" if n > 1 else ""
-    return f"<p>{html.escape(text + after)}</p>"
+    return f"<p>{html.escape(text + after + gate)}</p>"
 
 
 REPORT_NAME = "report.html"  # in the output folder

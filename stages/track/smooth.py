@@ -46,8 +46,10 @@ from scipy.spatial.transform import Rotation
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.model import BodyModel
+from stages.evaluate.conflict import free_space_share
 from stages.track.bodyfit import posed_mesh
 from stages.track.chain import VISIBILITY_KEYS
+from stages.track.freespace import DepthView, depth_view
 from stages.track.passes import fuse_passes, pass_weights
 
 
@@ -66,7 +68,14 @@ class SmoothParams:
     without a jump. tile_ramp_frames: over each tile after the first (``track_back.tiled``),
     the backward pass's weight rises linearly from 0 at the tile's first frame (where the
     output meets the tile before, which ended on the forward pass's fit) to
-    ``backward_weight`` over this many frames (0: ``backward_weight`` throughout)."""
+    ``backward_weight`` over this many frames (0: ``backward_weight`` throughout).
+    gate_spread_m, gate_margin: the free-space gate (:func:`gated_weights`, with the depth
+    frames): where the two passes fused are more than ``gate_spread_m`` apart
+    (:func:`pass_spread`, metres) and their fused body's free-space share is more than
+    ``gate_margin`` (a share, 0-1) above the lower of the two passes' own, the frame is in
+    conflict; conflict frames at most ``gate_gap_frames`` apart form a run, which takes
+    one pass alone, the weight going back to the planned one over ``gate_ramp_frames`` on
+    each side (``gate_margin`` inf: no gate)."""
 
     window: int = 7
     order: int = 2
@@ -74,6 +83,11 @@ class SmoothParams:
     start_decay_frames: float = 30.0
     handover_frames: int = 10
     tile_ramp_frames: float = 30.0
+    gate_spread_m: float = 0.03
+    gate_margin: float = 0.01
+    gate_gap_frames: int = 2
+    gate_ramp_frames: int = 3
+    gate_min_frames: int = 2
 
     def __post_init__(self) -> None:
         if self.window > 1 and (self.window % 2 == 0 or not 0 <= self.order < self.window):
@@ -87,6 +101,12 @@ class SmoothParams:
             raise ValueError(f"smooth: handover_frames must be >= 0, got {self.handover_frames}")
         if not self.tile_ramp_frames >= 0:
             raise ValueError(f"smooth: tile_ramp_frames must be >= 0, got {self.tile_ramp_frames}")
+        if not self.gate_spread_m >= 0 or not self.gate_margin >= 0:
+            raise ValueError(f"smooth: gate_spread_m and gate_margin must be >= 0, got {self.gate_spread_m}, "
+                             f"{self.gate_margin}")
+        if self.gate_gap_frames < 0 or self.gate_ramp_frames < 0:
+            raise ValueError(f"smooth: gate_gap_frames and gate_ramp_frames must be >= 0, got "
+                             f"{self.gate_gap_frames}, {self.gate_ramp_frames}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -233,8 +253,92 @@ def pass_spread(model: BodyModel, first: list[dict], second: list[dict], block: 
     return out
 
 
+def gated_weights(model: BodyModel, first: list[dict], second: list[dict], weight: np.ndarray, spread: np.ndarray,
+                  views: list, params: SmoothParams) -> tuple[np.ndarray, np.ndarray]:
+    """The fusion's weights with the free-space gate applied (beyond the paper).
+
+    Where two passes hold a limb in two places, their weighted mean (:func:`fuse_passes`)
+    holds it between them: on the real dance's long recording, where one pass kept the
+    forearm and the other lost it by 17 cm, the fused forearm lay in space the camera saw
+    empty (free-space share 4.4 %, against 1.0 and 2.0 % for the two passes' own bodies) and
+    that frame's H95 was worse than either pass's. The depth says which body the camera
+    can have seen:
+
+    - a frame is *in conflict* where the passes are more than ``params.gate_spread_m``
+      apart and the fused body's free-space share (``stages.evaluate.conflict.
+      free_space_share``, the check evaluate's fit.json reports) is more than
+      ``params.gate_margin`` above the lower of the two passes' own shares;
+    - conflict frames at most ``params.gate_gap_frames`` apart form one run; each run takes
+      one pass alone (weight 0: ``first``, 1: ``second``), the one whose share summed over
+      the run is lower. One choice per run, not per frame: a single frame's two shares are
+      often within noise of each other, and a choice that flips from frame to frame would
+      leave the smoothed motion between the passes again;
+    - over ``params.gate_ramp_frames`` frames on each side of a run the weight goes
+      linearly back to the planned one, so the motion does not jump there.
+
+    Elsewhere the weights are left as they are.
+
+    Parameters
+    ----------
+    model : BodyModel
+    first, second : n states each (``pose`` (72,), ``betas`` (10,), ``trans`` (3,),
+        ``flagged`` ()), the same frames in time; ``second`` is the backward pass
+    weight : (n,) the backward pass's planned weights in [0, 1]
+    spread : (n,) metres, :func:`pass_spread` of the two
+    views : n entries, each a DepthView of the frame, or a callable returning it (only
+        the frames the spread selects are read), or None (no gate at that frame)
+    params : SmoothParams
+
+    Returns
+    -------
+    (n,) float64 weights (a new array) and (n,) bool: the frames of the runs (the gate
+    chose one pass there; the ramps around them are not counted)
+    """
+    w = np.array(weight, np.float64)
+    n = len(w)
+    moved = np.zeros(n, bool)
+    if not np.isfinite(params.gate_margin) or n == 0:
+        return w, moved
+    faces = np.asarray(model.faces)
+    shares = np.full((n, 2), np.nan)  # the first and second pass's own shares, at the tested frames
+    conflict = np.zeros(n, bool)
+    for t in np.flatnonzero(np.asarray(spread) > params.gate_spread_m):
+        view = views[t]() if callable(views[t]) else views[t]
+        if view is None or bool(np.asarray(first[t]["flagged"])) or bool(np.asarray(second[t]["flagged"])):
+            continue
+        fused = fuse_passes([first[t]], [second[t]], w[t:t + 1])[0]
+        states = (fused, first[t], second[t])
+        bodies = model.forward(np.stack([np.asarray(s["pose"], np.float64) for s in states]),
+                               np.stack([np.asarray(s["betas"], np.float64) for s in states]),
+                               np.stack([np.asarray(s["trans"], np.float64) for s in states])).vertices
+        share = np.array([free_space_share(view, v, faces) for v in bodies])
+        if np.isfinite(share).all():
+            shares[t] = share[1:]
+            conflict[t] = share[0] - share[1:].max() > params.gate_margin
+    hits = np.flatnonzero(conflict)
+    if not len(hits):
+        return w, moved
+    breaks = np.flatnonzero(np.diff(hits) > params.gate_gap_frames + 1)
+    planned = w.copy()
+    for run in np.split(hits, breaks + 1):
+        if len(run) < params.gate_min_frames:
+            continue
+        a, b = int(run[0]), int(run[-1]) + 1
+        total = np.nansum(shares[a:b], axis=0)  # frames of the run between its conflicts may be untested
+        target = 0.0 if total[0] <= total[1] else 1.0
+        w[a:b] = target
+        moved[a:b] = True
+        r = int(params.gate_ramp_frames)
+        for k in range(1, r + 1):  # back to the planned weights on each side
+            f = k / (r + 1)
+            for t in (a - k, b - 1 + k):
+                if 0 <= t < n and not moved[t]:
+                    w[t] = (1.0 - f) * target + f * planned[t] if w[t] == planned[t] else w[t]
+    return w, moved
+
+
 def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list | None = None,
-        again: list | None = None) -> dict:
+        again: list | None = None, depth: list | None = None, meta: dict | None = None) -> dict:
     """Runner entry point (sequence scope): per frame, the smoothed state and posed body.
 
     ``state``: the forward pass's T states (``track.state``); ``backward``: the backward
@@ -261,9 +365,14 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     as it is. Each state then carries ``backward_weight`` () (NaN without a backward pass
     or where it has no state: where the forward pass alone is the output),
     ``pass_spread_m`` () (:func:`pass_spread` of the two passes fused at that frame,
-    before the fusion; NaN where one pass alone made it) and ``passes`` () int64 (how many
-    passes were run: 1, 2 or 3), and no longer the chain's ``visible_ids``
-    (``VISIBILITY_KEYS``).
+    before the fusion; NaN where one pass alone made it), ``gated`` () bool (the free-space
+    gate took one pass alone there, :func:`gated_weights`; ``backward_weight`` is then 0 or
+    1) and ``passes`` () int64 (how many passes were run: 1, 2 or 3), and no longer the
+    chain's ``visible_ids`` (``VISIBILITY_KEYS``).
+
+    ``depth``: T {"depth_mm": (H, W) uint16} segmented depth frames (triangulate's, as the
+    tracker saw them) and ``meta`` the sequence's (its camera): the free-space gate's
+    input; without them there is no gate.
     """
     bm = BodyModel.from_arrays(model)
     back = [] if backward is None else list(backward)
@@ -271,7 +380,12 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     T = len(state)
     w = np.full(T, np.nan)
     spread = np.full(T, np.nan)
+    gated = np.zeros(T, bool)
     passes = 1
+    views = _lazy_views(depth, meta, T)
+
+    def gate(first: list[dict], second: list[dict], a: int, b: int) -> None:
+        w[a:b], gated[a:b] = gated_weights(bm, first, second, w[a:b], spread[a:b], views[a:b], params)
     if any(b is not None for b in back):
         k = _covered(back, T, "backward")
         trips = journeys(back[:k])
@@ -284,6 +398,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
                      else np.full(n, params.backward_weight))
             spread[:n] = pass_spread(bm, third[:n], back[:n])
+            gate(third[:n], back[:n], 0, n)
             fused = fuse_passes(third[:n], back[:n], w[:n])
             state = [{**s, "pose": f["pose"], "trans": f["trans"], "flagged": f["flagged"]}
                      for s, f in zip(state[:n], fused)] + list(state[n:])
@@ -291,11 +406,13 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         else:
             w[:n] = pass_weights(n, params.backward_weight, params.start_decay_frames)
             spread[:n] = pass_spread(bm, state[:n], back[:n])
+            gate(state[:n], back[:n], 0, n)
             state = fuse_passes(state[:n], back[:n], w[:n]) + list(state[n:])
             passes = 2
         for a, b in trips[1:]:  # a tiled backward pass's later journeys, fused with the forward pass
             w[a:b] = tile_weights(b - a, params.backward_weight, params.tile_ramp_frames)
             spread[a:b] = pass_spread(bm, state[a:b], back[a:b])
+            gate(state[a:b], back[a:b], a, b)
             state = list(state[:a]) + fuse_passes(state[a:b], back[a:b], w[a:b]) + list(state[b:])
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
@@ -305,16 +422,36 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         s["joints"] = joints
         s["backward_weight"] = np.asarray(w[t], np.float64)
         s["pass_spread_m"] = np.asarray(spread[t], np.float64)
+        s["gated"] = np.asarray(gated[t])
         s["passes"] = np.asarray(passes, np.int64)
         bodies.append(Mesh(body.vertices, body.faces))
     return {"state": states, "body": bodies}
+
+
+def _lazy_views(depth: list | None, meta: dict | None, n: int) -> list:
+    """n entries for :func:`gated_weights`: each a callable making the frame's DepthView
+    from ``depth[t]["depth_mm"]`` and ``meta["camera"]`` (made only when the gate reads it),
+    or all None without depth frames; a ValueError when their count is not ``n`` or there
+    is no camera."""
+    if not depth:
+        return [None] * n
+    if len(depth) != n:
+        raise ValueError(f"smooth: {len(depth)} depth frames for {n} tracked frames")
+    if meta is None or "camera" not in meta:
+        raise ValueError("smooth: depth frames given without the sequence's meta camera")
+    camera = meta["camera"]
+
+    def view_of(frame) -> "DepthView":
+        return depth_view(np.asarray(frame["depth_mm"]), camera)
+
+    return [(lambda f=d: view_of(f)) for d in depth]
 
 
 STAGE = StageDef(
     name="smooth",
     fn=run,
     scope="sequence",
-    inputs=("state", "model", "backward", "again"),
+    inputs=("state", "model", "backward", "again", "depth", "meta"),
     outputs={"state": Output("arrays", fanout=True), "body": Output("mesh", fanout=True)},
     params=SmoothParams,
     libraries=("numpy", "scipy"),
