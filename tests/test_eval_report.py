@@ -310,6 +310,10 @@ def test_passes_line_says_which_passes_made_the_motion():
                                            "pass_gated": np.r_[False, False, True, True, False, False],
                                            "passes": np.array(3)}})
     assert "restarted" not in gated and "the free-space gate" in gated and "2 frames (2-3)" in gated
+    at_first = report.passes_html({"params": {"backward_weight": np.r_[1.0, 1.0, 0.75, 0.5, 0.5, 0.5],
+                                              "passes": np.array(3), "pass_gated": np.r_[True, True, False, False,
+                                                                                         False, False]}})
+    assert "weight 0.50" in at_first  # a gated frame 0 (and its ramp) is not the planned weight
     assert "the free-space gate" not in tiled
     two_w = report.passes_html({"params": {"backward_weight": np.r_[1.0, 0.9, np.nan]}})
     assert "1.00 at the first frame, 0.90 at the last; after the first 2 frames" in two_w

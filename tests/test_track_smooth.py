@@ -1,5 +1,7 @@
 """Zero-phase smoothing of the tracked trajectory (stages/track/smooth.py)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -172,6 +174,33 @@ def test_the_gate_takes_the_pass_the_camera_can_have_seen(gate_scene):
     assert _gate(toy, view, true, lone, SmoothParams(gate_min_frames=1))[0][5] == 0.0
 
 
+def test_nearby_runs_ramp_into_each_other_and_kept_and_lost_frames_stay(gate_scene):
+    from stages.track.smooth import gated_weights, pass_spread
+
+    _, toy, _, view = gate_scene
+    fwd, back = -np.pi / 2, np.pi / 2
+    first_ry = np.full(12, fwd)
+    second_ry = np.full(12, fwd)
+    second_ry[2:4] = back  # frames 2-3: the first pass is right
+    first_ry[8:10] = back  # frames 8-9: the second pass is right
+    first, second = _arm_states(first_ry), _arm_states(second_ry)
+    spread = pass_spread(toy, first, second)
+    planned = np.full(12, 0.5)
+    w, moved = gated_weights(toy, first, second, planned, spread, [view] * 12, SmoothParams())
+    assert np.flatnonzero(moved).tolist() == [2, 3, 8, 9]
+    # the two runs' pulls add up between them: 0 -> 1 in steps of a quarter, no jump
+    np.testing.assert_allclose(w[2:10], [0.0, 0.0, 0.125, 0.375, 0.625, 0.875, 1.0, 1.0])
+    np.testing.assert_allclose(w[[1, 0, 10, 11]], [0.125, 0.25, 0.875, 0.75])
+    # a kept frame (where the output meets the forward pass's fit) and a frame lost in one
+    # pass keep their planned weight, and a lost frame is not counted as gated
+    second[3] = {**second[3], "flagged": np.asarray(True)}
+    keep = np.zeros(12, bool)
+    keep[1] = True
+    w, moved = gated_weights(toy, first, second, planned, spread, [view] * 12, SmoothParams(gate_min_frames=1),
+                             keep)
+    assert w[1] == 0.5 and w[3] == 0.5 and not moved[3] and moved[2] and w[2] == 0.0
+
+
 def test_the_gate_leaves_a_fusion_that_is_no_worse_than_both_passes(gate_scene):
     """Two passes 18 degrees apart, both with the arm to the front: their mean lies between
     them, in free space no more than the worse of them; and passes that agree are not tested."""
@@ -198,6 +227,16 @@ def test_run_gates_with_the_depth_frames(gate_scene):
     for t in range(3, 7):  # the gated frames are the forward pass's, the true arm
         assert _angle_deg(out["state"][t]["pose"], _arm_pose(-np.pi / 2)).max() < 1e-6
         assert float(out["state"][t]["backward_weight"]) == 0.0
+    # a tiled backward pass (journeys over frames 0-5 and 6-11): the later tile's first frame,
+    # where the output meets the tile before, keeps its weight 0 next to a gated run
+    fwd_ry = np.full(12, -np.pi / 2)
+    fwd_ry[8:10] = np.pi / 2
+    tiled = [{**s, "chain_step": np.asarray(5 - t % 6)} for t, s in enumerate(_arm_states(np.full(12, -np.pi / 2)))]
+    out_t = run(replace(params, tile_ramp_frames=2.0), state=_arm_states(fwd_ry), backward=tiled, model=arrays,
+                depth=[{"depth_mm": depth_mm}] * 12, meta=meta)
+    w_t = np.array([float(s["backward_weight"]) for s in out_t["state"]])
+    assert np.flatnonzero([bool(s["gated"]) for s in out_t["state"]]).tolist() == [8, 9]
+    assert w_t[6] == 0.0 and w_t[8] == w_t[9] == 1.0 and 0.5 < w_t[7] < 1.0
     plain = run(params, state=_arm_states(true), backward=_arm_states(away), model=arrays)
     assert not any(bool(s["gated"]) for s in plain["state"])
     assert _angle_deg(plain["state"][4]["pose"], _arm_pose(0.0)).max() < 1e-6  # the mean: the arm out sideways

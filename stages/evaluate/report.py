@@ -329,12 +329,16 @@ def passes_html(export: Mapping[str, Any]) -> str:
         frames = np.flatnonzero(gated)
         gate = (f"; where the passes' mean lay in space the camera saw empty, one pass alone (the free-space gate, "
                 f"smooth.gate_margin): {len(frames)} frames ({_ranges(frames.tolist())})")
+    ungated = np.flatnonzero(~gated[:n])  # the planned weights (the gate's own are 0 or 1)
+    first, last = (w[ungated[0]], w[ungated[-1]]) if ungated.size else (w[0], w[n - 1])
     if int(np.asarray(p.get("passes", 0))) == 3:
+        # one weight over the first window, less the handover's and the gate's ramps: their median
+        weight = float(np.median(w[ungated])) if ungated.size else w[0]
         text = (f"tracking: three passes (forward, backward, forward again from the backward pass's first frame); "
-                f"the last two fused, the backward pass's weight {w[0]:.2f}{after}")
+                f"the last two fused, the backward pass's weight {weight:.2f}{after}")
         return f"<p>{html.escape(text + gate)}</p>"
-    text = f"tracking: forward and backward passes, fused; the backward pass's weight {w[0]:.2f} at the first frame"
-    text += f", {w[n - 1]:.2f} at the last" if n > 1 else ""
+    text = f"tracking: forward and backward passes, fused; the backward pass's weight {first:.2f} at the first frame"
+    text += f", {last:.2f} at the last" if n > 1 else ""
     return f"<p>{html.escape(text + after + gate)}</p>"
 
 

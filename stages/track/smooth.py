@@ -69,13 +69,14 @@ class SmoothParams:
     the backward pass's weight rises linearly from 0 at the tile's first frame (where the
     output meets the tile before, which ended on the forward pass's fit) to
     ``backward_weight`` over this many frames (0: ``backward_weight`` throughout).
-    gate_spread_m, gate_margin: the free-space gate (:func:`gated_weights`, with the depth
-    frames): where the two passes fused are more than ``gate_spread_m`` apart
-    (:func:`pass_spread`, metres) and their fused body's free-space share is more than
-    ``gate_margin`` (a share, 0-1) above the lower of the two passes' own, the frame is in
-    conflict; conflict frames at most ``gate_gap_frames`` apart form a run, which takes
-    one pass alone, the weight going back to the planned one over ``gate_ramp_frames`` on
-    each side (``gate_margin`` inf: no gate)."""
+    gate_spread_m, gate_margin, gate_gap_frames, gate_min_frames, gate_ramp_frames: the
+    free-space gate (:func:`gated_weights`, with the depth frames): where the two passes
+    fused are more than ``gate_spread_m`` apart (:func:`pass_spread`, metres) and their
+    fused body's free-space share is more than ``gate_margin`` (a share, 0-1) above both
+    passes' own, the frame is in conflict; conflict frames with at most
+    ``gate_gap_frames`` frames between them form a run, and a run of at least
+    ``gate_min_frames`` of them takes one pass alone, the weight going back to the planned
+    one over ``gate_ramp_frames`` frames on each side (``gate_margin`` inf: no gate)."""
 
     window: int = 7
     order: int = 2
@@ -104,9 +105,10 @@ class SmoothParams:
         if not self.gate_spread_m >= 0 or not self.gate_margin >= 0:
             raise ValueError(f"smooth: gate_spread_m and gate_margin must be >= 0, got {self.gate_spread_m}, "
                              f"{self.gate_margin}")
-        if self.gate_gap_frames < 0 or self.gate_ramp_frames < 0:
-            raise ValueError(f"smooth: gate_gap_frames and gate_ramp_frames must be >= 0, got "
-                             f"{self.gate_gap_frames}, {self.gate_ramp_frames}")
+        for name, low in (("gate_gap_frames", 0), ("gate_ramp_frames", 0), ("gate_min_frames", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not float(v).is_integer() or v < low:
+                raise ValueError(f"smooth: {name} must be a whole number >= {low}, got {v!r}")
 
 
 def _runs(flagged: np.ndarray) -> list[tuple[int, int]]:
@@ -254,7 +256,7 @@ def pass_spread(model: BodyModel, first: list[dict], second: list[dict], block: 
 
 
 def gated_weights(model: BodyModel, first: list[dict], second: list[dict], weight: np.ndarray, spread: np.ndarray,
-                  views: list, params: SmoothParams) -> tuple[np.ndarray, np.ndarray]:
+                  views: list, params: SmoothParams, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The fusion's weights with the free-space gate applied (beyond the paper).
 
     Where two passes hold a limb in two places, their weighted mean (:func:`fuse_passes`)
@@ -267,16 +269,25 @@ def gated_weights(model: BodyModel, first: list[dict], second: list[dict], weigh
     - a frame is *in conflict* where the passes are more than ``params.gate_spread_m``
       apart and the fused body's free-space share (``stages.evaluate.conflict.
       free_space_share``, the check evaluate's fit.json reports) is more than
-      ``params.gate_margin`` above the lower of the two passes' own shares;
-    - conflict frames at most ``params.gate_gap_frames`` apart form one run; each run takes
-      one pass alone (weight 0: ``first``, 1: ``second``), the one whose share summed over
-      the run is lower. One choice per run, not per frame: a single frame's two shares are
-      often within noise of each other, and a choice that flips from frame to frame would
-      leave the smoothed motion between the passes again;
+      ``params.gate_margin`` above both passes' own shares: the mean is worse than either
+      pass, not merely worse than the better one (that is every mean of a good and a bad
+      pass, and there the lower share often picks the wrong pass: docs/tracking.md, "The
+      free-space gate");
+    - conflict frames with at most ``params.gate_gap_frames`` frames between them form a
+      run; a run of at least ``params.gate_min_frames`` of them takes one pass alone
+      (weight 0: ``first``, 1: ``second``), the one whose share summed over the run's
+      conflict frames is lower. One choice per run, not per frame: a single frame's two
+      shares are often within noise of each other, and a choice that flips from frame to
+      frame would leave the smoothed motion between the passes again;
     - over ``params.gate_ramp_frames`` frames on each side of a run the weight goes
-      linearly back to the planned one, so the motion does not jump there.
+      linearly back to the planned one: at distance k the run pulls the weight towards
+      its pass by 1 - k / (ramp + 1) of the way. Runs whose ramps meet add their pulls (so
+      the weight goes from one run's pass to the other's without a jump), clipped to
+      [0, 1].
 
-    Elsewhere the weights are left as they are.
+    Frames lost in either pass (``flagged``) and frames in ``keep`` keep their planned
+    weight (a tile's first frame and a handover's last, where the output meets the forward
+    pass's fit). Elsewhere the weights are left as they are.
 
     Parameters
     ----------
@@ -288,52 +299,58 @@ def gated_weights(model: BodyModel, first: list[dict], second: list[dict], weigh
     views : n entries, each a DepthView of the frame, or a callable returning it (only
         the frames the spread selects are read), or None (no gate at that frame)
     params : SmoothParams
+    keep : (n,) bool, frames whose planned weight stays (None: none)
 
     Returns
     -------
-    (n,) float64 weights (a new array) and (n,) bool: the frames of the runs (the gate
-    chose one pass there; the ramps around them are not counted)
+    (n,) float64 weights (a new array) and (n,) bool: the frames that took one pass alone
+    (the runs' frames, less lost and kept ones; the ramps around them are not counted)
     """
-    w = np.array(weight, np.float64)
-    n = len(w)
+    planned = np.array(weight, np.float64)
+    n = len(planned)
     moved = np.zeros(n, bool)
     if not np.isfinite(params.gate_margin) or n == 0:
-        return w, moved
+        return planned, moved
+    fixed = np.zeros(n, bool) if keep is None else np.array(keep, bool)
+    fixed |= np.array([bool(np.asarray(f["flagged"])) or bool(np.asarray(b["flagged"])) for f, b in zip(first, second)])
     faces = np.asarray(model.faces)
-    shares = np.full((n, 2), np.nan)  # the first and second pass's own shares, at the tested frames
+    shares = np.zeros((n, 2))  # the first and second pass's own shares at the conflict frames
     conflict = np.zeros(n, bool)
-    for t in np.flatnonzero(np.asarray(spread) > params.gate_spread_m):
+    for t in np.flatnonzero((np.asarray(spread) > params.gate_spread_m) & ~fixed):
         view = views[t]() if callable(views[t]) else views[t]
-        if view is None or bool(np.asarray(first[t]["flagged"])) or bool(np.asarray(second[t]["flagged"])):
+        if view is None:
             continue
-        fused = fuse_passes([first[t]], [second[t]], w[t:t + 1])[0]
+        fused = fuse_passes([first[t]], [second[t]], planned[t:t + 1])[0]
         states = (fused, first[t], second[t])
         bodies = model.forward(np.stack([np.asarray(s["pose"], np.float64) for s in states]),
                                np.stack([np.asarray(s["betas"], np.float64) for s in states]),
                                np.stack([np.asarray(s["trans"], np.float64) for s in states])).vertices
         share = np.array([free_space_share(view, v, faces) for v in bodies])
-        if np.isfinite(share).all():
+        if np.isfinite(share).all() and share[0] - share[1:].max() > params.gate_margin:
+            conflict[t] = True
             shares[t] = share[1:]
-            conflict[t] = share[0] - share[1:].max() > params.gate_margin
     hits = np.flatnonzero(conflict)
-    if not len(hits):
-        return w, moved
-    breaks = np.flatnonzero(np.diff(hits) > params.gate_gap_frames + 1)
-    planned = w.copy()
-    for run in np.split(hits, breaks + 1):
-        if len(run) < params.gate_min_frames:
-            continue
+    runs = [r for r in np.split(hits, np.flatnonzero(np.diff(hits) > params.gate_gap_frames + 1) + 1)
+            if len(r) >= params.gate_min_frames] if len(hits) else []
+    if not runs:
+        return planned, moved
+    r = int(params.gate_ramp_frames)
+    pull = np.zeros(n)  # each run's pull towards its pass, added up
+    target = np.full(n, np.nan)  # the pass a run's frame takes
+    for run in runs:
         a, b = int(run[0]), int(run[-1]) + 1
-        total = np.nansum(shares[a:b], axis=0)  # frames of the run between its conflicts may be untested
-        target = 0.0 if total[0] <= total[1] else 1.0
-        w[a:b] = target
-        moved[a:b] = True
-        r = int(params.gate_ramp_frames)
-        for k in range(1, r + 1):  # back to the planned weights on each side
-            f = k / (r + 1)
+        total = shares[run].sum(axis=0)
+        goal = 0.0 if total[0] <= total[1] else 1.0
+        target[a:b] = goal
+        for k in range(1, r + 1):
             for t in (a - k, b - 1 + k):
-                if 0 <= t < n and not moved[t]:
-                    w[t] = (1.0 - f) * target + f * planned[t] if w[t] == planned[t] else w[t]
+                if 0 <= t < n:
+                    pull[t] += (1.0 - k / (r + 1)) * (goal - planned[t])
+    inside = np.isfinite(target) & ~fixed
+    w = np.clip(planned + pull, 0.0, 1.0)
+    w[inside] = target[inside]
+    w[fixed] = planned[fixed]
+    moved[inside] = True
     return w, moved
 
 
@@ -384,8 +401,13 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
     passes = 1
     views = _lazy_views(depth, meta, T)
 
-    def gate(first: list[dict], second: list[dict], a: int, b: int) -> None:
-        w[a:b], gated[a:b] = gated_weights(bm, first, second, w[a:b], spread[a:b], views[a:b], params)
+    def gate(first: list[dict], second: list[dict], a: int, b: int, keep: tuple[int, ...] = ()) -> None:
+        """The free-space gate over frames a..b-1; ``keep``: frames (from a) whose planned
+        weight stays, where the output meets the forward pass's fit."""
+        fixed = np.zeros(b - a, bool)
+        fixed[list(keep)] = True
+        w[a:b], gated[a:b] = gated_weights(bm, first, second, w[a:b], spread[a:b], views[a:b], params, fixed)
+
     if any(b is not None for b in back):
         k = _covered(back, T, "backward")
         trips = journeys(back[:k])
@@ -398,7 +420,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
             w[:n] = (handover_weights(n, params.backward_weight, params.handover_frames) if n < T
                      else np.full(n, params.backward_weight))
             spread[:n] = pass_spread(bm, third[:n], back[:n])
-            gate(third[:n], back[:n], 0, n)
+            gate(third[:n], back[:n], 0, n, (n - 1,) if n < T else ())  # the handover's last frame
             fused = fuse_passes(third[:n], back[:n], w[:n])
             state = [{**s, "pose": f["pose"], "trans": f["trans"], "flagged": f["flagged"]}
                      for s, f in zip(state[:n], fused)] + list(state[n:])
@@ -412,7 +434,7 @@ def run(params: SmoothParams, *, state: list[dict], model: dict, backward: list 
         for a, b in trips[1:]:  # a tiled backward pass's later journeys, fused with the forward pass
             w[a:b] = tile_weights(b - a, params.backward_weight, params.tile_ramp_frames)
             spread[a:b] = pass_spread(bm, state[a:b], back[a:b])
-            gate(state[a:b], back[a:b], a, b)
+            gate(state[a:b], back[a:b], a, b, (0, b - a - 1))  # where it meets the tile before; its start
             state = list(state[:a]) + fuse_passes(state[a:b], back[a:b], w[a:b]) + list(state[b:])
     # the chain's visible vertex ids belong to its own fits, not to the fused, smoothed ones
     states = [{k: v for k, v in s.items() if k not in VISIBILITY_KEYS} for s in smooth_states(state, params)]
