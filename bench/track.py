@@ -611,12 +611,17 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
                          depth=depth, meta=seq["meta"])
         out_bodies = [np.asarray(b.vertices, np.float64) for b in out["body"]]
         rows.append(("fused", accuracy(seq, out["state"], out_bodies)))
+        gated = np.flatnonzero([bool(s["gated"]) for s in out["state"]])
+        if len(gated):  # what the free-space gate changed: the same fusion without it
+            plain = smooth_run(replace(SmoothParams(), gate_margin=float("inf")), state=states, model=model,
+                               backward=run["backward"], again=run.get("again"))
+            rows.append(("fused, no gate", accuracy(seq, plain["state"],
+                                                    [np.asarray(b.vertices, np.float64) for b in plain["body"]])))
         spread = np.array([float(s["pass_spread_m"]) for s in out["state"]])
-        far, bad = spread > SPREAD_WARN_M, rows[-1][1]["h95_frames"] > BAD_FRAME_H95_M
+        far, bad = spread > SPREAD_WARN_M, dict(rows)["fused"]["h95_frames"] > BAD_FRAME_H95_M
         print(f"    passes' spread (pass_spread_m): over {SPREAD_WARN_M * 1e3:.0f} mm at {int(far.sum())} of "
               f"{len(spread)} frames; at {int((far & bad).sum())} of the {int(bad.sum())} frames whose output H95 "
               f"is over {BAD_FRAME_H95_M * 1e3:.0f} mm")
-        gated = np.flatnonzero([bool(s["gated"]) for s in out["state"]])
         print(f"    free-space gate (smooth.gate_margin): one pass alone at {len(gated)} frames"
               + (f" ({', '.join(map(str, gated.tolist()))})" if len(gated) else ""))
     share = free_space_shares(model, seq, out_bodies, depth)
