@@ -34,6 +34,11 @@ are fused, the backward pass's weight rising from 0 at the tile's first frame to
 ``backward_weight`` over ``tile_ramp_frames`` (at its last frame it is the forward pass's
 fit again). With ``track_back.tiled=false`` the forward pass alone is the output after
 the first window.
+
+With the depth frames (``triangulate.depth``, as pipeline.yaml wires them), the fusion is
+gated (:func:`gated_weights`): where the fused body lies in space the camera saw empty
+more than both passes' own bodies do (a limb the two passes hold in two places, held
+between them), a run of such frames takes the pass with the lower free-space share alone.
 """
 
 from __future__ import annotations
@@ -478,6 +483,6 @@ STAGE = StageDef(
     params=SmoothParams,
     libraries=("numpy", "scipy"),
     doc="the tracking passes fused (the backward pass with the third, or with the forward one; after the first "
-        "window, with the forward one), then zero-phase Savitzky-Golay smoothing of the tracked pose and translation "
-        "over time",
+        "window, with the forward one), one pass alone where their mean lies in space the depth saw empty (the "
+        "free-space gate), then zero-phase Savitzky-Golay smoothing of the tracked pose and translation over time",
 )
