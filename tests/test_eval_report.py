@@ -327,6 +327,11 @@ def test_spread_lists_the_frames_where_the_fused_passes_disagree():
     assert "class='warn'" in page and "at 3 of 5 frames (1-2, 4)" in page
     assert page.count("<svg") == 1 and page.count("class=\"series\"") >= 1
     assert ">warn: 40 mm</text>" in page and 'stroke-dasharray="5 4"' in page  # the threshold drawn
+    assert "free-space gate" not in page
+    gated = report.spread_html({"params": {"pass_spread_m": d, "pass_gated": np.r_[False, True, True, False, False,
+                                                                                     False]}})
+    assert ">one pass alone<" in gated and "at 2 of them the fused body lay in space" in gated
+    assert gated.count('class="series"') > page.count('class="series"')  # the gated frames drawn over the spread
     calm = report.spread_html({"params": {"pass_spread_m": np.r_[0.01, 0.012, np.nan]}})
     assert "class='warn'" not in calm and "within 40 mm" in calm and "largest 12.0 mm" in calm
     one = report.spread_html({"params": {"pass_spread_m": np.r_[w + 0.01]}})

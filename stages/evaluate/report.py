@@ -349,7 +349,8 @@ SPREAD_WARN_M = 0.04  # passes farther apart than this (RMS over the body's vert
 def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str:
     """Where the fused tracking passes disagree, from params.npz's ``pass_spread_m`` (T,)
     (metres; NaN where one pass alone made the frame; absent in older runs): a plot per
-    frame and the frames farther apart than ``warn_m``. Where two passes hold the body
+    frame (with ``pass_gated``'s frames, where the free-space gate took one pass alone,
+    drawn over it) and the frames farther apart than ``warn_m``. Where two passes hold the body
     apart, at least one of them is wrong there, with or without ground truth."""
     p = export.get("params")
     if p is None or "pass_spread_m" not in p:
@@ -358,19 +359,29 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     ok = np.isfinite(d)
     if not ok.any():
         return ""
+    gated = np.asarray(p.get("pass_gated", np.zeros(len(d), bool)), bool).reshape(-1)
+    if gated.shape != d.shape:
+        gated = np.zeros(len(d), bool)
     plot = ""
     if ok.sum() >= 2:  # a single point draws no line
         mm = [1000.0 * v if np.isfinite(v) else None for v in d]
         warn = [1000.0 * warn_m] * len(d)  # the threshold the text below lists frames by
-        plot = line_plot([Series("spread", range(len(d)), mm, COLORS["drift"]),
-                          Series(f"warn: {1000 * warn_m:.0f} mm", range(len(d)), warn, "#999999", dashed=True)],
-                         "How far apart the fused tracking passes hold the body (RMS over its vertices)",
+        series = [Series("spread", range(len(d)), mm, COLORS["drift"]),
+                  Series(f"warn: {1000 * warn_m:.0f} mm", range(len(d)), warn, "#999999", dashed=True)]
+        if gated.any():  # the frames the free-space gate gave to one pass, drawn over the spread
+            series.append(Series("one pass alone", range(len(d)),
+                                 [m if g else None for m, g in zip(mm, gated)], COLORS["95"]))
+        plot = line_plot(series, "How far apart the fused tracking passes hold the body (RMS over its vertices)",
                          "frame", "distance [mm]")
     far = np.flatnonzero(ok & (d > warn_m)).tolist()
     if far:
+        took = int(gated[far].sum())
+        gate = (f"; at {took} of them the fused body lay in space the camera saw empty and one pass alone was "
+                f"taken (the free-space gate)" if took else "")
         text = (f"<p class='warn'>the fused passes lie more than {1000 * warn_m:.0f} mm apart at {len(far)} of "
                 f"{int(ok.sum())} frames ({html.escape(_ranges(far))}): there at least one of them is wrong, often "
-                f"a limb held in two places, and their mean may hold it between them; check those frames</p>")
+                f"a limb held in two places, and their mean may hold it between them{html.escape(gate)}; check "
+                f"those frames</p>")
     else:
         text = (f"<p>the fused passes lie within {1000 * warn_m:.0f} mm of each other at every frame they share "
                 f"(largest {1000 * float(np.nanmax(d)):.1f} mm)</p>")
