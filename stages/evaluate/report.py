@@ -299,6 +299,13 @@ def flagged_html(export: Mapping[str, Any]) -> str:
             "from its prediction; check those frames' input</p>")
 
 
+def _gated_frames(params: Mapping[str, Any], n: int) -> np.ndarray:
+    """(n,) bool: params.npz's ``pass_gated`` (the frames the free-space gate gave to one
+    pass), all False when it is absent (an older run) or not one per frame."""
+    gated = np.asarray(params.get("pass_gated", np.zeros(n, bool)), bool).reshape(-1)
+    return gated if gated.shape == (n,) else np.zeros(n, bool)
+
+
 def passes_html(export: Mapping[str, Any]) -> str:
     """Which tracking passes made the motion, from params.npz's ``backward_weight`` (T,)
     (NaN: no backward pass, or after its window, where the forward pass alone made the
@@ -310,9 +317,7 @@ def passes_html(export: Mapping[str, Any]) -> str:
     if p is None or "backward_weight" not in p:
         return ""
     w = np.asarray(p["backward_weight"], np.float64)
-    gated = np.asarray(p.get("pass_gated", np.zeros(len(w), bool)), bool).reshape(-1)
-    if gated.shape != w.shape:
-        gated = np.zeros(len(w), bool)
+    gated = _gated_frames(p, len(w))
     if not len(w) or not np.isfinite(w[0]):
         return ("<p>tracking: one pass, forward in time (<code>track_back.enabled</code> was off; on, a "
                 "backward pass is fused with it)</p>")
@@ -359,9 +364,7 @@ def spread_html(export: Mapping[str, Any], warn_m: float = SPREAD_WARN_M) -> str
     ok = np.isfinite(d)
     if not ok.any():
         return ""
-    gated = np.asarray(p.get("pass_gated", np.zeros(len(d), bool)), bool).reshape(-1)
-    if gated.shape != d.shape:
-        gated = np.zeros(len(d), bool)
+    gated = _gated_frames(p, len(d))
     plot = ""
     if ok.sum() >= 2:  # a single point draws no line
         mm = [1000.0 * v if np.isfinite(v) else None for v in d]

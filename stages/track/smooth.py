@@ -54,7 +54,7 @@ from stages.body.model import BodyModel
 from stages.evaluate.conflict import free_space_share
 from stages.track.bodyfit import posed_mesh
 from stages.track.chain import VISIBILITY_KEYS
-from stages.track.freespace import DepthView, depth_view
+from stages.track.freespace import depth_view
 from stages.track.passes import fuse_passes, pass_weights
 
 
@@ -467,11 +467,7 @@ def _lazy_views(depth: list | None, meta: dict | None, n: int) -> list:
     if meta is None or "camera" not in meta:
         raise ValueError("smooth: depth frames given without the sequence's meta camera")
     camera = meta["camera"]
-
-    def view_of(frame) -> "DepthView":
-        return depth_view(np.asarray(frame["depth_mm"]), camera)
-
-    return [(lambda f=d: view_of(f)) for d in depth]
+    return [(lambda f=d: depth_view(np.asarray(f["depth_mm"]), camera)) for d in depth]
 
 
 STAGE = StageDef(
