@@ -1,4 +1,4 @@
-"""``python -m runner run|status|dag|show|gc`` (see docs/runner.md).
+"""``python -m runner run|status|dag|show|gc|init`` (see docs/runner.md).
 
 Exit codes: 0 every sequence succeeded, 1 a step, export or finalizer failed (the rest
 still finished and was exported), 2 a usage or pipeline.yaml error, 130 interrupted
@@ -58,6 +58,63 @@ def installed_registries() -> dict[str, str]:
     point group ``runner.registries`` (a package declares its registry there in its
     pyproject.toml, ``[project.entry-points."runner.registries"]``)."""
     return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=REGISTRY_ENTRY_POINTS)}
+
+
+PIPELINE_ENTRY_POINTS = "runner.pipelines"
+
+
+def installed_pipelines() -> dict[str, str]:
+    """Installed packages' pipelines: entry point name -> ``package:resource`` (a pipeline.yaml
+    shipped as package data), from the entry point group ``runner.pipelines``."""
+    return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=PIPELINE_ENTRY_POINTS)}
+
+
+def pipeline_source(root: Path, option: str | None) -> str:
+    """The ``package:resource`` that ``init`` copies: ``--from``, else ``[tool.runner] pipeline``
+    of the project's pyproject.toml, else the one installed package's pipeline entry point."""
+    if option:
+        spec = option
+    else:
+        py = root / "pyproject.toml"
+        try:
+            spec = tomllib.loads(py.read_text())["tool"]["runner"]["pipeline"]
+        except (OSError, KeyError, tomllib.TOMLDecodeError):
+            installed = installed_pipelines()
+            if len(installed) != 1:
+                which = (f"installed packages ship several ({', '.join(sorted(installed))}): pick one with --from "
+                         f"{' or '.join(sorted(installed.values()))}" if installed
+                         else "no installed package ships one (entry point group runner.pipelines)")
+                raise UsageError(f"no pipeline to copy: {which}") from None
+            spec = next(iter(installed.values()))
+    if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
+        raise UsageError(f"a pipeline source must be 'package:resource', got {spec!r}")
+    return spec
+
+
+def read_packaged(spec: str) -> bytes:
+    """The bytes of ``package:resource`` (a file shipped inside an installed package)."""
+    import importlib.resources
+
+    package, resource = spec.split(":")
+    try:
+        return importlib.resources.files(package).joinpath(resource).read_bytes()
+    except (ModuleNotFoundError, FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
+        raise UsageError(f"cannot read pipeline {spec!r}: {type(exc).__name__}: {exc}") from None
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    dest = Path(args.dest)
+    spec = pipeline_source(Path.cwd().resolve(), args.source)
+    data = read_packaged(spec)
+    if dest.is_dir():
+        raise UsageError(f"{args.dest}: is a folder; give the file to write (e.g. {dest / 'pipeline.yaml'})")
+    if dest.exists() and not args.force:
+        raise UsageError(f"{args.dest} exists; --force replaces it")
+    _writable_folder(dest.resolve().parent, "init", args.dest)
+    atomic_write_bytes(dest, data)
+    print(f"wrote {args.dest} ({len(data)} bytes, from {spec}); next: python -m runner run {args.dest} "
+          f"--input SEQ_DIR --out OUT_DIR")
+    return 0
 
 
 def registry_spec(root: Path, option: str | None) -> str:
@@ -365,6 +422,13 @@ def _parser() -> argparse.ArgumentParser:
                         "sequence/frame nor used by the last run of any pipeline (older than --grace), and so the "
                         "results only they kept: old parameter variants and code versions")
     g.set_defaults(func=cmd_gc)
+    i = sub.add_parser("init", help="write an installed package's pipeline.yaml here, to run and edit")
+    i.add_argument("dest", nargs="?", default="pipeline.yaml", help="the file to write (default pipeline.yaml)")
+    i.add_argument("--from", dest="source", metavar="PACKAGE:RESOURCE",
+                   help="the pipeline to copy (default: pyproject [tool.runner] pipeline, else the one "
+                        "installed package's runner.pipelines entry point)")
+    i.add_argument("--force", action="store_true", help="replace the file if it exists")
+    i.set_defaults(func=cmd_init)
     return p
 
 

@@ -124,3 +124,20 @@ def test_the_packaged_joint_limits_are_the_repository_table():
     assert DEFAULT_LIMITS_CSV.read_bytes() == (REPO / "data" / "joint_limits.csv").read_bytes()
     data = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     assert "joint_limits.csv" in data["stages.body"]
+
+
+def test_the_packaged_pipeline_is_the_repositorys_and_init_writes_it(tmp_path, monkeypatch, capsys):
+    """stages/pipeline.yaml (the wheel's package data, what ``clothcap init`` writes for a
+    user of the installed wheel) is the top-level pipeline.yaml itself; pyproject.toml ships
+    it and names it for ``init``, and ``init`` in this checkout writes it out unchanged."""
+    from runner.cli import main
+
+    assert (REPO / "stages" / "pipeline.yaml").resolve() == (REPO / "pipeline.yaml").resolve()
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert "pipeline.yaml" in meta["tool"]["setuptools"]["package-data"]["stages"]
+    assert meta["project"]["entry-points"]["runner.pipelines"]["clothcap"] == "stages:pipeline.yaml"
+    assert meta["tool"]["runner"]["pipeline"] == "stages:pipeline.yaml"
+    monkeypatch.chdir(REPO)
+    dest = tmp_path / "mine.yaml"
+    assert main(["init", str(dest)]) == 0
+    assert dest.read_bytes() == (REPO / "pipeline.yaml").read_bytes()

@@ -154,6 +154,44 @@ def test_registry_from_an_installed_package(tmp_path, capsys, monkeypatch):
     assert "no registry" in err and "several (first, second)" in err
 
 
+def test_init_writes_an_installed_packages_pipeline(tmp_path, capsys, monkeypatch):
+    """``init`` copies the pipeline.yaml the one installed package ships (its
+    ``runner.pipelines`` entry point) into the working folder, byte for byte; it never
+    replaces a file without --force, and says what is wrong when there is no single source."""
+    from tests.test_runner_hashing import _installed
+
+    site = tmp_path / "site"
+    (site / "onepkg").mkdir(parents=True)
+    (site / "onepkg" / "__init__.py").write_text("")
+    (site / "onepkg" / "flow.yaml").write_text(PIPELINE)
+    _installed(site, "one_dist", ["onepkg"], "[runner.pipelines]\nfirst = onepkg:flow.yaml\n")
+    _entry_points_of(monkeypatch, site)
+    monkeypatch.syspath_prepend(str(site))
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    assert main(["init"]) == 0
+    assert (here / "pipeline.yaml").read_text() == PIPELINE
+    assert "from onepkg:flow.yaml" in capsys.readouterr().out
+    (here / "pipeline.yaml").write_text("edited by the user\n")
+    assert main(["init"]) == 2
+    assert "exists; --force replaces it" in capsys.readouterr().err
+    assert (here / "pipeline.yaml").read_text() == "edited by the user\n"
+    assert main(["init", "--force"]) == 0 and (here / "pipeline.yaml").read_text() == PIPELINE
+    assert main(["init", "sub/other.yaml"]) == 0 and (here / "sub" / "other.yaml").read_text() == PIPELINE
+    assert main(["init", "sub"]) == 2 and "is a folder" in capsys.readouterr().err
+    assert main(["init", "x.yaml", "--from", "onepkg:missing.yaml"]) == 2
+    assert "cannot read pipeline 'onepkg:missing.yaml'" in capsys.readouterr().err and not (here / "x.yaml").exists()
+    assert main(["init", "x.yaml", "--from", "no-colon"]) == 2
+    assert "must be 'package:resource'" in capsys.readouterr().err
+    _installed(site, "two_dist", ["twopkg"], "[runner.pipelines]\nsecond = twopkg:p.yaml\n")
+    assert main(["init", "y.yaml"]) == 2
+    err = capsys.readouterr().err
+    assert "several (first, second)" in err and "--from onepkg:flow.yaml or twopkg:p.yaml" in err
+    _entry_points_of(monkeypatch, tmp_path / "no_site")
+    assert main(["init", "y.yaml"]) == 2 and "no installed package ships one" in capsys.readouterr().err
+
+
 def test_signature_checked_against_declared_inputs():
     def fn(params, *, a, c):
         return {}
