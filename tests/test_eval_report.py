@@ -341,6 +341,22 @@ def test_spread_lists_the_frames_where_the_fused_passes_disagree():
     assert report.spread_html({"params": {}}) == "" and report.spread_html({}) == ""
 
 
+def test_gated_frames_reads_pass_gated_and_ignores_a_misshapen_one():
+    """params.npz's ``pass_gated`` as the report reads it: one flag per frame; an older run
+    without it, or an array not one per frame (another tool's file), gates nothing rather
+    than marking the wrong frames."""
+    got = report._gated_frames({"pass_gated": np.r_[0, 1, 1, 0]}, 4)
+    assert got.dtype == bool and got.tolist() == [False, True, True, False]
+    assert report._gated_frames({"pass_gated": np.r_[[[False, True]], [[True, False]]]}, 4).tolist() == [
+        False, True, True, False]  # (2, 2): one flag per frame once flattened
+    for odd in (np.r_[True, True, True], np.ones(5, bool), np.array(True)):
+        assert not report._gated_frames({"pass_gated": odd}, 4).any()
+    assert report._gated_frames({}, 3).tolist() == [False] * 3
+    page = report.spread_html({"params": {"pass_spread_m": np.r_[0.01, 0.05, 0.06, 0.01],
+                                          "pass_gated": np.ones(7, bool)}})
+    assert "one pass alone" not in page and "at 2 of 4 frames (1-2)" in page
+
+
 def test_free_space_lists_the_frames_where_the_depth_contradicts_the_body():
     w = report.FREE_SPACE_WARN
 
