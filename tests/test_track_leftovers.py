@@ -7,7 +7,7 @@ floor, seen by a 512x424 camera), so the true owner of every pixel is known.
 import numpy as np
 import pytest
 
-from stages.track.leftovers import LeftoverParams, floor_plane, main_piece, subject_mask
+from stages.track.leftovers import LeftoverParams, depth_surfaces, drop_behind, floor_plane, main_piece, subject_mask
 from stages.track.triangulate import TriangulateParams, backproject, run, triangulate_depth
 
 CAM = {"fx": 365.0, "fy": 365.0, "cx": 256.0, "cy": 205.0, "width": 512, "height": 424}
@@ -116,6 +116,52 @@ def test_main_piece_joins_pieces_near_in_3d():
     assert np.array_equal(main_piece(valid, 4, points, link_m=1.5), valid)
 
 
+def test_depth_surfaces_part_at_depth_steps():
+    z = np.full((6, 8), 2.0)
+    z[:, 4:] = 2.2  # a 20 cm step between columns 3 and 4
+    z[0, 0] = 2.05  # 5 cm: the same surface
+    mask = np.ones(z.shape, bool)
+    mask[5, :] = False
+    n, lab = depth_surfaces(mask, z, 0.1)
+    assert n == 2 and (lab[5] == -1).all()
+    assert len(np.unique(lab[:5, :4])) == 1 and len(np.unique(lab[:5, 4:])) == 1 and lab[0, 0] != lab[0, 4]
+    assert depth_surfaces(mask, z, 0.25)[0] == 1
+    diag = np.zeros((4, 4), bool)
+    diag[[0, 1, 2, 3], [0, 1, 2, 3]] = True  # 8-neighbours join
+    assert depth_surfaces(diag, np.ones((4, 4)), 0.1)[0] == 1
+
+
+def test_a_surface_behind_the_subject_is_dropped_and_its_own_parts_are_kept():
+    """A second person 0.8 m behind the subject, seen beside the torso and joined to it in
+    the image, goes, though it lies within reach of the subject's far arm; that arm (0.25 m
+    behind the torso's axis, beside it) and a hand held out in front (0.5 m nearer the
+    camera) stay, as does every subject pixel."""
+    d = _rays()
+    parts = _subject(d, floor_ring_m=0.0)
+    parts["far_arm"] = _cylinder(d, 0.2, 2.4 + 0.25, 0.04, -0.7, -0.1)
+    parts["hand"] = _cylinder(d, -0.05, 1.9, 0.04, -0.4, -0.3)
+    parts["other"] = _cylinder(d, 0.35, 3.2, 0.2, -0.8, FLOOR_Y)
+    depth, owner = _frame(parts, d, noise_m=0.004)
+    other = list(parts).index("other")
+    points = backproject(depth, CAM["fx"], CAM["fy"], CAM["cx"], CAM["cy"])
+    valid = depth > 0
+    joined = main_piece(valid, 4, points, 0.3)
+    assert joined[owner == other].all()  # the image joins the two people
+    before = points.copy()
+    kept = drop_behind(joined, points, 0.45, 0.1)
+    assert np.array_equal(kept, valid & (owner != other)) and np.array_equal(points, before)
+    assert (owner[kept] == list(parts).index("far_arm")).sum() > 100 and (owner[kept] == list(parts).index("hand")).any()
+    assert np.array_equal(drop_behind(joined, points, 0.0, 0.1), joined)
+    assert np.array_equal(drop_behind(joined, points, 1.0, 0.1), joined)  # 0.5-0.6 m apart: kept at 1 m
+    # the stage drops it, and a frame without it passes unchanged
+    out = run(TriangulateParams(), depth={"depth_mm": depth}, meta={"camera": CAM})["depth"]
+    assert np.array_equal(out["depth_mm"] > 0, valid & (owner != other))
+    assert int(out["leftover_px"]) == int((owner == other).sum())
+    del parts["other"]
+    alone, _ = _frame(parts, d, noise_m=0.004)
+    assert int(run(TriangulateParams(), depth={"depth_mm": alone}, meta={"camera": CAM})["depth"]["leftover_px"]) == 0
+
+
 @pytest.mark.parametrize("tilt_deg", [0.0, 10.0])
 def test_the_floor_around_the_feet_is_found_and_dropped(tilt_deg):
     d = _rays(tilt_deg)
@@ -214,3 +260,7 @@ def test_parameters_are_checked():
         LeftoverParams(floor_min_points=2)
     with pytest.raises(ValueError, match="link_m"):
         TriangulateParams(leftover_link_m=-0.1)
+    with pytest.raises(ValueError, match="behind_m"):
+        TriangulateParams(leftover_behind_m=-0.1)
+    with pytest.raises(ValueError, match="behind_jump_m"):
+        LeftoverParams(behind_jump_m=0.0)

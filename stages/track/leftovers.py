@@ -11,6 +11,16 @@ tools) leaves two kinds of foreign pixels in a "segmented" frame:
   arm seen beside the torso can lie 0.4 m behind it in 3D (pdance), yet always next to
   it in the image. The second keeps a subject that the sensor itself cut in two (a
   black sleeve or belt that returns no light leaves a gap wider than 8 px).
+- **a surface behind the subject, joined to it in the image**: another person or a wall
+  that a segmentation by depth alone kept (a background cut at a fixed distance), seen
+  around the subject's edges. The frame falls apart into surfaces at depth steps of over
+  ``behind_jump_m`` between neighbouring pixels. A large surface behind the largest one
+  (its mean depth greater, and at least a fifth of its pixels) is kept only when it lies
+  within ``behind_m`` in 3D of the largest or of a surface in front of it; small pieces go
+  with what they lie nearest. A subject's own parts behind the torso are small (a far arm,
+  or an arm reaching away from the camera, which can lie half a metre behind the torso
+  and still beside it in the image) or near (a leg seen past the other); surfaces in front
+  of the largest (a hand reaching to the camera) are always kept.
 - **the floor around the feet** (the body index bleeds onto it where the feet touch it):
   a plane under the subject, seen from above, joined to the feet in the image and in 3D.
   It is found by RANSAC over the camera-facing points whose normals point up, with the
@@ -39,6 +49,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 UP = np.array([0.0, -1.0, 0.0])  # camera frame, a level camera
@@ -53,7 +65,10 @@ class LeftoverParams:
     floor_normal_deg: a floor point's own normal lies within this of the plane's;
     floor_min_points: fewest points on a floor plane; floor_max_below: most points below
     the floor, as a fraction of those on it; floor_hypotheses: RANSAC draws, each scored
-    on at most floor_score_points of the candidates."""
+    on at most floor_score_points of the candidates; behind_m: a surface behind the
+    subject farther than this from it in 3D (metres) is dropped (0 = keep all);
+    behind_jump_m: a depth step between neighbouring pixels over this (metres) parts two
+    surfaces."""
 
     gap_px: int = 4
     link_m: float = 0.3
@@ -64,6 +79,8 @@ class LeftoverParams:
     floor_max_below: float = 0.2
     floor_hypotheses: int = 512
     floor_score_points: int = 2000
+    behind_m: float = 0.45
+    behind_jump_m: float = 0.1
 
     def __post_init__(self) -> None:
         if self.gap_px < 0:
@@ -79,6 +96,9 @@ class LeftoverParams:
             raise ValueError(f"floor_min_points must be >= 3, got {self.floor_min_points}")
         if not self.floor_max_below >= 0:
             raise ValueError(f"floor_max_below must be >= 0, got {self.floor_max_below}")
+        if not self.behind_m >= 0 or not self.behind_jump_m > 0:
+            raise ValueError(f"behind_m must be >= 0 and behind_jump_m > 0, got {self.behind_m} and "
+                             f"{self.behind_jump_m}")
         if self.floor_hypotheses < 1 or self.floor_score_points < 3:
             raise ValueError(f"floor_hypotheses must be >= 1 and floor_score_points >= 3, got "
                              f"{self.floor_hypotheses} and {self.floor_score_points}")
@@ -122,6 +142,106 @@ def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, 
             new[np.unique(lab[rest[near]])] = True
             kept |= new
     return m & kept[labels]
+
+
+def depth_surfaces(mask: np.ndarray, depth_m: np.ndarray, jump_m: float) -> tuple[int, np.ndarray]:
+    """The mask's pixels grouped into surfaces: 8-neighbours join when their depths differ
+    by at most ``jump_m``.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    depth_m : (H, W) float, metres (read where ``mask``)
+    jump_m : metres
+
+    Returns
+    -------
+    n : the number of surfaces
+    labels : (H, W) int64, each mask pixel's surface in 0 .. n-1, -1 outside the mask
+    """
+    m = np.asarray(mask, bool)
+    z = np.asarray(depth_m, np.float64)
+    H, W = m.shape
+    px = np.flatnonzero(m.reshape(-1))
+    pos = np.full(H * W, -1, np.int64)
+    pos[px] = np.arange(len(px))
+    pos = pos.reshape(H, W)
+    a, b = [], []
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):  # each neighbour pair once
+        src = (slice(0, H - dy), slice(max(0, -dx), W - max(0, dx)))
+        dst = (slice(dy, H), slice(max(0, dx), W + min(0, dx)))
+        ok = m[src] & m[dst] & (np.abs(z[src] - z[dst]) <= jump_m)
+        a.append(pos[src][ok])
+        b.append(pos[dst][ok])
+    a, b = np.concatenate(a), np.concatenate(b)
+    graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(len(px), len(px)))
+    n, lab = connected_components(graph, directed=False)
+    labels = np.full(H * W, -1, np.int64)
+    labels[px] = lab
+    return int(n), labels.reshape(H, W)
+
+
+def drop_behind(mask: np.ndarray, points: np.ndarray, behind_m: float, jump_m: float,
+                share: float = 0.2) -> np.ndarray:
+    """``mask`` less the surfaces behind the subject that lie apart from it in 3D (module
+    docstring). Of :func:`depth_surfaces`, the largest and every one in front of it (a lower
+    mean depth) are the core. A large surface behind it (at least ``share`` of the largest's
+    pixels) goes unless a point of it lies within ``behind_m`` of the core's; a small one
+    goes with a gone surface when most of its pixels lie nearer to that than to the kept
+    ones. A limb is small: an arm reaching away from the camera lies more than ``behind_m``
+    behind the torso, seen beside it (pdance), and stays; a person behind the subject does
+    not come within reach of the body through the subject's far arm.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    points : (H, W, 3) float, metres, camera frame: each pixel's point
+    behind_m : metres; 0 keeps the whole mask
+    jump_m : metres, the depth step that parts two surfaces
+
+    Returns
+    -------
+    (H, W) bool, a subset of ``mask``
+    """
+    m = np.asarray(mask, bool)
+    pts = np.asarray(points, np.float64)
+    if behind_m <= 0 or not m.any():
+        return m.copy()
+    z = pts[..., 2]
+    if float(z[m].max() - z[m].min()) <= behind_m:  # nothing can lie farther than that apart
+        return m.copy()
+    n, labels = depth_surfaces(m, z, jump_m)
+    if n < 2:
+        return m.copy()
+    lab = labels[m]
+    count = np.bincount(lab, minlength=n)
+    mean_z = np.bincount(lab, weights=z[m], minlength=n) / count
+    big = int(np.argmax(count))
+    core = mean_z <= mean_z[big]
+    large = ~core & (count >= share * count[big])
+    if not large.any():
+        return m.copy()
+    flat, px = pts.reshape(-1, 3), np.flatnonzero(m.reshape(-1))
+    lab_px = labels.reshape(-1)[px]
+    core_tree = cKDTree(flat[px[core[lab_px]]])
+    # a large surface behind: within reach of the core, or gone
+    cand = px[large[lab_px]]
+    reach = core_tree.query(flat[cand], distance_upper_bound=behind_m)[0] <= behind_m
+    gone = large.copy()
+    gone[np.unique(labels.reshape(-1)[cand[reach]])] = False
+    if not gone.any():
+        return m.copy()
+    # a small one behind (a piece of the same surface, cut off by noise) goes with the
+    # nearer of a gone surface and the kept ones
+    small = ~core & ~large
+    if small.any():
+        pix = px[small[lab_px]]
+        sl = labels.reshape(-1)[pix]
+        to_kept = cKDTree(flat[px[~gone[lab_px] & ~small[lab_px]]]).query(flat[pix])[0]
+        to_gone = cKDTree(flat[px[gone[lab_px]]]).query(flat[pix])[0]
+        near_gone = np.bincount(sl, weights=(to_gone < to_kept).astype(np.float64), minlength=n)
+        gone |= small & (near_gone > 0.5 * np.bincount(sl, minlength=n))
+    return m & ~gone[labels]
 
 
 def floor_plane(vertices: np.ndarray, normals: np.ndarray, params: LeftoverParams = LeftoverParams(),
@@ -187,7 +307,8 @@ def floor_plane(vertices: np.ndarray, normals: np.ndarray, params: LeftoverParam
 def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, normals: np.ndarray,
                  params: LeftoverParams = LeftoverParams()) -> np.ndarray:
     """Which pixels of a segmented frame are the subject (module docstring): the main
-    piece, less the floor and what lies below it, less what that leaves apart.
+    piece, less the surfaces behind it and apart from it, less the floor and what lies
+    below it, less what that leaves apart.
 
     Parameters
     ----------
@@ -202,6 +323,7 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
     (H, W) bool, a subset of ``valid``
     """
     keep = main_piece(valid, params.gap_px, points, params.link_m)
+    keep = drop_behind(keep, points, params.behind_m, params.behind_jump_m)
     px = np.asarray(pixel, np.int64)
     if params.floor_tol_m > 0 and keep.any():
         pts = np.asarray(points, np.float64)

@@ -10,8 +10,9 @@ corner gives the one triangle of the other diagonal instead. Faces are wound so 
 their normals face the camera, and vertex normals are oriented toward the camera.
 
 Then the frame's segmentation leftovers are dropped (``stages.track.leftovers``): pieces
-apart from the subject in the image, and the floor around the feet (found from the mesh's
-normals); the mesh keeps the faces of the pixels left.
+apart from the subject in the image, a large surface behind it and apart from it in 3D
+(another person), and the floor around the feet (found from the mesh's normals); the mesh
+keeps the faces of the pixels left.
 
 A second, subsampled mesh of about ``sub_target_vertices`` vertices (quadric
 decimation by fast-simplification, which keeps the full mesh's connectivity: it never
@@ -33,14 +34,16 @@ from stages.track.meshops import face_normals, vertex_normals
 @dataclass(frozen=True)
 class TriangulateParams:
     """max_edge_m: longest 3D edge kept (metres); sub_target_vertices: size of mesh_sub;
-    leftover_gap_px, leftover_link_m, floor_tol_m, floor_max_tilt_deg: the
-    segmentation-leftover removal (``LeftoverParams``' gap_px, link_m, floor_tol_m,
-    floor_max_tilt_deg; leftover_gap_px 0 and floor_tol_m 0 turn it off)."""
+    leftover_gap_px, leftover_link_m, leftover_behind_m, floor_tol_m, floor_max_tilt_deg:
+    the segmentation-leftover removal (``LeftoverParams``' gap_px, link_m, behind_m,
+    floor_tol_m, floor_max_tilt_deg; leftover_gap_px 0, leftover_behind_m 0 and floor_tol_m
+    0 turn it off)."""
 
     max_edge_m: float = 0.05
     sub_target_vertices: int = 2000
     leftover_gap_px: int = 4
     leftover_link_m: float = 0.3
+    leftover_behind_m: float = 0.45
     floor_tol_m: float = 0.02
     floor_max_tilt_deg: float = 20.0
 
@@ -53,8 +56,8 @@ class TriangulateParams:
 
     @property
     def leftovers(self) -> LeftoverParams:
-        return LeftoverParams(gap_px=self.leftover_gap_px, link_m=self.leftover_link_m, floor_tol_m=self.floor_tol_m,
-                              floor_max_tilt_deg=self.floor_max_tilt_deg)
+        return LeftoverParams(gap_px=self.leftover_gap_px, link_m=self.leftover_link_m, behind_m=self.leftover_behind_m,
+                              floor_tol_m=self.floor_tol_m, floor_max_tilt_deg=self.floor_max_tilt_deg)
 
 
 def backproject(depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
