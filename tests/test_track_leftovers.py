@@ -129,6 +129,10 @@ def test_depth_surfaces_part_at_depth_steps():
     diag = np.zeros((4, 4), bool)
     diag[[0, 1, 2, 3], [0, 1, 2, 3]] = True  # 8-neighbours join
     assert depth_surfaces(diag, np.ones((4, 4)), 0.1)[0] == 1
+    n, lab = depth_surfaces(np.pad(mask, 3), np.pad(z, 3), 0.1)  # away from the image's edges
+    assert n == 2 and np.array_equal(lab[3:-3, 3:-3] >= 0, mask) and (lab[:3] == -1).all()
+    n, lab = depth_surfaces(np.zeros((3, 3), bool), np.ones((3, 3)), 0.1)
+    assert n == 0 and (lab == -1).all()
 
 
 def test_a_surface_behind_the_subject_is_dropped_and_its_own_parts_are_kept():

@@ -159,8 +159,14 @@ def depth_surfaces(mask: np.ndarray, depth_m: np.ndarray, jump_m: float) -> tupl
     n : the number of surfaces
     labels : (H, W) int64, each mask pixel's surface in 0 .. n-1, -1 outside the mask
     """
-    m = np.asarray(mask, bool)
-    z = np.asarray(depth_m, np.float64)
+    full = np.asarray(mask, bool)
+    labels = np.full(full.shape, -1, np.int64)
+    rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
+    if not len(rows):
+        return 0, labels
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # the mask's bounding box
+    m = full[box]
+    z = np.asarray(depth_m, np.float64)[box]
     H, W = m.shape
     px = np.flatnonzero(m.reshape(-1))
     pos = np.full(H * W, -1, np.int64)
@@ -176,9 +182,10 @@ def depth_surfaces(mask: np.ndarray, depth_m: np.ndarray, jump_m: float) -> tupl
     a, b = np.concatenate(a), np.concatenate(b)
     graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(len(px), len(px)))
     n, lab = connected_components(graph, directed=False)
-    labels = np.full(H * W, -1, np.int64)
-    labels[px] = lab
-    return int(n), labels.reshape(H, W)
+    inner = np.full(H * W, -1, np.int64)
+    inner[px] = lab
+    labels[box] = inner.reshape(H, W)
+    return int(n), labels
 
 
 def drop_behind(mask: np.ndarray, points: np.ndarray, behind_m: float, jump_m: float,
