@@ -63,16 +63,17 @@ def installed_registries() -> dict[str, str]:
 PIPELINE_ENTRY_POINTS = "runner.pipelines"
 
 
-def installed_pipelines() -> dict[str, str]:
-    """Installed packages' pipelines: entry point name -> ``package:resource`` (a pipeline.yaml
-    shipped as package data), from the entry point group ``runner.pipelines``."""
-    return {ep.name: ep.value for ep in importlib.metadata.entry_points(group=PIPELINE_ENTRY_POINTS)}
+def installed_pipelines() -> list[tuple[str, str]]:
+    """Installed packages' pipelines: (entry point name, ``package:resource``) pairs (a
+    pipeline.yaml shipped as package data) of the entry point group ``runner.pipelines``,
+    sorted; two packages may give the same name."""
+    return sorted({(ep.name, ep.value) for ep in importlib.metadata.entry_points(group=PIPELINE_ENTRY_POINTS)})
 
 
 def pipeline_source(root: Path, option: str | None) -> str:
     """The ``package:resource`` that ``init`` copies: ``--from``, else ``[tool.runner] pipeline``
     of the project's pyproject.toml, else the one installed package's pipeline entry point."""
-    if option:
+    if option is not None:
         spec = option
     else:
         py = root / "pyproject.toml"
@@ -80,12 +81,12 @@ def pipeline_source(root: Path, option: str | None) -> str:
             spec = tomllib.loads(py.read_text())["tool"]["runner"]["pipeline"]
         except (OSError, KeyError, tomllib.TOMLDecodeError):
             installed = installed_pipelines()
-            if len(installed) != 1:
-                which = (f"installed packages ship several ({', '.join(sorted(installed))}): pick one with --from "
-                         f"{' or '.join(sorted(installed.values()))}" if installed
+            if len({value for _, value in installed}) != 1:
+                which = (f"installed packages ship several ({', '.join(name for name, _ in installed)}): pick one with "
+                         f"--from {' or '.join(value for _, value in installed)}" if installed
                          else "no installed package ships one (entry point group runner.pipelines)")
                 raise UsageError(f"no pipeline to copy: {which}") from None
-            spec = next(iter(installed.values()))
+            spec = installed[0][1]
     if not isinstance(spec, str) or spec.count(":") != 1 or not all(spec.split(":")):
         raise UsageError(f"a pipeline source must be 'package:resource', got {spec!r}")
     return spec
@@ -98,7 +99,7 @@ def read_packaged(spec: str) -> bytes:
     package, resource = spec.split(":")
     try:
         return importlib.resources.files(package).joinpath(resource).read_bytes()
-    except (ModuleNotFoundError, FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
+    except (ImportError, OSError, TypeError, ValueError) as exc:  # no such package or file, not a package
         raise UsageError(f"cannot read pipeline {spec!r}: {type(exc).__name__}: {exc}") from None
 
 
@@ -106,11 +107,13 @@ def cmd_init(args: argparse.Namespace) -> int:
     dest = Path(args.dest)
     spec = pipeline_source(Path.cwd().resolve(), args.source)
     data = read_packaged(spec)
+    if dest.is_symlink():  # replacing the link or the file behind it would both surprise someone
+        raise UsageError(f"{args.dest}: is a symbolic link; give the path of a plain file")
     if dest.is_dir():
         raise UsageError(f"{args.dest}: is a folder; give the file to write (e.g. {dest / 'pipeline.yaml'})")
     if dest.exists() and not args.force:
         raise UsageError(f"{args.dest} exists; --force replaces it")
-    _writable_folder(dest.resolve().parent, "init", args.dest)
+    _writable_folder(dest.parent, "init", args.dest)
     atomic_write_bytes(dest, data)
     print(f"wrote {args.dest} ({len(data)} bytes, from {spec}); next: python -m runner run {args.dest} "
           f"--input SEQ_DIR --out OUT_DIR")

@@ -182,12 +182,24 @@ def test_init_writes_an_installed_packages_pipeline(tmp_path, capsys, monkeypatc
     assert main(["init", "sub"]) == 2 and "is a folder" in capsys.readouterr().err
     assert main(["init", "x.yaml", "--from", "onepkg:missing.yaml"]) == 2
     assert "cannot read pipeline 'onepkg:missing.yaml'" in capsys.readouterr().err and not (here / "x.yaml").exists()
-    assert main(["init", "x.yaml", "--from", "no-colon"]) == 2
-    assert "must be 'package:resource'" in capsys.readouterr().err
-    _installed(site, "two_dist", ["twopkg"], "[runner.pipelines]\nsecond = twopkg:p.yaml\n")
+    for bad in ("no-colon", "", "a:b:c"):
+        assert main(["init", "x.yaml", "--from", bad]) == 2
+        assert "must be 'package:resource'" in capsys.readouterr().err
+    for odd in (".rel:flow.yaml", "json.decoder:x.yaml"):  # a relative name; a module, not a package
+        assert main(["init", "x.yaml", "--from", odd]) == 2 and "cannot read pipeline" in capsys.readouterr().err
+    (here / "real.yaml").write_text("the user's own\n")
+    (here / "link.yaml").symlink_to(here / "real.yaml")
+    (here / "dangling.yaml").symlink_to(here / "gone.yaml")
+    for link in ("link.yaml", "dangling.yaml"):  # never written through, never replaced
+        assert main(["init", link, "--force"]) == 2 and "symbolic link" in capsys.readouterr().err
+    assert (here / "real.yaml").read_text() == "the user's own\n" and (here / "link.yaml").is_symlink()
+    assert not (here / "gone.yaml").exists()
+    # two packages under one entry point name are two sources, not one
+    _installed(site, "two_dist", ["twopkg"], "[runner.pipelines]\nfirst = twopkg:p.yaml\n")
     assert main(["init", "y.yaml"]) == 2
     err = capsys.readouterr().err
-    assert "several (first, second)" in err and "--from onepkg:flow.yaml or twopkg:p.yaml" in err
+    assert "several (first, first)" in err and "--from onepkg:flow.yaml or twopkg:p.yaml" in err and not (
+        here / "y.yaml").exists()
     _entry_points_of(monkeypatch, tmp_path / "no_site")
     assert main(["init", "y.yaml"]) == 2 and "no installed package ships one" in capsys.readouterr().err
 

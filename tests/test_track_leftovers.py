@@ -116,6 +116,26 @@ def test_main_piece_joins_pieces_near_in_3d():
     assert np.array_equal(main_piece(valid, 4, points, link_m=1.5), valid)
 
 
+def test_a_large_surface_apart_sideways_at_the_same_depth_is_judged_too():
+    """The depth range alone does not bound how far apart two surfaces lie: a large board
+    1 m to the side of the subject and 0.3 m deeper (as ``main_piece`` joins it through a
+    chain of specks, each within ``link_m`` of the next) goes; moved within reach of the
+    subject, it stays."""
+    H_, W_ = 40, 120
+    points = np.zeros((H_, W_, 3))
+    u, v = np.meshgrid(np.arange(W_) * 0.02, np.arange(H_) * 0.02)
+    points[..., 0], points[..., 1], points[..., 2] = u, v, 2.0
+    mask = np.zeros((H_, W_), bool)
+    mask[:, :30] = True  # the subject, 0.6 m wide, the largest surface
+    board = (slice(0, 30), slice(80, 110))
+    mask[board] = True
+    points[board + (2,)] = 2.3
+    assert np.array_equal(drop_behind(mask, points, 0.45, 0.1), mask & ~np.isin(np.arange(W_), range(80, 110))[None])
+    near = points.copy()
+    near[board + (0,)] -= 1.2  # now overlapping the subject sideways, 0.3 m behind it
+    assert np.array_equal(drop_behind(mask, near, 0.45, 0.1), mask)
+
+
 def test_depth_surfaces_part_at_depth_steps():
     z = np.full((6, 8), 2.0)
     z[:, 4:] = 2.2  # a 20 cm step between columns 3 and 4
@@ -156,6 +176,11 @@ def test_a_surface_behind_the_subject_is_dropped_and_its_own_parts_are_kept():
     assert np.array_equal(kept, valid & (owner != other)) and np.array_equal(points, before)
     assert (owner[kept] == list(parts).index("far_arm")).sum() > 100 and (owner[kept] == list(parts).index("hand")).any()
     assert np.array_equal(drop_behind(joined, points, 0.0, 0.1), joined)
+    holed = points.copy()
+    hole = np.zeros(owner.shape, bool)
+    hole[::7, ::7] = owner[::7, ::7] == 0
+    holed[hole] = np.nan  # a pixel with no point is no surface: it goes, and nothing fails
+    assert np.array_equal(drop_behind(joined, holed, 0.45, 0.1), kept & ~hole) and hole.sum() > 50
     assert np.array_equal(drop_behind(joined, points, 1.0, 0.1), joined)  # 0.5-0.6 m apart: kept at 1 m
     # the stage drops it, and a frame without it passes unchanged
     out = run(TriangulateParams(), depth={"depth_mm": depth}, meta={"camera": CAM})["depth"]

@@ -65,8 +65,9 @@ class LeftoverParams:
     floor_normal_deg: a floor point's own normal lies within this of the plane's;
     floor_min_points: fewest points on a floor plane; floor_max_below: most points below
     the floor, as a fraction of those on it; floor_hypotheses: RANSAC draws, each scored
-    on at most floor_score_points of the candidates; behind_m: a surface behind the
-    subject farther than this from it in 3D (metres) is dropped (0 = keep all);
+    on at most floor_score_points of the candidates; behind_m: a large surface behind
+    the subject farther than this from it in 3D (metres) is dropped, with the small pieces
+    nearest to it (:func:`drop_behind`; 0 = keep all);
     behind_jump_m: a depth step between neighbouring pixels over this (metres) parts two
     surfaces."""
 
@@ -166,7 +167,7 @@ def depth_surfaces(mask: np.ndarray, depth_m: np.ndarray, jump_m: float) -> tupl
         return 0, labels
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # the mask's bounding box
     m = full[box]
-    z = np.asarray(depth_m, np.float64)[box]
+    z = np.asarray(depth_m)[box].astype(np.float64)
     H, W = m.shape
     px = np.flatnonzero(m.reshape(-1))
     pos = np.full(H * W, -1, np.int64)
@@ -202,53 +203,58 @@ def drop_behind(mask: np.ndarray, points: np.ndarray, behind_m: float, jump_m: f
     Parameters
     ----------
     mask : (H, W) bool
-    points : (H, W, 3) float, metres, camera frame: each pixel's point
+    points : (H, W, 3) float, metres, camera frame: each pixel's point (a pixel whose point
+        is not finite is dropped)
     behind_m : metres; 0 keeps the whole mask
     jump_m : metres, the depth step that parts two surfaces
+    share : the least size of a large surface, as a fraction of the largest's pixels
 
     Returns
     -------
     (H, W) bool, a subset of ``mask``
     """
-    m = np.asarray(mask, bool)
-    pts = np.asarray(points, np.float64)
+    m = np.array(mask, bool)  # a copy: the result
     if behind_m <= 0 or not m.any():
-        return m.copy()
-    z = pts[..., 2]
-    if float(z[m].max() - z[m].min()) <= behind_m:  # nothing can lie farther than that apart
-        return m.copy()
-    n, labels = depth_surfaces(m, z, jump_m)
+        return m
+    px = np.flatnonzero(m.reshape(-1))  # the work is on the mask's pixels, not the image's
+    p = np.asarray(points).reshape(-1, 3)[px].astype(np.float64)
+    finite = np.isfinite(p).all(axis=1)
+    if not finite.all():  # a pixel with no point is no surface
+        m.reshape(-1)[px[~finite]] = False
+        px, p = px[finite], p[finite]
+        if not len(px):
+            return m
+    if float(np.linalg.norm(np.ptp(p, axis=0))) <= behind_m:  # nothing can lie farther than that apart
+        return m
+    n, labels = depth_surfaces(m, np.asarray(points)[..., 2], jump_m)
     if n < 2:
-        return m.copy()
-    lab = labels[m]
+        return m
+    lab = labels.reshape(-1)[px]
     count = np.bincount(lab, minlength=n)
-    mean_z = np.bincount(lab, weights=z[m], minlength=n) / count
+    mean_z = np.bincount(lab, weights=p[:, 2], minlength=n) / count
     big = int(np.argmax(count))
     core = mean_z <= mean_z[big]
     large = ~core & (count >= share * count[big])
     if not large.any():
-        return m.copy()
-    flat, px = pts.reshape(-1, 3), np.flatnonzero(m.reshape(-1))
-    lab_px = labels.reshape(-1)[px]
-    core_tree = cKDTree(flat[px[core[lab_px]]])
+        return m
     # a large surface behind: within reach of the core, or gone
-    cand = px[large[lab_px]]
-    reach = core_tree.query(flat[cand], distance_upper_bound=behind_m)[0] <= behind_m
+    cand = large[lab]
+    reach = cKDTree(p[core[lab]]).query(p[cand], distance_upper_bound=behind_m)[0] <= behind_m
     gone = large.copy()
-    gone[np.unique(labels.reshape(-1)[cand[reach]])] = False
+    gone[np.unique(lab[cand][reach])] = False
     if not gone.any():
-        return m.copy()
+        return m
     # a small one behind (a piece of the same surface, cut off by noise) goes with the
     # nearer of a gone surface and the kept ones
     small = ~core & ~large
     if small.any():
-        pix = px[small[lab_px]]
-        sl = labels.reshape(-1)[pix]
-        to_kept = cKDTree(flat[px[~gone[lab_px] & ~small[lab_px]]]).query(flat[pix])[0]
-        to_gone = cKDTree(flat[px[gone[lab_px]]]).query(flat[pix])[0]
-        near_gone = np.bincount(sl, weights=(to_gone < to_kept).astype(np.float64), minlength=n)
-        gone |= small & (near_gone > 0.5 * np.bincount(sl, minlength=n))
-    return m & ~gone[labels]
+        pick = small[lab]
+        to_kept = cKDTree(p[~gone[lab] & ~pick]).query(p[pick])[0]
+        to_gone = cKDTree(p[gone[lab]]).query(p[pick])[0]
+        near_gone = np.bincount(lab[pick], weights=(to_gone < to_kept).astype(np.float64), minlength=n)
+        gone |= small & (near_gone > 0.5 * np.bincount(lab[pick], minlength=n))
+    m.reshape(-1)[px[gone[lab]]] = False
+    return m
 
 
 def floor_plane(vertices: np.ndarray, normals: np.ndarray, params: LeftoverParams = LeftoverParams(),
