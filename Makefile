@@ -28,8 +28,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VPY) -m pytest
 
+# every benchmark script (bench/runner_stages.py is the runner benchmarks' stages, not one)
 bench: $(STAMP)
-	for b in bench/*.py; do echo "== $$b"; $(VPY) $$b || exit 1; done
+	for b in bench/*.py; do [ $$b = bench/runner_stages.py ] && continue; echo "== $$b"; $(VPY) $$b || exit 1; done
 
 lock:
 	$(VPY) -m pip freeze --exclude anny > requirements.lock
