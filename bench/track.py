@@ -67,7 +67,9 @@ ground truth, over all frames and at the three worst frames (a lost hand, a twis
 ``--floor-bleed PX`` bleeds each frame's segmentation onto the floor around the feet (PX
 pixels wide, ``stages/seq/noise.py floor_bleed``), and ``--triangulate-set
 leftover_gap_px=0 floor_tol_m=0`` turns the triangulate stage's leftover removal off: the
-two together say what the removal is worth.
+two together say what the removal is worth. ``--bystander M`` keeps a second person standing
+M metres behind the subject in every frame (``SynthParams.bystander_m``), as a segmentation
+by depth alone would; ``--triangulate-set leftover_behind_m=0`` leaves them in.
 """
 
 from __future__ import annotations
@@ -216,13 +218,14 @@ def frozen(arrays: dict) -> dict:
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
                seed: int = 0, floor_bleed_px: int = 0, gt_edge_m: float | None = None,
-               distance_m: float | None = None) -> dict | None:
+               distance_m: float | None = None, bystander_m: float = 0.0) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
     (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's); ``floor_bleed_px``
     bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``);
     ``gt_edge_m``: body-model subjects' ground truth remeshed at this edge (``SynthParams.gt_edge_m``;
     None: its default; 0: the body model's own vertices); ``distance_m``: the subject's distance from
-    the camera (``SynthParams.distance_m``; None: the sequence's own)."""
+    the camera (``SynthParams.distance_m``; None: the sequence's own); ``bystander_m``: a second
+    person that far behind the subject, kept by the segmentation (``SynthParams.bystander_m``)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
@@ -244,7 +247,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
-    p = replace(p, floor_bleed_px=floor_bleed_px, **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}),
+    p = replace(p, floor_bleed_px=floor_bleed_px, bystander_m=bystander_m,
+                **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}),
                 **({} if distance_m is None else {"distance_m": distance_m}))
     return synth_run(p, model=model, sequence=name)
 
@@ -702,6 +706,9 @@ def main() -> None:
                     help="override TriangulateParams fields, e.g. leftover_gap_px=0 floor_tol_m=0 (no leftover removal)")
     ap.add_argument("--floor-bleed", type=int, default=0, metavar="PX",
                     help="bleed the segmentation onto the floor around the feet, PX pixels wide (noise.floor_bleed)")
+    ap.add_argument("--bystander", type=float, default=0.0, metavar="M",
+                    help="a second person standing M metres behind the subject, kept by the segmentation "
+                         "(SynthParams.bystander_m); with --triangulate-set leftover_behind_m=0 it stays in")
     ap.add_argument("--gt-edge", type=float, default=None, metavar="M",
                     help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
                          "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
@@ -736,13 +743,13 @@ def main() -> None:
     tri_params = replace(TriangulateParams(), **parse_overrides(args.triangulate_set))
     if args.distance is not None:
         print(f"every subject {args.distance} m from the camera")
-    if args.triangulate_set or args.floor_bleed:
-        print(f"{tri_params}; floor bleed {args.floor_bleed} px")
+    if args.triangulate_set or args.floor_bleed or args.bystander:
+        print(f"{tri_params}; floor bleed {args.floor_bleed} px; bystander {args.bystander} m behind")
     summary = []
     for name in args.sequences:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed,
-                             gt_edge_m=args.gt_edge, distance_m=args.distance)
+                             gt_edge_m=args.gt_edge, distance_m=args.distance, bystander_m=args.bystander)
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]

@@ -214,3 +214,24 @@ def test_floor_bleed_param_reaches_the_frames(toy):
         assert np.array_equal(b[c > 0], c[c > 0]) and ((b > 0) & (c == 0)).sum() > 10
     with pytest.raises(ValueError, match="floor_bleed_px"):
         SynthParams(floor_bleed_px=-1)
+
+
+def test_a_bystander_stands_behind_the_subject_outside_the_ground_truth(toy):
+    """``bystander_m``: a second person (the subject's first frame, still) that far behind and
+    ``bystander_side_m`` to the side, seen only where the subject is not; the subject's own
+    pixels and the ground truth are those of the sequence without it."""
+    base = SynthParams(motion="demo", n_frames=3, seed=2, **SMALL)
+    clean = run(base, model=toy, sequence="s")
+    with_other = run(SynthParams(motion="demo", n_frames=3, seed=2, bystander_m=0.8, bystander_side_m=0.3, **SMALL),
+                     model=toy, sequence="s")
+    for t, (c, b) in enumerate(zip(clean["depth"], with_other["depth"])):
+        c, b = c["depth_mm"], b["depth_mm"]
+        extra = (b > 0) & (c == 0)
+        assert np.array_equal(b[c > 0], c[c > 0]) and extra.sum() > 50
+        # the extra pixels are 0.8 m farther than the subject's first frame, and to its right
+        z0 = np.asarray(clean["gt"][0].vertices)[:, 2]
+        assert np.median(b[extra]) * 1e-3 > np.median(z0) + 0.6
+        assert np.median(np.nonzero(extra)[1]) > np.median(np.nonzero(c > 0)[1])
+        assert np.array_equal(np.asarray(with_other["gt"][t].vertices), np.asarray(clean["gt"][t].vertices))
+    with pytest.raises(ValueError, match="bystander_m"):
+        SynthParams(bystander_m=-0.1)

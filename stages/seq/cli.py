@@ -71,6 +71,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-noise", action="store_true", help="render without Kinect v2 noise")
     ap.add_argument("--floor-bleed", type=int, default=d.floor_bleed_px, metavar="PX",
                     help="bleed the segmentation onto the floor around the feet, PX pixels wide")
+    ap.add_argument("--bystander", type=float, default=d.bystander_m, metavar="M",
+                    help="a second person standing M metres behind the subject (and --bystander-side to its "
+                         "right), kept in the frames as a depth cut would keep them; 0: none")
+    ap.add_argument("--bystander-side", type=float, default=d.bystander_side_m, metavar="M")
     ap.add_argument("--gt-edge", type=float, default=d.gt_edge_m, metavar="M",
                     help="body model: gt/ is the clothed surface remeshed at this edge length, metres "
                          "(0: the body model's own vertices)")
@@ -102,6 +106,7 @@ def main(argv: list[str] | None = None) -> None:
         motion=args.motion, n_frames=args.frames, fps=args.fps, seed=args.seed, subject=args.subject,
         kind=args.kind, garment=args.garment, cloth_seed=args.cloth_seed, distance_m=args.distance,
         yaw_deg=args.yaw, noise=not args.no_noise, floor_bleed_px=args.floor_bleed, gt_edge_m=args.gt_edge,
+        bystander_m=args.bystander, bystander_side_m=args.bystander_side,
         betas=tuple(args.betas or ()), meshseq=args.meshseq,
         meshseq_start=args.meshseq_start, meshseq_step=args.meshseq_step, bvh=args.bvh,
         bvh_start=args.bvh_start, bvh_step=args.bvh_step, bvh_skip_reference=not args.bvh_keep_reference)

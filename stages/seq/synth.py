@@ -56,6 +56,12 @@ class SynthParams:
     floor_bleed_px : the segmentation's bleed onto the floor around the feet, pixels wide
         (``noise.floor_bleed``; 0 = a clean segmentation); the floor is the lowest point
         of the ground truth over the sequence
+    bystander_m, bystander_side_m : a second person standing this far behind the subject
+        (metres; 0 = none) and this far to its right (camera x), as a segmentation by depth
+        alone (a background cut at a fixed distance) keeps them: the subject's frame-0
+        surface, still, rendered with its own noise draw and merged where the subject does
+        not cover it, so the subject's own pixels are those of the frame without it. Not in
+        ``gt``
     gt_edge_m : body-model subjects: ``gt`` is the clothed surface remeshed once, uniformly,
         at this edge length (``stages.seq.remesh``: its own vertices, fixed points of the
         surface, as a scan's or a registered mesh sequence's; 1.8 cm is pdance's spacing);
@@ -76,6 +82,8 @@ class SynthParams:
     noise: bool = True
     markers_noise_m: float = 0.02
     floor_bleed_px: int = 0
+    bystander_m: float = 0.0
+    bystander_side_m: float = 0.45
     gt_edge_m: float = 0.018
     betas: tuple[float, ...] = ()
     meshseq: Path | None = None
@@ -105,6 +113,9 @@ class SynthParams:
             raise ValueError(f"distance_m must exceed the sensor's 0.5 m minimum, got {self.distance_m}")
         if self.floor_bleed_px < 0:
             raise ValueError(f"floor_bleed_px must be >= 0, got {self.floor_bleed_px}")
+        if not (self.bystander_m >= 0 and np.isfinite(self.bystander_side_m)):
+            raise ValueError(f"bystander_m must be >= 0 and bystander_side_m finite, got {self.bystander_m} and "
+                             f"{self.bystander_side_m}")
         if not self.gt_edge_m >= 0:
             raise ValueError(f"gt_edge_m must be >= 0 (0: the body model's own vertices), got {self.gt_edge_m}")
         if len(self.betas) not in (0, 10):
@@ -147,6 +158,8 @@ def render_frames(surfaces: np.ndarray, faces: np.ndarray, params: SynthParams) 
     """(T, N, 3) camera-frame surfaces -> T frames of (H, W) uint16 mm (frame t noise seeded by (seed, t))."""
     cam, out = params.camera, []
     floor_y = float(np.max(np.asarray(surfaces)[..., 1]))
+    other = (np.asarray(surfaces[0], np.float64) + [params.bystander_side_m, 0.0, params.bystander_m]
+             if params.bystander_m > 0 else None)  # the bystander: the subject's frame 0, still
     for t, v in enumerate(surfaces):
         if params.noise:
             d = kinect_depth(v, faces, cam, np.random.default_rng([params.seed, t]), KinectNoise())
@@ -154,6 +167,10 @@ def render_frames(surfaces: np.ndarray, faces: np.ndarray, params: SynthParams) 
             d = render_depth(v, faces, cam).depth_m
         if params.floor_bleed_px:
             d = floor_bleed(d, cam, floor_y, params.floor_bleed_px, np.random.default_rng([params.seed, t, 7]))
+        if other is not None:  # behind the subject: seen only where the subject is not
+            b = (kinect_depth(other, faces, cam, np.random.default_rng([params.seed, t, 11]), KinectNoise())
+                 if params.noise else render_depth(other, faces, cam).depth_m)
+            d = np.where(d > 0, d, b)
         out.append(depth_to_mm(d))
     return out
 
