@@ -99,6 +99,25 @@ def test_main_piece_keeps_the_largest_and_joins_within_twice_the_gap():
     assert not main_piece(np.zeros(shape, bool), 3).any()
 
 
+def test_main_piece_takes_the_nearer_of_two_large_pieces():
+    """A person 1 m behind the subject and apart from it in the image can show more pixels;
+    with the points, the subject is the nearer of the large pieces (a fifth of the largest's
+    pixels or more); without them, the largest. A small speck in front is no subject."""
+    H_, W_ = 40, 120
+    mask = np.zeros((H_, W_), bool)
+    points = np.zeros((H_, W_, 3))
+    points[..., 2] = 3.4
+    mask[5:35, 5:30] = True  # the subject: 750 px at 2.4 m
+    points[5:35, 5:30, 2] = 2.4
+    mask[0:40, 70:100] = True  # behind: 1200 px at 3.4 m
+    mask[0:3, 50:53] = True  # a 9 px speck at 1.0 m
+    points[0:3, 50:53, 2] = 1.0
+    kept = main_piece(mask, 2, points, 0.3)
+    assert kept[5:35, 5:30].all() and kept.sum() == 750
+    assert main_piece(mask, 2).sum() == 1200  # no points: the largest
+    assert main_piece(mask, 2, points, 0.3, share=0.7).sum() == 1200  # 750 < 0.7 x 1200: not large
+
+
 def test_main_piece_joins_pieces_near_in_3d():
     """A subject the sensor cut in two (a 20 px band of no return at the waist, 13 cm at
     2.4 m) stays whole; a patch 1 m behind it, as far apart in the image, does not."""
@@ -114,6 +133,28 @@ def test_main_piece_joins_pieces_near_in_3d():
     alone = main_piece(valid, 4)  # by the image alone the legs (the smaller piece) go too
     assert alone.sum() < kept.sum() and not alone[60:90, 100:140].any()
     assert np.array_equal(main_piece(valid, 4, points, link_m=1.5), valid)
+
+
+def test_a_few_points_within_reach_do_not_keep_a_person_behind():
+    """The subject's raised hand within reach of a person behind (0.3 m from its edge) keeps
+    less than a fifth of that person within reach: the person goes; a person of whom most
+    lies within reach stays."""
+    H_, W_ = 60, 100
+    points = np.zeros((H_, W_, 3))
+    u, v = np.meshgrid(np.arange(W_) * 0.01, np.arange(H_) * 0.01)
+    points[..., 0], points[..., 1], points[..., 2] = u, v, 2.4
+    mask = np.zeros((H_, W_), bool)
+    mask[:, :50] = True  # the subject
+    person = (slice(0, 60), slice(50, 100))
+    mask[person] = True
+    points[person + (2,)] = 3.1  # 0.7 m behind, touching in the image
+    hand = (slice(0, 10), slice(40, 50))
+    points[hand + (2,)] = 2.75  # the hand, 0.35 m from the person: within reach of its edge
+    out = drop_behind(mask, points, 0.45, 0.1)
+    assert not out[person].any() and out[:, :50].all()
+    close = points.copy()
+    close[person + (2,)] = 2.8  # 0.4 m behind: all of it within reach
+    assert np.array_equal(drop_behind(mask, close, 0.45, 0.1), mask)
 
 
 def test_a_large_surface_apart_sideways_at_the_same_depth_is_judged_too():

@@ -14,13 +14,17 @@ tools) leaves two kinds of foreign pixels in a "segmented" frame:
 - **a surface behind the subject, joined to it in the image**: another person or a wall
   that a segmentation by depth alone kept (a background cut at a fixed distance), seen
   around the subject's edges. The frame falls apart into surfaces at depth steps of over
-  ``behind_jump_m`` between neighbouring pixels. A large surface behind the largest one
-  (its mean depth greater, and at least a fifth of its pixels) is kept only when it lies
-  within ``behind_m`` in 3D of the largest or of a surface in front of it; small pieces go
+  ``behind_jump_m`` between neighbouring pixels. The large ones have at least a fifth of
+  the largest's pixels, and the nearest of them is the subject's. A large surface behind it
+  is kept only when a fifth of it lies within ``behind_m`` in 3D of it or of a surface in
+  front of it (a raised hand alone can come that near a person behind); small pieces go
   with what they lie nearest. A subject's own parts behind the torso are small (a far arm,
   or an arm reaching away from the camera, which can lie half a metre behind the torso
   and still beside it in the image) or near (a leg seen past the other); surfaces in front
-  of the largest (a hand reaching to the camera) are always kept.
+  of the subject's (a hand reaching to the camera) are always kept.
+  The piece test's "largest piece" is likewise the nearest of the large pieces when the
+  points are given: a person behind, apart from the subject in the image, can show more
+  pixels than the subject.
 - **the floor around the feet** (the body index bleeds onto it where the feet touch it):
   a plane under the subject, seen from above, joined to the feet in the image and in 3D.
   It is found by RANSAC over the camera-facing points whose normals point up, with the
@@ -105,9 +109,16 @@ class LeftoverParams:
                              f"{self.floor_hypotheses} and {self.floor_score_points}")
 
 
-def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, link_m: float = 0.0) -> np.ndarray:
-    """The largest piece of a pixel mask, pieces within ``2 * gap_px`` pixels joined, and
+def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, link_m: float = 0.0,
+               share: float = 0.2) -> np.ndarray:
+    """The subject's piece of a pixel mask, pieces within ``2 * gap_px`` pixels joined, and
     the pieces within ``link_m`` of it in 3D (directly or through other joined pieces).
+
+    The subject's piece is the largest; with ``points``, the nearest (lowest median depth)
+    of the pieces with at least ``share`` of the largest's pixels. The subject stands in
+    front of what a segmentation by depth keeps behind it, and a person behind, apart from
+    it in the image, can show more pixels (a synthetic bystander 0.8 m behind pdance_front:
+    6296 against the dancer's 6237 at frame 48).
 
     Parameters
     ----------
@@ -115,6 +126,8 @@ def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, 
     gap_px : int >= 0; 0 keeps the whole mask
     points : (H, W, 3) float, metres, camera frame: each pixel's point (needed when link_m > 0)
     link_m : metres; 0 joins by the image alone
+    share : with ``points``, the least size of a piece that may be the subject's, as a
+        fraction of the largest's pixels
 
     Returns
     -------
@@ -127,7 +140,13 @@ def main_piece(mask: np.ndarray, gap_px: int, points: np.ndarray | None = None, 
     n, labels = cv2.connectedComponents(grown, connectivity=8)
     counts = np.bincount(labels[m], minlength=n)
     kept = np.zeros(n, bool)
-    kept[int(np.argmax(counts))] = True
+    seed = int(np.argmax(counts))
+    if points is not None:  # of the large pieces, the nearest: a person behind may show more pixels
+        large = np.flatnonzero(counts >= share * counts[seed])
+        if len(large) > 1:
+            z = np.asarray(points)[..., 2]
+            seed = int(large[np.argmin([np.median(z[m & (labels == k)]) for k in large])])
+    kept[seed] = True
     if link_m > 0 and points is not None and n > 2:
         flat = np.asarray(points, np.float64).reshape(-1, 3)
         lab = labels.reshape(-1)
@@ -192,13 +211,14 @@ def depth_surfaces(mask: np.ndarray, depth_m: np.ndarray, jump_m: float) -> tupl
 def drop_behind(mask: np.ndarray, points: np.ndarray, behind_m: float, jump_m: float,
                 share: float = 0.2) -> np.ndarray:
     """``mask`` less the surfaces behind the subject that lie apart from it in 3D (module
-    docstring). Of :func:`depth_surfaces`, the largest and every one in front of it (a lower
-    mean depth) are the core. A large surface behind it (at least ``share`` of the largest's
-    pixels) goes unless a point of it lies within ``behind_m`` of the core's; a small one
-    goes with a gone surface when most of its pixels lie nearer to that than to the kept
-    ones. A limb is small: an arm reaching away from the camera lies more than ``behind_m``
-    behind the torso, seen beside it (pdance), and stays; a person behind the subject does
-    not come within reach of the body through the subject's far arm.
+    docstring). Of :func:`depth_surfaces`, the large ones have at least ``share`` of the
+    largest's pixels; the nearest large one (the lowest mean depth) and every surface in
+    front of it are the core. A large surface behind the core goes unless ``share`` of its
+    pixels lie within ``behind_m`` of the core's (a few within reach say nothing: a raised
+    hand comes that near a person behind); a small one goes with a gone surface when most
+    of its pixels lie nearer to that than to the kept ones. A limb is small: an arm
+    reaching away from the camera lies more than ``behind_m`` behind the torso, seen beside
+    it (pdance), and stays.
 
     Parameters
     ----------
@@ -232,16 +252,16 @@ def drop_behind(mask: np.ndarray, points: np.ndarray, behind_m: float, jump_m: f
     lab = labels.reshape(-1)[px]
     count = np.bincount(lab, minlength=n)
     mean_z = np.bincount(lab, weights=p[:, 2], minlength=n) / count
-    big = int(np.argmax(count))
-    core = mean_z <= mean_z[big]
-    large = ~core & (count >= share * count[big])
+    large = count >= share * count.max()
+    front = int(np.flatnonzero(large)[np.argmin(mean_z[large])])  # the nearest large surface: the subject's
+    core = mean_z <= mean_z[front]
+    large &= ~core
     if not large.any():
         return m
-    # a large surface behind: within reach of the core, or gone
+    # a large surface behind: a fifth of it (``share``) within reach of the core, or gone
     cand = large[lab]
     reach = cKDTree(p[core[lab]]).query(p[cand], distance_upper_bound=behind_m)[0] <= behind_m
-    gone = large.copy()
-    gone[np.unique(lab[cand][reach])] = False
+    gone = large & (np.bincount(lab[cand][reach], minlength=n) < share * count)
     if not gone.any():
         return m
     # a small one behind (a piece of the same surface, cut off by noise) goes with the
