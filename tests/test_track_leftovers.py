@@ -334,3 +334,5 @@ def test_parameters_are_checked():
         TriangulateParams(leftover_behind_m=-0.1)
     with pytest.raises(ValueError, match="behind_jump_m"):
         LeftoverParams(behind_jump_m=0.0)
+    with pytest.raises(ValueError, match="large_share"):
+        LeftoverParams(large_share=0.0)

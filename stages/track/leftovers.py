@@ -73,7 +73,9 @@ class LeftoverParams:
     the subject farther than this from it in 3D (metres) is dropped, with the small pieces
     nearest to it (:func:`drop_behind`; 0 = keep all);
     behind_jump_m: a depth step between neighbouring pixels over this (metres) parts two
-    surfaces."""
+    surfaces; large_share: a piece or surface with at least this share of the largest's
+    pixels is large: the subject's is the nearest large one, and a large surface behind it
+    stays when this share of it lies within behind_m."""
 
     gap_px: int = 4
     link_m: float = 0.3
@@ -86,6 +88,7 @@ class LeftoverParams:
     floor_score_points: int = 2000
     behind_m: float = 0.45
     behind_jump_m: float = 0.1
+    large_share: float = 0.2
 
     def __post_init__(self) -> None:
         if self.gap_px < 0:
@@ -101,6 +104,8 @@ class LeftoverParams:
             raise ValueError(f"floor_min_points must be >= 3, got {self.floor_min_points}")
         if not self.floor_max_below >= 0:
             raise ValueError(f"floor_max_below must be >= 0, got {self.floor_max_below}")
+        if not 0.0 < self.large_share <= 1.0:
+            raise ValueError(f"large_share must be in (0, 1], got {self.large_share}")
         if not self.behind_m >= 0 or not self.behind_jump_m > 0:
             raise ValueError(f"behind_m must be >= 0 and behind_jump_m > 0, got {self.behind_m} and "
                              f"{self.behind_jump_m}")
@@ -355,8 +360,8 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
     -------
     (H, W) bool, a subset of ``valid``
     """
-    keep = main_piece(valid, params.gap_px, points, params.link_m)
-    keep = drop_behind(keep, points, params.behind_m, params.behind_jump_m)
+    keep = main_piece(valid, params.gap_px, points, params.link_m, params.large_share)
+    keep = drop_behind(keep, points, params.behind_m, params.behind_jump_m, params.large_share)
     px = np.asarray(pixel, np.int64)
     if params.floor_tol_m > 0 and keep.any():
         pts = np.asarray(points, np.float64)
@@ -365,5 +370,5 @@ def subject_mask(points: np.ndarray, valid: np.ndarray, pixel: np.ndarray, norma
         if plane is not None:
             normal, offset = plane
             keep = keep & (pts @ normal - offset <= -params.floor_tol_m)
-            keep = main_piece(keep, params.gap_px, pts, params.link_m)
+            keep = main_piece(keep, params.gap_px, pts, params.link_m, params.large_share)
     return keep
