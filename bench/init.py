@@ -81,7 +81,9 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
            "cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}),
            "cmu_walk": ("cmu_02_02_daz.bvh", 0, 4, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
            "cmu_walk_away": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7}),
-           "cmu_12_03": ("cmu_12_03_daz.bvh", 3, 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 0, 4, {})}
+           "cmu_12_03": ("cmu_12_03_daz.bvh", 3, 4, {}), "cmu_131_01": ("cmu_131_01.bvh", 0, 4, {}),
+           # bench/track.py's cmu_walk_side: a walk seen side-on, 3 m away (the far arm hidden)
+           "cmu_walk_side": ("cmu_12_03_daz.bvh", 0, 3, {"yaw_deg": 90.0, "distance_m": 3.0})}
     out: dict[str, tuple[SynthParams | None, int]] = {
         # procedural motions of 3 frames: frame 1 is the motion's peak (kick, arms up)
         "kick_peak": (SynthParams(motion="kick", n_frames=3, seed=3), 1),

@@ -151,7 +151,10 @@ MESHSEQ_HEIGHT_M = {"pdance": 1.75, "pjump": 1.52}
 # real speed) so that 60 frames end inside the Kinect v2's 4.5 m range
 BVH_DIR = REPO.parent / "shared" / "data" / "motion"
 BVH = {"cmu_kick": ("cmu_10_01_daz.bvh", 0, 1, {}), "cmu_hop": ("cmu_131_03.bvh", 0, 4, {}),
-       "cmu_walk": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7})}
+       "cmu_walk": ("cmu_02_02_daz.bvh", 0, 3, {"yaw_deg": 180.0, "distance_m": 1.7}),
+       # motions nothing was tuned on: steps with wide arm movements, and a walk seen side-on
+       "cmu_arms": ("cmu_131_01.bvh", 240, 4, {}),
+       "cmu_walk_side": ("cmu_12_03_daz.bvh", 0, 3, {"yaw_deg": 90.0, "distance_m": 3.0})}
 
 
 class StageClock:

@@ -288,6 +288,14 @@ def test_the_heading_warning_says_which_way_was_kept_and_the_other_setting():
         poses[0, :3] = Rotation.from_matrix(R @ turn).as_rotvec()
         text = report.heading_html({"params": {"heading_margin": np.array(1.01), "poses": poses}})
         assert f"kept {kept}; turned the other way round" in text and f"init_heading={other}</code>" in text
+    # side-on (another heading won, its mirror image the other way round fitted about as well):
+    # facing or away would be the wrong word, and init_heading cannot say it
+    poses = np.zeros((2, 72))
+    poses[0, :3] = Rotation.from_matrix(R_CAM_FROM_MODEL_FACING @ Rotation.from_euler("y", 80, degrees=True)
+                                        .as_matrix()).as_rotvec()
+    text = report.heading_html({"params": {"heading_margin": np.array(1.01), "poses": poses}})
+    assert "kept side-on to the camera; turned the other way round" in text and "init_heading=" not in text
+    assert "a markers.json for frame 0 settles it" in text
 
 
 def test_passes_line_says_which_passes_made_the_motion():

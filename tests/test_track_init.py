@@ -5,7 +5,7 @@ import pytest
 from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
-from stages.body.model import BodyModel
+from stages.body.model import BodyModel, facing
 from stages.seq.synth import SynthParams, run as synth_run
 from stages.track import chain
 from stages.body.limits import load_joint_limits
@@ -59,6 +59,24 @@ def test_automatic_init_finds_a_subject_turned_obliquely(default_model_arrays, y
     true_front = Rotation.from_rotvec(seq["gt_params"]["pose"][0][:3]).as_matrix()[:, 2]
     front = Rotation.from_rotvec(state["pose"][:3]).as_matrix()[:, 2]
     assert front @ true_front > np.cos(np.deg2rad(30.0)), f"yaw {yaw}: heading off by more than 30 degrees"
+
+
+@pytest.mark.slow
+def test_a_side_on_start_also_offers_its_mirror_image_the_other_way_round(default_model_arrays):
+    """Side-on, another heading than facing or away wins; its fit turned 180 degrees about
+    the vertical is fitted too and offered beside it, as facing and away are: a side-on
+    view hardly says which way the subject faces (bench/init.py's side-on walk: 249 -> 28
+    mm mean joint error, the walk away from the camera 343 -> 82)."""
+    bm = BodyModel.from_arrays(default_model_arrays)
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=4, yaw_deg=90.0), model=default_model_arrays,
+                    sequence="t")
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    fits = automatic_finalists(bm, np.asarray(tri["mesh_sub"].vertices), refine_iters=chain.TrackParams().init_screen_iters)
+    assert len(fits) == 2
+    fronts = [facing(pose) for pose, _, _ in fits]
+    assert fronts[0] @ fronts[1] < -0.5, "the two finalists should face opposite ways"
+    for pose, _, _ in fits:  # neither is one of the told headings' fits: both are the side-on pair
+        assert abs(facing(pose)[0]) > np.sin(np.deg2rad(30.0))
 
 
 def _bone_direction(model: BodyModel, pose, root: str, mid: str) -> np.ndarray:

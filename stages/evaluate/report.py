@@ -501,9 +501,9 @@ def start_html(export: Mapping[str, Any]) -> str:
 
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
     """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
-    told heading's two-sided residual over the chosen one's, each after its limb search): a
-    warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, another
-    heading won, or both fits ended facing the same way)."""
+    finalist's two-sided residual over the chosen one's, each after its limb search): a
+    warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, a told
+    heading, or both fits ended facing the same way)."""
     p = export.get("params")
     if p is None or "heading_margin" not in p:
         return ""
@@ -512,25 +512,32 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
         return ""
     words = html.escape(heading_words(m))
     kept = kept_heading(p)
-    said = "" if kept is None else f"kept {'facing the camera' if kept == 'facing' else 'its back to the camera'}; "
+    said = "" if kept is None else "kept " + {"facing": "facing the camera", "away": "its back to the camera",
+                                              "side-on": "side-on to the camera"}[kept] + "; "
     if m < warn_margin:
         other = {"facing": "away", "away": "facing"}.get(kept or "")
         fix = (f"if the subject had {'its back to' if other == 'away' else 'its front to'} the camera, "
-               f"<code>--set track.init_heading={other}</code>" if other else
-               "<code>--set track.init_heading=away</code> (or <code>facing</code>)")
+               f"<code>--set track.init_heading={other}</code>, or a markers.json for frame 0, settles it" if other else
+               "a markers.json for frame 0 settles it (<code>track.init_heading</code> says facing or away only)"
+               if kept == "side-on" else
+               "<code>--set track.init_heading=away</code> (or <code>facing</code>), or a markers.json for frame 0, "
+               "settles it")
         return (f"<p class='warn'>frame 0: heading uncertain: {said}turned the other way round, the body {words} "
-                f"on the first frame, so front and back may be swapped; {fix}, or a markers.json for frame 0, "
-                "settles it</p>")
+                f"on the first frame, so front and back may be swapped; {fix}</p>")
     return f"<p>frame 0 heading: {said}turned the other way round, the body {words}</p>"
 
 
 def kept_heading(params: Mapping[str, Any]) -> str | None:
     """"facing" or "away": which way frame 0's body was turned (params.npz ``poses`` row 0:
     the body's front, :func:`stages.body.model.facing`, toward the camera, camera -z, or
-    away from it); None without poses."""
+    away from it), or "side-on" when the front is more than 45 degrees off both (the automatic
+    start's other headings); None without poses."""
     if "poses" not in params or np.asarray(params["poses"]).ndim != 2 or len(params["poses"]) == 0:
         return None
-    return "facing" if facing(np.asarray(params["poses"], np.float64)[0])[2] < 0 else "away"
+    front = facing(np.asarray(params["poses"], np.float64)[0])
+    if abs(front[2]) < np.cos(np.deg2rad(45.0)) * np.hypot(front[0], front[2]):
+        return "side-on"
+    return "facing" if front[2] < 0 else "away"
 
 
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],

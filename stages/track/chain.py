@@ -63,7 +63,7 @@ from stages.track.triangulate import subsample_mesh
 log = logging.getLogger(__name__)
 
 HISTORY = 15  # residuals kept in the state for the typical-residual estimate
-# frame 0, automatic start: the other told heading's two-sided residual under this x the kept
+# frame 0, automatic start: the other finalist's two-sided residual under this x the kept
 # fit's (``heading_margin``; below 1 it fits better) makes a warning (log, report) that front and
 # back may be swapped
 HEADING_WARN_MARGIN = 1.05
@@ -638,10 +638,11 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     fit, or one at another heading) through :func:`_initial_limbs`; with ``init_pick_final``
     and a ``view`` the one that ends with the lower two-sided residual is kept, else the
     best finalist; then its shape is refitted from perturbed starts (:func:`_shape_restarts`).
-    The state's ``heading_margin`` is the other told heading's two-sided residual over the
-    kept one's: near 1 the single view hardly tells front from back, and the log and the
-    report say so; NaN with markers.json, when another heading won, or when both fits end
-    facing the same way (one basin: no rival heading). ``view`` (the frame's
+    The state's ``heading_margin`` is the other finalist's two-sided residual over the
+    kept one's (the other told heading's, or the kept side-on heading's turned round): near
+    1 the single view hardly tells front from back, and the log and the report say so; NaN
+    with markers.json, with a told ``init_heading``, or when both fits end facing the same
+    way (one basin: no rival heading). ``view`` (the frame's
     DepthView) turns on the free-space term in the automatic fits. ``camera`` (the frame's;
     default the view's): the automatic fits are compared without the body parts that fall
     outside its image (a subject standing close, cut off by the image border).
@@ -672,10 +673,10 @@ def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: Trac
                          view: DepthView | None = None, camera: Camera | None = None,
                          rivals: bool = False) -> list[tuple[int, dict]]:
     """Frame 0's automatic fit (:func:`initial_frame` without markers) first, as (KEPT, state);
-    with ``rivals``, then (OTHER_HEADING, state) the other told heading's fit after its limb
-    search, and (LIMB_RUNNER_UP, state) the limb search's runner-up
+    with ``rivals``, then (OTHER_HEADING, state) the other finalist's fit (the other told
+    heading's, or the side-on heading's turned round) after its limb search, and (LIMB_RUNNER_UP, state) the limb search's runner-up
     (:func:`_initial_limbs_and_runner_up`), when there are such, each after its own shape
-    restarts. Each state's ``heading_margin`` is the other told heading's two-sided residual
+    restarts. Each state's ``heading_margin`` is the other finalist's two-sided residual
     over its own (NaN as :func:`initial_frame` says)."""
     if camera is None and view is not None:
         camera = view.camera
@@ -701,9 +702,12 @@ def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: Trac
     kept, other = fits[0][0], fits[1][0] if len(fits) > 1 else None
     margin = margin_of(kept, other)
     if margin < params.heading_warn_margin:
+        front = facing(kept[0])
+        side_on = abs(front[2]) < np.cos(np.deg2rad(45.0)) * np.hypot(front[0], front[2])
         log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
-                    "back may be swapped (track.init_heading 'facing' or 'away', or a markers.json for "
-                    "this frame, settles it)", frame, heading_words(margin))
+                    "back may be swapped (%s settles it)", frame, heading_words(margin),
+                    "a markers.json for this frame" if side_on else
+                    "track.init_heading 'facing' or 'away', or a markers.json for this frame,")
     out = [(KEPT, kept, margin)]
     if rivals and other is not None:
         out.append((OTHER_HEADING, other, margin_of(other, kept)))

@@ -13,6 +13,9 @@ frame's points), fits the few best-scoring ones further, and keeps the one with 
 lowest two-sided residual. A limb search (``limb_search``, run by the chain after the
 fit) then re-aims arms and legs that start outside these hypotheses, and a limb hidden
 behind the body (side-on) takes its seen twin's mirror image (``mirror_hidden_limbs``).
+A heading other than facing or away comes with its mirror image turned the other way
+round (``automatic_finalists``), and the chain chooses between those two as it chooses
+between facing and away.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pykdtree.kdtree import KDTree
 from scipy.spatial.transform import Rotation
 
 from stages.body.limits import JointLimits, load_joint_limits
-from stages.body.model import BodyModel
+from stages.body.model import MODEL_FORWARD, BodyModel, facing
 from stages.seq.camera import Camera
 from stages.track.bodyfit import FIT_CAP_M, SubBody, fit_residual, in_view, make_sub_body, posed_mesh, visible_ids
 from stages.track.ik import IKParams, solve_ik
@@ -432,9 +435,13 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
 
     Either the facing and the turned-away fit (each the best arm hypothesis of its
     heading, fitted to convergence), or, when another heading fits clearly better than both
-    (below OBLIQUE_MARGIN x their best two-sided residual), that one alone. Both told
-    headings are returned because the limb search can still reverse their order, and how
-    close they end is what says whether the heading was plain (``chain.initial_frame``).
+    (below OBLIQUE_MARGIN x their best two-sided residual), that one and its mirror image
+    seen from the other side: the same search at its heading turned 180 degrees (a side-on
+    view tells which way the subject faces no better than a frontal one tells front from
+    back; without it bench/init.py's walk seen side-on started facing backwards, 249 mm
+    mean joint error, 28 with it). Two are returned because the limb search can still
+    reverse their order, and how close they end is what says whether the heading was
+    plain (``chain.initial_frame``).
 
     Parameters
     ----------
@@ -451,7 +458,8 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
 
     Returns
     -------
-    [(pose (72,), betas (10,), trans (3,)), ...]: one or two fits
+    [(pose (72,), betas (10,), trans (3,)), ...]: two fits, best first (one with a told
+    ``heading``)
     """
     if heading not in HEADING_CHOICES:
         raise ValueError(f"heading must be one of {sorted(HEADING_CHOICES)}, got {heading!r}")
@@ -474,6 +482,11 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
                                                                  r_cam_from_model(heading), centroid, camera)):
                     out.append(fit(pose, np.zeros(10), trans, iters) + (kind,))
         return out
+
+    def heading_of(cand) -> float:
+        # degrees: the fit's facing direction about the camera's vertical, as r_cam_from_model counts it
+        f = facing(cand[1], MODEL_FORWARD)
+        return float(np.degrees(np.arctan2(f[0], -f[2])))
 
     def best_converged(cands):
         # the best brief fit of each placement (the whole surface centred, the part in the
@@ -498,7 +511,11 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     # (a mirror image seen from the other side can fit nearly as well: the told poses get
     # the benefit of the doubt)
     if best_other[0] < OBLIQUE_MARGIN * told[0][0]:
-        return [best_other[1:]]
+        # its mirror image seen from the other side, the other way round, fitted alike: a
+        # side-on view hardly says which way the subject faces, and the limb search and the
+        # frames ahead judge the two as they judge facing and turned away
+        turned = best_converged(fit_all((heading_of(best_other) + 180.0,), refine_iters))
+        return [c[1:] for c in sorted((best_other, turned), key=lambda c: c[0])]
     return [c[1:] for c in told]
 
 
