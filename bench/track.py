@@ -1,7 +1,8 @@
 """Benchmark: the per-frame tracking chain (issue 5), speed, accuracy and memory.
 
 Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, procedural
-or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk); a name
+or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk; cmu_arms and
+cmu_walk_side, motions nothing was tuned on); a name
 ending in ``_side`` (``demo_side``) is that procedural motion seen side-on; or the
 real mesh sequences of ../shared/data/meshseq rendered as Kinect v2 depth, 512x424),
 then run frame by frame through the chain exactly as the pipeline wires it: triangulate,
