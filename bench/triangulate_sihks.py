@@ -114,8 +114,9 @@ def main() -> None:
     lp = LeftoverParams()
     for label, frame in (("the figure alone", depth), ("a second figure 0.8 m behind", render_figure(behind=(0.8, 0.35)))):
         points = backproject(frame, CAMERA["fx"], CAMERA["fy"], CAMERA["cx"], CAMERA["cy"])
-        pieces, w, c = timed(lambda: main_piece(frame > 0, lp.gap_px, points, lp.link_m), args.repeats)
-        kept, w2, c2 = timed(lambda: drop_behind(pieces, points, lp.behind_m, lp.behind_jump_m), args.repeats)
+        pieces, w, c = timed(lambda: main_piece(frame > 0, lp.gap_px, points, lp.link_m, lp.large_share), args.repeats)
+        kept, w2, c2 = timed(lambda: drop_behind(pieces, points, lp.behind_m, lp.behind_jump_m, lp.large_share),
+                             args.repeats)
         print(f"leftovers, {label:28s}: pieces apart  wall {w:6.1f} ms  cpu {c:6.1f} ms; surfaces behind  wall "
               f"{w2:6.1f} ms  cpu {c2:6.1f} ms, {int(pieces.sum() - kept.sum())} of {int(pieces.sum())} px dropped")
     for target in args.sub:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stages.body.model import BodyModel
+from stages.body.model import BodyModel, heading_kind
 from stages.body.names import JOINT_INDEX, SMPL_JOINTS, SMPL_PARENTS
 from stages.body.smpl_io import save_smpl_npz
 from stages.body.toy import TOY_JOINTS, make_toy_model
@@ -259,3 +259,14 @@ def test_read_only_arrays_are_shared_and_writable_ones_copied(rng):
     writable["v_template"] += 1.0
     np.testing.assert_array_equal(own.forward(pose, betas, trans).vertices, before)
     np.testing.assert_array_equal(shared.forward(pose, betas, trans).vertices, before)
+
+
+def test_heading_kind_splits_the_turn_about_the_vertical_at_45_degrees():
+    from scipy.spatial.transform import Rotation
+
+    facing_camera = np.diag([1.0, -1.0, -1.0])  # model front -> camera -z
+    for deg, kind in ((0, "facing"), (40, "facing"), (50, "side-on"), (90, "side-on"), (130, "side-on"),
+                      (140, "away"), (180, "away"), (-60, "side-on"), (-30, "facing")):
+        pose = np.zeros(72)
+        pose[:3] = Rotation.from_matrix(facing_camera @ Rotation.from_euler("y", deg, degrees=True).as_matrix()).as_rotvec()
+        assert heading_kind(pose) == kind, deg

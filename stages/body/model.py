@@ -42,6 +42,17 @@ def facing(pose: np.ndarray, forward: np.ndarray = MODEL_FORWARD) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
+def heading_kind(pose: np.ndarray, forward: np.ndarray = MODEL_FORWARD) -> str:
+    """Which way the subject posed ``pose`` (72,) faces the camera (camera frame, OpenCV axes,
+    the camera looking along +z): "side-on" when its front (:func:`facing`) is more than 45
+    degrees off both the camera's axis and its reverse, about the vertical; else "facing"
+    (its front towards the camera, -z) or "away"."""
+    front = facing(pose, forward)
+    if abs(front[2]) < np.cos(np.deg2rad(45.0)) * np.hypot(front[0], front[2]):
+        return "side-on"
+    return "facing" if front[2] < 0 else "away"
+
+
 @dataclass(frozen=True)
 class BodyOutput:
     """A batch of posed bodies.

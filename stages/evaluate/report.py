@@ -33,7 +33,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from runner.codec import atomic_write_bytes
-from stages.body.model import facing
+from stages.body.model import heading_kind
 from stages.evaluate.svgplot import Series, line_plot
 from stages.evaluate.style import PAGE_CSS, PAGE_SCRIPT
 from stages.track.chain import CANDIDATE_WORDS, HEADING_WARN_MARGIN, heading_words
@@ -534,10 +534,7 @@ def kept_heading(params: Mapping[str, Any]) -> str | None:
     start's other headings); None without poses."""
     if "poses" not in params or np.asarray(params["poses"]).ndim != 2 or len(params["poses"]) == 0:
         return None
-    front = facing(np.asarray(params["poses"], np.float64)[0])
-    if abs(front[2]) < np.cos(np.deg2rad(45.0)) * np.hypot(front[0], front[2]):
-        return "side-on"
-    return "facing" if front[2] < 0 else "away"
+    return heading_kind(np.asarray(params["poses"], np.float64)[0])
 
 
 def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mapping[str, Any]],

@@ -48,7 +48,7 @@ import numpy as np
 
 from runner.types import Mesh, Output, StageDef
 from stages.body.limits import JointLimits, load_joint_limits
-from stages.body.model import BodyModel, facing
+from stages.body.model import BodyModel, facing, heading_kind
 from stages.body.names import SMPL_JOINTS
 from stages.seq.camera import Camera
 from stages.track import init as track_init
@@ -702,8 +702,7 @@ def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: Trac
     kept, other = fits[0][0], fits[1][0] if len(fits) > 1 else None
     margin = margin_of(kept, other)
     if margin < params.heading_warn_margin:
-        front = facing(kept[0])
-        side_on = abs(front[2]) < np.cos(np.deg2rad(45.0)) * np.hypot(front[0], front[2])
+        side_on = heading_kind(kept[0]) == "side-on"
         log.warning("frame %d: heading uncertain: turned the other way round, the body %s; front and "
                     "back may be swapped (%s settles it)", frame, heading_words(margin),
                     "a markers.json for this frame" if side_on else
