@@ -106,6 +106,12 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         "floor_4px": (SynthParams(motion="demo", n_frames=3, seed=3, floor_bleed_px=4), 0),
         "floor_12px": (SynthParams(motion="demo", n_frames=3, seed=4, floor_bleed_px=12), 0),
         "floor_12px_away": (SynthParams(motion="demo", n_frames=3, seed=3, yaw_deg=180.0, floor_bleed_px=12), 0),
+        # subjects shorter and taller than the default model's mean shape (1.69 m): the first
+        # shape coefficient at -2 and +2 (the fits start from the mean shape)
+        "short_1.48m": (SynthParams(motion="demo", n_frames=3, seed=3, betas=(-2.0,) + (0.0,) * 9), 0),
+        "tall_1.90m": (SynthParams(motion="demo", n_frames=3, seed=0, betas=(2.0,) + (0.0,) * 9), 0),
+        "tall_1.90m_away": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=180.0,
+                                        betas=(2.0,) + (0.0,) * 9), 0),
     }
     for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():

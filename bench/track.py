@@ -222,14 +222,17 @@ def frozen(arrays: dict) -> dict:
 
 def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trousers", yaw: float | None = None,
                seed: int = 0, floor_bleed_px: int = 0, gt_edge_m: float | None = None,
-               distance_m: float | None = None, bystander_m: float = 0.0) -> dict | None:
+               distance_m: float | None = None, bystander_m: float = 0.0,
+               betas: tuple[float, ...] = ()) -> dict | None:
     """A sequence by name: a procedural motion of the body model, a CMU motion (BVH) of it, or pdance
     (pdance_front) / pjump; ``seed`` draws the sensor noise (and markers.json's); ``floor_bleed_px``
     bleeds the segmentation onto the floor around the feet (``SynthParams.floor_bleed_px``);
     ``gt_edge_m``: body-model subjects' ground truth remeshed at this edge (``SynthParams.gt_edge_m``;
     None: its default; 0: the body model's own vertices); ``distance_m``: the subject's distance from
     the camera (``SynthParams.distance_m``; None: the sequence's own); ``bystander_m``: a second
-    person that far behind the subject, kept by the segmentation (``SynthParams.bystander_m``)."""
+    person that far behind the subject, kept by the segmentation (``SynthParams.bystander_m``);
+    ``betas``: body-model subjects' shape (``SynthParams.betas``, up to 10 values, the rest 0;
+    empty: the model's mean shape, 1.69 m tall; mesh sequences keep their own)."""
     if name in MESHSEQ:
         path = MESHSEQ_DIR / f"{MESHSEQ_FILE[name]}.npz"
         if not path.exists():
@@ -251,6 +254,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
+    if betas and name not in MESHSEQ:
+        p = replace(p, betas=tuple(float(b) for b in betas) + (0.0,) * (10 - len(betas)))
     p = replace(p, floor_bleed_px=floor_bleed_px, bystander_m=bystander_m,
                 **({} if gt_edge_m is None else {"gt_edge_m": gt_edge_m}),
                 **({} if distance_m is None else {"distance_m": distance_m}))
@@ -566,6 +571,17 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
     tmp.replace(path)
 
 
+def print_shape_error(model: dict, true_betas, betas) -> None:
+    """Print how far the tracked shape is from the true one, both in the rest pose: their
+    heights (metres) and the RMS distance of corresponding rest vertices (mm)."""
+    bm = BodyModel.from_arrays(model)
+    rest = [bm.forward(np.zeros(72), np.asarray(b, np.float64)).vertices[0] for b in (true_betas, betas)]
+    tall = [float(np.ptp(v[:, 1])) for v in rest]
+    rms = float(np.sqrt(np.mean(np.sum((rest[1] - rest[0]) ** 2, axis=1))))
+    print(f"    shape (rest pose): height {tall[1]:.3f} m against the true {tall[0]:.3f} m; vertices {rms * 1e3:.1f} mm "
+          f"RMS from the true shape's")
+
+
 def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bool,
             params: chain.TrackParams, tri_params: TriangulateParams = TriangulateParams(),
             passes: int = 1, save: Path | None = None, later: chain.TrackParams | None = None,
@@ -648,6 +664,8 @@ def run_one(model: dict, seq: dict, name: str, seed: int | None, use_markers: bo
         print_part_errors(part_errors(model, seq, out_bodies))
     for what, cpu in cpus.items():
         print(f"    {what} chain: cpu {cpu:6.3f} s per frame (median)")
+    if seq.get("gt_params") is not None:
+        print_shape_error(model, seq["gt_params"]["betas"], out["state"][0]["betas"] if passes >= 2 else s_states[0]["betas"])
     floor = floor_accuracy(model, seq, s_bodies[0])
     print(f"    floor (frame 0's body moved by the ground truth's own part motion): drift "
           f"{floor['drift'] * 1e3:5.2f} mm  H50 {floor['h50'] * 1e3:5.1f} mm  H95 {floor['h95'] * 1e3:5.1f} mm")
@@ -716,6 +734,10 @@ def main() -> None:
     ap.add_argument("--gt-edge", type=float, default=None, metavar="M",
                     help="body-model subjects: the ground truth remeshed at this edge length (metres; 0: the body "
                          "model's own vertices, the figures before 21 Dec, fourteenth; default SynthParams')")
+    ap.add_argument("--betas", type=float, nargs="+", default=[], metavar="B",
+                    help="body-model subjects: their shape, up to 10 coefficients (1 unit: one standard deviation of "
+                         "the default model's population; the first sets the height, -2: 1.48 m, +2: 1.90 m), the rest "
+                         "0; default the mean shape (1.69 m); the tracker starts from the mean shape either way")
     ap.add_argument("--window", type=int, default=BackwardParams().window_frames, metavar="N",
                     help="the backward pass's journeys and the third pass cover N frames (track_back.window_frames; "
                          "0: all; default "
@@ -747,13 +769,18 @@ def main() -> None:
     tri_params = replace(TriangulateParams(), **parse_overrides(args.triangulate_set))
     if args.distance is not None:
         print(f"every subject {args.distance} m from the camera")
+    if len(args.betas) > 10:
+        ap.error(f"--betas takes at most 10 values, got {len(args.betas)}")
+    if args.betas:
+        print(f"body-model subjects' shape: betas {args.betas} (the rest 0)")
     if args.triangulate_set or args.floor_bleed or args.bystander:
         print(f"{tri_params}; floor bleed {args.floor_bleed} px; bystander {args.bystander} m behind")
     summary = []
     for name in args.sequences:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             seq = synthesise(name, args.frames, model, args.garment, args.yaw, seed=seed, floor_bleed_px=args.floor_bleed,
-                             gt_edge_m=args.gt_edge, distance_m=args.distance, bystander_m=args.bystander)
+                             gt_edge_m=args.gt_edge, distance_m=args.distance, bystander_m=args.bystander,
+                             betas=tuple(args.betas))
             if seq is None:
                 break
             settings = [False] if seq["markers"] is None else {"both": [True, False], "yes": [True], "no": [False]}[args.markers]

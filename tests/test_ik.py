@@ -106,3 +106,29 @@ def test_a_looser_tolerance_stops_sooner_at_nearly_the_same_fit(toy, limits):
     assert tight.rms_m > 5e-3  # the noise: neither reaches the targets
     assert loose.n_iter < tight.n_iter
     assert loose.rms_m - tight.rms_m < 1e-4
+
+
+def test_a_shape_prior_holds_betas_the_targets_leave_free(toy, limits):
+    """``betas_prior_m``: with solve_betas, a shape coefficient costs as much as a target
+    coordinate that far off. The joints alone recover a known shape's bone lengths; a prior
+    of the targets' own accuracy keeps the fit, and an overwhelming one holds the mean shape."""
+    rng = np.random.default_rng(7)
+    true = _true_pose(rng, limits, 0.2)
+    betas = np.zeros(10)
+    betas[:3] = [1.5, -1.0, 0.8]
+    joints = toy.forward(true, betas, None).joints[0]
+    free = solve_ik(toy, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(72), np.zeros(10), np.zeros(3),
+                    IKParams(solve_betas=True, n_iter=50), joints_target=joints, limits=limits)
+    held = solve_ik(toy, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(72), np.zeros(10), np.zeros(3),
+                    IKParams(solve_betas=True, n_iter=50, betas_prior_m=0.002), joints_target=joints, limits=limits)
+    stiff = solve_ik(toy, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(72), np.zeros(10), np.zeros(3),
+                     IKParams(solve_betas=True, n_iter=50, betas_prior_m=10.0), joints_target=joints, limits=limits)
+    assert free.rms_m < 2e-3 and held.rms_m < 5e-3  # rms_m counts the joints alone, not the prior's rows
+    assert np.linalg.norm(held.betas) <= np.linalg.norm(free.betas) + 1e-9
+    assert np.abs(stiff.betas).max() < 0.05 and stiff.rms_m > 5 * held.rms_m
+    # without solve_betas the prior has nothing to hold: the same solve as with none
+    plain = solve_ik(toy, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(72), np.zeros(10), np.zeros(3),
+                     IKParams(n_iter=10), joints_target=joints, limits=limits)
+    plain_p = solve_ik(toy, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(72), np.zeros(10), np.zeros(3),
+                       IKParams(n_iter=10, betas_prior_m=0.5), joints_target=joints, limits=limits)
+    assert np.array_equal(plain.pose, plain_p.pose) and plain.rms_m == plain_p.rms_m

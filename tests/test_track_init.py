@@ -497,3 +497,32 @@ def test_sub_body_score_of_a_batch_equals_pose_by_pose(default_model_arrays):
             if poses is cand:
                 of_cand.append(batch)
     assert not np.array_equal(*of_cand)  # the cut image leaves parts out: other scores
+
+
+@pytest.mark.parametrize("height_sd", [-2.0, 2.0])
+def test_markers_give_the_shape_of_a_subject_shorter_or_taller_than_the_mean(default_model_arrays, height_sd):
+    """from_markers solves the shape with the pose: markers.json's joints fix the bones'
+    lengths. With the mean shape held (as before), a subject 1.90 m tall started at 1.69 m,
+    56 mm of mean joint error, and the refinement never grew it."""
+    from stages.body.names import SMPL_JOINTS
+    from stages.track.init import from_markers
+
+    bm = BodyModel.from_arrays(default_model_arrays)
+    betas = np.zeros(10)
+    betas[0] = height_sd  # the default model's stature: 1.48 m at -2, 1.90 m at +2
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, betas=tuple(betas)), model=default_model_arrays,
+                    sequence="t")
+    true = seq["gt_params"]
+    pose, fit_betas, trans = from_markers(bm, seq["markers"]["joints"], SMPL_JOINTS)  # 2 cm of noise per joint
+    err = np.linalg.norm(bm.forward(pose, fit_betas, trans).joints[0] - true["joints"][0], axis=1).mean()
+    stature = [np.ptp(bm.forward(np.zeros(72), b).vertices[0][:, 1]) for b in (true["betas"], fit_betas)]
+    assert err < 0.035, f"mean joint error {err * 1e3:.0f} mm"
+    # most of the way from the mean's 1.69 m (the shape prior shrinks it a little)
+    assert abs(stature[1] - stature[0]) < 0.06, f"stature {stature[1]:.3f} m, true {stature[0]:.3f} m"
+    # and the chain's frame 0, refined from there against the points, the rest
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    s0 = chain.initial_frame(bm, tri["mesh_sub"], seq["markers"], 0, chain.TrackParams())
+    err0 = np.linalg.norm(s0["joints"] - true["joints"][0], axis=1).mean()
+    stature0 = np.ptp(bm.forward(np.zeros(72), s0["betas"]).vertices[0][:, 1])
+    assert err0 < 0.03, f"frame 0: mean joint error {err0 * 1e3:.0f} mm"
+    assert abs(stature0 - stature[0]) < 0.03, f"frame 0: stature {stature0:.3f} m, true {stature[0]:.3f} m"

@@ -285,6 +285,30 @@ def test_a_horizontal_surface_with_the_subject_below_it_is_not_floor():
     assert np.array_equal(_subject_mask(depth, px, n), depth > 0)
 
 
+def test_an_up_facing_patch_with_the_subject_below_it_is_not_floor():
+    """The tops of a tall subject's shoes, seen from above: enough points face up on a plane
+    tilted 18 degrees, but the rest of the shoes lies below it (15 % as many points as on
+    it; under a true floor, 0-1 %). With ``floor_max_below`` at 0.2 (before 25 Dec,
+    thirty-eighth) it was taken for floor and the feet cut off."""
+    rng = np.random.default_rng(4)
+    a = np.deg2rad(18.0)
+    down = np.array([0.0, np.cos(a), np.sin(a)])  # the patch's normal, pointing down (camera frame)
+    e1, e2 = np.array([1.0, 0.0, 0.0]), np.cross(down, [1.0, 0.0, 0.0])
+    centre = np.array([0.0, 0.85, 2.3])
+    uv = rng.uniform(-0.12, 0.12, size=(400, 2))
+    patch = centre + uv[:, :1] * e1 + uv[:, 1:] * e2 + rng.normal(scale=0.002, size=(400, 1)) * down
+    # the shoes' fronts below the patch (normals toward the camera), and legs above it
+    below = centre + rng.uniform(-0.12, 0.12, size=(60, 1)) * e1 + (0.05 + rng.uniform(0, 0.03, (60, 1))) * down
+    legs = np.c_[rng.uniform(-0.15, 0.15, 3000), rng.uniform(0.0, 0.8, 3000), np.full(3000, 2.25)]
+    v = np.r_[patch, below, legs]
+    n = np.r_[np.tile(-down, (400, 1)), np.tile([0.0, 0.0, -1.0], (60 + 3000, 1))]
+    assert floor_plane(v, n, LeftoverParams(floor_max_below=0.2)) is not None  # what the old threshold took
+    assert floor_plane(v, n) is None
+    # the same patch with nothing below it passes: a floor
+    found = floor_plane(np.r_[patch, legs], np.r_[n[:400], n[460:]])
+    assert found is not None and found[0] @ down > 0.999
+
+
 def test_floor_detection_is_deterministic_and_leaves_its_inputs():
     d = _rays()
     depth, _ = _frame(_subject(d, floor_ring_m=0.08), d, noise_m=0.004, seed=3)

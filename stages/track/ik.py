@@ -36,6 +36,10 @@ class IKParams:
     n_iter: int = 50
     damping: float = 0.02  # lambda, metres (errors are metres, Jacobian columns metres/radian)
     solve_betas: bool = False
+    # with solve_betas: a shape coefficient of 1 costs as much as one target coordinate this
+    # far off (metres; the MAP weight of a unit-variance shape prior under target errors of
+    # this size; 0: no prior, the damping alone holds betas)
+    betas_prior_m: float = 0.0
     joint_weight: float = 1.0  # weight of joint targets relative to vertex markers
     tol_m: float = 1e-5  # stop early once the RMS marker error is below this (metres)
     limits_csv: Path = DEFAULT_LIMITS_CSV
@@ -85,6 +89,13 @@ def select_markers(model: BodyModel, per_bone: int = 8) -> np.ndarray:
             d = np.minimum(d, np.linalg.norm(pts - pts[k], axis=1))
         out.append(ids[chosen])
     return np.concatenate(out).astype(np.int64)
+
+
+def _target_rms(e: np.ndarray, n_targets: int) -> float:
+    """RMS distance (metres) of the targets' errors: the first ``n_targets`` entries of the
+    stacked errors ``e`` (3 per target; the shape prior's rows after them left out)."""
+    t = e[:n_targets]
+    return float(np.sqrt(3.0 * float(t @ t) / max(n_targets, 1)))
 
 
 def _residuals(jac, markers_target, joints_target, joint_mask, joint_weight):
@@ -137,9 +148,16 @@ def solve_ik(model: BodyModel, markers_target: np.ndarray, marker_ids: np.ndarra
     lo = np.r_[lim.lower, np.full(N_BETAS + 3, -np.inf)]
     hi = np.r_[lim.upper, np.full(N_BETAS + 3, np.inf)]
 
+    prior = params.betas_prior_m if params.solve_betas else 0.0
+    n_targets = 3 * (len(marker_ids) + (0 if joint_mask is None else int(joint_mask.sum())))
+
     def evaluate(x):
         jac = model.jacobian(x[_POSE], x[_BETAS], x[_TRANS], vertex_ids=marker_ids)
-        return _residuals(jac, markers_target, joints_target, joint_mask, params.joint_weight)
+        e, rows = _residuals(jac, markers_target, joints_target, joint_mask, params.joint_weight)
+        if prior > 0:  # the shape prior's rows: prior * betas, towards the mean shape
+            e = np.concatenate([e, -prior * x[_BETAS]])
+            rows = np.concatenate([rows, prior * np.eye(x.size)[_BETAS]])
+        return e, rows
 
     e, Jm = evaluate(x)
     err = float(e @ e)
@@ -169,13 +187,13 @@ def solve_ik(model: BodyModel, markers_target: np.ndarray, marker_ids: np.ndarra
             if lam2 > 1e6:
                 break
             continue
-        rms_old, rms_new = np.sqrt(3 * err / e.size), np.sqrt(3 * err_new / e.size)
+        rms_old, rms_new = _target_rms(e, n_targets), _target_rms(e_new, n_targets)
         # done when the markers are reached, or when an undamped step gains under 1 % of tol_m
         converged = rms_new < params.tol_m or (lam2 <= params.damping ** 2 and rms_old - rms_new < 0.01 * params.tol_m)
         x, e, Jm, err = cand, e_new, J_new, err_new
         lam2 = max(lam2 / 2.0, params.damping ** 2)
         if converged:
             break
-    rms = float(np.sqrt(err / max(e.size // 3, 1)))
+    rms = _target_rms(e, n_targets)
     return IKResult(pose=x[_POSE].copy(), betas=x[_BETAS].copy(), trans=x[_TRANS].copy(),
                     rms_m=rms, n_iter=it, n_rejected=n_rejected)

@@ -33,7 +33,9 @@ tools) leaves two kinds of foreign pixels in a "segmented" frame:
   lie on it facing up and hardly any of the subject lies below it; a horizontal slice
   through the legs, or a squatting subject's thighs, has the shins and feet below it.
   Every point within ``floor_tol_m`` of the floor, or below it, is dropped: the soles'
-  last 2 cm go with it.
+  last 2 cm go with it. Hardly any of the subject may lie below a floor
+  (``floor_max_below``, 5 % of the points on it): a plane through the tops of a tall
+  subject's shoes, seen from above, has the rest of the shoes below it (14-19 %).
 
 The tests run on pixels, all of them (a pixel in no triangle of the depth mesh is a
 leftover or not as any other); the floor is found from the depth mesh's vertices, whose
@@ -83,7 +85,10 @@ class LeftoverParams:
     floor_max_tilt_deg: float = 20.0
     floor_normal_deg: float = 35.0
     floor_min_points: int = 150
-    floor_max_below: float = 0.2
+    # a subject stands on its floor: below a true one lie 0-1 % as many points as on it (the
+    # synthetic bleeds, 2.4-3.2 m); a plane through a tall subject's shoe tops, tilted 16-20
+    # degrees, has 14-19 % (25 Dec, thirty-eighth: 0.2 took it for floor and cut the feet off)
+    floor_max_below: float = 0.05
     floor_hypotheses: int = 512
     floor_score_points: int = 2000
     behind_m: float = 0.45
