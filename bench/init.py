@@ -5,7 +5,8 @@ Each start is one synthesised clothed depth frame (stages/seq/synth.py, Kinect v
 peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degrees; standing
 so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head; 1.0 and
 1.1 m from a camera aimed at the chest, the image ending at the waist (``upper_*``); with the
-segmentation bled onto the floor around the feet, ``noise.floor_bleed``), the first
+segmentation bled onto the floor around the feet, ``noise.floor_bleed``; subjects 1.48 and
+1.90 m tall, the default model's first shape coefficient at -2 and +2), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py

@@ -31,6 +31,10 @@ the input's own size is the same for both).
     nice -n 5 .venv/bin/python bench/track.py [--frames 30] [--sequences demo kick turn pdance pjump]
     nice -n 5 .venv/bin/python bench/track.py --rss
 
+``--betas B ...`` gives the body-model subjects a shape other than the default model's mean
+(the first coefficient sets the stature: -2 is 1.48 m, +2 1.90 m); each run then also
+prints the tracked shape's stature and its RMS distance from the true one, in the rest pose.
+
 ``--seeds N`` runs each sequence with N sensor-noise draws (seeds 0 .. N-1, or from
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
 figures say little (docs/tracking.md).
