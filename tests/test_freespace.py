@@ -50,6 +50,20 @@ def test_targets_in_front_outside_and_behind():
     assert free_space_targets(view, v, tol_m=0.02, max_m=0.3)[0].tolist() == [0]
 
 
+def test_max_m_measures_each_axis_by_its_own_focal_length():
+    """A camera whose pixels are not square (fy = 2 fx): 10 rows above the wall are half as
+    far sideways as 10 columns beside it. Before 25 Dec (thirty-eighth) both were scaled by
+    fx, and the vertex above counted as 0.4 m out."""
+    cam = Camera(width=64, height=48, fx=50.0, fy=100.0, cx=32.0, cy=24.0)
+    view = depth_view(_wall(), cam)
+    at = lambda row, col, z: np.array([(col - cam.cx) / cam.fx * z, (row - cam.cy) / cam.fy * z, z])  # noqa: E731
+    beside, above = at(20, 10, 2.0), at(0, 30, 2.0)  # 10 px left of column 20; 10 px above row 10
+    assert view.outside_px[20, 10] == pytest.approx(10.0) and view.outside_px[0, 30] == pytest.approx(10.0)
+    # beside: 10 / 50 x 2 m = 0.4 m out; above: 10 / 100 x 2 m = 0.2 m
+    assert free_space_targets(view, np.stack([beside, above]), max_m=0.3)[0].tolist() == [1]
+    assert free_space_targets(view, np.stack([beside, above]), max_m=0.5)[0].tolist() == [0, 1]
+
+
 def test_a_vertex_reads_the_pixel_whose_centre_is_nearest():
     """Pixel c's depth is measured along the ray through u = c: a vertex projecting 0.4 px
     left of the wall's first column is on it, one 0.6 px left is outside and goes to that

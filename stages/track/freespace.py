@@ -138,7 +138,11 @@ def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.0
     cam = view.camera
     ids, r, c, zz = pixels_of(cam, v)
     off = view.outside_px[r, c]
-    out = (off > margin_px) & (off * zz / cam.fx <= max_m) & np.isfinite(off)  # (inf: no silhouette at all)
+    out = (off > margin_px) & np.isfinite(off)  # (inf: no silhouette at all)
+    if np.isfinite(max_m) and out.any():  # metres sideways at the vertex's depth, each axis by its own focal length
+        k = np.flatnonzero(out)
+        nr, nc = view.nearest[0, r[k], c[k]], view.nearest[1, r[k], c[k]]
+        out[k] = np.hypot((c[k] - nc) / cam.fx, (r[k] - nr) / cam.fy) * zz[k] <= max_m
     near = view.near_m[r, c]
     front = view.inside[r, c] & (zz < near - tol_m)
     tgt = np.empty((len(ids), 3))
