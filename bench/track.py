@@ -3,7 +3,8 @@
 Each sequence is synthesised (stages/seq/synth.py: clothed body-model motions, procedural
 or CMU motion capture from ../shared/data/motion (cmu_kick, cmu_hop, cmu_walk; cmu_arms and
 cmu_walk_side, motions nothing was tuned on); a name
-ending in ``_side`` (``demo_side``) is that procedural motion seen side-on; or the
+ending in ``_side`` (``demo_side``) is that procedural motion seen side-on, in ``_away`` with the
+subject's back to the camera; or the
 real mesh sequences of ../shared/data/meshseq rendered as Kinect v2 depth, 512x424),
 then run frame by frame through the chain exactly as the pipeline wires it: triangulate,
 sihks, align (M_t-1 -> M_t with SIHKS landmarks), track (frame 0: initialisation from
@@ -256,6 +257,8 @@ def synthesise(name: str, frames: int, model: dict, garment: str = "shirt_trouse
         p = SynthParams(motion=name.removesuffix("_near"), n_frames=frames, seed=seed, garment=garment, distance_m=1.4)
     elif name.endswith("_side"):  # a procedural motion seen side-on (the subject's left away from the camera)
         p = SynthParams(motion=name.removesuffix("_side"), n_frames=frames, seed=seed, garment=garment, yaw_deg=90.0)
+    elif name.endswith("_away"):  # a procedural motion with the subject's back to the camera
+        p = SynthParams(motion=name.removesuffix("_away"), n_frames=frames, seed=seed, garment=garment, yaw_deg=180.0)
     else:
         p = SynthParams(motion=name, n_frames=frames, seed=seed, garment=garment)
     if betas and name not in MESHSEQ:
