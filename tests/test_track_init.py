@@ -519,6 +519,15 @@ def test_markers_give_the_shape_of_a_subject_shorter_or_taller_than_the_mean(def
     assert err < 0.035, f"mean joint error {err * 1e3:.0f} mm"
     # most of the way from the mean's 1.69 m (the shape prior shrinks it a little)
     assert abs(stature[1] - stature[0]) < 0.06, f"stature {stature[1]:.3f} m, true {stature[0]:.3f} m"
+    # the mean shape held (track.markers_shape=false): 21 cm off, as before; a stronger prior
+    # (rougher markers) lands between the two
+    _, held, _ = from_markers(bm, seq["markers"]["joints"], SMPL_JOINTS, None)
+    assert np.array_equal(held, np.zeros(10))
+    _, firm, _ = from_markers(bm, seq["markers"]["joints"], SMPL_JOINTS, 0.1)
+    firm_stature, mean_stature = (np.ptp(bm.forward(np.zeros(72), b).vertices[0][:, 1]) for b in (firm, np.zeros(10)))
+    assert abs(stature[1] - stature[0]) < abs(firm_stature - stature[0]) < abs(mean_stature - stature[0])
+    with pytest.raises(ValueError, match="markers_sd_m"):
+        chain.TrackParams(markers_sd_m=-0.01)
     # and the chain's frame 0, refined from there against the points, the rest
     tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
     s0 = chain.initial_frame(bm, tri["mesh_sub"], seq["markers"], 0, chain.TrackParams())

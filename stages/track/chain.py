@@ -109,6 +109,13 @@ class TrackParams:
         heading's two-sided residual is under this x the kept fit's (``heading_margin``)
     init_heading : frame 0 without markers.json: "auto" searches the heading; "facing" or
         "away" says it (the fix the heading warning suggests, short of a markers.json)
+    markers_shape, markers_sd_m : frame 0 from markers.json: solve the shape with the pose on
+        the joints (``init.from_markers``; False: hold the mean shape, as before 25 Dec,
+        thirty-eighth), under a unit-variance shape prior weighed against ``markers_sd_m``
+        metres of error per joint coordinate (0: no prior). The default, 2 cm, is the
+        synthetic markers' own noise; for rougher markers say so: with markers 5 cm off, a
+        mean-shape subject's frame 0 is 16-39 mm off at 0.05, 17-72 at 0.02 and 15-21 with
+        the mean shape held (docs/tracking.md, "How far to trust the markers")
     free_space_weight : the per-frame refinement's free-space term (RefineParams.free_space_weight),
         per body vertex in seen free space, relative to one cloud point; 0 turns it off. It
         needs the frame's depth image (``run``'s ``depth`` and ``meta``; without them it is
@@ -190,6 +197,8 @@ class TrackParams:
     predict: bool = True  # also start from the constant-velocity prediction when it fits better
     heading_warn_margin: float = HEADING_WARN_MARGIN
     init_heading: Literal["auto", "facing", "away"] = "auto"
+    markers_shape: bool = True
+    markers_sd_m: float = track_init.MARKER_SD_M
     free_space_weight: float = 0.3
     free_space_tol_m: float = 0.03
     free_space_margin_px: float = 3.0
@@ -208,6 +217,8 @@ class TrackParams:
     init_lookahead_rivals: bool = True
 
     def __post_init__(self) -> None:
+        if not self.markers_sd_m >= 0:
+            raise ValueError(f"markers_sd_m must be >= 0 (metres), got {self.markers_sd_m}")
         if self.init_lookahead_frames < 0:
             raise ValueError(f"init_lookahead_frames must be >= 0, got {self.init_lookahead_frames}")
         if any(n < 4 for n in self.init_start_vertices):
@@ -650,7 +661,8 @@ def initial_frame(model: BodyModel, cloud: Mesh, markers: dict | None, frame: in
     if markers is None or int(markers.get("frame", 0)) != frame:
         return automatic_candidates(model, cloud, frame, params, view, camera)[0][1]
     pts = np.asarray(cloud.vertices, np.float64)
-    pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS)
+    pose, betas, trans = track_init.from_markers(model, markers["joints"], SMPL_JOINTS,
+                                                 params.markers_sd_m if params.markers_shape else None)
     pose, betas, trans = _refine(model, pts, pose, betas, trans, None, params,
                                  iters=params.init_refine_iters, shape=True, max_pair_m=params.init_max_pair_m)
     return _frame0_state(model, pts, pose, betas, trans, float("nan"))

@@ -54,6 +54,7 @@ FINAL_ITERS = 30
 OBLIQUE_MARGIN = 0.9  # another heading wins only with a two-sided residual below this x the told one's (0.8 kept side-on starts facing the camera)
 MIN_MARKER_JOINTS = 3  # markers.json joints that place and turn the body (from_markers)
 MARKER_SD_M = 0.02  # from_markers: how far off a markers.json joint may be (metres), against the shape prior
+# (the default of TrackParams.markers_sd_m, which says more)
 BODY_HALF_DEPTH_M = 0.10  # start behind the points by this (the visible centroid is ~6 cm in front; 10 fitted better)
 PLACE_ROUNDS = 10  # centre_in_view: rounds to settle in (which faces are in the image moves with the placement)
 PLACE_APART_M = 0.02  # placements: the part in the image centred is a second start when this far from the first
@@ -532,15 +533,16 @@ def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
     return automatic_finalists(model, points, refine_iters, max_pair_m)[0]
 
 
-def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...], shape_sd_m: float | None = MARKER_SD_M
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose, shape and translation from approximate 3D joint positions (markers.json).
 
     The joints fix the bones' lengths, so the shape is solved with the pose (IK on the
-    joints, betas free under a unit-variance prior weighed against MARKER_SD_M of error per
-    joint coordinate). With betas held at the mean shape, as before 25 Dec (thirty-eighth),
-    a subject 1.90 m tall started at 1.69 m, and the refinement after it, whose data term
-    pairs points within 10 cm, never grew it (mean joint error 56 mm at frame 0, 68 mm over
-    30 frames).
+    joints, betas free under a unit-variance prior weighed against ``shape_sd_m`` metres of
+    error per joint coordinate; 0: no prior; None: the mean shape held). With betas held at
+    the mean shape, as before 25 Dec (thirty-eighth), a subject 1.90 m tall started at 1.69
+    m, and the refinement after it, whose data term pairs points within 10 cm, never grew
+    it (mean joint error 56 mm at frame 0, 68 mm over 30 frames).
 
     Parameters
     ----------
@@ -571,7 +573,8 @@ def from_markers(model: BodyModel, joints: dict, names: tuple[str, ...]) -> tupl
     j0 = model.forward(pose, np.zeros(10), trans).joints[0]
     trans = trans + (np.nanmean(target[known], axis=0) - j0[known].mean(axis=0))
     res = solve_ik(model, np.zeros((0, 3)), np.zeros(0, np.int64), pose, np.zeros(10), trans,
-                   IKParams(n_iter=50, solve_betas=True, betas_prior_m=MARKER_SD_M), joints_target=target)
+                   IKParams(n_iter=50, solve_betas=shape_sd_m is not None, betas_prior_m=shape_sd_m or 0.0),
+                   joints_target=target)
     return res.pose, res.betas, res.trans
 
 
