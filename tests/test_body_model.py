@@ -270,3 +270,12 @@ def test_heading_kind_splits_the_turn_about_the_vertical_at_45_degrees():
         pose = np.zeros(72)
         pose[:3] = Rotation.from_matrix(facing_camera @ Rotation.from_euler("y", deg, degrees=True).as_matrix()).as_rotvec()
         assert heading_kind(pose) == kind, deg
+
+
+def test_stature_is_the_rest_pose_height_and_grows_with_the_first_shape_coefficient(default_model_arrays):
+    bm = BodyModel.from_arrays(default_model_arrays)
+    tall = np.zeros(10)
+    tall[0] = 2.0
+    mean = bm.stature_m(np.zeros(10))
+    assert mean == pytest.approx(np.ptp(bm.v_template[:, 1]))
+    assert 1.5 < mean < 1.9 and bm.stature_m(tall) > mean + 0.15  # the default model: 1.69 m and 1.90 m

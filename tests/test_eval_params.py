@@ -56,6 +56,9 @@ def test_params_npz_round_trip_reproduces_body_within_1e6(tmp_path, vary_betas):
     np.testing.assert_array_equal(p["init_lookahead_kind"], [0, 2, 0])
     assert p["init_lookahead_from"].dtype == np.int64 and p["init_lookahead_kind"].dtype == np.int64
     assert ("frame_betas" in p) == vary_betas
+    # the tracked shape's height, soles to crown in the rest pose (frame 0's betas)
+    rest = BodyModel.from_arrays(model).forward(np.zeros(72), p["betas"]).vertices[0]
+    assert p["stature_m"].shape == () and float(p["stature_m"]) == pytest.approx(np.ptp(rest[:, 1]))
     betas = p["frame_betas"] if vary_betas else p["betas"]
     out = BodyModel.from_arrays(model).forward(p["poses"], betas, p["trans"])
     for t in range(T):

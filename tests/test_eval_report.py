@@ -277,6 +277,15 @@ def test_heading_warning_only_when_front_and_back_fit_alike():
     assert "class='warn'" in page(below) and "class='warn'" not in page(above)
 
 
+def test_the_tracked_stature_is_shown_when_params_has_it():
+    text = report.stature_html({"params": {"stature_m": np.array(1.8734)}})
+    assert "1.87 m from the soles to the crown" in text and "frame 0's, held" in text
+    varying = report.stature_html({"params": {"stature_m": np.array(1.8734), "frame_betas": np.zeros((3, 10))}})
+    assert "changes over the sequence" in varying
+    assert report.stature_html({"params": {}}) == "" and report.stature_html({}) == ""
+    assert report.stature_html({"params": {"stature_m": np.array(np.nan)}}) == ""
+
+
 def test_the_heading_warning_says_which_way_was_kept_and_the_other_setting():
     from scipy.spatial.transform import Rotation
 

@@ -282,6 +282,12 @@ class BodyModel:
         (:func:`stages.track.meshops.visible_vertex_masks`, ``closed``). Made on first use."""
         return closed_outward(self.v_template, self.faces)
 
+    def stature_m(self, betas) -> float:
+        """Metres from the soles to the crown of the body with ``betas`` (10,) in the rest pose
+        (the vertical extent of its vertices along model Y, pose blend shapes at rest)."""
+        v = self.forward(np.zeros(72), np.asarray(betas, np.float64).reshape(N_BETAS)).vertices[0]
+        return float(v[:, 1].max() - v[:, 1].min())
+
     def rest_joints(self, betas) -> np.ndarray:
         """(B, 24, 3) float64 rest-pose joints (model frame) for betas (10,) | (B, 10)."""
         b = _as_batch(betas, N_BETAS, "betas")

@@ -6,7 +6,8 @@ SMPL tooling ignores as it ignores AMASS's ``gender`` or ``dmpls``: ``flagged`` 
 and ``residual_m`` (T,) float64 (the tracker's per-frame state), ``heading_margin`` ()
 float64 (frame 0's automatic start: the other told heading's residual over the chosen
 one's, near 1 when front and back were hard to tell apart; NaN with markers.json),
-``leftover_px`` (T,) int64 (the segmentation leftovers' pixels triangulate dropped), and, only when the
+``leftover_px`` (T,) int64 (the segmentation leftovers' pixels triangulate dropped), ``stature_m``
+() float64 (the tracked shape's height, soles to crown in the rest pose, metres), and, only when the
 tracker changed the shape coefficients during the sequence, ``frame_betas`` (T, 10)
 (``betas`` is then frame 0's; repose frame t with ``frame_betas[t]`` to reproduce it).
 """
@@ -20,6 +21,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from runner.types import Output, StageDef
+from stages.body.model import BodyModel
 
 N_JOINTS = 24
 
@@ -131,10 +133,13 @@ def params_arrays(state: Sequence[Mapping[str, np.ndarray]], fps: float, tag: st
 
 
 def run(params: ExportParamsParams, *, state: list[dict], meta: dict, model: dict) -> dict:
-    """Runner entry point (sequence scope): ``{"params": params.npz arrays}``."""
+    """Runner entry point (sequence scope): ``{"params": params.npz arrays}``, with
+    ``stature_m`` () float64, ``betas``' height in the rest pose (metres, soles to crown)."""
     if "fps" not in meta:
         raise ValueError(f"export_params: meta has no 'fps'; keys are {sorted(meta)}")
-    return {"params": params_arrays(state, float(meta["fps"]), model_tag(model, params.model_name))}
+    arrays = params_arrays(state, float(meta["fps"]), model_tag(model, params.model_name))
+    arrays["stature_m"] = np.array(BodyModel.from_arrays(model).stature_m(arrays["betas"]), np.float64)
+    return {"params": arrays}
 
 
 STAGE = StageDef(name="export_params", fn=run, scope="sequence", inputs=("state", "meta", "model"),

@@ -527,6 +527,20 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
     return f"<p>frame 0 heading: {said}turned the other way round, the body {words}</p>"
 
 
+def stature_html(export: Mapping[str, Any]) -> str:
+    """The tracked shape's height from params.npz's ``stature_m`` (the rest pose, soles to
+    crown: a figure to check against the subject's own); nothing when it is absent."""
+    p = export.get("params")
+    if p is None or "stature_m" not in p:
+        return ""
+    h = float(np.asarray(p["stature_m"]))
+    if not np.isfinite(h):
+        return ""
+    held = "frame 0's, held" if "frame_betas" not in p else "frame 0's; it changes over the sequence"
+    return (f"<p>body shape ({held}): {h:.2f} m from the soles to the crown, standing straight (the body "
+            f"model's rest pose); a subject of known height checks it</p>")
+
+
 def kept_heading(params: Mapping[str, Any]) -> str | None:
     """"facing" or "away": which way frame 0's body was turned (params.npz ``poses`` row 0:
     the body's front, :func:`stages.body.model.facing`, toward the camera, camera -z, or
@@ -566,6 +580,7 @@ def sequence_section(name: str, export: Mapping[str, Any], steps: Sequence[Mappi
     elif not failed:
         parts.append("<p class='muted'>no metrics.json (or fit.json) exported</p>")
     parts.append(heading_html(export))
+    parts.append(stature_html(export))
     parts.append(start_html(export))
     parts.append(flagged_html(export))
     parts.append(passes_html(export))
