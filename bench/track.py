@@ -583,7 +583,7 @@ def print_shape_error(model: dict, true_betas, betas) -> None:
     heights (metres) and the RMS distance of corresponding rest vertices (mm)."""
     bm = BodyModel.from_arrays(model)
     rest = [bm.forward(np.zeros(72), np.asarray(b, np.float64)).vertices[0] for b in (true_betas, betas)]
-    tall = [float(np.ptp(v[:, 1])) for v in rest]
+    tall = [bm.stature_m(b) for b in (true_betas, betas)]
     rms = float(np.sqrt(np.mean(np.sum((rest[1] - rest[0]) ** 2, axis=1))))
     print(f"    shape (rest pose): height {tall[1]:.3f} m against the true {tall[0]:.3f} m; vertices {rms * 1e3:.1f} mm "
           f"RMS from the true shape's")
