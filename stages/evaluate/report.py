@@ -499,17 +499,25 @@ def start_html(export: Mapping[str, Any]) -> str:
             f"{1e3 * r[k]:.2f} mm; the others {html.escape(others)} mm)</p>")
 
 
+def _finite_param(export: Mapping[str, Any], key: str) -> float | None:
+    """params.npz's scalar ``key`` as a float, or None when there is no params.npz, no such
+    key, or the value is not finite (NaN: the tracker had nothing to say)."""
+    p = export.get("params")
+    if p is None or key not in p:
+        return None
+    x = float(np.asarray(p[key]))
+    return x if np.isfinite(x) else None
+
+
 def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MARGIN) -> str:
     """Frame 0's heading from params.npz's ``heading_margin`` (the automatic start: the other
     finalist's two-sided residual over the chosen one's, each after its limb search): a
     warning below ``warn_margin``; nothing when it is absent or NaN (markers.json, a told
     heading, or both fits ended facing the same way)."""
-    p = export.get("params")
-    if p is None or "heading_margin" not in p:
+    m = _finite_param(export, "heading_margin")
+    if m is None:
         return ""
-    m = float(np.asarray(p["heading_margin"]))
-    if not np.isfinite(m):
-        return ""
+    p = export["params"]
     words = html.escape(heading_words(m))
     kept = kept_heading(p)
     said = "" if kept is None else "kept " + {"facing": "facing the camera", "away": "its back to the camera",
@@ -530,13 +538,10 @@ def heading_html(export: Mapping[str, Any], warn_margin: float = HEADING_WARN_MA
 def stature_html(export: Mapping[str, Any]) -> str:
     """The tracked shape's height from params.npz's ``stature_m`` (the rest pose, soles to
     crown: a figure to check against the subject's own); nothing when it is absent."""
-    p = export.get("params")
-    if p is None or "stature_m" not in p:
+    h = _finite_param(export, "stature_m")
+    if h is None:
         return ""
-    h = float(np.asarray(p["stature_m"]))
-    if not np.isfinite(h):
-        return ""
-    held = "frame 0's, held" if "frame_betas" not in p else "frame 0's; it changes over the sequence"
+    held = "frame 0's, held" if "frame_betas" not in export["params"] else "frame 0's; it changes over the sequence"
     return (f"<p>body shape ({held}): {h:.2f} m from the soles to the crown, standing straight (the body "
             f"model's rest pose); a subject of known height checks it</p>")
 
