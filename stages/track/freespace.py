@@ -139,17 +139,18 @@ def free_space_targets(view: DepthView, vertices: np.ndarray, tol_m: float = 0.0
     ids, r, c, zz = pixels_of(cam, v)
     off = view.outside_px[r, c]
     out = (off > margin_px) & np.isfinite(off)  # (inf: no silhouette at all)
-    if np.isfinite(max_m) and out.any():  # metres sideways at the vertex's depth, each axis by its own focal length
-        k = np.flatnonzero(out)
-        nr, nc = view.nearest[0, r[k], c[k]], view.nearest[1, r[k], c[k]]
-        out[k] = np.hypot((c[k] - nc) / cam.fx, (r[k] - nr) / cam.fy) * zz[k] <= max_m
+    k = np.flatnonzero(out)
+    nr, nc = view.nearest[0, r[k], c[k]], view.nearest[1, r[k], c[k]]  # each one's nearest silhouette pixel
+    if np.isfinite(max_m) and len(k):  # metres sideways at the vertex's depth, each axis by its own focal length
+        near_enough = np.hypot((c[k] - nc) / cam.fx, (r[k] - nr) / cam.fy) * zz[k] <= max_m
+        out[k[~near_enough]] = False
+        k, nr, nc = k[near_enough], nr[near_enough], nc[near_enough]
     near = view.near_m[r, c]
     front = view.inside[r, c] & (zz < near - tol_m)
     tgt = np.empty((len(ids), 3))
-    if out.any():
-        nr, nc = view.nearest[0, r[out], c[out]], view.nearest[1, r[out], c[out]]
+    if len(k):
         ray = cam.rays_at(nr, nc)  # through the silhouette pixel's centre
-        tgt[out] = ray.astype(np.float64) * zz[out, None]
+        tgt[k] = ray.astype(np.float64) * zz[k, None]
     if front.any():
         tgt[front] = v[ids[front]] * ((near[front] - tol_m) / zz[front])[:, None]
     sel = out | front

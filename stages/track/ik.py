@@ -149,6 +149,7 @@ def solve_ik(model: BodyModel, markers_target: np.ndarray, marker_ids: np.ndarra
     hi = np.r_[lim.upper, np.full(N_BETAS + 3, np.inf)]
 
     prior = params.betas_prior_m if params.solve_betas else 0.0
+    prior_rows = prior * np.eye(x.size)[_BETAS]  # the shape prior's Jacobian rows (constant)
     n_targets = 3 * (len(marker_ids) + (0 if joint_mask is None else int(joint_mask.sum())))
 
     def evaluate(x):
@@ -156,7 +157,7 @@ def solve_ik(model: BodyModel, markers_target: np.ndarray, marker_ids: np.ndarra
         e, rows = _residuals(jac, markers_target, joints_target, joint_mask, params.joint_weight)
         if prior > 0:  # the shape prior's rows: prior * betas, towards the mean shape
             e = np.concatenate([e, -prior * x[_BETAS]])
-            rows = np.concatenate([rows, prior * np.eye(x.size)[_BETAS]])
+            rows = np.concatenate([rows, prior_rows])
         return e, rows
 
     e, Jm = evaluate(x)
