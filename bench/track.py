@@ -33,8 +33,10 @@ the input's own size is the same for both).
     nice -n 5 .venv/bin/python bench/track.py --rss
 
 ``--betas B ...`` gives the body-model subjects a shape other than the default model's mean
-(the first coefficient sets the stature: -2 is 1.48 m, +2 1.90 m); each run then also
-prints the tracked shape's stature and its RMS distance from the true one, in the rest pose.
+(the first coefficient sets the stature: -2 is 1.48 m, +2 1.90 m), ``--random-shape SEED``
+one drawn from the model's population (every coefficient standard normal); each run then
+also prints the tracked shape's stature and its RMS distance from the true one, in the
+rest pose. ``--parts`` also prints each body part's error and its share of the drift.
 
 ``--seeds N`` runs each sequence with N sensor-noise draws (seeds 0 .. N-1, or from
 ``--first-seed``) and prints each figure's median too: on the real sequences one draw's
@@ -106,7 +108,7 @@ from stages.body.model import BodyModel  # noqa: E402
 from stages.body.names import BODY_PARTS, vertex_parts  # noqa: E402
 from stages.evaluate.conflict import free_space_share  # noqa: E402
 from stages.evaluate.floor import carried_by_reference  # noqa: E402
-from stages.evaluate.metrics import mean_abs_drift, sequence_figures, sequence_hausdorff  # noqa: E402
+from stages.evaluate.metrics import drift_per_pair, mean_abs_drift, sequence_figures, sequence_hausdorff  # noqa: E402
 from stages.evaluate.report import SPREAD_WARN_M  # noqa: E402
 from stages.seq.synth import SynthParams, run as synth_run  # noqa: E402
 from stages.track import chain  # noqa: E402
@@ -412,24 +414,36 @@ def part_errors(model: dict, seq: dict, bodies: list) -> dict:
     """Where a tracked body is wrong, per body part (``stages.body.names.BODY_PARTS``):
     {part: (T,) metres}, each frame's mean distance from the part's body vertices to the
     nearest ground-truth vertex (``stages.evaluate.metrics.sequence_figures``, as the
-    pipeline's parts.json), and under ``"h95"`` each frame's 95 percentile Hausdorff
-    distance. ``bodies``: T (V, 3) tracked body vertices, camera frame, metres."""
+    pipeline's parts.json), under ``"h95"`` each frame's 95 percentile Hausdorff
+    distance, and under ``"drift"`` {part: (mean |drift| of the part's vertices, its share
+    of the sequence's mean |drift|)} in metres (``stages.evaluate.metrics.drift_per_pair``:
+    the part's pairs' sum over the sequence's pair count, so the shares add up to the
+    sequence's figure). ``bodies``: T (V, 3) tracked body vertices, camera frame, metres."""
     gt = [np.asarray(m.vertices, np.float64) for m in seq["gt"]]
+    labels = vertex_parts(model["weights"])
     hd, pm = sequence_figures({"body": list(bodies)}, gt, percentiles=(95,),
-                              parts={"body": (vertex_parts(model["weights"]), len(BODY_PARTS))})
+                              parts={"body": (labels, len(BODY_PARTS))})
     out = {part: pm["body"][:, k] for k, part in enumerate(BODY_PARTS)}
     out["h95"] = hd["body"][:, 0]
+    drift = np.abs(drift_per_pair(np.stack(bodies), np.stack(gt)))
+    out["drift"] = {part: ((float(drift[:, labels == k].mean()) if (labels == k).any() else 0.0),
+                           float(drift[:, labels == k].sum() / max(drift.size, 1)))
+                    for k, part in enumerate(BODY_PARTS)}
     return out
 
 
 def print_part_errors(errors: dict) -> None:
-    """``--parts``: each part's mean error over the frames and at the three worst frames (by H95)."""
+    """``--parts``: each part's mean error over the frames and at the three worst frames (by
+    H95), then its mean |drift| and its share of the sequence's."""
     worst = np.argsort(errors["h95"])[::-1][:3]
     print("    per body part, mean distance of its vertices to the ground truth (mm): over all frames; "
-          + ", ".join(f"frame {t} (H95 {1e3 * errors['h95'][t]:.0f})" for t in worst))
+          + ", ".join(f"frame {t} (H95 {1e3 * errors['h95'][t]:.0f})" for t in worst)
+          + "; then its mean |drift| and its share of the sequence's (mm)")
     for part in BODY_PARTS:
         e = errors[part]
-        print(f"      {part:11s} {1e3 * np.mean(e):6.1f}   " + "  ".join(f"{1e3 * e[t]:6.1f}" for t in worst))
+        d, share = errors["drift"][part]
+        print(f"      {part:11s} {1e3 * np.mean(e):6.1f}   " + "  ".join(f"{1e3 * e[t]:6.1f}" for t in worst)
+              + f"   drift {1e3 * d:5.2f}, of the whole {1e3 * share:5.2f}")
 
 
 BAD_FRAME_H95_M = 0.08  # a frame the spread should point at: its output's H95 over this
@@ -576,6 +590,13 @@ def save_states(path: Path, passes: dict[str, list[dict]]) -> None:
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(path)
+
+
+def random_shape(seed: int) -> np.ndarray:
+    """(10,) betas drawn from the default model's population: its shape directions are
+    scaled to one standard deviation of the sampled subjects (docs/body_model.md), so each
+    coefficient is standard normal; seeded."""
+    return np.random.default_rng(seed).standard_normal(10)
 
 
 def print_shape_error(model: dict, true_betas, betas) -> None:
@@ -745,6 +766,10 @@ def main() -> None:
                     help="body-model subjects: their shape, up to 10 coefficients (1 unit: one standard deviation of "
                          "the default model's population; the first sets the height, -2: 1.48 m, +2: 1.90 m), the rest "
                          "0; default the mean shape (1.69 m); the tracker starts from the mean shape either way")
+    ap.add_argument("--random-shape", type=int, default=None, metavar="SEED",
+                    help="body-model subjects: a shape drawn from the default model's population instead of --betas "
+                         "(all 10 coefficients standard normal, numpy's default_rng(SEED)): a build off the first "
+                         "coefficient's axis, as real people are")
     ap.add_argument("--window", type=int, default=BackwardParams().window_frames, metavar="N",
                     help="the backward pass's journeys and the third pass cover N frames (track_back.window_frames; "
                          "0: all; default "
@@ -778,6 +803,10 @@ def main() -> None:
         print(f"every subject {args.distance} m from the camera")
     if len(args.betas) > 10:
         ap.error(f"--betas takes at most 10 values, got {len(args.betas)}")
+    if args.random_shape is not None:
+        if args.betas:
+            ap.error("give --betas or --random-shape, not both")
+        args.betas = [round(float(b), 4) for b in random_shape(args.random_shape)]
     if args.betas:
         print(f"body-model subjects' shape: betas {args.betas} (the rest 0)")
     if args.triangulate_set or args.floor_bleed or args.bystander:

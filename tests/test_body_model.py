@@ -279,3 +279,13 @@ def test_stature_is_the_rest_pose_height_and_grows_with_the_first_shape_coeffici
     mean = bm.stature_m(np.zeros(10))
     assert mean == pytest.approx(np.ptp(bm.v_template[:, 1]))
     assert 1.5 < mean < 1.9 and bm.stature_m(tall) > mean + 0.15  # the default model: 1.69 m and 1.90 m
+    # the rest pose posed through the model (skinning at rest) gives the same height, and the
+    # gradient is the height's derivative (central differences; it is piecewise linear)
+    rng = np.random.default_rng(0)
+    for b in rng.standard_normal((3, 10)):
+        v = bm.forward(np.zeros(72), b).vertices[0]
+        h, g = bm.stature_and_gradient(b)
+        assert h == pytest.approx(np.ptp(v[:, 1]), abs=1e-12) and h == bm.stature_m(b)
+        d = rng.standard_normal(10)
+        fd = (bm.stature_m(b + 1e-7 * d) - bm.stature_m(b - 1e-7 * d)) / 2e-7
+        assert g @ d == pytest.approx(fd, rel=1e-6, abs=1e-9)

@@ -35,14 +35,16 @@ def _scene(toy, limits, seed):
     return pose, betas, trans, points, rng
 
 
-@pytest.mark.parametrize("tangential,temporal,prior", [(1.0, (), ()),
-                                                       (0.3, tuple(np.linspace(1.0, 30.0, 24)), tuple(np.linspace(0.0, 5.0, 24)))])
-def test_gradient_matches_central_differences(toy, limits, tangential, temporal, prior):
+@pytest.mark.parametrize("tangential,temporal,prior,stature", [(1.0, (), (), 0.0),
+                                                               (0.3, tuple(np.linspace(1.0, 30.0, 24)),
+                                                                tuple(np.linspace(0.0, 5.0, 24)), 1.3)])
+def test_gradient_matches_central_differences(toy, limits, tangential, temporal, prior, stature):
     pose, betas, trans, points, rng = _scene(toy, limits, 0)
     theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
     theta[5] += 1.0  # push a component outside its limits so that E2 is active
     prev = pose + rng.normal(size=72) * 0.1
-    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior)
+    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior,
+                          stature_m=stature)
     pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
     assert len(pairs.points) > 50
     e, g = energy_and_gradient(theta, toy, pairs, limits, prev, params)
@@ -65,16 +67,18 @@ def _assert_same_system(system, r, J):
     np.testing.assert_allclose(e, r @ r, rtol=1e-10)
 
 
-@pytest.mark.parametrize("tangential,temporal,prior", [(1.0, (), ()),
-                                                       (0.3, tuple(np.linspace(1.0, 30.0, 24)), tuple(np.linspace(0.0, 5.0, 24)))])
-def test_normal_system_equals_the_multiplied_out_jacobian(toy, limits, tangential, temporal, prior):
+@pytest.mark.parametrize("tangential,temporal,prior,stature", [(1.0, (), (), 0.0),
+                                                               (0.3, tuple(np.linspace(1.0, 30.0, 24)),
+                                                                tuple(np.linspace(0.0, 5.0, 24)), 1.3)])
+def test_normal_system_equals_the_multiplied_out_jacobian(toy, limits, tangential, temporal, prior, stature):
     """E1's pairs grouped per vertex give the J^T J, J^T r and E of one row per pair, with
-    every term on (a limit violated, the temporal term, the pose prior)."""
+    every term on (a limit violated, the temporal term, the pose prior, a told stature)."""
     pose, betas, trans, points, rng = _scene(toy, limits, 1)
     theta = np.r_[pose, betas, trans] + rng.normal(size=85) * 0.05
     theta[5] += 1.0
     prev = pose + rng.normal(size=72) * 0.1
-    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior)
+    params = RefineParams(tangential_weight=tangential, temporal_weights=temporal, pose_prior=prior,
+                          stature_m=stature)
     pairs = make_pairs(toy, theta, points, np.arange(toy.n_verts), 0.2)
     assert len(pairs.points) > 1.5 * len(pairs.vertex_ids)  # vertices with several pairs: the grouping matters
     _assert_same_system(normal_system(theta, toy, pairs, limits, prev, params),
@@ -250,3 +254,19 @@ def test_gauss_newton_rel_tol_stops_once_a_step_gains_little(toy, limits):
     v_true = toy.forward(pose, betas, trans).vertices[0]
     err = np.linalg.norm(toy.forward(short.pose, short.betas, short.trans).vertices[0] - v_true, axis=1).mean()
     assert err < 0.006
+
+
+def test_a_told_stature_holds_the_shape_where_the_points_leave_it_open(toy, limits):
+    """With points on the lower body alone the height is free: the fit keeps the start's.
+    Told the subject's height, the fit lands on it, and nearer the true shape."""
+    pose, betas, trans, points, rng = _scene(toy, limits, 4)
+    true_h = toy.stature_m(betas)
+    low = points[points[:, 1] > np.median(points[:, 1])]  # camera y down: the lower half
+    start = np.zeros(10)
+    free = refine(toy, low, pose, start, trans, RefineParams(max_iter=15), limits=limits)
+    told = refine(toy, low, pose, start, trans, RefineParams(max_iter=15, stature_m=true_h), limits=limits)
+    assert abs(toy.stature_m(told.betas) - true_h) < 0.003
+    assert abs(toy.stature_m(free.betas) - true_h) > 3 * abs(toy.stature_m(told.betas) - true_h)
+    with pytest.raises(ValueError, match="stature_m"):
+        from stages.track.chain import TrackParams
+        TrackParams(stature_m=3.5)

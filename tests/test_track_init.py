@@ -1,5 +1,7 @@
 """Automatic initialisation (stages/track/init.py): any heading about the vertical."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from pykdtree.kdtree import KDTree
@@ -535,3 +537,24 @@ def test_markers_give_the_shape_of_a_subject_shorter_or_taller_than_the_mean(def
     stature0 = np.ptp(bm.forward(np.zeros(72), s0["betas"]).vertices[0][:, 1])
     assert err0 < 0.03, f"frame 0: mean joint error {err0 * 1e3:.0f} mm"
     assert abs(stature0 - stature[0]) < 0.03, f"frame 0: stature {stature0:.3f} m, true {stature[0]:.3f} m"
+
+
+def test_a_told_stature_gives_the_automatic_start_the_subjects_height(default_model_arrays):
+    """One view leaves the height open: the automatic start of this subject (a build off the
+    first shape direction, 1.72 m) comes out 2 cm short. Told the height, the hypotheses start
+    from the mean shape scaled to it (``stature_betas``) and every fit holds it."""
+    from stages.track.init import stature_betas
+
+    bm = BodyModel.from_arrays(default_model_arrays)
+    for h in (1.5, 1.69, 1.95):
+        assert bm.stature_m(stature_betas(bm, h)) == pytest.approx(h, abs=1e-4)
+    betas = np.random.default_rng(1).standard_normal(10)  # bench/track.py --random-shape 1
+    seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, betas=tuple(betas)), model=default_model_arrays,
+                    sequence="t")
+    true_h = bm.stature_m(seq["gt_params"]["betas"])
+    tri = tri_run(TriangulateParams(), depth=seq["depth"][0], meta=seq["meta"])
+    params = chain.TrackParams(init_lookahead_frames=0, init_shape_restarts=1)
+    told = chain.initial_frame(bm, tri["mesh_sub"], None, 0, replace(params, stature_m=round(true_h, 3)))
+    assert abs(bm.stature_m(told["betas"]) - true_h) < 0.005
+    err = np.linalg.norm(told["joints"] - seq["gt_params"]["joints"][0], axis=1).mean()
+    assert err < 0.03, f"mean joint error {err * 1e3:.0f} mm"

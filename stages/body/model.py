@@ -285,8 +285,17 @@ class BodyModel:
     def stature_m(self, betas) -> float:
         """Metres from the soles to the crown of the body with ``betas`` (10,) in the rest pose
         (the vertical extent of its vertices along model Y, pose blend shapes at rest)."""
-        v = self.forward(np.zeros(72), np.asarray(betas, np.float64).reshape(N_BETAS)).vertices[0]
-        return float(v[:, 1].max() - v[:, 1].min())
+        return self.stature_and_gradient(betas)[0]
+
+    def stature_and_gradient(self, betas) -> tuple[float, np.ndarray]:
+        """:meth:`stature_m` and its gradient (10,), metres per unit beta. The rest pose's
+        vertices are affine in betas, so the stature is the crown vertex's height less the
+        sole vertex's, and linear in betas while those two vertices stay the highest and the
+        lowest."""
+        b = np.asarray(betas, np.float64).reshape(N_BETAS)
+        y = self.v_template[:, 1] + self.shapedirs[:, 1, :] @ b
+        crown, sole = int(np.argmax(y)), int(np.argmin(y))
+        return float(y[crown] - y[sole]), self.shapedirs[crown, 1, :] - self.shapedirs[sole, 1, :]
 
     def rest_joints(self, betas) -> np.ndarray:
         """(B, 24, 3) float64 rest-pose joints (model frame) for betas (10,) | (B, 10)."""

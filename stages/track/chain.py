@@ -116,6 +116,14 @@ class TrackParams:
         synthetic markers' own noise; for rougher markers say so: with markers 5 cm off, a
         mean-shape subject's frame 0 is 16-39 mm off at 0.05, 17-72 at 0.02 and 15-21 with
         the mean shape held (docs/tracking.md, "How far to trust the markers")
+    stature_m : the subject's height, metres, soles to crown standing straight (the rest pose;
+        0: not told). When told, every frame-0 fit (automatic or from markers.json) holds the
+        shape to it (RefineParams.stature_m, ``stature_weight``) and the automatic hypotheses
+        start from the mean shape scaled to it: one view leaves the height open (a taller body
+        crouching fits about as well as a shorter one standing straight), and the automatic
+        start comes out 2-4 cm short on average (docs/tracking.md, "Random builds"). The
+        shape is held after frame 0, so this is the height of every frame's body
+    stature_weight : RefineParams.stature_weight, per m^2 off the told height
     free_space_weight : the per-frame refinement's free-space term (RefineParams.free_space_weight),
         per body vertex in seen free space, relative to one cloud point; 0 turns it off. It
         needs the frame's depth image (``run``'s ``depth`` and ``meta``; without them it is
@@ -199,6 +207,8 @@ class TrackParams:
     init_heading: Literal["auto", "facing", "away"] = "auto"
     markers_shape: bool = True
     markers_sd_m: float = track_init.MARKER_SD_M
+    stature_m: float = 0.0
+    stature_weight: float = RefineParams.stature_weight
     free_space_weight: float = 0.3
     free_space_tol_m: float = 0.03
     free_space_margin_px: float = 3.0
@@ -219,6 +229,11 @@ class TrackParams:
     def __post_init__(self) -> None:
         if not self.markers_sd_m >= 0:
             raise ValueError(f"markers_sd_m must be >= 0 (metres), got {self.markers_sd_m}")
+        if not (self.stature_m == 0 or 0.5 <= self.stature_m <= 2.6):
+            raise ValueError(f"stature_m must be 0 (not told) or a person's height in metres (0.5-2.6), "
+                             f"got {self.stature_m}")
+        if not self.stature_weight > 0:
+            raise ValueError(f"stature_weight must be > 0 (per m^2), got {self.stature_weight}")
         if self.init_lookahead_frames < 0:
             raise ValueError(f"init_lookahead_frames must be >= 0, got {self.init_lookahead_frames}")
         if any(n < 4 for n in self.init_start_vertices):
@@ -387,6 +402,8 @@ def _refine(model, cloud_pts, pose, betas, trans, prev_pose, params: TrackParams
                  params=RefineParams(gamma=params.refine_gamma if prev_pose is not None else 0.0,
                                      n_outer=params.refine_outer, max_iter=iters, rel_tol=rel_tol,
                                      optimise_shape=shape,
+                                     stature_m=params.stature_m if shape else 0.0,
+                                     stature_weight=params.stature_weight,
                                      tangential_weight=params.refine_tangential,
                                      temporal_weights=_temporal_weights(params), pose_prior=_pose_prior(params),
                                      max_pair_m=max_pair_m,
@@ -695,7 +712,8 @@ def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: Trac
     pts = np.asarray(cloud.vertices, np.float64)
     finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
                                                max_pair_m=params.init_max_pair_m, heading=params.init_heading,
-                                               camera=camera)
+                                               camera=camera, stature_m=params.stature_m,
+                                               stature_weight=params.stature_weight)
     # init_pick_final: the heading whose fit ends lower after the limb search. Without the
     # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
     # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading

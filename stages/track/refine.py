@@ -27,6 +27,11 @@ E(Theta) = alpha * E1 + beta * E2 + gamma * E3 (+ shape_prior * |betas|^2), with
   or outside the silhouette are paired with a target on the nearest allowed ray and count
   as ``free_space_weight`` data points each (alpha * w * sum_k |v_k - t_k|^2 / n_data, the
   same normalisation as E1). Targets are re-made with E1's pairs.
+- The stature term (not in the paper, off by default): with the subject's height told
+  (``stature_m``, metres, soles to crown in the rest pose, :meth:`BodyModel.stature_m`),
+  ``stature_weight * (stature(betas) - stature_m)^2``. One view leaves the height open
+  (a taller body crouching fits about as well as a shorter one standing straight);
+  users often know it.
 - The pose prior (not in the paper, off by default) sum_k p_k |theta_k|^2 keeps chosen
   joints, or chosen components of them, near their rest rotation (``pose_prior``, per
   joint (24,) or per pose component (72,)): for rotations a depth camera at 2-3 m barely
@@ -95,6 +100,8 @@ class RefineParams:
     free_space_tol_m: float = 0.02  # E4: in front of the measured depth by more than this
     free_space_margin_px: float = 1.5  # E4: outside the silhouette by more than this
     free_space_max_m: float = float("inf")  # E4: ... and by no more than this
+    stature_m: float = 0.0  # the subject's told height, metres (0: not told, no term)
+    stature_weight: float = 1e4  # per m^2 off the told height: 1 cm costs 1 (as 1 cm RMS of E1)
     limits_csv: Path = DEFAULT_LIMITS_CSV
 
 
@@ -165,6 +172,16 @@ def _pose_prior_weights(params: RefineParams) -> np.ndarray | None:
     return np.repeat(w, 3) if w.shape == (N_POSE // 3,) else w
 
 
+def _stature_term(model: BodyModel, betas: np.ndarray, params: RefineParams) -> tuple[float, np.ndarray] | None:
+    """(r, dr/dbetas (10,)) of the stature term's residual ``sqrt(stature_weight) * (stature -
+    stature_m)``, or None when no height is told."""
+    if params.stature_m <= 0:
+        return None
+    h, g = model.stature_and_gradient(betas)
+    s = np.sqrt(params.stature_weight)
+    return s * (h - params.stature_m), s * g
+
+
 def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: JointLimits,
                         pose_prev: np.ndarray | None, params: RefineParams) -> tuple[float, np.ndarray]:
     """E(Theta) for fixed pairs, and its exact gradient.
@@ -203,6 +220,10 @@ def energy_and_gradient(theta: np.ndarray, model: BodyModel, pairs: Pairs, limit
         grad[:N_POSE] += 2.0 * g * dp
     e += params.shape_prior * float(betas @ betas)
     grad[N_POSE:N_POSE + N_BETAS] += 2.0 * params.shape_prior * betas
+    st = _stature_term(model, betas, params)
+    if st is not None:
+        e += st[0] ** 2
+        grad[N_POSE:N_POSE + N_BETAS] += 2.0 * st[0] * st[1]
     wp = _pose_prior_weights(params)
     if wp is not None:
         e += float(pose @ (wp * pose))
@@ -246,6 +267,12 @@ def residuals_and_jacobian(theta: np.ndarray, model: BodyModel, pairs: Pairs, li
         rows.append(sg[:, None] * eye[:N_POSE])
     r.append(np.sqrt(params.shape_prior) * betas)
     rows.append(np.sqrt(params.shape_prior) * eye[N_POSE:N_POSE + N_BETAS])
+    st = _stature_term(model, betas, params)
+    if st is not None:
+        row = np.zeros((1, N_THETA))
+        row[0, N_POSE:N_POSE + N_BETAS] = st[1]
+        r.append(np.array([st[0]]))
+        rows.append(row)
     wp = _pose_prior_weights(params)
     if wp is not None:
         r.append(np.sqrt(wp) * pose)
@@ -289,6 +316,9 @@ def _energy(theta, model, pairs, lim, pose_prev, params, vertices: np.ndarray | 
         e += params.alpha * float(np.sum(diff * wd)) / pairs.norm
     viol = lim.violation(pose)
     e += params.beta * float(viol @ viol) + params.shape_prior * float(betas @ betas)
+    st = _stature_term(model, betas, params)
+    if st is not None:
+        e += st[0] ** 2
     if pose_prev is not None:
         dp = pose - pose_prev
         e += float(dp @ (_temporal_weights(params) * dp))
@@ -372,6 +402,12 @@ def normal_system(theta: np.ndarray, model: BodyModel, pairs: Pairs, limits: Joi
     d[N_POSE:N_POSE + N_BETAS] += params.shape_prior
     g[N_POSE:N_POSE + N_BETAS] += params.shape_prior * betas
     e += params.shape_prior * float(betas @ betas)
+    st = _stature_term(model, betas, params)
+    if st is not None:
+        bb = slice(N_POSE, N_POSE + N_BETAS)
+        A[bb, bb] += np.outer(st[1], st[1])
+        g[bb] += st[0] * st[1]
+        e += st[0] ** 2
     wp = _pose_prior_weights(params)
     if wp is not None:
         d[:N_POSE] += wp
