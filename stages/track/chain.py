@@ -121,8 +121,10 @@ class TrackParams:
         shape to it (RefineParams.stature_m, ``stature_weight``) and the automatic hypotheses
         start from the mean shape scaled to it: one view leaves the height open (a taller body
         crouching fits about as well as a shorter one standing straight), and the automatic
-        start comes out 2-4 cm short on average (docs/tracking.md, "Random builds"). The
-        shape is held after frame 0, so this is the height of every frame's body
+        start comes out about 3 cm short on average (8 random builds; docs/tracking.md,
+        "Random builds, and a told height"). The shape is held after frame 0, so this is the
+        height of every frame's body. It holds the shape, not the pose: the tracking gained
+        nothing on average there
     stature_weight : RefineParams.stature_weight, per m^2 off the told height
     free_space_weight : the per-frame refinement's free-space term (RefineParams.free_space_weight),
         per body vertex in seen free space, relative to one cloud point; 0 turns it off. It
