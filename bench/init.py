@@ -6,7 +6,8 @@ peak of a kick, of an arm raise; A pose; turned away; at 20, 60, 90 and 120 degr
 so close, 1.3 and 1.2 m, that the image cuts off the feet and the top of the head; 1.0 and
 1.1 m from a camera aimed at the chest, the image ending at the waist (``upper_*``); with the
 segmentation bled onto the floor around the feet, ``noise.floor_bleed``; subjects 1.48 and
-1.90 m tall, the default model's first shape coefficient at -2 and +2), the first
+1.90 m tall, the default model's first shape coefficient at -2 and +2; two builds drawn from the
+whole population, ``random_shape_1`` and ``_4``), the first
 frames of CMU motion capture clips from ../shared/data/motion (skipped when absent; one of
 them the T-pose reference frame a clip opens with), and
 the renderings of ../shared/data/meshseq/pdance.npz and pjump.npz that bench/track.py
@@ -19,7 +20,8 @@ the clothed ground truth (specs/outputs.md), the CPU time, and the heading margi
 other told heading's two-sided residual over the chosen one's: near 1, front and back were
 hard to tell apart; NaN when another heading won), the fit's residual, and its free-space
 share (``stages.evaluate.conflict``: the share of the body in the image that the depth frame
-says is empty; fit.json's figure, which the report warns of over 5 %). A start counts as
+says is empty; fit.json's figure, which the report warns of over 5 %), and the fitted
+shape's height less the subject's (``BodyModel.stature_m``, body-model starts). A start counts as
 failed when its mean joint error is over 60 mm. Also the 12 real Kinect v1 frames of
 ../shared/data/kinect_v1 (``kinect_v1_00`` ...; 640x480, upper body only, 1.2-1.4 m; frames
 10 and 11 hold a second person beside the first, whom the segmentation kept): no ground truth,
@@ -113,6 +115,10 @@ def starts() -> dict[str, tuple[SynthParams | None, int]]:
         "tall_1.90m": (SynthParams(motion="demo", n_frames=3, seed=0, betas=(2.0,) + (0.0,) * 9), 0),
         "tall_1.90m_away": (SynthParams(motion="demo", n_frames=3, seed=4, yaw_deg=180.0,
                                         betas=(2.0,) + (0.0,) * 9), 0),
+        # builds drawn from the whole population (bench/track.py --random-shape 1 and 4: 1.72
+        # and 1.62 m, every shape coefficient off the mean)
+        "random_shape_1": (SynthParams(motion="demo", n_frames=3, seed=0, betas=tuple(bench_track.random_shape(1))), 0),
+        "random_shape_4": (SynthParams(motion="demo", n_frames=3, seed=0, betas=tuple(bench_track.random_shape(4))), 0),
     }
     for name, (f, first, step, opts) in bvh.items():
         if (MOTION / f).is_file():
@@ -206,8 +212,8 @@ def main() -> None:
     if args.triangulate_set:
         print(f"TriangulateParams overrides: {tri_params}")
     print(f"{'start':14s} {'joint mm':>8s} {'seen mm':>7s} {'heading':>7s} {'H50 mm':>7s} {'H95 mm':>7s} {'cpu s':>6s} {'margin':>6s} "
-          f"{'resid mm':>8s} {'fs %':>5s}")
-    errors, cpus, shares = [], [], {}
+          f"{'resid mm':>8s} {'fs %':>5s} {'height mm':>9s}")
+    errors, cpus, shares, heights = [], [], {}, []
     for name in names:
         frame = start_frame(table, name, model, tri_params)
         if frame is None:
@@ -226,8 +232,11 @@ def main() -> None:
         # the share of the body in the image that the depth says is empty (evaluate's fit.json figure)
         fs = free_space_share(depth_view(tri["depth"]["depth_mm"], seq["meta"]["camera"]), body.vertices, bm.faces)
         shares[name] = fs
-        joint = heading = seen = float("nan")
+        joint = heading = seen = height = float("nan")
         if seq.get("gt_params") is not None:
+            # the fitted shape's stature less the subject's (rest pose, soles to crown)
+            height = bm.stature_m(state["betas"]) - bm.stature_m(seq["gt_params"]["betas"])
+            heights.append(height)
             true_joints = seq["gt_params"]["joints"][k]
             joint_err = np.linalg.norm(joints - true_joints, axis=1)
             joint = float(joint_err.mean())
@@ -238,13 +247,14 @@ def main() -> None:
             errors.append(joint)
         cpus.append(cpu)
         print(f"{name:14s} {joint * 1e3:8.0f} {seen * 1e3:7.0f} {heading:7.0f} {h[0] * 1e3:7.1f} {h[1] * 1e3:7.0f} {cpu:6.1f} "
-              f"{float(state['heading_margin']):6.3f} {float(state['residual_m']) * 1e3:8.1f} {100 * fs:5.1f}",
-              flush=True)
+              f"{float(state['heading_margin']):6.3f} {float(state['residual_m']) * 1e3:8.1f} {100 * fs:5.1f} "
+              f"{height * 1e3:+9.0f}", flush=True)
     if errors:
         e = np.array(errors)
         print(f"\nbody-model starts: median joint error {np.median(e) * 1e3:.0f} mm, "
               f"failed (> {FAIL_M * 1e3:.0f} mm) {int((e > FAIL_M).sum())} of {len(e)}; "
-              f"median CPU {np.median(cpus):.1f} s per start")
+              f"median CPU {np.median(cpus):.1f} s per start; fitted height minus the subject's: mean "
+              f"{np.mean(heights) * 1e3:+.0f} mm, median {np.median(heights) * 1e3:+.0f}")
     real = [v for n, v in shares.items() if n.startswith("kinect_v1_")]
     if real:
         r = np.array(real)
