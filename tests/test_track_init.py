@@ -541,13 +541,9 @@ def test_markers_give_the_shape_of_a_subject_shorter_or_taller_than_the_mean(def
 
 def test_a_told_stature_gives_the_automatic_start_the_subjects_height(default_model_arrays):
     """One view leaves the height open: the automatic start of this subject (a build off the
-    first shape direction, 1.72 m) comes out 2 cm short. Told the height, the hypotheses start
-    from the mean shape scaled to it (``stature_betas``) and every fit holds it."""
-    from stages.track.init import stature_betas
-
+    first shape direction, 1.72 m) comes out 2 cm short. Told the height, the fits after the
+    hypotheses hold it."""
     bm = BodyModel.from_arrays(default_model_arrays)
-    for h in (1.5, 1.69, 1.95):
-        assert bm.stature_m(stature_betas(bm, h)) == pytest.approx(h, abs=1e-4)
     betas = np.random.default_rng(1).standard_normal(10)  # bench/track.py --random-shape 1
     seq = synth_run(SynthParams(motion="demo", n_frames=1, seed=0, betas=tuple(betas)), model=default_model_arrays,
                     sequence="t")

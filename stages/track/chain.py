@@ -117,14 +117,17 @@ class TrackParams:
         mean-shape subject's frame 0 is 16-39 mm off at 0.05, 17-72 at 0.02 and 15-21 with
         the mean shape held (docs/tracking.md, "How far to trust the markers")
     stature_m : the subject's height, metres, soles to crown standing straight (the rest pose;
-        0: not told). When told, every frame-0 fit (automatic or from markers.json) holds the
-        shape to it (RefineParams.stature_m, ``stature_weight``) and the automatic hypotheses
-        start from the mean shape scaled to it: one view leaves the height open (a taller body
+        0: not told). When told, frame 0's fits after the automatic hypotheses are chosen (the
+        limb rounds, the mirror, the shape restarts; from markers.json, the refinement) hold
+        the shape to it (RefineParams.stature_m, ``stature_weight``); the hypotheses
+        themselves are fitted and judged as untold, so that the height cannot move which of
+        them wins (told from the start, a 1.91 m subject's frame 0 went 16 -> 21 mm of joint
+        error, 17 told after). One view leaves the height open (a taller body
         crouching fits about as well as a shorter one standing straight), and the automatic
         start comes out about 3 cm short on average (8 random builds; docs/tracking.md,
         "Random builds, and a told height"). The shape is held after frame 0, so this is the
-        height of every frame's body. It holds the shape, not the pose: the tracking gained
-        nothing on average there
+        height of every frame's body. It is for the shape: the tracking moved both ways (four
+        random builds, automatic: mean joint error 18.6 -> 17.9 mm, single runs -4.8 to +5.0)
     stature_weight : RefineParams.stature_weight, per m^2 off the told height
     free_space_weight : the per-frame refinement's free-space term (RefineParams.free_space_weight),
         per body vertex in seen free space, relative to one cloud point; 0 turns it off. It
@@ -714,8 +717,7 @@ def automatic_candidates(model: BodyModel, cloud: Mesh, frame: int, params: Trac
     pts = np.asarray(cloud.vertices, np.float64)
     finalists = track_init.automatic_finalists(model, pts, refine_iters=params.init_screen_iters,
                                                max_pair_m=params.init_max_pair_m, heading=params.init_heading,
-                                               camera=camera, stature_m=params.stature_m,
-                                               stature_weight=params.stature_weight)
+                                               camera=camera)
     # init_pick_final: the heading whose fit ends lower after the limb search. Without the
     # free-space term that chose pjump (facing the camera, a crouch) turned away (H50 22.4 ->
     # 33.2 mm over 60 frames); with it both pjump and pdance get their true heading

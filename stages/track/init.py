@@ -431,8 +431,7 @@ def mirror_hidden_limbs(model: BodyModel, pose: np.ndarray, betas: np.ndarray, t
 
 def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
                         max_pair_m: float = 0.1,
-                        heading: str = "auto", camera: Camera | None = None,
-                        stature_m: float = 0.0, stature_weight: float = RefineParams.stature_weight
+                        heading: str = "auto", camera: Camera | None = None
                         ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The converged fits among which a standing subject's start is chosen, best first.
 
@@ -458,9 +457,6 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
     camera : the frame's Camera, or None: the fits are compared by :func:`two_sided_residual`
         with it (body parts outside the image say nothing), and a hypothesis cut off by the
         image also starts from its part in the image centred on the points (:func:`placements`)
-    stature_m, stature_weight : the subject's told height (metres; 0: not told) and its
-        weight (RefineParams'): every fit holds the shape to it, starting from
-        :func:`stature_betas`
 
     Returns
     -------
@@ -474,12 +470,10 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
         raise ValueError(f"automatic initialisation needs at least 50 points, got {len(pts)}")
     sample = pts[np.linspace(0, len(pts) - 1, min(len(pts), 1500)).astype(np.int64)]
     centroid = pts.mean(axis=0)
-    betas0 = stature_betas(model, stature_m) if stature_m > 0 else np.zeros(10)
 
     def fit(pose, betas, trans, iters):
         res = refine(model, sample, pose, betas, trans,
-                     RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m,
-                                  stature_m=stature_m, stature_weight=stature_weight))
+                     RefineParams(max_iter=iters, n_outer=2, optimise_shape=True, gamma=0.0, max_pair_m=max_pair_m))
         return two_sided_residual(model, sample, res.pose, res.betas, res.trans, camera), res.pose, res.betas, res.trans
 
     def fit_all(headings, iters):
@@ -488,7 +482,7 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
             for drop in ARM_DROPS_DEG:
                 for kind, (pose, trans) in enumerate(placements(model, arms_pose(model, drop),
                                                                  r_cam_from_model(heading), centroid, camera)):
-                    out.append(fit(pose, betas0, trans, iters) + (kind,))
+                    out.append(fit(pose, np.zeros(10), trans, iters) + (kind,))
         return out
 
     def heading_of(cand) -> float:
@@ -525,20 +519,6 @@ def automatic_finalists(model: BodyModel, points: np.ndarray, refine_iters: int 
         turned = best_converged(fit_all((heading_of(best_other) + 180.0,), refine_iters))
         return [c[1:] for c in sorted((best_other, turned), key=lambda c: c[0])]
     return [c[1:] for c in told]
-
-
-def stature_betas(model: BodyModel, stature_m: float, rounds: int = 3) -> np.ndarray:
-    """(10,) the mean shape moved along its first shape direction (mostly height, docs/body_model.md)
-    until its stature (:meth:`BodyModel.stature_m`) is ``stature_m`` metres: the start of
-    the fits when the subject's height is told. The stature is piecewise linear in betas,
-    so a few Newton steps land on it."""
-    betas = np.zeros(10)
-    for _ in range(rounds):
-        h, g = model.stature_and_gradient(betas)
-        if abs(g[0]) < 1e-9:
-            break
-        betas[0] += (stature_m - h) / g[0]
-    return betas
 
 
 def automatic(model: BodyModel, points: np.ndarray, refine_iters: int = 30,
