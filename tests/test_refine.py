@@ -267,6 +267,9 @@ def test_a_told_stature_holds_the_shape_where_the_points_leave_it_open(toy, limi
     told = refine(toy, low, pose, start, trans, RefineParams(max_iter=15, stature_m=true_h), limits=limits)
     assert abs(toy.stature_m(told.betas) - true_h) < 0.003
     assert abs(toy.stature_m(free.betas) - true_h) > 3 * abs(toy.stature_m(told.betas) - true_h)
-    with pytest.raises(ValueError, match="stature_m"):
-        from stages.track.chain import TrackParams
-        TrackParams(stature_m=3.5)
+    from stages.track.chain import TrackParams
+
+    for bad in (3.5, -1.0, float("nan")):  # not a person's height; 0 is "not told"
+        with pytest.raises(ValueError, match="stature_m"):
+            TrackParams(stature_m=bad)
+    assert TrackParams(stature_m=0.0).stature_m == 0.0
